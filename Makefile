@@ -1,0 +1,32 @@
+# Two entry points for a fresh machine: `make demo` and `make test`.
+# Both go through `make install`, which builds .venv from pinned PyPI wheels.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+DEPS_STAMP := $(VENV)/.deps-installed
+
+.PHONY: install demo test lint bench clean
+
+$(DEPS_STAMP): requirements.txt constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip==26.3" "setuptools==84.2.1" "wheel==0.48.0"
+	$(PY) -m pip install --quiet -r requirements.txt -c constraints.txt
+	touch $@
+
+# The package is installed non-editable (so share/ data lands) every time:
+# the sources may have changed since the last install.
+install: $(DEPS_STAMP)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+
+demo: install
+	$(VENV)/bin/posegraph-optimize $(VENV)/share/posegraph_ros/graphs/intel.g2o
+
+test: install
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q test
+
+bench: install
+	$(VENV)/bin/posegraph-bench
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info

@@ -1,0 +1,1 @@
+"""Duck-typed conversions between ROS messages and core arrays (no rclpy import)."""
