@@ -36,6 +36,5 @@ setup(
     maintainer_email="posegraph-ros@example.com",
     description="2D pose-graph SLAM back end for ROS 2 Jazzy",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={"console_scripts": CONSOLE_SCRIPTS},
 )
