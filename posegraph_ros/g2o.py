@@ -211,7 +211,7 @@ class _Edges:
     is_prior: NDArray[np.bool_]  # (K,)
 
 
-def _parse_edges(path: Path, groups: dict[str, _Lines]) -> _Edges:
+def _parse_edges(path: Path, groups: dict[str, _Lines], rotate_toro: bool) -> _Edges:
     """Parse every edge and prior line of the file into one set of arrays."""
     parts: list[_Edges] = []
     for tag in (*_EDGE_TAGS, _PRIOR_TAG):
@@ -225,7 +225,8 @@ def _parse_edges(path: Path, groups: dict[str, _Lines]) -> _Edges:
         z = values[:, :3]
         if tag == "EDGE2":
             info = _info_from_upper(values[:, 3:], _TORO_INFO_ORDER)
-            info = toro_to_g2o_information(info, z[:, 2])
+            if rotate_toro:
+                info = toro_to_g2o_information(info, z[:, 2])
         else:
             info = _info_from_upper(values[:, 3:], _G2O_INFO_ORDER)
         _check_positive_definite(path, tag, lines.numbers, info)
@@ -341,11 +342,15 @@ def _edge_kinds(idx: IntArray, is_prior: NDArray[np.bool_]) -> NDArray[np.int8]:
     return np.where(is_prior, FactorKind.PRIOR, kinds).astype(np.int8)
 
 
-def read_graph(path: str | Path) -> G2OData:
+def read_graph(path: str | Path, rotate_toro_information: bool = True) -> G2OData:
     """Read a g2o or TORO 2D pose-graph file.
 
     Args:
         path: the file.
+        rotate_toro_information: convert TORO information from frame i to the
+            g2o residual's frame (the documented TORO convention). False keeps
+            it as stored, as GTSAM's reader does; use that only to compare with
+            GTSAM results on anisotropic TORO files.
 
     Returns:
         The graph (file's initial values, or the odometry chain from (0, 0, 0)
@@ -362,7 +367,7 @@ def read_graph(path: str | Path) -> G2OData:
     fmt = _detect_format(path, groups)
     _warn_unknown_tags(path, groups)
     _, ids, poses = _parse_vertices(path, groups)
-    edges = _parse_edges(path, groups)
+    edges = _parse_edges(path, groups, rotate_toro_information)
     has_vertices = ids.shape[0] > 0
     if not has_vertices:
         if not edges.numbers:
