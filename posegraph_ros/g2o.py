@@ -135,20 +135,34 @@ def _parse_floats(path: Path, tag: str, numbers: list[int], columns: list[list[s
     try:
         values = np.array(columns, dtype=np.float64).reshape(len(numbers), -1)
     except ValueError:
-        for number, row in zip(numbers, columns, strict=True):
-            for text in row:
-                try:
-                    float(text)
-                except ValueError:
-                    raise G2OFormatError(
-                        path, number, f"{tag} value {text!r} is not a number"
-                    ) from None
-        raise
+        values = _parse_floats_per_line(path, tag, numbers, columns)
     finite = np.isfinite(values).all(axis=1)
     if not finite.all():
         bad = int(np.argmin(finite))
         raise G2OFormatError(path, numbers[bad], f"{tag} has a NaN or infinite value")
     return values
+
+
+def _parse_floats_per_line(
+    path: Path, tag: str, numbers: list[int], columns: list[list[str]]
+) -> FloatArray:
+    """Slow path: Python's float() line by line, to name the offending line."""
+    rows = []
+    for number, row in zip(numbers, columns, strict=True):
+        try:
+            rows.append([float(text) for text in row])
+        except ValueError:
+            bad = next(t for t in row if not _is_float(t))
+            raise G2OFormatError(path, number, f"{tag} value {bad!r} is not a number") from None
+    return np.array(rows, dtype=np.float64).reshape(len(numbers), -1)
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _info_from_upper(upper: FloatArray, order: tuple[tuple[int, int], ...]) -> FloatArray:
@@ -183,7 +197,11 @@ def _check_positive_definite(path: Path, tag: str, numbers: list[int], info: Flo
     """Raise naming the first line whose information is not positive definite."""
     if info.shape[0] == 0:
         return
-    smallest = np.linalg.eigvalsh(info)[:, 0]
+    # Huge entries can overflow to inf in the TORO rotation; eigvalsh needs finite input.
+    finite = np.isfinite(info).all(axis=(1, 2))
+    smallest = np.full(info.shape[0], np.nan)
+    if finite.any():
+        smallest[finite] = np.linalg.eigvalsh(info[finite])[:, 0]
     ok = smallest > 0.0
     if not ok.all():
         bad = int(np.argmin(ok))

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from posegraph_ros import se2
 from posegraph_ros.g2o import G2OFormatError, odometry_chain, read_graph, write_g2o
@@ -270,3 +272,62 @@ def test_unknown_tags_are_skipped_with_a_warning(tmp_path, caplog):
         data = read_graph(path)
     assert (data.graph.num_poses, data.graph.num_factors) == (2, 1)
     assert "VERTEX_XY" in caplog.text and "EDGE_SE2_XY" in caplog.text
+
+
+_TOKENS = st.sampled_from(
+    [
+        "VERTEX_SE2",
+        "EDGE_SE2",
+        "VERTEX2",
+        "EDGE2",
+        "EDGE_SE2_PRIOR",
+        "FIX",
+        "EQUIV",
+        "#",
+        "0",
+        "1",
+        "2",
+        "-1",
+        "0.5",
+        "1e308",
+        "-1e308",
+        "nan",
+        "inf",
+        "x",
+        "1.5",
+        "99999999999999999999",
+        "10",
+        "0",
+        "0",
+        "1",
+        "1",
+    ]
+)
+
+
+@settings(
+    max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(st.lists(st.lists(_TOKENS, min_size=0, max_size=13), min_size=0, max_size=8))
+def test_random_input_raises_only_g2o_format_error(tmp_path, lines):
+    path = tmp_path / "fuzz.g2o"
+    path.write_text("\n".join(" ".join(tokens) for tokens in lines) + "\n")
+    try:
+        data = read_graph(path)
+    except G2OFormatError:
+        return
+    assert np.isfinite(data.graph.factor_info).all()
+    assert data.graph.num_poses == data.ids.shape[0]
+
+
+@settings(
+    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(st.binary(max_size=300))
+def test_random_bytes_raise_only_g2o_format_error(tmp_path, blob):
+    path = tmp_path / "fuzz.g2o"
+    path.write_bytes(b"VERTEX_SE2 0 0 0 0\n" + blob)
+    try:
+        read_graph(path)
+    except G2OFormatError:
+        pass
