@@ -1,0 +1,679 @@
+"""Sparse Gauss-Newton with a Levenberg-Marquardt safeguard over a PoseGraph.
+
+Residual of a relative factor (DESIGN.md): ``e = t2v(Z^-1 Xi^-1 Xj)``; a prior
+is the same residual from a fixed "world" pose at the origin, ``t2v(Z^-1 X)``.
+Poses are updated additively (``x + dx``, angle wrapped), as g2o's VertexSE2,
+and the Jacobians below are exact for that retraction.
+
+Per structure change (new poses/factors, changed fixed set) the solver builds
+the lower-triangular CSC pattern of ``H = J^T Omega J`` over the free poses, a
+scatter map from every per-factor 3x3 block entry to its slot in the CSC data
+array, and the symbolic factorization. Each iteration then only computes the
+per-factor blocks in closed form (vectorized over factors), sums them into the
+data array with one ``np.bincount``, and reruns the numeric factorization.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import connected_components
+
+from posegraph_ros import linear, se2
+from posegraph_ros.graph import FactorKind, PoseGraph
+
+_LOG = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+ROBUST_KERNELS = ("none", "huber", "cauchy", "dcs")
+LINEAR_SOLVERS = ("auto", "cholmod", "scipy")
+
+# Lower-triangle entries (row, col) of a 3x3 diagonal block, in value-row order.
+_LOWER_3X3 = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+# All entries (row, col) of an off-diagonal block, row-major.
+_FULL_3X3 = tuple((r, c) for r in range(3) for c in range(3))
+# Value rows per factor: Hii lower (6), Hjj lower (6), Hij full (9).
+_N_BLOCK_VALUES = 21
+
+
+class SolverError(RuntimeError):
+    """The problem cannot be solved as posed."""
+
+
+class DisconnectedGraphError(SolverError):
+    """Some poses are not linked by factors to any fixed pose or prior."""
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Stopping rules, linear back end, robust kernel and LM damping.
+
+    Attributes:
+        max_iterations: cap on outer iterations (one linear system each,
+            plus re-solves of rejected steps).
+        rel_chi2_tol: stop when an accepted step lowers the cost by less than
+            this fraction.
+        step_tol: stop when the step's Euclidean norm is below this.
+        linear_solver: ``"cholmod"`` (cvxopt), ``"scipy"`` or ``"auto"``.
+        robust_kernel: ``"none"``, ``"huber"``, ``"cauchy"`` or ``"dcs"``;
+            applied to ``FactorKind.LOOP`` factors only.
+        robust_scale: kernel width in sqrt(chi2) units (for DCS: Phi, chi2 units).
+        initial_lambda: LM damping ``lambda`` (relative to ``diag(H)``) used
+            after the first rejected step or failed factorization; 0 before
+            that (pure Gauss-Newton).
+        lambda_factor: damping multiplier on rejection, divisor on acceptance.
+        max_lambda: give up raising the damping beyond this.
+        max_factorization_retries: damping raises allowed for non-positive
+            definite systems within one solve before failing.
+    """
+
+    max_iterations: int = 100
+    rel_chi2_tol: float = 1e-6
+    step_tol: float = 1e-9
+    linear_solver: str = "auto"
+    robust_kernel: str = "none"
+    robust_scale: float = 1.0
+    initial_lambda: float = 1e-5
+    lambda_factor: float = 10.0
+    max_lambda: float = 1e10
+    max_factorization_retries: int = 20
+
+    def __post_init__(self) -> None:
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ValueError(f"robust_kernel must be one of {ROBUST_KERNELS}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}")
+        if self.max_iterations < 0 or not self.robust_scale > 0.0:
+            raise ValueError("max_iterations must be >= 0 and robust_scale > 0")
+        if not (self.initial_lambda > 0.0 and self.lambda_factor > 1.0):
+            raise ValueError("initial_lambda must be > 0 and lambda_factor > 1")
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one solve.
+
+    Attributes:
+        poses_xyt: ``(N, 3)`` optimized poses (fixed poses unchanged).
+        iterations: outer iterations run.
+        initial_chi2: cost at the start (robust-weighted if a kernel is set).
+        final_chi2: cost at the returned poses.
+        reason: why it stopped: ``rel_chi2``, ``step``, ``max_iterations``,
+            ``max_lambda``, ``zero_chi2``, ``no_factors``, ``no_free_poses``
+            or ``error: ...``.
+        success: False only for ``error: ...`` (poses are then the last
+            accepted ones).
+        time_linearize_s: residuals, Jacobians and block products.
+        time_assemble_s: scatter into the CSC data array, damping, refill.
+        time_factorize_s: numeric factorizations.
+        time_solve_s: triangular solves.
+        time_s: the whole solve, wall clock.
+        loop_weights: ``(M,)`` final robust weight per factor (1 for non-loop
+            factors), or None without a kernel.
+        time_setup_s: pattern, scatter map and symbolic analysis (0 when the
+            cached structure was reused).
+        rejected_steps: steps rejected by the LM safeguard.
+        linear_solver: back end used.
+        anchored_pose0: True when pose 0 was held to fix the gauge.
+    """
+
+    poses_xyt: FloatArray
+    iterations: int
+    initial_chi2: float
+    final_chi2: float
+    reason: str
+    success: bool
+    time_linearize_s: float = 0.0
+    time_assemble_s: float = 0.0
+    time_factorize_s: float = 0.0
+    time_solve_s: float = 0.0
+    time_s: float = 0.0
+    loop_weights: FloatArray | None = None
+    time_setup_s: float = 0.0
+    rejected_steps: int = 0
+    linear_solver: str = ""
+    anchored_pose0: bool = False
+
+    def to_dict(self, include_arrays: bool = False) -> dict:
+        """JSON-ready dict; poses and weights only when ``include_arrays``."""
+        out = asdict(self)
+        poses, weights = out.pop("poses_xyt"), out.pop("loop_weights")
+        if include_arrays:
+            out["poses_xyt"] = np.asarray(poses).tolist()
+            out["loop_weights"] = None if weights is None else np.asarray(weights).tolist()
+        for key, value in out.items():
+            if isinstance(value, np.generic):
+                out[key] = value.item()
+        return out
+
+
+# --------------------------------------------------------------- evaluation
+def _prior_mask(graph: PoseGraph) -> BoolArray:
+    return graph.factor_kind == FactorKind.PRIOR
+
+
+def factor_chi2(graph: PoseGraph, poses_xyt: FloatArray | None = None) -> FloatArray:
+    """Per-factor ``e^T Omega e`` (no robust kernel).
+
+    Args:
+        graph: the graph.
+        poses_xyt: ``(N, 3)`` poses; the graph's own when omitted.
+
+    Returns:
+        ``(M,)`` chi2 of every factor.
+    """
+    poses = graph.poses_xyt if poses_xyt is None else np.asarray(poses_xyt, dtype=np.float64)
+    if graph.num_factors == 0:
+        return np.zeros(0)
+    # A prior is the residual of a relative factor from the origin.
+    xi = np.where(_prior_mask(graph)[:, None], 0.0, poses[graph.factor_i])
+    e = se2.edge_error(xi, poses[graph.factor_j], graph.factor_z_xyt)
+    return np.einsum("mi,mij,mj->m", e, graph.factor_info, e)
+
+
+def chi2(graph: PoseGraph, poses_xyt: FloatArray | None = None) -> float:
+    """Plain ``sum e^T Omega e`` over all factors (see :func:`factor_chi2`)."""
+    return float(factor_chi2(graph, poses_xyt).sum())
+
+
+def robust_weights(
+    chi2_per_factor: FloatArray, kernel: str, scale: float
+) -> tuple[FloatArray, FloatArray]:
+    """IRLS weights and robust costs of factors with the given chi2.
+
+    Args:
+        chi2_per_factor: ``(K,)`` plain chi2 values.
+        kernel: ``"none"``, ``"huber"``, ``"cauchy"`` or ``"dcs"``.
+        scale: width in sqrt(chi2) units (DCS: Phi in chi2 units).
+
+    Returns:
+        ``(weights, costs)``, both ``(K,)``; ``costs`` are the robust rho(chi2).
+    """
+    s = np.asarray(chi2_per_factor, dtype=np.float64)
+    if kernel == "none":
+        return np.ones_like(s), s.copy()
+    if kernel == "huber":
+        r = np.sqrt(s)
+        inside = r <= scale
+        weights = np.where(inside, 1.0, scale / np.maximum(r, 1e-300))
+        return weights, np.where(inside, s, 2.0 * scale * r - scale * scale)
+    if kernel == "cauchy":
+        c2 = scale * scale
+        return 1.0 / (1.0 + s / c2), c2 * np.log1p(s / c2)
+    if kernel == "dcs":
+        # Dynamic covariance scaling: the information is scaled by s^2 with
+        # s = min(1, 2 Phi / (Phi + chi2)).
+        weights = np.minimum(1.0, 2.0 * scale / (scale + s)) ** 2
+        return weights, weights * s
+    raise ValueError(f"unknown robust kernel {kernel!r}")
+
+
+# ---------------------------------------------------------------- structure
+def _anchors(graph: PoseGraph) -> tuple[BoolArray, bool]:
+    """Poses held constant and whether pose 0 was added to fix the gauge."""
+    fixed = graph.fixed.copy()
+    if fixed.any() or _prior_mask(graph).any() or graph.num_poses == 0:
+        return fixed, False
+    fixed[0] = True
+    return fixed, True
+
+
+def check_connected(graph: PoseGraph, fixed: BoolArray | None = None) -> None:
+    """Raise DisconnectedGraphError if some pose cannot reach an anchor.
+
+    Anchors are fixed poses and priors (a prior links its pose to the world).
+
+    Args:
+        graph: the graph.
+        fixed: ``(N,)`` held poses; from :func:`_anchors` when omitted.
+    """
+    n = graph.num_poses
+    if fixed is None:
+        fixed, _ = _anchors(graph)
+    world = n
+    fi = np.where(_prior_mask(graph), world, graph.factor_i)
+    adjacency = sp.coo_matrix(
+        (np.ones(fi.shape[0]), (fi, graph.factor_j)), shape=(n + 1, n + 1)
+    ).tocsr()
+    _, labels = connected_components(adjacency, directed=False)
+    anchored_labels = np.zeros(labels.max() + 1, dtype=bool)
+    anchored_labels[labels[np.flatnonzero(fixed)]] = True
+    if _prior_mask(graph).any():
+        anchored_labels[labels[world]] = True
+    loose = np.flatnonzero(~anchored_labels[labels[:n]])
+    if loose.size:
+        components = np.unique(labels[loose]).size
+        raise DisconnectedGraphError(
+            f"{loose.size} of {n} poses in {components} component(s) are not connected by "
+            f"factors to any fixed pose or prior (e.g. poses {loose[:5].tolist()}); "
+            "add factors linking them or a prior on each component"
+        )
+
+
+@dataclass
+class _Structure:
+    """Everything that depends only on which poses/factors exist."""
+
+    key_version: int
+    key_fi: IntArray
+    key_fj: IntArray
+    key_kind: NDArray[np.int8]
+    key_fixed: BoolArray
+    linear_solver: str
+    fi: IntArray  # (M,) older pose; priors point at the world row N
+    fj: IntArray  # (M,)
+    free_rows: IntArray  # (F,) pose indices that are optimized
+    n: int  # 3F unknowns
+    nnz: int
+    h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
+    g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped
+    diag_pos: IntArray  # (n,) slots of the diagonal entries
+    backend: linear.SparseCholesky | None
+    loop_mask: BoolArray
+    anchored_pose0: bool
+
+    def matches(self, graph: PoseGraph, linear_solver: str) -> bool:
+        """True when ``graph`` has exactly the structure this was built for."""
+        return (
+            self.key_version == graph.structure_version
+            and self.linear_solver == linear_solver
+            and self.key_fi.shape[0] == graph.num_factors
+            and self.key_fixed.shape[0] == graph.num_poses
+            and np.array_equal(self.key_fi, graph.factor_i)
+            and np.array_equal(self.key_fj, graph.factor_j)
+            and np.array_equal(self.key_kind, graph.factor_kind)
+            and np.array_equal(self.key_fixed, graph.fixed)
+        )
+
+
+def _block_entries(bi: IntArray, bj: IntArray) -> tuple[IntArray, IntArray, BoolArray]:
+    """Row, column and validity ``(21, M)`` of every block value in the lower triangle."""
+    m = bi.shape[0]
+    rows = np.empty((_N_BLOCK_VALUES, m), dtype=np.int64)
+    cols = np.empty_like(rows)
+    valid = np.empty((_N_BLOCK_VALUES, m), dtype=bool)
+    for k, (r, c) in enumerate(_LOWER_3X3):
+        rows[k], cols[k], valid[k] = 3 * bi + r, 3 * bi + c, bi >= 0
+        rows[6 + k], cols[6 + k], valid[6 + k] = 3 * bj + r, 3 * bj + c, bj >= 0
+    i_below = bi > bj  # Hij sits below the diagonal as is, otherwise transposed
+    for k, (r, c) in enumerate(_FULL_3X3):
+        rows[12 + k] = np.where(i_below, 3 * bi + r, 3 * bj + c)
+        cols[12 + k] = np.where(i_below, 3 * bj + c, 3 * bi + r)
+        valid[12 + k] = (bi >= 0) & (bj >= 0)
+    return rows, cols, valid
+
+
+def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
+    """Pattern, scatter maps and symbolic factorization for ``graph``."""
+    n_poses = graph.num_poses
+    fixed, anchored_pose0 = _anchors(graph)
+    check_connected(graph, fixed)
+    prior = _prior_mask(graph)
+    fi = np.where(prior, n_poses, graph.factor_i).astype(np.int64)
+    fj = graph.factor_j.astype(np.int64)
+    free_rows = np.flatnonzero(~fixed)
+    col = np.full(n_poses + 1, -1, dtype=np.int64)  # the world row stays -1
+    col[free_rows] = np.arange(free_rows.shape[0])
+    n = 3 * free_rows.shape[0]
+    bi, bj = col[fi], col[fj]
+    # A relative factor from a pose to itself has a constant residual.
+    self_loop = (fi == fj) & ~prior
+    bi, bj = np.where(self_loop, -1, bi), np.where(self_loop, -1, bj)
+
+    rows, cols, valid = _block_entries(bi, bj)
+    # Every diagonal block is in the pattern, so damping always has a slot.
+    diag_blocks = np.arange(free_rows.shape[0])
+    diag_rows = np.concatenate([3 * diag_blocks + r for r, _ in _LOWER_3X3])
+    diag_cols = np.concatenate([3 * diag_blocks + c for _, c in _LOWER_3X3])
+    keys = np.concatenate([cols[valid] * n + rows[valid], diag_cols * n + diag_rows])
+    unique_keys, inverse = np.unique(keys, return_inverse=True)
+    nnz = unique_keys.shape[0]
+    h_scatter = np.full((_N_BLOCK_VALUES, fi.shape[0]), nnz, dtype=np.int64)
+    h_scatter[valid] = inverse[: int(valid.sum())]
+    pattern_cols = unique_keys // max(n, 1)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(pattern_cols, minlength=n), out=indptr[1:])
+    indices = unique_keys % max(n, 1)
+    diag_pos = np.searchsorted(unique_keys, np.arange(n) * n + np.arange(n))
+
+    g_scatter = np.full((6, fi.shape[0]), n, dtype=np.int64)
+    for r in range(3):
+        g_scatter[r] = np.where(bi >= 0, 3 * bi + r, n)
+        g_scatter[3 + r] = np.where(bj >= 0, 3 * bj + r, n)
+
+    backend = linear.make_cholesky(linear_solver, n, indptr, indices) if n else None
+    return _Structure(
+        key_version=graph.structure_version,
+        key_fi=graph.factor_i.copy(),
+        key_fj=graph.factor_j.copy(),
+        key_kind=graph.factor_kind.copy(),
+        key_fixed=graph.fixed.copy(),
+        linear_solver=linear_solver,
+        fi=fi,
+        fj=fj,
+        free_rows=free_rows,
+        n=n,
+        nnz=nnz,
+        h_scatter=h_scatter.ravel(),
+        g_scatter=g_scatter.ravel(),
+        diag_pos=diag_pos,
+        backend=backend,
+        loop_mask=graph.factor_kind == FactorKind.LOOP,
+        anchored_pose0=anchored_pose0,
+    )
+
+
+# ------------------------------------------------------------ linearization
+@dataclass
+class _Linearization:
+    """Cost, per-factor chi2 and robust weights, block values and gradient values."""
+
+    cost: float
+    factor_chi2: FloatArray
+    weights: FloatArray | None
+    h_values: FloatArray | None = None  # (21, M)
+    g_values: FloatArray | None = None  # (6, M)
+
+
+def _linearize(
+    st: _Structure,
+    graph: PoseGraph,
+    poses_ext: FloatArray,
+    options: SolverOptions,
+) -> _Linearization:
+    """Residuals, robust weights and closed-form ``J^T Omega J`` / ``J^T Omega e`` blocks.
+
+    With ``phi = theta_i + theta_z``, ``R = R(phi)``: ``Jj = blockdiag(R^T, 1)``
+    and ``Ji = -Jj + E`` where ``E`` has only ``(0,2) = a`` and ``(1,2) = b``.
+    Then ``Hjj = W = Jj^T Omega Jj``, ``Hij = -W + e3 r^T`` and
+    ``Hii = W - r e3^T - e3 r^T + (a q0 + b q1) e3 e3^T`` with
+    ``q = a Omega[0] + b Omega[1]`` and ``r = Jj^T q``.
+
+    Args:
+        st: the structure.
+        graph: the graph (measurements and information).
+        poses_ext: ``(N + 1, 3)`` poses with the world origin as the last row.
+        options: kernel settings.
+
+    Returns:
+        The linearization.
+    """
+    z = graph.factor_z_xyt
+    info = graph.factor_info
+    xi, xj = poses_ext[st.fi], poses_ext[st.fj]
+    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    tx, ty = ci * dx + si * dy, ci * dy - si * dx
+    ux, uy = tx - z[:, 0], ty - z[:, 1]
+    e0, e1 = cz * ux + sz * uy, cz * uy - sz * ux
+    e2 = se2.wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
+    o00, o01, o02 = info[:, 0, 0], info[:, 0, 1], info[:, 0, 2]
+    o11, o12, o22 = info[:, 1, 1], info[:, 1, 2], info[:, 2, 2]
+    v0 = o00 * e0 + o01 * e1 + o02 * e2
+    v1 = o01 * e0 + o11 * e1 + o12 * e2
+    v2 = o02 * e0 + o12 * e1 + o22 * e2
+    chi2_k = e0 * v0 + e1 * v1 + e2 * v2
+
+    weights = None
+    cost_k = chi2_k
+    if options.robust_kernel != "none":
+        loop_w, loop_cost = robust_weights(
+            chi2_k[st.loop_mask], options.robust_kernel, options.robust_scale
+        )
+        weights = np.ones_like(chi2_k)
+        weights[st.loop_mask] = loop_w
+        cost_k = chi2_k.copy()
+        cost_k[st.loop_mask] = loop_cost
+        v0, v1, v2 = weights * v0, weights * v1, weights * v2
+        o00, o01, o02 = weights * o00, weights * o01, weights * o02
+        o11, o12, o22 = weights * o11, weights * o12, weights * o22
+    cost = float(cost_k.sum())
+
+    c, s = ci * cz - si * sz, si * cz + ci * sz  # cos, sin of phi
+    a, b = cz * ty - sz * tx, -sz * ty - cz * tx
+    cc, ss, cs = c * c, s * s, c * s
+    w00 = cc * o00 - 2.0 * cs * o01 + ss * o11
+    w11 = ss * o00 + 2.0 * cs * o01 + cc * o11
+    w10 = cs * (o00 - o11) + (cc - ss) * o01
+    w20 = c * o02 - s * o12
+    w21 = s * o02 + c * o12
+    q0, q1, q2 = a * o00 + b * o01, a * o01 + b * o11, a * o02 + b * o12
+    r0, r1 = c * q0 - s * q1, s * q0 + c * q1
+
+    h = np.empty((_N_BLOCK_VALUES, z.shape[0]))
+    # Hii lower: 00, 10, 11, 20, 21, 22.
+    h[0], h[1], h[2] = w00, w10, w11
+    h[3], h[4] = w20 - r0, w21 - r1
+    h[5] = o22 - 2.0 * q2 + a * q0 + b * q1
+    # Hjj lower.
+    h[6], h[7], h[8], h[9], h[10], h[11] = w00, w10, w11, w20, w21, o22
+    # Hij row-major: -W, plus r on row 2.
+    h[12], h[13], h[14] = -w00, -w10, -w20
+    h[15], h[16], h[17] = -w10, -w11, -w21
+    h[18], h[19], h[20] = r0 - w20, r1 - w21, q2 - o22
+
+    g = np.empty((6, z.shape[0]))
+    g[3], g[4], g[5] = c * v0 - s * v1, s * v0 + c * v1, v2
+    g[0], g[1], g[2] = -g[3], -g[4], a * v0 + b * v1 - v2
+    return _Linearization(cost, chi2_k, weights, h, g)
+
+
+# -------------------------------------------------------------------- solver
+class _Timers:
+    """Accumulated wall time per phase, seconds."""
+
+    def __init__(self) -> None:
+        self.linearize = self.assemble = self.factorize = self.solve = self.setup = 0.0
+
+
+class Solver:
+    """Sparse Gauss-Newton / Levenberg-Marquardt with a cached structure.
+
+    One instance keeps the last structure (pattern, scatter map, symbolic
+    factorization) and reuses it while the graph's structure is unchanged.
+    """
+
+    def __init__(self, options: SolverOptions | None = None) -> None:
+        self.options = options if options is not None else SolverOptions()
+        self._structure: _Structure | None = None
+        self._warned_anchor = False
+
+    # ------------------------------------------------------------- helpers
+    def _structure_for(self, graph: PoseGraph, timers: _Timers) -> _Structure:
+        kind = self.options.linear_solver
+        if kind == "auto":
+            kind = linear.available_backends()[0]
+        if self._structure is None or not self._structure.matches(graph, kind):
+            start = time.perf_counter()
+            self._structure = None  # never keep a stale one if building fails
+            self._structure = _build_structure(graph, kind)
+            timers.setup += time.perf_counter() - start
+        st = self._structure
+        if st.anchored_pose0 and not self._warned_anchor:
+            _LOG.warning("graph has no prior and no fixed pose: holding pose 0 constant")
+            self._warned_anchor = True
+        return st
+
+    def _assemble(self, st: _Structure, lin: _Linearization) -> tuple[FloatArray, FloatArray]:
+        """CSC data of H (lower) and the gradient from per-factor values."""
+        assert lin.h_values is not None and lin.g_values is not None
+        data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
+        grad = np.bincount(st.g_scatter, weights=lin.g_values.ravel(), minlength=st.n + 1)
+        return data[: st.nnz], grad[: st.n]
+
+    def _load(self, st: _Structure, data: FloatArray, lam: float) -> None:
+        """Refill the factorization's values with ``H + lam * diag(H)``."""
+        assert st.backend is not None
+        if lam > 0.0:
+            data = data.copy()
+            diag = data[st.diag_pos]
+            # Marquardt scaling keeps the damping invariant to the very
+            # different units/magnitudes of the information entries (csail:
+            # 1 to 4e8); the floor covers an exactly zero diagonal.
+            floor = 1e-12 * max(float(diag.max()), 1e-300)
+            data[st.diag_pos] = diag + lam * np.maximum(diag, floor)
+        st.backend.set_values(data)
+
+    # --------------------------------------------------------------- solve
+    def solve(self, graph: PoseGraph, initial_xyt: FloatArray | None = None) -> SolveResult:
+        """Optimize the graph's poses; the graph is not modified.
+
+        Args:
+            graph: the pose graph.
+            initial_xyt: ``(N, 3)`` starting poses; the graph's current ones
+                when omitted. Fixed poses keep these values.
+
+        Returns:
+            The result record.
+
+        Raises:
+            DisconnectedGraphError: some poses are not linked to an anchor.
+            ValueError: ``initial_xyt`` has the wrong shape.
+        """
+        t_start = time.perf_counter()
+        timers = _Timers()
+        n_poses = graph.num_poses
+        initial = graph.poses_xyt if initial_xyt is None else initial_xyt
+        initial = np.array(initial, dtype=np.float64, copy=True)
+        if initial.shape != (n_poses, 3):
+            raise ValueError(f"initial_xyt must have shape ({n_poses}, 3), got {initial.shape}")
+        if graph.num_factors == 0:
+            return SolveResult(initial, 0, 0.0, 0.0, "no_factors", True, time_s=0.0)
+        if not (np.isfinite(initial).all() and self._finite_factors(graph)):
+            return SolveResult(
+                initial,
+                0,
+                float("nan"),
+                float("nan"),
+                "error: non-finite poses or factors",
+                False,
+                time_s=time.perf_counter() - t_start,
+            )
+        st = self._structure_for(graph, timers)
+        poses_ext = np.vstack([initial, np.zeros((1, 3))])
+        result = self._iterate(st, graph, poses_ext, timers)
+        result.time_s = time.perf_counter() - t_start
+        return result
+
+    @staticmethod
+    def _finite_factors(graph: PoseGraph) -> bool:
+        return bool(np.isfinite(graph.factor_z_xyt).all() and np.isfinite(graph.factor_info).all())
+
+    def _linearize_timed(
+        self, st: _Structure, graph: PoseGraph, poses_ext: FloatArray, timers: _Timers
+    ) -> _Linearization:
+        start = time.perf_counter()
+        lin = _linearize(st, graph, poses_ext, self.options)
+        timers.linearize += time.perf_counter() - start
+        return lin
+
+    def _iterate(
+        self, st: _Structure, graph: PoseGraph, poses_ext: FloatArray, timers: _Timers
+    ) -> SolveResult:
+        """The GN/LM loop from ``poses_ext`` (modified in place to the result)."""
+        opts = self.options
+        lin = self._linearize_timed(st, graph, poses_ext, timers)
+        initial_cost = lin.cost
+        reason, success, iterations, rejected, retries = "max_iterations", True, 0, 0, 0
+        lam = 0.0
+        if st.n == 0:
+            reason = "no_free_poses"
+        elif lin.cost == 0.0:
+            reason = "zero_chi2"
+        while reason == "max_iterations" and iterations < opts.max_iterations:
+            iterations += 1
+            start = time.perf_counter()
+            data, grad = self._assemble(st, lin)
+            timers.assemble += time.perf_counter() - start
+            while True:  # one outer iteration: retry with more damping until accepted
+                step = self._damped_step(st, data, grad, lam, timers)
+                if step is None:
+                    retries += 1
+                    lam = max(lam * opts.lambda_factor, opts.initial_lambda)
+                    if retries > opts.max_factorization_retries or lam > opts.max_lambda:
+                        reason, success = (
+                            f"error: system not positive definite after {retries} damping "
+                            "increases",
+                            False,
+                        )
+                        break
+                    continue
+                if float(np.linalg.norm(step)) < opts.step_tol:
+                    reason = "step"
+                    break
+                candidate = poses_ext.copy()
+                candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
+                new = self._linearize_timed(st, graph, candidate, timers)
+                if np.isfinite(new.cost) and new.cost < lin.cost:
+                    decrease = (lin.cost - new.cost) / lin.cost
+                    poses_ext[:], lin = candidate, new
+                    lam = lam / opts.lambda_factor if lam > opts.initial_lambda else 0.0
+                    if decrease < opts.rel_chi2_tol:
+                        reason = "rel_chi2"
+                    break
+                if np.isfinite(new.cost) and new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost:
+                    # No measurable change either way: converged to round-off.
+                    reason = "rel_chi2"
+                    break
+                rejected += 1
+                lam = max(lam * opts.lambda_factor, opts.initial_lambda)
+                if lam > opts.max_lambda:
+                    reason = "max_lambda"
+                    break
+        weights = None
+        if opts.robust_kernel != "none":
+            weights = lin.weights
+        return SolveResult(
+            poses_xyt=poses_ext[:-1].copy(),
+            iterations=iterations,
+            initial_chi2=initial_cost,
+            final_chi2=lin.cost,
+            reason=reason,
+            success=success,
+            time_linearize_s=timers.linearize,
+            time_assemble_s=timers.assemble,
+            time_factorize_s=timers.factorize,
+            time_solve_s=timers.solve,
+            loop_weights=weights,
+            time_setup_s=timers.setup,
+            rejected_steps=rejected,
+            linear_solver=st.linear_solver,
+            anchored_pose0=st.anchored_pose0,
+        )
+
+    def _damped_step(
+        self,
+        st: _Structure,
+        data: FloatArray,
+        grad: FloatArray,
+        lam: float,
+        timers: _Timers,
+    ) -> FloatArray | None:
+        """Solve ``(H + lam diag H) dx = -g``; None when not positive definite."""
+        assert st.backend is not None
+        start = time.perf_counter()
+        self._load(st, data, lam)
+        timers.assemble += time.perf_counter() - start
+        start = time.perf_counter()
+        try:
+            st.backend.factorize()
+        except linear.NotPositiveDefiniteError as err:
+            timers.factorize += time.perf_counter() - start
+            _LOG.debug("factorization failed at lambda=%g: %s", lam, err)
+            return None
+        timers.factorize += time.perf_counter() - start
+        start = time.perf_counter()
+        step = st.backend.solve(-grad)
+        timers.solve += time.perf_counter() - start
+        if not np.isfinite(step).all():
+            return None
+        return step
