@@ -445,11 +445,19 @@ def odometry_chain(graph: PoseGraph, start_xyt: FloatArray | None = None) -> Flo
     z = graph.factor_z_xyt[link][first]
     backwards = fi[link][first] > fj[link][first]
     z[backwards] = se2.inverse(z[backwards])
-    return _compose_chain(start, z)
+    return compose_chain(start, z)
 
 
-def _compose_chain(start_xyt: FloatArray, steps_xyt: FloatArray) -> FloatArray:
-    """Vectorized ``start * steps[0] * steps[1] * ...``: ``(M, 3)`` -> ``(M + 1, 3)``."""
+def compose_chain(start_xyt: FloatArray, steps_xyt: FloatArray) -> FloatArray:
+    """Poses ``start * steps[0] * ... * steps[k-1]`` for every k, vectorized.
+
+    Args:
+        start_xyt: ``(3,)`` first pose.
+        steps_xyt: ``(M, 3)`` relative poses, step k = pose k+1 in frame k.
+
+    Returns:
+        ``(M + 1, 3)`` poses, theta wrapped.
+    """
     headings = start_xyt[2] + np.concatenate([[0.0], np.cumsum(steps_xyt[:, 2])])
     c, s = np.cos(headings[:-1]), np.sin(headings[:-1])
     dx = c * steps_xyt[:, 0] - s * steps_xyt[:, 1]
