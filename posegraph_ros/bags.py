@@ -1,0 +1,607 @@
+"""Write and read rosbag2 (MCAP storage) bags with ``rosbags``; no rclpy.
+
+A bag is a rosbag2 directory (``metadata.yaml`` + one ``.mcap``) whose schemas
+are embedded as ``ros2msg`` text from the Jazzy typestore, so ``mcap_ros2``,
+Foxglove and ``rosbags.highlevel.AnyReader`` decode it without ROS. Messages
+are built as rosbags objects, which carry the same field names as rclpy
+messages, so ``msg_adapters`` works on what :func:`read_messages` yields.
+
+Conventions written by the helpers (see DESIGN.md):
+
+* Odometry: ``nav_msgs/Odometry`` with ``pose.covariance`` holding the 3x3
+  (x, y, yaw) block at rows/columns 0, 1, 5 of the 6x6, every other entry 0.
+* Loop closures: ``nav_msgs/Odometry`` with ``header.stamp`` = newer stamp j,
+  ``header.frame_id`` / ``child_frame_id`` = decimal ns of stamps i / j,
+  ``pose.pose`` = pose of j in the frame of i, covariance in frame i.
+* Time: integer nanoseconds since the epoch everywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Writer
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+from rosbags.typesys import Stores, get_typestore
+
+from posegraph_ros import se2
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+NS_PER_SEC = 1_000_000_000
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+PATH = "nav_msgs/msg/Path"
+TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK = "rosgraph_msgs/msg/Clock"
+
+NODE_NAMESPACE = "/posegraph_node"
+
+# Inputs and outputs of the node, with their types: the recorder's default.
+NODE_TOPIC_TYPES: dict[str, str] = {
+    "/odom": ODOMETRY,
+    "/loop_closures": ODOMETRY,
+    "/pose_priors": POSE_WITH_COVARIANCE_STAMPED,
+    "/ground_truth": ODOMETRY,
+    f"{NODE_NAMESPACE}/path": PATH,
+    f"{NODE_NAMESPACE}/pose": POSE_WITH_COVARIANCE_STAMPED,
+    f"{NODE_NAMESPACE}/map_to_odom": TRANSFORM_STAMPED,
+    f"{NODE_NAMESPACE}/graph_markers": MARKER_ARRAY,
+    f"{NODE_NAMESPACE}/loop_closures/accepted": ODOMETRY,
+    f"{NODE_NAMESPACE}/loop_closures/rejected": ODOMETRY,
+    "/tf": TF_MESSAGE,
+    "/diagnostics": DIAGNOSTIC_ARRAY,
+}
+
+# Indices of x, y, yaw in a row-major 6x6 ROS covariance.
+_PLANAR_FLAT = np.array([6 * r + c for r in (0, 1, 5) for c in (0, 1, 5)])
+
+_T = TYPESTORE.types
+_Time = _T["builtin_interfaces/msg/Time"]
+_Header = _T["std_msgs/msg/Header"]
+_Point = _T["geometry_msgs/msg/Point"]
+_Quaternion = _T["geometry_msgs/msg/Quaternion"]
+_Vector3 = _T["geometry_msgs/msg/Vector3"]
+_Pose = _T["geometry_msgs/msg/Pose"]
+_PoseStamped = _T["geometry_msgs/msg/PoseStamped"]
+_PoseWithCovariance = _T["geometry_msgs/msg/PoseWithCovariance"]
+_Twist = _T["geometry_msgs/msg/Twist"]
+_TwistWithCovariance = _T["geometry_msgs/msg/TwistWithCovariance"]
+_Transform = _T["geometry_msgs/msg/Transform"]
+
+
+# ------------------------------------------------------------- messages
+def time_msg(stamp_ns: int) -> Any:
+    """``builtin_interfaces/Time`` of integer nanoseconds (nanosec in [0, 1e9))."""
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_SEC)
+    return _Time(sec=sec, nanosec=nanosec)
+
+
+def header_msg(stamp_ns: int, frame_id: str) -> Any:
+    """``std_msgs/Header``."""
+    return _Header(stamp=time_msg(stamp_ns), frame_id=frame_id)
+
+
+def pose_msg(pose_xyt: ArrayLike) -> Any:
+    """``geometry_msgs/Pose`` of a planar pose ``(3,)`` [m, m, rad]."""
+    x, y, theta = (float(v) for v in np.asarray(pose_xyt, dtype=np.float64))
+    return _Pose(
+        position=_Point(x=x, y=y, z=0.0),
+        orientation=_Quaternion(
+            x=0.0, y=0.0, z=float(np.sin(0.5 * theta)), w=float(np.cos(0.5 * theta))
+        ),
+    )
+
+
+def covariance36(cov_xyt: ArrayLike | None) -> FloatArray:
+    """Row-major 6x6 (``(36,)``) of a 3x3 (x, y, yaw) covariance; None -> zeros ("unknown")."""
+    out = np.zeros(36)
+    if cov_xyt is not None:
+        out[_PLANAR_FLAT] = np.asarray(cov_xyt, dtype=np.float64).reshape(9)
+    return out
+
+
+def planar_covariance(covariance: ArrayLike) -> FloatArray:
+    """(x, y, yaw) blocks of 6x6 covariances: ``(..., 36)`` -> ``(..., 3, 3)``."""
+    cov = np.asarray(covariance, dtype=np.float64)
+    return cov[..., _PLANAR_FLAT].reshape((*cov.shape[:-1], 3, 3))
+
+
+def odometry_msg(
+    stamp_ns: int,
+    pose_xyt: ArrayLike,
+    cov_xyt: ArrayLike | None = None,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+    twist_xyt: ArrayLike | None = None,
+) -> Any:
+    """``nav_msgs/Odometry`` (rosbags class).
+
+    Args:
+        stamp_ns: header stamp, ns.
+        pose_xyt: ``(3,)`` pose of ``child_frame_id`` in ``frame_id``.
+        cov_xyt: ``(3, 3)`` pose covariance (x, y, yaw); None writes zeros.
+        frame_id: header frame.
+        child_frame_id: child frame.
+        twist_xyt: ``(3,)`` body velocity (vx m/s, vy m/s, wz rad/s); None -> 0.
+    """
+    vx, vy, wz = (0.0, 0.0, 0.0) if twist_xyt is None else (float(v) for v in twist_xyt)
+    return _T[ODOMETRY](
+        header=header_msg(stamp_ns, frame_id),
+        child_frame_id=child_frame_id,
+        pose=_PoseWithCovariance(pose=pose_msg(pose_xyt), covariance=covariance36(cov_xyt)),
+        twist=_TwistWithCovariance(
+            twist=_Twist(linear=_Vector3(x=vx, y=vy, z=0.0), angular=_Vector3(x=0.0, y=0.0, z=wz)),
+            covariance=np.zeros(36),
+        ),
+    )
+
+
+def loop_closure_msg(
+    stamp_i_ns: int, stamp_j_ns: int, z_xyt: ArrayLike, cov_xyt: ArrayLike | None = None
+) -> Any:
+    """Loop closure in the DESIGN.md wire convention (``nav_msgs/Odometry``).
+
+    Args:
+        stamp_i_ns: stamp of the older state i, ns.
+        stamp_j_ns: stamp of the newer state j, ns (also the header stamp).
+        z_xyt: ``(3,)`` pose of j in the frame of i.
+        cov_xyt: ``(3, 3)`` covariance of ``z`` in frame i; None = unknown (zeros).
+    """
+    return odometry_msg(
+        stamp_j_ns,
+        z_xyt,
+        cov_xyt,
+        frame_id=str(int(stamp_i_ns)),
+        child_frame_id=str(int(stamp_j_ns)),
+    )
+
+
+def pose_with_covariance_stamped_msg(
+    stamp_ns: int, pose_xyt: ArrayLike, cov_xyt: ArrayLike | None = None, frame_id: str = "map"
+) -> Any:
+    """``geometry_msgs/PoseWithCovarianceStamped`` (a prior / AMCL-style pose)."""
+    return _T[POSE_WITH_COVARIANCE_STAMPED](
+        header=header_msg(stamp_ns, frame_id),
+        pose=_PoseWithCovariance(pose=pose_msg(pose_xyt), covariance=covariance36(cov_xyt)),
+    )
+
+
+def path_msg(
+    stamp_ns: int, stamps_ns: ArrayLike, poses_xyt: ArrayLike, frame_id: str = "map"
+) -> Any:
+    """``nav_msgs/Path`` of ``(N,)`` stamps and ``(N, 3)`` poses."""
+    poses = [
+        _PoseStamped(header=header_msg(int(t), frame_id), pose=pose_msg(p))
+        for t, p in zip(np.asarray(stamps_ns).tolist(), np.asarray(poses_xyt), strict=True)
+    ]
+    return _T[PATH](header=header_msg(stamp_ns, frame_id), poses=poses)
+
+
+def transform_stamped_msg(
+    stamp_ns: int, pose_xyt: ArrayLike, frame_id: str = "map", child_frame_id: str = "odom"
+) -> Any:
+    """``geometry_msgs/TransformStamped`` of ``child_frame_id`` in ``frame_id``."""
+    pose = pose_msg(pose_xyt)
+    p = pose.position
+    return _T[TRANSFORM_STAMPED](
+        header=header_msg(stamp_ns, frame_id),
+        child_frame_id=child_frame_id,
+        transform=_Transform(translation=_Vector3(x=p.x, y=p.y, z=p.z), rotation=pose.orientation),
+    )
+
+
+def tf_message_msg(transforms: Sequence[Any]) -> Any:
+    """``tf2_msgs/TFMessage`` of ``TransformStamped`` messages."""
+    return _T[TF_MESSAGE](transforms=list(transforms))
+
+
+def clock_msg(stamp_ns: int) -> Any:
+    """``rosgraph_msgs/Clock``."""
+    return _T[CLOCK](clock=time_msg(stamp_ns))
+
+
+def serialize(msg: Any, msgtype: str | None = None) -> bytes:
+    """CDR bytes of a rosbags message (what rclpy publishes and subscribes raw)."""
+    return bytes(TYPESTORE.serialize_cdr(msg, msgtype or msg.__msgtype__))
+
+
+def deserialize(data: bytes | memoryview, msgtype: str) -> Any:
+    """Rosbags message of CDR bytes of a Jazzy type."""
+    return TYPESTORE.deserialize_cdr(data, msgtype)
+
+
+# ---------------------------------------------------- covariance frames
+def _frame_rotation(z_xyt: FloatArray) -> FloatArray:
+    """``T = blockdiag(R(theta_z), 1)`` per measurement: ``(N, 3)`` -> ``(N, 3, 3)``."""
+    t = np.zeros((z_xyt.shape[0], 3, 3))
+    t[:, :2, :2] = se2.rot2(z_xyt[:, 2])
+    t[:, 2, 2] = 1.0
+    return t
+
+
+def residual_info_to_frame_i_covariance(z_xyt: ArrayLike, info_xyt: ArrayLike) -> FloatArray:
+    """Covariance in frame i of measurements whose g2o residual has information ``info``.
+
+    The inverse of DESIGN.md's ``Omega = (T^T Sigma_z T)^-1``:
+    ``Sigma_z = T Omega^-1 T^T``, ``T = blockdiag(R(theta_z), 1)``.
+
+    Args:
+        z_xyt: ``(N, 3)`` measurements (pose of j in frame i).
+        info_xyt: ``(N, 3, 3)`` information of ``t2v(Z^-1 Xi^-1 Xj)``.
+
+    Returns:
+        ``(N, 3, 3)`` symmetric covariances.
+    """
+    z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
+    t = _frame_rotation(z)
+    cov = t @ np.linalg.inv(np.asarray(info_xyt, dtype=np.float64)) @ t.transpose(0, 2, 1)
+    return 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+def frame_i_covariance_to_residual_info(z_xyt: ArrayLike, cov_xyt: ArrayLike) -> FloatArray:
+    """DESIGN.md's ``Omega = (T^T Sigma_z T)^-1``: ``(N, 3)``, ``(N, 3, 3)`` -> ``(N, 3, 3)``."""
+    z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
+    t = _frame_rotation(z)
+    info = np.linalg.inv(t.transpose(0, 2, 1) @ np.asarray(cov_xyt, dtype=np.float64) @ t)
+    return 0.5 * (info + info.transpose(0, 2, 1))
+
+
+def invert_measurements(z_xyt: ArrayLike, cov_xyt: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Measurements i -> j turned into j -> i, covariances propagated to first order.
+
+    Args:
+        z_xyt: ``(N, 3)`` pose of j in frame i.
+        cov_xyt: ``(N, 3, 3)`` their covariance in frame i.
+
+    Returns:
+        ``(N, 3)`` pose of i in frame j and ``(N, 3, 3)`` covariance in frame j,
+        ``J Sigma J^T`` with J the Jacobian of ``(t, th) -> (-R(th)^T t, -th)``.
+    """
+    z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
+    c, s = np.cos(z[:, 2]), np.sin(z[:, 2])
+    x, y = z[:, 0], z[:, 1]
+    jac = np.zeros((z.shape[0], 3, 3))
+    jac[:, :2, :2] = -se2.rot2(z[:, 2]).transpose(0, 2, 1)
+    # d/dth of -R(th)^T t.
+    jac[:, 0, 2] = s * x - c * y
+    jac[:, 1, 2] = c * x + s * y
+    jac[:, 2, 2] = -1.0
+    cov = jac @ np.asarray(cov_xyt, dtype=np.float64) @ jac.transpose(0, 2, 1)
+    return se2.inverse(z), 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+# --------------------------------------------------------------- writing
+class BagWriter:
+    """A rosbag2 MCAP bag being written; use as a context manager.
+
+    Topics are declared with :meth:`add_topic` (the Jazzy typestore supplies
+    the message definition and type hash), then messages are written as
+    rosbags objects (:meth:`write`) or CDR bytes (:meth:`write_raw`) with
+    their log time in ns. Closing writes the MCAP summary and
+    ``metadata.yaml``; a bag that was not closed is not readable.
+    """
+
+    def __init__(self, path: str | Path, *, compress: bool = True) -> None:
+        """Prepare a new bag directory (it must not exist yet).
+
+        Args:
+            path: bag directory to create.
+            compress: zstd chunk compression (MCAP-internal, readable by every
+                MCAP reader).
+        """
+        self.path = Path(path)
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._connections: dict[str, Any] = {}
+        self._msgtypes: dict[str, str] = {}
+        self._opened = False
+
+    def open(self) -> BagWriter:
+        """Create the directory and the storage file."""
+        self._writer.open()
+        self._opened = True
+        return self
+
+    def __enter__(self) -> BagWriter:
+        return self.open()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        # Even after an error, closing keeps what was written readable.
+        self.close()
+
+    def add_topic(
+        self, topic: str, msgtype: str, *, msgdef: str | None = None, rihs01: str | None = None
+    ) -> None:
+        """Declare a topic; its definition comes from the Jazzy typestore unless given.
+
+        Re-declaring a topic with the same type is a no-op.
+
+        Raises:
+            ValueError: the topic exists with another type.
+        """
+        known = self._msgtypes.get(topic)
+        if known == msgtype:
+            return
+        if known is not None:
+            raise ValueError(f"topic {topic} already has type {known}, not {msgtype}")
+        if msgdef is None or rihs01 is None:
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, typestore=TYPESTORE
+            )
+        else:
+            self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, msgdef=msgdef, rihs01=rihs01
+            )
+        self._msgtypes[topic] = msgtype
+
+    def add_topics(self, topic_types: dict[str, str]) -> None:
+        """Declare several topics: ``{topic: msgtype}``."""
+        for topic, msgtype in topic_types.items():
+            self.add_topic(topic, msgtype)
+
+    @property
+    def topic_types(self) -> dict[str, str]:
+        """Declared topics and their types."""
+        return dict(self._msgtypes)
+
+    def write(self, topic: str, log_time_ns: int, msg: Any) -> None:
+        """Serialize a rosbags message and write it (topic declared on first use)."""
+        self.add_topic(topic, msg.__msgtype__)
+        self.write_raw(topic, log_time_ns, serialize(msg, self._msgtypes[topic]))
+
+    def write_raw(self, topic: str, log_time_ns: int, data: bytes | memoryview) -> None:
+        """Write CDR bytes on a declared topic at ``log_time_ns``."""
+        self._writer.write(self._connections[topic], int(log_time_ns), data)
+
+    def close(self) -> None:
+        """Finish the bag (idempotent)."""
+        if self._opened:
+            self._opened = False
+            self._writer.close()
+
+
+def write_odometry(
+    writer: BagWriter,
+    topic: str,
+    stamps_ns: ArrayLike,
+    poses_xyt: ArrayLike,
+    covs_xyt: ArrayLike | None = None,
+    *,
+    log_times_ns: ArrayLike | None = None,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+) -> int:
+    """Write an odometry stream.
+
+    Args:
+        writer: open bag.
+        topic: topic name.
+        stamps_ns: ``(N,)`` header stamps.
+        poses_xyt: ``(N, 3)`` poses of ``child_frame_id`` in ``frame_id``.
+        covs_xyt: ``(N, 3, 3)`` covariances or None (zeros = unknown).
+        log_times_ns: ``(N,)`` log times; defaults to the stamps.
+        frame_id: header frame.
+        child_frame_id: child frame.
+
+    Returns:
+        Number of messages written.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
+    logs = stamps if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
+    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
+    writer.add_topic(topic, ODOMETRY)
+    for k, (stamp, log_time) in enumerate(zip(stamps.tolist(), logs.tolist(), strict=True)):
+        cov = None if covs is None else covs[k]
+        writer.write(topic, log_time, odometry_msg(stamp, poses[k], cov, frame_id, child_frame_id))
+    return stamps.shape[0]
+
+
+def write_loop_closures(
+    writer: BagWriter,
+    topic: str,
+    stamps_i_ns: ArrayLike,
+    stamps_j_ns: ArrayLike,
+    z_xyt: ArrayLike,
+    covs_xyt: ArrayLike | None = None,
+    *,
+    log_times_ns: ArrayLike | None = None,
+) -> int:
+    """Write loop closures in the DESIGN.md convention.
+
+    Args:
+        writer: open bag.
+        topic: topic name.
+        stamps_i_ns: ``(M,)`` older stamps.
+        stamps_j_ns: ``(M,)`` newer stamps.
+        z_xyt: ``(M, 3)`` pose of j in frame i.
+        covs_xyt: ``(M, 3, 3)`` covariances in frame i, or None (unknown).
+        log_times_ns: ``(M,)`` log times; defaults to ``stamps_j_ns``.
+
+    Returns:
+        Number of messages written.
+    """
+    stamps_i = np.asarray(stamps_i_ns, dtype=np.int64)
+    stamps_j = np.asarray(stamps_j_ns, dtype=np.int64)
+    z = np.asarray(z_xyt, dtype=np.float64).reshape(-1, 3)
+    logs = stamps_j if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
+    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
+    writer.add_topic(topic, ODOMETRY)
+    rows = zip(stamps_i.tolist(), stamps_j.tolist(), logs.tolist(), strict=True)
+    for k, (t_i, t_j, log_time) in enumerate(rows):
+        cov = None if covs is None else covs[k]
+        writer.write(topic, log_time, loop_closure_msg(t_i, t_j, z[k], cov))
+    return stamps_j.shape[0]
+
+
+def write_pose_stamped_covariances(
+    writer: BagWriter,
+    topic: str,
+    stamps_ns: ArrayLike,
+    poses_xyt: ArrayLike,
+    covs_xyt: ArrayLike | None = None,
+    *,
+    frame_id: str = "map",
+) -> int:
+    """Write ``PoseWithCovarianceStamped`` messages (priors); log time = stamp."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
+    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
+    writer.add_topic(topic, POSE_WITH_COVARIANCE_STAMPED)
+    for k, stamp in enumerate(stamps.tolist()):
+        cov = None if covs is None else covs[k]
+        writer.write(topic, stamp, pose_with_covariance_stamped_msg(stamp, poses[k], cov, frame_id))
+    return stamps.shape[0]
+
+
+# --------------------------------------------------------------- reading
+class BagMessage(NamedTuple):
+    """One message of a bag.
+
+    Attributes:
+        topic: topic name.
+        msgtype: e.g. ``"nav_msgs/msg/Odometry"``.
+        log_time_ns: bag (log) time, ns.
+        msg: decoded rosbags message, or the CDR ``bytes`` when read raw.
+    """
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    msg: Any
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """A topic of a bag: type, count and embedded definition."""
+
+    msgtype: str
+    count: int
+    msgdef: str
+    rihs01: str
+
+
+@dataclass(frozen=True)
+class BagSummary:
+    """What a bag holds (from its index, nothing decoded)."""
+
+    topics: dict[str, TopicInfo]
+    start_ns: int
+    end_ns: int
+    message_count: int
+
+
+def bag_summary(path: str | Path) -> BagSummary:
+    """Topics, counts and time span of a rosbag2 bag."""
+    with AnyReader([Path(path)], default_typestore=TYPESTORE) as reader:
+        topics = {
+            c.topic: TopicInfo(c.msgtype, c.msgcount, c.msgdef.data, c.digest)
+            for c in reader.connections
+        }
+        return BagSummary(topics, reader.start_time, reader.end_time, reader.message_count)
+
+
+def _absolute(topic: str) -> str:
+    """Topic name resolved in the root namespace: ``odom`` and ``/odom`` are one topic."""
+    return topic if topic.startswith("/") else f"/{topic}"
+
+
+def read_messages(
+    path: str | Path, topics: Iterable[str] | None = None, *, raw: bool = False
+) -> Iterator[BagMessage]:
+    """Iterate a bag in log-time order (ties in write order).
+
+    Args:
+        path: rosbag2 directory (or ROS 1 bag).
+        topics: only these topics (``odom`` matches ``/odom``); None for all.
+        raw: yield CDR ``bytes`` instead of decoding.
+
+    Yields:
+        :class:`BagMessage` per message.
+    """
+    wanted = None if topics is None else {_absolute(t) for t in topics}
+    with AnyReader([Path(path)], default_typestore=TYPESTORE) as reader:
+        connections = [
+            c for c in reader.connections if wanted is None or _absolute(c.topic) in wanted
+        ]
+        if not connections:
+            return
+        for conn, log_time, data in reader.messages(connections=connections):
+            msg = bytes(data) if raw else reader.deserialize(data, conn.msgtype)
+            yield BagMessage(conn.topic, conn.msgtype, int(log_time), msg)
+
+
+class PoseStream(NamedTuple):
+    """The planar poses of an ``Odometry`` or ``PoseWithCovarianceStamped`` topic.
+
+    Attributes:
+        stamps_ns: ``(N,)`` header stamps.
+        log_times_ns: ``(N,)`` bag times.
+        poses_xyt: ``(N, 3)`` planar poses (yaw from the quaternion).
+        covs_xyt: ``(N, 3, 3)`` (x, y, yaw) pose covariance blocks.
+        frame_ids: header frames.
+        child_frame_ids: child frames ("" for PoseWithCovarianceStamped).
+    """
+
+    stamps_ns: IntArray
+    log_times_ns: IntArray
+    poses_xyt: FloatArray
+    covs_xyt: FloatArray
+    frame_ids: list[str]
+    child_frame_ids: list[str]
+
+
+def quaternion_yaw(xyzw: ArrayLike) -> FloatArray:
+    """Heading of quaternions ``(N, 4)`` [x, y, z, w] -> ``(N,)`` rad (scale invariant)."""
+    q = np.asarray(xyzw, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+
+
+def read_pose_stream(path: str | Path, topic: str) -> PoseStream:
+    """All planar poses of one pose-carrying topic, in log-time order.
+
+    Works for ``nav_msgs/Odometry`` and ``geometry_msgs/PoseWithCovarianceStamped``
+    (both keep a ``PoseWithCovariance`` in ``.pose``).
+    """
+    stamps, logs, rows, covs, frames, children = [], [], [], [], [], []
+    for item in read_messages(path, [topic]):
+        m = item.msg
+        p, q = m.pose.pose.position, m.pose.pose.orientation
+        stamps.append(int(m.header.stamp.sec) * NS_PER_SEC + int(m.header.stamp.nanosec))
+        logs.append(item.log_time_ns)
+        rows.append((p.x, p.y, q.x, q.y, q.z, q.w))
+        covs.append(np.asarray(m.pose.covariance, dtype=np.float64))
+        frames.append(m.header.frame_id)
+        children.append(getattr(m, "child_frame_id", ""))
+    arr = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
+    poses = np.column_stack([arr[:, 0], arr[:, 1], quaternion_yaw(arr[:, 2:6])])
+    return PoseStream(
+        np.asarray(stamps, dtype=np.int64),
+        np.asarray(logs, dtype=np.int64),
+        poses,
+        planar_covariance(np.asarray(covs).reshape(-1, 36)),
+        frames,
+        children,
+    )

@@ -1,0 +1,241 @@
+"""bags.py: writing and reading rosbag2 MCAP bags without ROS."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+
+from posegraph_ros import bags, se2
+
+T0_NS = 1_700_000_000_000_000_000
+PERIOD_NS = 100_000_000
+
+
+def _random_covs(rng: np.random.Generator, n: int) -> np.ndarray:
+    a = rng.normal(size=(n, 3, 3)) * 0.1
+    return a @ a.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+
+
+def _write_small_bag(path: Path, rng: np.random.Generator) -> dict:
+    n = 20
+    stamps = T0_NS + PERIOD_NS * np.arange(n, dtype=np.int64)
+    poses = rng.uniform(-5, 5, size=(n, 3))
+    poses[:, 2] = se2.wrap_angle(poses[:, 2])
+    covs = _random_covs(rng, n)
+    loop_i, loop_j = stamps[[2, 5]], stamps[[15, 19]]
+    loop_z = np.array([[1.0, -2.0, 0.5], [0.1, 0.2, -3.0]])
+    loop_cov = _random_covs(rng, 2)
+    with bags.BagWriter(path) as writer:
+        bags.write_odometry(writer, "/odom", stamps, poses, covs)
+        bags.write_loop_closures(
+            writer, "/loop_closures", loop_i, loop_j, loop_z, loop_cov, log_times_ns=loop_j + 1000
+        )
+        writer.write("/clock", int(stamps[-1]), bags.clock_msg(int(stamps[-1])))
+        writer.write(
+            "/posegraph_node/path", int(stamps[-1]), bags.path_msg(int(stamps[-1]), stamps, poses)
+        )
+        tf = bags.transform_stamped_msg(int(stamps[-1]), [1.0, 2.0, 0.3])
+        writer.write("/tf", int(stamps[-1]), bags.tf_message_msg([tf]))
+    return {
+        "stamps": stamps,
+        "poses": poses,
+        "covs": covs,
+        "loop_i": loop_i,
+        "loop_j": loop_j,
+        "loop_z": loop_z,
+        "loop_cov": loop_cov,
+    }
+
+
+@pytest.fixture
+def small_bag(tmp_path: Path) -> tuple[Path, dict]:
+    path = tmp_path / "small"
+    return path, _write_small_bag(path, np.random.default_rng(7))
+
+
+def test_bag_is_a_rosbag2_mcap_directory(small_bag):
+    path, _ = small_bag
+    assert (path / "metadata.yaml").is_file()
+    assert len(list(path.glob("*.mcap"))) == 1
+
+
+def test_pose_stream_round_trip(small_bag):
+    path, data = small_bag
+    stream = bags.read_pose_stream(path, "odom")
+    np.testing.assert_array_equal(stream.stamps_ns, data["stamps"])
+    np.testing.assert_array_equal(stream.log_times_ns, data["stamps"])
+    np.testing.assert_allclose(stream.poses_xyt, data["poses"], atol=1e-12)
+    np.testing.assert_array_equal(stream.covs_xyt, data["covs"])
+    assert set(stream.frame_ids) == {"odom"} and set(stream.child_frame_ids) == {"base_link"}
+
+
+def test_loop_closure_convention(small_bag):
+    path, data = small_bag
+    msgs = [m for m in bags.read_messages(path, ["/loop_closures"])]
+    assert len(msgs) == 2
+    for k, item in enumerate(msgs):
+        m = item.msg
+        stamp_j = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+        assert stamp_j == data["loop_j"][k]
+        assert m.header.frame_id == str(data["loop_i"][k])
+        assert m.child_frame_id == str(data["loop_j"][k])
+        assert item.log_time_ns == data["loop_j"][k] + 1000
+        q = m.pose.pose.orientation
+        yaw = np.arctan2(2 * q.w * q.z, 1 - 2 * q.z * q.z)
+        got = [m.pose.pose.position.x, m.pose.pose.position.y, yaw]
+        np.testing.assert_allclose(got, data["loop_z"][k], atol=1e-12)
+        cov = np.asarray(m.pose.covariance).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
+        np.testing.assert_array_equal(cov, data["loop_cov"][k])
+        # Every non-planar entry stays zero.
+        full = np.asarray(m.pose.covariance).reshape(6, 6).copy()
+        full[np.ix_([0, 1, 5], [0, 1, 5])] = 0.0
+        assert not full.any()
+
+
+def test_read_messages_in_log_time_order(small_bag):
+    path, _ = small_bag
+    times = [m.log_time_ns for m in bags.read_messages(path)]
+    assert times == sorted(times)
+    assert len(times) == 20 + 2 + 3
+
+
+def test_out_of_order_writes_are_read_sorted_and_ties_keep_write_order(tmp_path):
+    path = tmp_path / "unordered"
+    with bags.BagWriter(path) as writer:
+        for k in [5, 3, 4, 1]:
+            writer.write("/clock", T0_NS + k, bags.clock_msg(T0_NS + k))
+        writer.write("/odom", T0_NS + 4, bags.odometry_msg(T0_NS + 4, [0, 0, 0]))
+        writer.write(
+            "/loop_closures", T0_NS + 4, bags.loop_closure_msg(T0_NS, T0_NS + 4, [0, 0, 0])
+        )
+    seen = [(m.log_time_ns - T0_NS, m.topic) for m in bags.read_messages(path)]
+    assert seen == [
+        (1, "/clock"),
+        (3, "/clock"),
+        (4, "/clock"),
+        (4, "/odom"),
+        (4, "/loop_closures"),
+        (5, "/clock"),
+    ]
+
+
+def test_raw_read_gives_cdr_that_decodes_to_the_same_message(small_bag):
+    path, data = small_bag
+    raw = list(bags.read_messages(path, ["odom"], raw=True))
+    assert all(isinstance(m.msg, bytes) for m in raw)
+    decoded = bags.deserialize(raw[3].msg, bags.ODOMETRY)
+    assert decoded.pose.pose.position.x == data["poses"][3, 0]
+
+
+def test_anyreader_reads_every_topic(small_bag):
+    path, _ = small_bag
+    with AnyReader([path]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        types = {c.topic: c.msgtype for c in reader.connections}
+        decoded = [reader.deserialize(d, c.msgtype) for c, _, d in reader.messages()]
+    assert counts == {
+        "/odom": 20,
+        "/loop_closures": 2,
+        "/clock": 1,
+        "/posegraph_node/path": 1,
+        "/tf": 1,
+    }
+    assert types["/tf"] == bags.TF_MESSAGE and types["/posegraph_node/path"] == bags.PATH
+    assert len(decoded) == 25
+
+
+def test_mcap_ros2_decodes_with_embedded_definitions_alone(small_bag):
+    path, data = small_bag
+    (mcap_file,) = path.glob("*.mcap")
+    with open(mcap_file, "rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        schemas = {s.name: s.encoding for s in reader.get_summary().schemas.values()}
+        seen = {}
+        for _, channel, message, ros_msg in reader.iter_decoded_messages():
+            seen.setdefault(channel.topic, []).append((message.log_time, ros_msg))
+    assert set(schemas.values()) == {"ros2msg"}
+    assert "tf2_msgs/msg/TFMessage" in schemas
+    xs = [m.pose.pose.position.x for _, m in seen["/odom"]]
+    np.testing.assert_allclose(xs, data["poses"][:, 0], atol=1e-12)
+    path_msg = seen["/posegraph_node/path"][0][1]
+    assert len(path_msg.poses) == 20 and path_msg.header.frame_id == "map"
+    assert seen["/tf"][0][1].transforms[0].child_frame_id == "odom"
+
+
+def test_summary_counts_and_span(small_bag):
+    path, data = small_bag
+    summary = bags.bag_summary(path)
+    assert summary.topics["/odom"].count == 20
+    assert summary.topics["/odom"].msgtype == bags.ODOMETRY
+    assert summary.start_ns == data["stamps"][0]
+    assert summary.message_count == 25
+    assert summary.topics["/odom"].rihs01.startswith("RIHS01_")
+
+
+def test_writer_refuses_existing_path_and_conflicting_types(tmp_path):
+    path = tmp_path / "bag"
+    with bags.BagWriter(path) as writer:
+        writer.add_topic("/odom", bags.ODOMETRY)
+        writer.add_topic("/odom", bags.ODOMETRY)  # same type again is fine
+        with pytest.raises(ValueError, match="already has type"):
+            writer.add_topic("/odom", bags.PATH)
+    with pytest.raises(Exception, match="exists"):
+        bags.BagWriter(path)
+
+
+def test_pose_priors_stream(tmp_path):
+    path = tmp_path / "priors"
+    poses = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, -3.1]])
+    cov = np.tile(np.diag([0.1, 0.2, 0.3]), (2, 1, 1))
+    with bags.BagWriter(path) as writer:
+        bags.write_pose_stamped_covariances(writer, "/pose_priors", [T0_NS, T0_NS + 5], poses, cov)
+    stream = bags.read_pose_stream(path, "/pose_priors")
+    np.testing.assert_allclose(stream.poses_xyt, poses, atol=1e-12)
+    np.testing.assert_array_equal(stream.covs_xyt, cov)
+    assert stream.frame_ids == ["map", "map"] and stream.child_frame_ids == ["", ""]
+
+
+# ------------------------------------------------------- covariance frames
+def test_frame_i_covariance_weighs_the_g2o_residual_like_the_frame_i_noise():
+    """A small pose error d of Xj, in frame i (Xi = identity), must cost d^T Sigma_z^-1 d."""
+    rng = np.random.default_rng(3)
+    z = np.column_stack([rng.uniform(-3, 3, (50, 2)), rng.uniform(-np.pi, np.pi, 50)])
+    info = np.linalg.inv(_random_covs(rng, 50))
+    cov_i = bags.residual_info_to_frame_i_covariance(z, info)
+    d = rng.normal(size=(50, 3)) * 1e-6
+    e = se2.edge_error(np.zeros((50, 3)), z + d, z)
+    chi2_residual = np.einsum("ni,nij,nj->n", e, info, e)
+    chi2_frame_i = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov_i), d)
+    np.testing.assert_allclose(chi2_residual, chi2_frame_i, rtol=1e-4)
+    back = bags.frame_i_covariance_to_residual_info(z, cov_i)
+    np.testing.assert_allclose(back, info, rtol=1e-9, atol=1e-9 * np.abs(info).max())
+
+
+def test_isotropic_covariance_is_unchanged_by_the_frame_rotation():
+    z = np.array([[1.0, 2.0, 1.2]])
+    info = np.diag([4.0, 4.0, 9.0])[None]
+    cov = bags.residual_info_to_frame_i_covariance(z, info)
+    np.testing.assert_allclose(cov[0], np.diag([0.25, 0.25, 1 / 9]), atol=1e-15)
+
+
+def test_invert_measurements_matches_numeric_jacobian():
+    rng = np.random.default_rng(5)
+    z = np.column_stack([rng.uniform(-3, 3, (10, 2)), rng.uniform(-np.pi, np.pi, 10)])
+    cov = _random_covs(rng, 10)
+    z_inv, cov_inv = bags.invert_measurements(z, cov)
+    np.testing.assert_allclose(se2.compose(z, z_inv), np.zeros((10, 3)), atol=1e-12)
+    h = 1e-6
+    for k in range(10):
+        jac = np.zeros((3, 3))
+        for c in range(3):
+            step = np.zeros(3)
+            step[c] = h
+            diff = se2.inverse(z[k] + step) - se2.inverse(z[k] - step)
+            diff[2] = se2.wrap_angle(diff[2])
+            jac[:, c] = diff / (2 * h)
+        np.testing.assert_allclose(cov_inv[k], jac @ cov[k] @ jac.T, rtol=1e-6, atol=1e-9)
