@@ -25,11 +25,19 @@ _MIN_QUATERNION_NORM = 1e-6
 
 
 class AdapterError(ValueError):
-    """An incoming message cannot be converted; ``reason`` says why, for logs and counters."""
+    """An incoming message cannot be converted.
 
-    def __init__(self, reason: str) -> None:
+    Attributes:
+        reason: one line for the log, naming the offending field and value.
+        code: stable short key for counters and throttling (``malformed_id``,
+            ``stamp_order``, ``non_finite``, ``zero_quaternion``,
+            ``bad_covariance``, ``wrong_frame``).
+    """
+
+    def __init__(self, reason: str, code: str) -> None:
         super().__init__(reason)
         self.reason = reason
+        self.code = code
 
 
 # ------------------------------------------------------------------- stamps
@@ -98,9 +106,9 @@ def quaternion_msg_to_yaw(q: Any) -> float:
     """
     xyzw = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
     if not np.all(np.isfinite(xyzw)):
-        raise AdapterError("orientation is not finite")
+        raise AdapterError("orientation is not finite", "non_finite")
     if np.linalg.norm(xyzw) < _MIN_QUATERNION_NORM:
-        raise AdapterError("orientation quaternion is zero")
+        raise AdapterError("orientation quaternion is zero", "zero_quaternion")
     return float(quaternion_to_yaw(xyzw))
 
 
@@ -112,7 +120,7 @@ def pose_msg_to_xyt(pose: Any) -> FloatArray:
     """
     x, y = float(pose.position.x), float(pose.position.y)
     if not (np.isfinite(x) and np.isfinite(y)):
-        raise AdapterError("position is not finite")
+        raise AdapterError("position is not finite", "non_finite")
     return np.array([x, y, quaternion_msg_to_yaw(pose.orientation)])
 
 
@@ -183,5 +191,5 @@ def planar_covariance(covariance36: ArrayLike) -> FloatArray | None:
         return None
     problem = covariance_problem(block)
     if problem:
-        raise AdapterError(problem)
+        raise AdapterError(problem, "bad_covariance")
     return 0.5 * (block + block.T)

@@ -107,7 +107,7 @@ def parse_stamp_id(text: str, field: str) -> int:
     stripped = text.strip()
     if not _STAMP_ID.fullmatch(stripped) or int(stripped) > _INT64_MAX:
         shown = text if len(text) <= 40 else text[:37] + "..."
-        raise AdapterError(f"{field} {shown!r} is not a decimal nanosecond stamp")
+        raise AdapterError(f"{field} {shown!r} is not a decimal nanosecond stamp", "malformed_id")
     return int(stripped)
 
 
@@ -128,7 +128,9 @@ def loop_closure_from_msg(msg: Any) -> LoopClosure:
     if stamp_j is None:
         stamp_j = stamp_to_ns(msg.header.stamp)
     if stamp_i >= stamp_j:
-        raise AdapterError(f"stamp of state i ({stamp_i}) is not older than of state j ({stamp_j})")
+        raise AdapterError(
+            f"stamp of state i ({stamp_i}) is not older than of state j ({stamp_j})", "stamp_order"
+        )
     return LoopClosure(
         stamp_i_ns=stamp_i,
         stamp_j_ns=stamp_j,
@@ -145,7 +147,7 @@ def pose_prior_from_msg(msg: Any, map_frame: str = "map") -> PosePrior:
     """
     frame = normalize_frame_id(msg.header.frame_id)
     if frame != normalize_frame_id(map_frame):
-        raise AdapterError(f"prior frame {frame!r} is not {map_frame!r}")
+        raise AdapterError(f"prior frame {frame!r} is not {map_frame!r}", "wrong_frame")
     return PosePrior(
         stamp_ns=stamp_to_ns(msg.header.stamp),
         pose_xyt=pose_msg_to_xyt(msg.pose.pose),

@@ -257,8 +257,9 @@ def test_malformed_ids_rejected(types, frame_id, child) -> None:
     msg = ma.loop_closure_to_msg(types["Odometry"], 100, 500, [1.0, 0.0, 0.0])
     msg.header.frame_id = frame_id
     msg.child_frame_id = child
-    with pytest.raises(ma.AdapterError, match="not a decimal nanosecond stamp"):
+    with pytest.raises(ma.AdapterError, match="not a decimal nanosecond stamp") as info:
         ma.loop_closure_from_msg(msg)
+    assert info.value.code == "malformed_id"
 
 
 @pytest.mark.parametrize(("stamp_i", "stamp_j"), [(500, 500), (600, 500)])
