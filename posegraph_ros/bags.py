@@ -18,20 +18,25 @@ Conventions written by the helpers (see DESIGN.md):
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+import dataclasses
+import json
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, NamedTuple
 
 import numpy as np
+import yaml
 from numpy.typing import ArrayLike, NDArray
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
+from msg_adapters.outputs import loop_closure_to_msg
 from posegraph_ros import se2
+from posegraph_ros.g2o import compose_chain
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -154,7 +159,10 @@ def odometry_msg(
 def loop_closure_msg(
     stamp_i_ns: int, stamp_j_ns: int, z_xyt: ArrayLike, cov_xyt: ArrayLike | None = None
 ) -> Any:
-    """Loop closure in the DESIGN.md wire convention (``nav_msgs/Odometry``).
+    """Loop closure in the DESIGN.md wire convention (``nav_msgs/Odometry``, rosbags class).
+
+    Encoded by ``msg_adapters.outputs.loop_closure_to_msg``, the node's own
+    encoder, so bags and the node agree by construction.
 
     Args:
         stamp_i_ns: stamp of the older state i, ns.
@@ -162,13 +170,7 @@ def loop_closure_msg(
         z_xyt: ``(3,)`` pose of j in the frame of i.
         cov_xyt: ``(3, 3)`` covariance of ``z`` in frame i; None = unknown (zeros).
     """
-    return odometry_msg(
-        stamp_j_ns,
-        z_xyt,
-        cov_xyt,
-        frame_id=str(int(stamp_i_ns)),
-        child_frame_id=str(int(stamp_j_ns)),
-    )
+    return loop_closure_to_msg(_T[ODOMETRY], stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt)
 
 
 def pose_with_covariance_stamped_msg(
@@ -355,6 +357,10 @@ class BagWriter:
             )
         self._msgtypes[topic] = msgtype
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Set a ``custom_data`` entry of ``metadata.yaml`` (before closing)."""
+        self._writer.set_custom_data(key, value)
+
     def add_topics(self, topic_types: dict[str, str]) -> None:
         """Declare several topics: ``{topic: msgtype}``."""
         for topic, msgtype in topic_types.items():
@@ -379,80 +385,6 @@ class BagWriter:
         if self._opened:
             self._opened = False
             self._writer.close()
-
-
-def write_odometry(
-    writer: BagWriter,
-    topic: str,
-    stamps_ns: ArrayLike,
-    poses_xyt: ArrayLike,
-    covs_xyt: ArrayLike | None = None,
-    *,
-    log_times_ns: ArrayLike | None = None,
-    frame_id: str = "odom",
-    child_frame_id: str = "base_link",
-) -> int:
-    """Write an odometry stream.
-
-    Args:
-        writer: open bag.
-        topic: topic name.
-        stamps_ns: ``(N,)`` header stamps.
-        poses_xyt: ``(N, 3)`` poses of ``child_frame_id`` in ``frame_id``.
-        covs_xyt: ``(N, 3, 3)`` covariances or None (zeros = unknown).
-        log_times_ns: ``(N,)`` log times; defaults to the stamps.
-        frame_id: header frame.
-        child_frame_id: child frame.
-
-    Returns:
-        Number of messages written.
-    """
-    stamps = np.asarray(stamps_ns, dtype=np.int64)
-    poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
-    logs = stamps if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
-    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
-    writer.add_topic(topic, ODOMETRY)
-    for k, (stamp, log_time) in enumerate(zip(stamps.tolist(), logs.tolist(), strict=True)):
-        cov = None if covs is None else covs[k]
-        writer.write(topic, log_time, odometry_msg(stamp, poses[k], cov, frame_id, child_frame_id))
-    return stamps.shape[0]
-
-
-def write_loop_closures(
-    writer: BagWriter,
-    topic: str,
-    stamps_i_ns: ArrayLike,
-    stamps_j_ns: ArrayLike,
-    z_xyt: ArrayLike,
-    covs_xyt: ArrayLike | None = None,
-    *,
-    log_times_ns: ArrayLike | None = None,
-) -> int:
-    """Write loop closures in the DESIGN.md convention.
-
-    Args:
-        writer: open bag.
-        topic: topic name.
-        stamps_i_ns: ``(M,)`` older stamps.
-        stamps_j_ns: ``(M,)`` newer stamps.
-        z_xyt: ``(M, 3)`` pose of j in frame i.
-        covs_xyt: ``(M, 3, 3)`` covariances in frame i, or None (unknown).
-        log_times_ns: ``(M,)`` log times; defaults to ``stamps_j_ns``.
-
-    Returns:
-        Number of messages written.
-    """
-    stamps_i = np.asarray(stamps_i_ns, dtype=np.int64)
-    stamps_j = np.asarray(stamps_j_ns, dtype=np.int64)
-    z = np.asarray(z_xyt, dtype=np.float64).reshape(-1, 3)
-    logs = stamps_j if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
-    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
-    writer.add_topic(topic, ODOMETRY)
-    rows = zip(stamps_i.tolist(), stamps_j.tolist(), logs.tolist(), strict=True)
-    for k, (t_i, t_j, log_time) in enumerate(rows):
-        cov = None if covs is None else covs[k]
-        writer.write(topic, log_time, loop_closure_msg(t_i, t_j, z[k], cov))
-    return stamps_j.shape[0]
 
 
 def write_pose_stamped_covariances(
@@ -510,16 +442,28 @@ class BagSummary:
     start_ns: int
     end_ns: int
     message_count: int
+    custom_data: dict[str, str]
+
+
+def custom_data(path: str | Path) -> dict[str, str]:
+    """``custom_data`` of a rosbag2 directory's ``metadata.yaml`` (``{}`` when absent)."""
+    meta = Path(path) / "metadata.yaml"
+    if not meta.is_file():
+        return {}
+    info = yaml.safe_load(meta.read_text()).get("rosbag2_bagfile_information", {})
+    return dict(info.get("custom_data") or {})
 
 
 def bag_summary(path: str | Path) -> BagSummary:
-    """Topics, counts and time span of a rosbag2 bag."""
+    """Topics, counts, time span (``end_ns`` exclusive) and custom data of a bag."""
     with AnyReader([Path(path)], default_typestore=TYPESTORE) as reader:
         topics = {
             c.topic: TopicInfo(c.msgtype, c.msgcount, c.msgdef.data, c.digest)
             for c in reader.connections
         }
-        return BagSummary(topics, reader.start_time, reader.end_time, reader.message_count)
+        return BagSummary(
+            topics, reader.start_time, reader.end_time, reader.message_count, custom_data(path)
+        )
 
 
 def _absolute(topic: str) -> str:
@@ -604,4 +548,343 @@ def read_pose_stream(path: str | Path, topic: str) -> PoseStream:
         planar_covariance(np.asarray(covs).reshape(-1, 36)),
         frames,
         children,
+    )
+
+
+# ------------------------------------------------------ graphs as streams
+@dataclass(frozen=True)
+class GraphStreams:
+    """A pose graph cut into what a robot and a front end would publish.
+
+    Attributes:
+        odom_stamps_ns: ``(N,)`` stamp of pose k.
+        odom_poses_xyt: ``(N, 3)`` the sequential edges integrated from ``start_xyt``.
+        odom_covs_xyt: ``(N, 3, 3)`` covariance of the motion k-1 -> k in frame k-1
+            (zeros for k = 0: no motion yet).
+        loop_stamps_i_ns: ``(M,)`` older stamp of each other edge.
+        loop_stamps_j_ns: ``(M,)`` newer stamp.
+        loop_z_xyt: ``(M, 3)`` pose of the newer state in the older one's frame.
+        loop_covs_xyt: ``(M, 3, 3)`` its covariance in the older frame.
+        loop_factor_index: ``(M,)`` index of the source factor of each closure.
+        inverted: ``(M,)`` True where the source edge was stored newer -> older.
+        skipped_priors: unary factors of the source (not written).
+    """
+
+    odom_stamps_ns: IntArray
+    odom_poses_xyt: FloatArray
+    odom_covs_xyt: FloatArray
+    loop_stamps_i_ns: IntArray
+    loop_stamps_j_ns: IntArray
+    loop_z_xyt: FloatArray
+    loop_covs_xyt: FloatArray
+    loop_factor_index: IntArray
+    inverted: NDArray[np.bool_]
+    skipped_priors: int
+
+
+def _sequential_factor_index(factor_i: IntArray, factor_j: IntArray, num_poses: int) -> IntArray:
+    """Index of the first factor linking k-1 and k, per k = 1..N-1 (``(N-1,)``).
+
+    Raises:
+        ValueError: some pose has no factor to its predecessor.
+    """
+    link = np.abs(factor_i - factor_j) == 1
+    newer = np.maximum(factor_i, factor_j)
+    rows = np.flatnonzero(link)
+    k_found, first = np.unique(newer[rows], return_index=True)
+    if not np.array_equal(k_found, np.arange(1, num_poses)):
+        missing = np.setdiff1d(np.arange(1, num_poses), k_found)
+        raise ValueError(f"no edge between poses {missing[0] - 1} and {missing[0]}")
+    return rows[first]
+
+
+def graph_streams(
+    stamps_ns: ArrayLike,
+    factor_i: ArrayLike,
+    factor_j: ArrayLike,
+    factor_z_xyt: ArrayLike,
+    factor_info: ArrayLike,
+    start_xyt: ArrayLike = (0.0, 0.0, 0.0),
+) -> GraphStreams:
+    """Cut a pose graph into an odometry stream and loop closures.
+
+    The first factor between k-1 and k is pose k's odometry; every other
+    relative factor becomes a loop closure older -> newer. Information of
+    the g2o residual becomes a covariance in the older frame
+    (:func:`residual_info_to_frame_i_covariance`), so a back end that applies
+    DESIGN.md's rotation recovers the file's information exactly; edges
+    stored newer -> older are inverted (covariance to first order).
+
+    Args:
+        stamps_ns: ``(N,)`` increasing stamp of each pose.
+        factor_i: ``(F,)`` first pose index; ``i == j`` marks a prior.
+        factor_j: ``(F,)`` second pose index.
+        factor_z_xyt: ``(F, 3)`` pose of j in frame i.
+        factor_info: ``(F, 3, 3)`` information of the g2o residual.
+        start_xyt: ``(3,)`` odometry pose of pose 0.
+
+    Returns:
+        The streams.
+
+    Raises:
+        ValueError: stamps not increasing, or the sequential chain is broken.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    fi, fj = np.asarray(factor_i, np.int64), np.asarray(factor_j, np.int64)
+    z = np.asarray(factor_z_xyt, dtype=np.float64).reshape(-1, 3)
+    cov = residual_info_to_frame_i_covariance(z, np.asarray(factor_info, np.float64))
+    if np.any(np.diff(stamps) <= 0):
+        raise ValueError("pose stamps must be strictly increasing")
+    n = stamps.shape[0]
+    backwards = fi > fj
+    z_fwd, cov_fwd = z.copy(), cov.copy()
+    if backwards.any():
+        z_fwd[backwards], cov_fwd[backwards] = invert_measurements(z[backwards], cov[backwards])
+    older, newer = np.minimum(fi, fj), np.maximum(fi, fj)
+
+    seq = _sequential_factor_index(fi, fj, n)
+    odom_covs = np.zeros((n, 3, 3))
+    odom_covs[1:] = cov_fwd[seq]
+    poses = compose_chain(np.asarray(start_xyt, dtype=np.float64), z_fwd[seq])
+
+    is_loop = fi != fj
+    is_loop[seq] = False
+    loops = np.flatnonzero(is_loop)
+    return GraphStreams(
+        odom_stamps_ns=stamps,
+        odom_poses_xyt=poses,
+        odom_covs_xyt=odom_covs,
+        loop_stamps_i_ns=stamps[older[loops]],
+        loop_stamps_j_ns=stamps[newer[loops]],
+        loop_z_xyt=z_fwd[loops],
+        loop_covs_xyt=cov_fwd[loops],
+        loop_factor_index=loops,
+        inverted=backwards[loops],
+        skipped_priors=int(np.count_nonzero(fi == fj)),
+    )
+
+
+class Stream(NamedTuple):
+    """Messages of one topic, built on demand: ``build(k)`` is message k.
+
+    Attributes:
+        topic: topic name.
+        msgtype: message type.
+        log_times_ns: ``(K,)`` log time of each message.
+        build: ``k -> rosbags message``.
+    """
+
+    topic: str
+    msgtype: str
+    log_times_ns: IntArray
+    build: Callable[[int], Any]
+
+
+def write_streams(writer: BagWriter, streams: Sequence[Stream]) -> None:
+    """Write several streams merged in log-time order, building each message when written.
+
+    Ties keep the order of ``streams``, then the order within a stream.
+    """
+    for stream in streams:
+        writer.add_topic(stream.topic, stream.msgtype)
+    logs = np.concatenate([np.asarray(s.log_times_ns, np.int64) for s in streams])
+    which = np.concatenate([np.full(len(s.log_times_ns), n) for n, s in enumerate(streams)])
+    local = np.concatenate([np.arange(len(s.log_times_ns)) for s in streams])
+    for k in np.argsort(logs, kind="stable").tolist():
+        stream = streams[which[k]]
+        writer.write(stream.topic, int(logs[k]), stream.build(int(local[k])))
+
+
+def odometry_stream(
+    topic: str,
+    stamps_ns: ArrayLike,
+    poses_xyt: ArrayLike,
+    covs_xyt: ArrayLike | None = None,
+    *,
+    log_times_ns: ArrayLike | None = None,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+) -> Stream:
+    """A stream of ``nav_msgs/Odometry`` (``(N,)`` stamps, ``(N, 3)`` poses, ``(N, 3, 3)`` covs)."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
+    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
+    logs = stamps if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
+
+    def build(k: int) -> Any:
+        cov = None if covs is None else covs[k]
+        return odometry_msg(int(stamps[k]), poses[k], cov, frame_id, child_frame_id)
+
+    return Stream(topic, ODOMETRY, logs, build)
+
+
+def loop_closure_stream(
+    topic: str,
+    stamps_i_ns: ArrayLike,
+    stamps_j_ns: ArrayLike,
+    z_xyt: ArrayLike,
+    covs_xyt: ArrayLike | None = None,
+    *,
+    log_times_ns: ArrayLike | None = None,
+) -> Stream:
+    """A stream of loop closures (DESIGN.md convention); log times default to ``stamps_j_ns``."""
+    stamps_i = np.asarray(stamps_i_ns, dtype=np.int64)
+    stamps_j = np.asarray(stamps_j_ns, dtype=np.int64)
+    z = np.asarray(z_xyt, dtype=np.float64).reshape(-1, 3)
+    covs = None if covs_xyt is None else np.asarray(covs_xyt, dtype=np.float64).reshape(-1, 3, 3)
+    logs = stamps_j if log_times_ns is None else np.asarray(log_times_ns, dtype=np.int64)
+
+    def build(k: int) -> Any:
+        cov = None if covs is None else covs[k]
+        return loop_closure_msg(int(stamps_i[k]), int(stamps_j[k]), z[k], cov)
+
+    return Stream(topic, ODOMETRY, logs, build)
+
+
+def write_odometry(writer: BagWriter, topic: str, *args: Any, **kwargs: Any) -> int:
+    """Write one :func:`odometry_stream` (same arguments after ``topic``); returns the count."""
+    stream = odometry_stream(topic, *args, **kwargs)
+    write_streams(writer, [stream])
+    return len(stream.log_times_ns)
+
+
+def write_loop_closures(writer: BagWriter, topic: str, *args: Any, **kwargs: Any) -> int:
+    """Write one :func:`loop_closure_stream` (same arguments after ``topic``); returns the count."""
+    stream = loop_closure_stream(topic, *args, **kwargs)
+    write_streams(writer, [stream])
+    return len(stream.log_times_ns)
+
+
+def graph_stream_list(
+    streams: GraphStreams,
+    *,
+    odom_topic: str = "/odom",
+    loop_topic: str = "/loop_closures",
+    loop_delay_ns: int = 1_000_000,
+) -> list[Stream]:
+    """Odometry and loop-closure streams of a cut graph.
+
+    A closure is logged ``loop_delay_ns`` after the odometry of its newer
+    state, as a front end would publish it once that state exists.
+    """
+    s = streams
+    return [
+        odometry_stream(odom_topic, s.odom_stamps_ns, s.odom_poses_xyt, s.odom_covs_xyt),
+        loop_closure_stream(
+            loop_topic,
+            s.loop_stamps_i_ns,
+            s.loop_stamps_j_ns,
+            s.loop_z_xyt,
+            s.loop_covs_xyt,
+            log_times_ns=s.loop_stamps_j_ns + int(loop_delay_ns),
+        ),
+    ]
+
+
+# ------------------------------------------------------------ simulation
+def _select_false_closures(is_false_loop: NDArray[np.bool_], false_fraction: float | None):
+    """Keep-mask over loop closures: every true one, and the first false ones asked for.
+
+    Raises:
+        ValueError: more false closures asked for than the simulation holds.
+    """
+    keep = np.ones(is_false_loop.shape[0], dtype=bool)
+    if false_fraction is None:
+        return keep
+    if false_fraction < 0:
+        raise ValueError(f"false_fraction must be >= 0, got {false_fraction}")
+    wanted = round(false_fraction * int(np.count_nonzero(~is_false_loop)))
+    false_rows = np.flatnonzero(is_false_loop)
+    if wanted > false_rows.shape[0]:
+        raise ValueError(
+            f"false_fraction {false_fraction} needs {wanted} false closures, the simulation "
+            f"has {false_rows.shape[0]} (simulate with a larger false_fraction)"
+        )
+    keep[false_rows[wanted:]] = False
+    return keep
+
+
+def write_simulation_bag(
+    sim: Any,
+    out_dir: str | Path,
+    rate_hz: float | None = None,
+    false_fraction: float | None = None,
+    *,
+    loop_delay_ns: int = 1_000_000,
+    compress: bool = True,
+) -> Path:
+    """Write a simulation (``posegraph_ros.simulate.Simulation``) as a bag.
+
+    Topics: ``/odom`` (noisy odometry integrated from (0, 0, 0), frame
+    ``odom`` -> ``base_link``, covariance of each step in the previous frame),
+    ``/loop_closures`` (true and false, DESIGN.md convention, logged
+    ``loop_delay_ns`` after the newer pose) and ``/ground_truth``
+    (``nav_msgs/Odometry``, frame ``map`` -> ``base_link``, covariance zero).
+    ``metadata.yaml`` custom_data holds the simulation parameters and the
+    stamp pairs of the false closures (``posegraph_ros.*`` keys).
+
+    Args:
+        sim: the simulation (``stamps_ns``, ``poses_gt_xyt``, ``factor_*``, ``is_false``).
+        out_dir: bag directory to create (must not exist).
+        rate_hz: pose rate; None keeps ``sim.stamps_ns``, else pose k is at
+            ``sim.stamps_ns[0] + k / rate_hz``.
+        false_fraction: None writes every closure of the simulation; a number
+            keeps every true closure and the first ``round(f * true)`` false ones.
+        loop_delay_ns: log-time delay of a closure after its newer pose.
+        compress: zstd chunk compression.
+
+    Returns:
+        The bag directory.
+
+    Raises:
+        ValueError: bad rate, or more false closures asked for than simulated.
+    """
+    stamps = np.asarray(sim.stamps_ns, dtype=np.int64)
+    if rate_hz is not None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        period_ns = round(1e9 / rate_hz)
+        stamps = stamps[0] + period_ns * np.arange(stamps.shape[0], dtype=np.int64)
+    streams = graph_streams(stamps, sim.factor_i, sim.factor_j, sim.factor_z_xyt, sim.factor_info)
+    is_false_loop = np.asarray(sim.is_false, bool)[streams.loop_factor_index]
+    keep = _select_false_closures(is_false_loop, false_fraction)
+    streams = _keep_loops(streams, keep)
+    false_pairs = np.column_stack(
+        [
+            streams.loop_stamps_i_ns[is_false_loop[keep]],
+            streams.loop_stamps_j_ns[is_false_loop[keep]],
+        ]
+    )
+    writer = BagWriter(out_dir, compress=compress)
+    writer.set_custom_data("posegraph_ros.source", "posegraph_ros.simulate.simulate_manhattan")
+    writer.set_custom_data("posegraph_ros.simulation", json.dumps(_params_dict(sim.params)))
+    writer.set_custom_data("posegraph_ros.false_loop_closures", json.dumps(false_pairs.tolist()))
+    with writer:
+        write_streams(
+            writer,
+            [
+                *graph_stream_list(streams, loop_delay_ns=loop_delay_ns),
+                odometry_stream("/ground_truth", stamps, sim.poses_gt_xyt, frame_id="map"),
+            ],
+        )
+    return Path(out_dir)
+
+
+def _params_dict(params: Any) -> dict[str, Any]:
+    """JSON-ready fields of a parameters dataclass (or ``{}``)."""
+    if dataclasses.is_dataclass(params):
+        return dataclasses.asdict(params)
+    return {}
+
+
+def _keep_loops(streams: GraphStreams, keep: NDArray[np.bool_]) -> GraphStreams:
+    """The same streams with only the loop closures where ``keep``."""
+    return dataclasses.replace(
+        streams,
+        loop_stamps_i_ns=streams.loop_stamps_i_ns[keep],
+        loop_stamps_j_ns=streams.loop_stamps_j_ns[keep],
+        loop_z_xyt=streams.loop_z_xyt[keep],
+        loop_covs_xyt=streams.loop_covs_xyt[keep],
+        loop_factor_index=streams.loop_factor_index[keep],
+        inverted=streams.inverted[keep],
     )

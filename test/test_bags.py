@@ -239,3 +239,105 @@ def test_invert_measurements_matches_numeric_jacobian():
             diff[2] = se2.wrap_angle(diff[2])
             jac[:, c] = diff / (2 * h)
         np.testing.assert_allclose(cov_inv[k], jac @ cov[k] @ jac.T, rtol=1e-6, atol=1e-9)
+
+
+# ------------------------------------------------------ graphs as streams
+def _decode_graph(path: Path, stamps: np.ndarray):
+    """Rebuild factors from a bag with the node's own decoders (msg_adapters)."""
+    from msg_adapters.inputs import loop_closure_from_msg, odometry_from_msg
+
+    odom = [odometry_from_msg(m.msg) for m in bags.read_messages(path, ["/odom"])]
+    loops = [loop_closure_from_msg(m.msg) for m in bags.read_messages(path, ["/loop_closures"])]
+    poses = np.array([o.pose_xyt for o in odom])
+    np.testing.assert_array_equal([o.stamp_ns for o in odom], stamps)
+    z_odom = se2.between(poses[:-1], poses[1:])
+    info_odom = bags.frame_i_covariance_to_residual_info(z_odom, [o.cov_xyt for o in odom[1:]])
+    index = {int(t): k for k, t in enumerate(stamps)}
+    loop_ij = np.array([[index[lc.stamp_i_ns], index[lc.stamp_j_ns]] for lc in loops])
+    z_loop = np.array([lc.z_xyt for lc in loops])
+    info_loop = bags.frame_i_covariance_to_residual_info(z_loop, [lc.cov_xyt for lc in loops])
+    return poses, z_odom, info_odom, loop_ij, z_loop, info_loop
+
+
+def test_intel_graph_round_trips_through_a_bag(tmp_path, graphs_dir):
+    from posegraph_ros.g2o import odometry_chain, read_graph
+
+    graph = read_graph(graphs_dir / "intel.g2o").graph
+    stamps = T0_NS + PERIOD_NS * np.arange(graph.num_poses, dtype=np.int64)
+    streams = bags.graph_streams(
+        stamps, graph.factor_i, graph.factor_j, graph.factor_z_xyt, graph.factor_info
+    )
+    path = tmp_path / "intel"
+    with bags.BagWriter(path) as writer:
+        bags.write_streams(writer, bags.graph_stream_list(streams))
+    poses, z_odom, info_odom, loop_ij, z_loop, info_loop = _decode_graph(path, stamps)
+
+    np.testing.assert_allclose(poses, odometry_chain(graph, np.zeros(3)), atol=1e-9)
+    seq = graph.factor_j - graph.factor_i == 1
+    assert int(seq.sum()) == graph.num_poses - 1  # intel: one edge per step
+    scale = np.abs(graph.factor_info).max()
+    np.testing.assert_allclose(z_odom, graph.factor_z_xyt[seq], atol=1e-9)
+    np.testing.assert_allclose(info_odom, graph.factor_info[seq], rtol=1e-7, atol=1e-9 * scale)
+    assert loop_ij.shape[0] == graph.num_factors - graph.num_poses + 1 == 785
+    np.testing.assert_array_equal(loop_ij, np.column_stack([graph.factor_i, graph.factor_j])[~seq])
+    np.testing.assert_allclose(z_loop, graph.factor_z_xyt[~seq], atol=1e-12)
+    np.testing.assert_allclose(info_loop, graph.factor_info[~seq], rtol=1e-7, atol=1e-9 * scale)
+    # Each closure is logged after the odometry of its newer pose, before the next one.
+    items = list(bags.read_messages(path, raw=True))
+    last_odom_index = -1
+    for item in items:
+        if item.topic == "/odom":
+            last_odom_index += 1
+        else:
+            assert item.log_time_ns == stamps[last_odom_index] + 1_000_000
+
+
+def test_backward_edges_become_forward_closures():
+    stamps = T0_NS + PERIOD_NS * np.arange(4, dtype=np.int64)
+    fi = np.array([0, 1, 2, 3])
+    fj = np.array([1, 2, 3, 0])
+    z = np.array([[1.0, 0, 0.5], [1.0, 0, 0.5], [1.0, 0, 0.5], [0.3, -0.2, 0.1]])
+    info = np.tile(np.diag([100.0, 400.0, 900.0]), (4, 1, 1))
+    streams = bags.graph_streams(stamps, fi, fj, z, info)
+    assert streams.inverted.tolist() == [True]
+    assert streams.loop_stamps_i_ns.tolist() == [stamps[0]]
+    assert streams.loop_stamps_j_ns.tolist() == [stamps[3]]
+    np.testing.assert_allclose(se2.compose(streams.loop_z_xyt[0], z[3]), np.zeros(3), atol=1e-12)
+
+
+def test_broken_chain_is_refused():
+    stamps = T0_NS + PERIOD_NS * np.arange(3, dtype=np.int64)
+    with pytest.raises(ValueError, match="no edge between poses 1 and 2"):
+        bags.graph_streams(stamps, [0, 0], [1, 2], np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)))
+
+
+def test_simulation_bag(tmp_path):
+    import json
+
+    from posegraph_ros.simulate import simulate_manhattan
+
+    sim = simulate_manhattan(300, seed=1, false_fraction=0.5)
+    n_false = int(sim.is_false.sum())
+    n_true = int(sim.loop_mask.sum()) - n_false
+    assert n_false > 2 and n_true > 4
+    path = bags.write_simulation_bag(sim, tmp_path / "sim", rate_hz=10.0, false_fraction=0.25)
+    stamps = sim.stamps_ns[0] + 100_000_000 * np.arange(300, dtype=np.int64)
+    poses, z_odom, _, loop_ij, _, _ = _decode_graph(path, stamps)
+    odom = sim.factor_kind == 0
+    np.testing.assert_allclose(z_odom, sim.factor_z_xyt[odom], atol=1e-9)
+    np.testing.assert_allclose(poses, sim.poses_init_xyt, atol=1e-9)
+    wanted_false = round(0.25 * n_true)
+    assert loop_ij.shape[0] == n_true + wanted_false
+    gt = bags.read_pose_stream(path, "/ground_truth")
+    np.testing.assert_array_equal(gt.stamps_ns, stamps)
+    np.testing.assert_allclose(gt.poses_xyt, sim.poses_gt_xyt, atol=1e-12)
+    assert set(gt.frame_ids) == {"map"}
+    custom = bags.bag_summary(path).custom_data
+    false_pairs = json.loads(custom["posegraph_ros.false_loop_closures"])
+    assert len(false_pairs) == wanted_false
+    false_ij = {(int(sim.factor_i[k]), int(sim.factor_j[k])) for k in np.flatnonzero(sim.is_false)}
+    index = {int(t): k for k, t in enumerate(stamps)}
+    assert {(index[a], index[b]) for a, b in false_pairs} <= false_ij
+    assert json.loads(custom["posegraph_ros.simulation"])["num_poses"] == 300
+    with pytest.raises(ValueError, match="needs"):
+        bags.write_simulation_bag(sim, tmp_path / "too_many", false_fraction=5.0)
