@@ -18,7 +18,6 @@ current values, and treat priors as factors from a fixed world origin.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 
 import numpy as np
@@ -27,9 +26,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros import g2o, linear, se2
 from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.solver import Solver, SolverOptions, _anchors, check_connected
-
-_LOG = logging.getLogger(__name__)
+from posegraph_ros.solver import Solver, SolverOptions, anchor_mask, check_connected
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -138,7 +135,7 @@ def init_chordal(graph: PoseGraph) -> FloatArray:
     n_poses = graph.num_poses
     if graph.num_factors == 0 or n_poses == 0:
         return graph.poses_xyt.copy()
-    fixed, _ = _anchors(graph)
+    fixed, _ = anchor_mask(graph)
     check_connected(graph, fixed)
     prior = graph.factor_kind == FactorKind.PRIOR
     # Priors are factors from a known world node N at the origin; relative

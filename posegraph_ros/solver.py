@@ -217,7 +217,7 @@ def robust_weights(
 
 
 # ---------------------------------------------------------------- structure
-def _anchors(graph: PoseGraph) -> tuple[BoolArray, bool]:
+def anchor_mask(graph: PoseGraph) -> tuple[BoolArray, bool]:
     """Poses held constant and whether pose 0 was added to fix the gauge."""
     fixed = graph.fixed.copy()
     if fixed.any() or _prior_mask(graph).any() or graph.num_poses == 0:
@@ -233,11 +233,11 @@ def check_connected(graph: PoseGraph, fixed: BoolArray | None = None) -> None:
 
     Args:
         graph: the graph.
-        fixed: ``(N,)`` held poses; from :func:`_anchors` when omitted.
+        fixed: ``(N,)`` held poses; from :func:`anchor_mask` when omitted.
     """
     n = graph.num_poses
     if fixed is None:
-        fixed, _ = _anchors(graph)
+        fixed, _ = anchor_mask(graph)
     world = n
     fi = np.where(_prior_mask(graph), world, graph.factor_i)
     adjacency = sp.coo_matrix(
@@ -314,7 +314,7 @@ def _block_entries(bi: IntArray, bj: IntArray) -> tuple[IntArray, IntArray, Bool
 def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
     """Pattern, scatter maps and symbolic factorization for ``graph``."""
     n_poses = graph.num_poses
-    fixed, anchored_pose0 = _anchors(graph)
+    fixed, anchored_pose0 = anchor_mask(graph)
     check_connected(graph, fixed)
     prior = _prior_mask(graph)
     fi = np.where(prior, n_poses, graph.factor_i).astype(np.int64)

@@ -1,0 +1,400 @@
+"""Sparse GN/LM solver: exact linearization, gauge, LM safeguard, failures, back ends."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from posegraph_ros import g2o, linear, se2, solver
+from posegraph_ros.graph import FactorKind, PoseGraph
+from posegraph_ros.solver import DisconnectedGraphError, Solver, SolverOptions
+
+RNG_SEED = 7
+GRAPHS_DIR = Path(__file__).parent / "data" / "graphs"
+
+
+def _random_info(rng: np.random.Generator, count: int) -> np.ndarray:
+    """Random SPD 3x3 information matrices with cross terms."""
+    a = rng.normal(size=(count, 3, 3))
+    return a @ a.transpose(0, 2, 1) + 0.5 * np.eye(3)
+
+
+def _mixed_graph() -> PoseGraph:
+    """Small graph with every case the scatter map must handle.
+
+    Odometry, loop closures stored both ways, a duplicate (parallel) factor, a
+    prior, a fixed pose, a self-loop, and headings near +-pi.
+    """
+    rng = np.random.default_rng(RNG_SEED)
+    graph = PoseGraph()
+    poses = np.column_stack([rng.normal(size=(6, 2)) * 3.0, rng.uniform(-np.pi, np.pi, 6)])
+    poses[2, 2] = np.pi - 1e-3
+    graph.add_poses(poses)
+    pairs = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (4, 0), (2, 3)]
+    z = se2.between(poses[[p[0] for p in pairs]], poses[[p[1] for p in pairs]])
+    z += rng.normal(scale=0.2, size=z.shape)
+    graph.add_factors([p[0] for p in pairs], [p[1] for p in pairs], z, _random_info(rng, 8))
+    graph.add_prior(3, poses[3] + 0.1, _random_info(rng, 1)[0])
+    graph.add_factor(2, 2, [0.1, 0.0, 0.05], np.eye(3))
+    graph.set_fixed([5])
+    # Perturb so residuals are far from zero.
+    graph.set_poses(poses + rng.normal(scale=0.3, size=poses.shape))
+    return graph
+
+
+def _residual_vector(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
+    """All residuals stacked, ``(3M,)``, from se2 directly (not the solver)."""
+    prior = graph.factor_kind == FactorKind.PRIOR
+    xi = np.where(prior[:, None], 0.0, poses[graph.factor_i])
+    return se2.edge_error(xi, poses[graph.factor_j], graph.factor_z_xyt).ravel()
+
+
+def _numeric_normal_equations(graph: PoseGraph, free: np.ndarray):
+    """``J^T Omega J`` and ``J^T Omega e`` with J from central differences."""
+    poses = graph.poses_xyt.copy()
+    e = _residual_vector(graph, poses)
+    step = 1e-6
+    columns = []
+    for pose in free:
+        for axis in range(3):
+            plus, minus = poses.copy(), poses.copy()
+            plus[pose, axis] += step
+            minus[pose, axis] -= step
+            # Differences of residuals, not of wrapped angles at the seam.
+            diff = _residual_vector(graph, plus) - _residual_vector(graph, minus)
+            diff = diff.reshape(-1, 3)
+            diff[:, 2] = se2.wrap_angle(diff[:, 2])
+            columns.append(diff.ravel() / (2 * step))
+    jac = np.column_stack(columns)
+    m = graph.num_factors
+    omega = np.zeros((3 * m, 3 * m))
+    for k in range(m):
+        omega[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] = graph.factor_info[k]
+    return jac.T @ omega @ jac, jac.T @ omega @ e
+
+
+def _assembled(graph: PoseGraph):
+    """The solver's assembled (H, g) at the graph's poses, H densified."""
+    s = Solver(SolverOptions(max_iterations=0))
+    s.solve(graph)
+    st = s._structure
+    poses_ext = np.vstack([graph.poses_xyt, np.zeros((1, 3))])
+    lin = solver._linearize(st, graph, poses_ext, s.options)
+    data, grad = s._assemble(st, lin)
+    backend = st.backend
+    lower = np.zeros((st.n, st.n))
+    cols = np.repeat(np.arange(st.n), np.diff(np.array(backend._matrix.CCS[0]).ravel()))
+    rows = np.array(backend._matrix.CCS[1]).ravel()
+    lower[rows, cols] = data
+    full = lower + lower.T - np.diag(np.diag(lower))
+    return full, grad, st
+
+
+# ------------------------------------------------------------------ Jacobians
+def test_edge_jacobians_match_central_differences():
+    rng = np.random.default_rng(1)
+    xi = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    xj = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    z = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    _, ji, jj = se2.edge_error_jacobians(xi, xj, z)
+    h = 1e-6
+    for axis in range(3):
+        d = np.zeros((20, 3))
+        d[:, axis] = h
+        for which, analytic in (("i", ji), ("j", jj)):
+            if which == "i":
+                plus = se2.edge_error(se2.retract(xi, d), xj, z)
+                minus = se2.edge_error(se2.retract(xi, -d), xj, z)
+            else:
+                plus = se2.edge_error(xi, se2.retract(xj, d), z)
+                minus = se2.edge_error(xi, se2.retract(xj, -d), z)
+            diff = plus - minus
+            diff[:, 2] = se2.wrap_angle(diff[:, 2])
+            np.testing.assert_allclose(diff / (2 * h), analytic[:, :, axis], atol=1e-7)
+
+
+def test_prior_jacobian_matches_central_differences():
+    rng = np.random.default_rng(2)
+    x = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    z = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    _, jac = se2.prior_error_jacobian(x, z)
+    h = 1e-6
+    for axis in range(3):
+        d = np.zeros((20, 3))
+        d[:, axis] = h
+        diff = se2.between(z, se2.retract(x, d)) - se2.between(z, se2.retract(x, -d))
+        diff[:, 2] = se2.wrap_angle(diff[:, 2])
+        np.testing.assert_allclose(diff / (2 * h), jac[:, :, axis], atol=1e-7)
+
+
+def test_assembled_normal_equations_match_numeric_jacobian():
+    graph = _mixed_graph()
+    h_solver, g_solver, st = _assembled(graph)
+    h_numeric, g_numeric = _numeric_normal_equations(graph, st.free_rows)
+    scale = np.abs(h_numeric).max()
+    np.testing.assert_allclose(h_solver, h_numeric, atol=1e-6 * scale)
+    np.testing.assert_allclose(g_solver, g_numeric, atol=1e-6 * np.abs(g_numeric).max())
+
+
+def test_linearized_cost_equals_chi2():
+    graph = _mixed_graph()
+    result = Solver(SolverOptions(max_iterations=0)).solve(graph)
+    expected = sum(
+        float(e @ info @ e)
+        for e, info in zip(
+            _residual_vector(graph, graph.poses_xyt).reshape(-1, 3), graph.factor_info, strict=True
+        )
+    )
+    assert result.initial_chi2 == pytest.approx(expected, rel=1e-12)
+    assert solver.chi2(graph) == pytest.approx(expected, rel=1e-12)
+
+
+# -------------------------------------------------------------- convergence
+def test_mixed_graph_converges_to_stationary_point():
+    graph = _mixed_graph()
+    result = Solver(SolverOptions(rel_chi2_tol=1e-12)).solve(graph)
+    assert result.success
+    assert result.final_chi2 < result.initial_chi2
+    polished = graph.copy()
+    polished.set_poses(result.poses_xyt)
+    _, grad, _ = _assembled(polished)
+    _, grad0, _ = _assembled(graph)
+    assert np.abs(grad).max() < 1e-6 * np.abs(grad0).max()
+
+
+def test_solve_does_not_mutate_graph_and_keeps_fixed_poses():
+    graph = _mixed_graph()
+    before = graph.poses_xyt.copy()
+    version = graph.structure_version
+    result = Solver().solve(graph)
+    np.testing.assert_array_equal(graph.poses_xyt, before)
+    assert graph.structure_version == version
+    np.testing.assert_array_equal(result.poses_xyt[5], before[5])
+
+
+def test_no_prior_anchors_pose0_and_warns_once(caplog):
+    rng = np.random.default_rng(3)
+    truth = np.column_stack([np.arange(5.0), np.zeros(5), np.zeros(5)])
+    graph = PoseGraph()
+    graph.add_poses(truth + rng.normal(scale=0.1, size=truth.shape))
+    z = se2.between(truth[:-1], truth[1:])
+    graph.add_factors(np.arange(4), np.arange(1, 5), z, np.tile(np.eye(3), (4, 1, 1)))
+    graph.add_factor(0, 4, se2.between(truth[0], truth[4]), np.eye(3))
+    s = Solver()
+    with caplog.at_level(logging.WARNING, logger="posegraph_ros.solver"):
+        first = s.solve(graph)
+        s.solve(graph)
+    assert first.anchored_pose0
+    np.testing.assert_array_equal(first.poses_xyt[0], graph.poses_xyt[0])
+    warnings = [r for r in caplog.records if "pose 0" in r.getMessage()]
+    assert len(warnings) == 1
+    # Measurements are exact: the optimum is the truth moved rigidly with pose 0.
+    moved = se2.compose(se2.compose(graph.poses_xyt[0], se2.inverse(truth[0])), truth)
+    np.testing.assert_allclose(first.poses_xyt, moved, atol=1e-8)
+    assert first.final_chi2 < 1e-12
+
+
+def test_prior_fixes_gauge_without_anchoring_pose0():
+    truth = np.array([[1.0, 2.0, 0.5], [2.0, 2.5, 0.7], [2.5, 3.5, 1.0]])
+    graph = PoseGraph()
+    graph.add_poses(np.zeros((3, 3)))
+    graph.add_factors(
+        [0, 1], [1, 2], se2.between(truth[:2], truth[1:]), np.tile(np.eye(3), (2, 1, 1))
+    )
+    graph.add_prior(0, truth[0], np.eye(3) * 100.0)
+    result = Solver().solve(graph)
+    assert not result.anchored_pose0
+    np.testing.assert_allclose(result.poses_xyt, truth, atol=1e-9)
+
+
+def test_disconnected_graph_raises_quickly():
+    graph = PoseGraph()
+    graph.add_poses(np.zeros((6, 3)))
+    eye = np.tile(np.eye(3), (4, 1, 1))
+    graph.add_factors([0, 1, 3, 4], [1, 2, 4, 5], np.tile([1.0, 0, 0], (4, 1)), eye)
+    start = time.perf_counter()
+    with pytest.raises(DisconnectedGraphError, match="3 of 6 poses"):
+        Solver().solve(graph)
+    assert time.perf_counter() - start < 5.0  # "no hang", not a benchmark
+    # Priors on both components make it solvable (with a prior, pose 0 is no
+    # longer held implicitly, so the first component needs one too).
+    graph.add_prior(0, [0.0, 0.0, 0.0], np.eye(3))
+    graph.add_prior(3, [0.0, 5.0, 0.0], np.eye(3))
+    assert Solver().solve(graph).success
+
+
+def test_lm_rejects_a_chi2_raising_step():
+    # Pose 1 lies between two fixed poses on a straight line but starts
+    # heading -2.5 rad off; its heading rotates a 5 m lever arm in the strong
+    # 1 -> 2 factor, so the linearization is poor and the undamped
+    # Gauss-Newton step overshoots.
+    truth = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    graph = PoseGraph()
+    graph.add_poses([[0.0, 0.0, 0.0], [5.0, 0.0, -2.5], [10.0, 0.0, 0.0]])
+    info = np.array([np.diag([1.0, 1.0, 100.0]), np.diag([100.0, 100.0, 100.0])])
+    graph.add_factors([0, 1], [1, 2], se2.between(truth[:2], truth[1:]), info)
+    graph.set_fixed([0, 2])
+    # Precondition, computed without the solver: the pure GN step raises chi2.
+    h, g = _numeric_normal_equations(graph, np.array([1]))
+    stepped = graph.poses_xyt.copy()
+    stepped[1] = se2.retract(stepped[1:2], np.linalg.solve(h, -g).reshape(1, 3))[0]
+    assert solver.chi2(graph, stepped) > solver.chi2(graph)
+    result = Solver(SolverOptions(max_iterations=1)).solve(graph)
+    assert result.rejected_steps >= 1
+    assert result.final_chi2 < result.initial_chi2
+    full = Solver().solve(graph)
+    assert full.final_chi2 < 1e-10
+    np.testing.assert_allclose(full.poses_xyt, truth, atol=1e-6)
+
+
+def test_nan_input_fails_cleanly():
+    graph = PoseGraph()
+    graph.add_poses(np.zeros((2, 3)))
+    graph.add_factor(0, 1, [np.nan, 0.0, 0.0], np.eye(3))
+    result = Solver().solve(graph)
+    assert not result.success and result.reason.startswith("error")
+    np.testing.assert_array_equal(result.poses_xyt, graph.poses_xyt)
+
+
+def test_singular_system_is_damped_not_nan():
+    # Pose 2 is tied only by a factor without heading information: H is
+    # singular in its heading; damping must make it solvable, never NaN.
+    graph = PoseGraph()
+    graph.add_poses([[0.0, 0.0, 0.0], [1.0, 0.1, 0.1], [2.0, 0.0, 0.3]])
+    graph.add_factor(0, 1, [1.0, 0.0, 0.0], np.eye(3))
+    graph.add_factor(1, 2, [1.0, 0.0, 0.0], np.diag([1.0, 1.0, 0.0]))
+    result = Solver().solve(graph)
+    assert np.isfinite(result.poses_xyt).all()
+    assert result.final_chi2 <= result.initial_chi2
+    assert result.final_chi2 < 1e-3 * result.initial_chi2
+
+
+def test_non_positive_definite_everywhere_fails_cleanly(monkeypatch):
+    graph = _mixed_graph()
+
+    def refuse(self):
+        raise linear.NotPositiveDefiniteError("forced")
+
+    monkeypatch.setattr(linear.CholmodCholesky, "factorize", refuse)
+    monkeypatch.setattr(linear.ScipyCholesky, "factorize", refuse)
+    result = Solver().solve(graph)
+    assert not result.success and "positive definite" in result.reason
+    np.testing.assert_array_equal(result.poses_xyt, graph.poses_xyt)
+
+
+def test_structure_is_reused_until_it_changes():
+    graph = _mixed_graph()
+    s = Solver()
+    s.solve(graph)
+    first = s._structure
+    s.solve(graph.copy())
+    assert s._structure is first
+    graph.add_factor(0, 3, [0.0, 0.0, 0.0], np.eye(3) * 1e-3)
+    s.solve(graph)
+    assert s._structure is not first
+
+
+def test_no_factors_and_all_fixed():
+    graph = PoseGraph()
+    graph.add_poses(np.ones((2, 3)))
+    assert Solver().solve(graph).reason == "no_factors"
+    graph.add_factor(0, 1, [0.0, 0.0, 0.0], np.eye(3))
+    graph.set_fixed([0, 1])
+    result = Solver().solve(graph)
+    assert result.reason == "no_free_poses" and result.success
+
+
+# ---------------------------------------------------------- back ends, kernels
+@pytest.fixture(scope="module")
+def intel():
+    return g2o.read_graph(GRAPHS_DIR / "intel.g2o").graph
+
+
+@pytest.mark.skipif(not linear.HAVE_CHOLMOD, reason="cvxopt not importable")
+def test_scipy_fallback_matches_cholmod(intel):
+    a = Solver(SolverOptions(linear_solver="cholmod")).solve(intel)
+    b = Solver(SolverOptions(linear_solver="scipy")).solve(intel)
+    assert (a.linear_solver, b.linear_solver) == ("cholmod", "scipy")
+    assert a.iterations == b.iterations
+    assert b.final_chi2 == pytest.approx(a.final_chi2, rel=1e-10)
+    np.testing.assert_allclose(b.poses_xyt, a.poses_xyt, atol=1e-8)
+
+
+def test_scipy_backend_solves_spd_system():
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(30, 30))
+    a = a @ a.T + 30 * np.eye(30)
+    a[np.abs(a) < 5.0] = 0.0  # sparse-ish, still SPD (diagonally dominant)
+    a = a + np.diag(np.abs(a).sum(1))
+    b = rng.normal(size=30)
+    for kind in linear.available_backends():
+        np.testing.assert_allclose(
+            linear.solve_spd(sp.csc_matrix(a), b, kind),
+            np.linalg.solve(a, b),
+            rtol=1e-10,
+        )
+
+
+def _chain_with_outlier():
+    truth = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
+    graph = PoseGraph()
+    graph.add_poses(truth)
+    eye = np.tile(np.eye(3) * 100.0, (9, 1, 1))
+    graph.add_factors(
+        np.arange(9), np.arange(1, 10), se2.between(truth[:-1], truth[1:]), eye, FactorKind.ODOMETRY
+    )
+    graph.add_factor(0, 9, se2.between(truth[0], truth[9]), np.eye(3) * 100.0)
+    graph.add_factor(2, 8, [0.0, 4.0, 1.0], np.eye(3) * 100.0)  # a false loop closure
+    return graph, truth
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy", "dcs"])
+def test_robust_kernel_downweights_outlier_loop(kernel):
+    graph, truth = _chain_with_outlier()
+    plain = Solver().solve(graph)
+    robust = Solver(SolverOptions(robust_kernel=kernel, robust_scale=1.0)).solve(graph)
+    assert plain.loop_weights is None
+    weights = robust.loop_weights
+    assert weights.shape == (graph.num_factors,)
+    np.testing.assert_array_equal(weights[:9], 1.0)  # odometry never reweighted
+    assert weights[10] < 0.1 * weights[9]
+    err_plain = np.abs(plain.poses_xyt - truth).max()
+    err_robust = np.abs(robust.poses_xyt - truth).max()
+    # Huber only bounds an outlier's influence; the redescending kernels
+    # (Cauchy, DCS) all but remove it.
+    assert err_robust < (0.5 if kernel == "huber" else 0.05) * err_plain
+
+
+def test_robust_weights_values():
+    s = np.array([0.0, 0.25, 4.0, 100.0])
+    w, cost = solver.robust_weights(s, "huber", 1.0)
+    np.testing.assert_allclose(w, [1.0, 1.0, 0.5, 0.1])
+    np.testing.assert_allclose(cost, [0.0, 0.25, 3.0, 19.0])
+    w, cost = solver.robust_weights(s, "cauchy", 2.0)
+    np.testing.assert_allclose(w, 1.0 / (1.0 + s / 4.0))
+    w, _ = solver.robust_weights(s, "dcs", 1.0)
+    np.testing.assert_allclose(w, [1.0, 1.0, 0.16, (2.0 / 101.0) ** 2])
+
+
+def test_result_to_dict_is_json():
+    graph, _ = _chain_with_outlier()
+    result = Solver(SolverOptions(robust_kernel="huber")).solve(graph)
+    record = json.loads(json.dumps(result.to_dict()))
+    for key in ("iterations", "initial_chi2", "final_chi2", "reason", "time_s", "time_factorize_s"):
+        assert key in record
+    assert "poses_xyt" not in record
+    full = json.loads(json.dumps(result.to_dict(include_arrays=True)))
+    assert len(full["poses_xyt"]) == graph.num_poses
+
+
+def test_options_are_validated():
+    with pytest.raises(ValueError):
+        SolverOptions(robust_kernel="tukey")
+    with pytest.raises(ValueError):
+        SolverOptions(linear_solver="umfpack")
