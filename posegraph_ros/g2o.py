@@ -40,13 +40,13 @@ _PRIOR_TAG = "EDGE_SE2_PRIOR"
 _FIX_TAG = "FIX"
 _TORO_TAGS = ("VERTEX2", "EDGE2")
 _G2O_TAGS = ("VERTEX_SE2", "EDGE_SE2", _PRIOR_TAG, _FIX_TAG)
-# Number of fields per line, tag included.
+# Number of fields after the tag.
 _FIELD_COUNTS = {
-    "VERTEX_SE2": 5,
-    "VERTEX2": 5,
-    "EDGE_SE2": 12,
-    "EDGE2": 12,
-    _PRIOR_TAG: 11,
+    "VERTEX_SE2": 4,
+    "VERTEX2": 4,
+    "EDGE_SE2": 11,
+    "EDGE2": 11,
+    _PRIOR_TAG: 10,
 }
 # Positions of the upper-triangle entries (row, col) in each tag's info order.
 _G2O_INFO_ORDER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -107,11 +107,11 @@ def _split_by_tag(path: Path) -> dict[str, _Lines]:
 
 def _check_field_counts(path: Path, tag: str, lines: _Lines) -> None:
     """Raise on the first line of ``tag`` whose field count is wrong."""
-    expected = _FIELD_COUNTS[tag] - 1
+    expected = _FIELD_COUNTS[tag]
     for number, fields in zip(lines.numbers, lines.fields, strict=True):
         if len(fields) != expected:
             raise G2OFormatError(
-                path, number, f"{tag} expects {expected + 1} fields, got {len(fields) + 1}"
+                path, number, f"{tag} expects {expected} fields after the tag, got {len(fields)}"
             )
 
 

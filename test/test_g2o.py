@@ -76,7 +76,9 @@ def test_csail_without_vertices_is_initialized_by_chaining_odometry():
 def test_wrong_field_count_names_file_and_line(tmp_path):
     bad = tmp_path / "x.g2o"
     bad.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\n# c\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0\n")
-    with pytest.raises(G2OFormatError, match=r"x\.g2o:4: EDGE_SE2 expects 12 fields, got 11"):
+    with pytest.raises(
+        G2OFormatError, match=r"x\.g2o:4: EDGE_SE2 expects 11 fields after the tag, got 10"
+    ):
         read_graph(bad)
 
 
@@ -84,7 +86,7 @@ MALFORMED = DATA / "malformed"
 
 # fixture -> (1-based line the error must name, regex of the message)
 MALFORMED_CASES = {
-    "wrong_field_count.g2o": (6, r"EDGE_SE2 expects 12 fields, got 11"),
+    "wrong_field_count.g2o": (6, r"EDGE_SE2 expects 11 fields after the tag, got 10"),
     "not_a_number.g2o": (5, r"'zero' is not a number"),
     "nan_value.g2o": (5, r"NaN or infinite"),
     "inf_vertex.g2o": (4, r"NaN or infinite"),
@@ -94,8 +96,8 @@ MALFORMED_CASES = {
     "non_integer_id.g2o": (4, r"'1\.5' is not an integer"),
     "fix_unknown_vertex.g2o": (6, r"FIX refers to unknown vertex id 9"),
     "mixed_formats.g2o": (5, r"mixes TORO"),
-    "toro_wrong_field_count.graph": (3, r"EDGE2 expects 12 fields, got 11"),
-    "prior_wrong_field_count.g2o": (5, r"EDGE_SE2_PRIOR expects 11 fields, got 10"),
+    "toro_wrong_field_count.graph": (3, r"EDGE2 expects 11 fields after the tag, got 10"),
+    "prior_wrong_field_count.g2o": (5, r"EDGE_SE2_PRIOR expects 10 fields after the tag, got 9"),
 }
 
 
