@@ -1,0 +1,101 @@
+# Defaults of every posegraph_node parameter (ROS 2 parameter file).
+# Load with: posegraph-node --ros-args --params-file config/posegraph.yaml
+# Floats are written as floats: rclpy fixes each parameter's type from its default.
+posegraph_node:
+  ros__parameters:
+    # odometry input topic (nav_msgs/Odometry)
+    odom_topic: "odom"
+    # loop-closure input topic (nav_msgs/Odometry, DESIGN.md convention)
+    loop_closure_topic: "loop_closures"
+    # absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)
+    pose_prior_topic: "pose_priors"
+    # history depth of the odometry subscription
+    odom_qos_depth: 100
+    # reliability of the odometry subscription [reliable, best_effort]
+    odom_qos_reliability: "reliable"
+    # global frame of the Path and priors
+    map_frame: "map"
+    # odometry frame (child of map_frame)
+    odom_frame: "odom"
+    # robot body frame
+    base_frame: "base_link"
+    # publish map->odom on /tf when tf2_msgs is available
+    publish_tf: true
+    # new keyframe when translation since the last one reaches this (m)
+    min_translation_m: 0.2
+    # new keyframe when rotation since the last one reaches this (rad)
+    min_rotation_rad: 0.2
+    # new keyframe when this much time passed since the last one (s); 0 = off
+    max_interval_sec: 0.0
+    # odometry factor covariance: fixed sigmas, motion-scaled sigmas, or the message's [fixed, motion_scaled, message]
+    covariance_mode: "motion_scaled"
+    # fixed mode: forward sigma per keyframe step (m)
+    fixed_sigma_x_m: 0.05
+    # fixed mode: lateral sigma per keyframe step (m)
+    fixed_sigma_y_m: 0.05
+    # fixed mode: yaw sigma per keyframe step (rad)
+    fixed_sigma_yaw_rad: 0.02
+    # motion_scaled: translation sigma of a step without motion (m)
+    motion_sigma_xy_floor_m: 0.005
+    # motion_scaled: yaw sigma of a step without motion (rad)
+    motion_sigma_yaw_floor_rad: 0.002
+    # motion_scaled: translation sigma per metre travelled (m/m)
+    motion_sigma_xy_per_m: 0.05
+    # motion_scaled: translation sigma per radian turned (m/rad)
+    motion_sigma_xy_per_rad: 0.01
+    # motion_scaled: yaw sigma per metre travelled (rad/m)
+    motion_sigma_yaw_per_m: 0.01
+    # motion_scaled: yaw sigma per radian turned (rad/rad)
+    motion_sigma_yaw_per_rad: 0.05
+    # floor applied to the eigenvalues of message covariances (units^2)
+    min_covariance_eigenvalue: 1.0e-12
+    # loop closure x sigma when the message has none (m, frame i)
+    loop_sigma_x_m: 0.1
+    # loop closure y sigma when the message has none (m, frame i)
+    loop_sigma_y_m: 0.1
+    # loop closure yaw sigma when the message has none (rad)
+    loop_sigma_yaw_rad: 0.05
+    # pose prior x/y sigma when the message has none (m, map frame)
+    prior_sigma_xy_m: 0.5
+    # pose prior yaw sigma when the message has none (rad)
+    prior_sigma_yaw_rad: 0.1
+    # sigma of the prior fixing the first keyframe at its odometry pose (m)
+    first_pose_prior_sigma_xy_m: 0.001
+    # yaw sigma of the prior on the first keyframe (rad)
+    first_pose_prior_sigma_yaw_rad: 0.001
+    # a stamp this close to a keyframe uses that keyframe (s)
+    stamp_tolerance_sec: 0.01
+    # odometry messages kept for interpolation (count)
+    odom_buffer_size: 20000
+    # odometry kept for interpolation (s of stamps); 0 = count only
+    odom_buffer_sec: 300.0
+    # closures and priors waiting for odometry (count)
+    loop_queue_size: 100
+    # a waiting closure is dropped after this much stamp time (s)
+    loop_queue_timeout_sec: 5.0
+    # rejected closures kept for markers and diagnostics (count)
+    rejected_history_size: 1000
+    # reject a new closure whose chi2 against the current estimate exceeds this; 0 = off
+    loop_chi2_gate: 0.0
+    # solve right away when a loop closure is accepted
+    optimize_on_loop_closure: true
+    # period of the optimize timer (s)
+    optimize_period_sec: 1.0
+    # solver iteration cap per solve
+    max_iterations: 50
+    # robust kernel on loop closures [none, huber, cauchy, dcs]
+    robust_kernel: "none"
+    # robust kernel width in sqrt(chi2) units (DCS: Phi)
+    robust_scale: 1.0
+    # a backwards clock or odometry-stamp jump larger than this is a jump (s)
+    clock_jump_threshold_sec: 1.0
+    # what a backwards clock jump does [reset, ignore]
+    clock_jump_action: "reset"
+    # ~/save_graph and autosave write <save_path> (.g2o) + .json
+    save_path: ""
+    # resume from this saved graph at start-up; empty = start fresh
+    load_path: ""
+    # autosave to save_path every this many seconds; 0 = off
+    autosave_period_sec: 0.0
+    # at most one warning per reason per this many seconds
+    log_throttle_sec: 5.0

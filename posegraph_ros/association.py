@@ -1,0 +1,242 @@
+"""Results, events and the waiting queue of the back end's stamped inputs.
+
+Loop closures and priors name their states by stamp. Those whose stamps are
+not yet covered by odometry wait in a bounded :class:`PendingQueue`; every
+decision (accepted or rejected, with the reason) is reported as a
+:class:`LoopEvent` so the node can echo it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+LOOP_CLOSURE = "loop_closure"
+POSE_PRIOR = "pose_prior"
+ODOMETRY = "odometry"
+
+# Reasons (the public vocabulary of Status.reason and the diagnostics counters).
+OK = "ok"
+QUEUED = "queued"
+BEFORE_FIRST_POSE = "before_first_pose"
+OUTSIDE_ODOM_BUFFER = "outside_odom_buffer"
+SELF_LOOP = "self_loop"
+DUPLICATE = "duplicate"
+QUEUE_FULL = "queue_full"
+QUEUE_TIMEOUT = "queue_timeout"
+FUTURE_STAMP = "future_stamp"
+CHI2_GATE = "chi2_gate"
+INVALID_STAMP = "invalid_stamp"
+NONFINITE_POSE = "nonfinite_pose"
+MALFORMED_POSE = "malformed_pose"
+STAMP_NOT_INCREASING = "stamp_not_increasing"
+DUPLICATE_STAMP = "duplicate_stamp"
+RESET = "reset"
+
+
+@dataclass(frozen=True)
+class Status:
+    """Outcome of one input.
+
+    Attributes:
+        accepted: True when the input is in the graph (or the odometry buffer).
+        reason: ``"ok"``, ``"queued"`` (waiting for odometry; not yet accepted)
+            or why it was rejected.
+        keyframe: for odometry, True when the message became a keyframe.
+    """
+
+    accepted: bool
+    reason: str = OK
+    keyframe: bool = False
+
+    @property
+    def queued(self) -> bool:
+        """True when the input waits for odometry to cover its stamps."""
+        return self.reason == QUEUED
+
+    def __bool__(self) -> bool:
+        return self.accepted
+
+
+@dataclass(frozen=True)
+class PendingInput:
+    """A loop closure or prior waiting for odometry.
+
+    Attributes:
+        kind: ``LOOP_CLOSURE`` or ``POSE_PRIOR``.
+        stamp_i_ns: older state (equals ``stamp_j_ns`` for a prior).
+        stamp_j_ns: newer state.
+        z_xyt: ``(3,)`` measurement.
+        cov_xyt: ``(3, 3)`` covariance, None for the configured default.
+        queued_at_ns: stamp-time reference when it was queued.
+    """
+
+    kind: str
+    stamp_i_ns: int
+    stamp_j_ns: int
+    z_xyt: FloatArray
+    cov_xyt: FloatArray | None
+    queued_at_ns: int
+
+    @property
+    def needed_stamp_ns(self) -> int:
+        """Odometry must reach this stamp before the input can be applied."""
+        return max(self.stamp_i_ns, self.stamp_j_ns)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record."""
+        return {
+            "kind": self.kind,
+            "stamp_i_ns": self.stamp_i_ns,
+            "stamp_j_ns": self.stamp_j_ns,
+            "z_xyt": self.z_xyt.tolist(),
+            "cov_xyt": None if self.cov_xyt is None else self.cov_xyt.tolist(),
+            "queued_at_ns": self.queued_at_ns,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PendingInput:
+        """Inverse of :meth:`to_dict`."""
+        cov = d.get("cov_xyt")
+        return cls(
+            kind=str(d["kind"]),
+            stamp_i_ns=int(d["stamp_i_ns"]),
+            stamp_j_ns=int(d["stamp_j_ns"]),
+            z_xyt=np.asarray(d["z_xyt"], dtype=np.float64).reshape(3),
+            cov_xyt=None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
+            queued_at_ns=int(d["queued_at_ns"]),
+        )
+
+
+class PendingQueue:
+    """Bounded FIFO of inputs waiting for odometry."""
+
+    def __init__(self, max_size: int) -> None:
+        self.max_size = int(max_size)
+        self._items: list[PendingInput] = []
+        self._min_needed_ns: int | None = None
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def items(self) -> list[PendingInput]:
+        """Copy of the queued inputs, oldest first."""
+        return list(self._items)
+
+    def clear(self) -> None:
+        """Drop everything."""
+        self._items.clear()
+        self._min_needed_ns = None
+
+    def push(self, item: PendingInput) -> bool:
+        """Queue an input; False when the queue is full."""
+        if len(self._items) >= self.max_size:
+            return False
+        self._items.append(item)
+        needed = item.needed_stamp_ns
+        self._min_needed_ns = (
+            needed if self._min_needed_ns is None else min(self._min_needed_ns, needed)
+        )
+        return True
+
+    def might_have_ready(self, latest_odom_ns: int) -> bool:
+        """Cheap test run per odometry message before :meth:`pop_ready`."""
+        return self._min_needed_ns is not None and latest_odom_ns >= self._min_needed_ns
+
+    def pop_ready(self, latest_odom_ns: int) -> list[PendingInput]:
+        """Remove and return the inputs whose stamps odometry now covers."""
+        return self._pop(lambda it: it.needed_stamp_ns <= latest_odom_ns)
+
+    def pop_expired(self, now_ns: int, timeout_ns: int) -> list[PendingInput]:
+        """Remove and return the inputs queued more than ``timeout_ns`` before ``now_ns``."""
+        if not any(now_ns - it.queued_at_ns > timeout_ns for it in self._items):
+            return []
+        return self._pop(lambda it: now_ns - it.queued_at_ns > timeout_ns)
+
+    def _pop(self, predicate) -> list[PendingInput]:
+        out = [it for it in self._items if predicate(it)]
+        if out:
+            self._items = [it for it in self._items if not predicate(it)]
+            needed = [it.needed_stamp_ns for it in self._items]
+            self._min_needed_ns = min(needed) if needed else None
+        return out
+
+
+@dataclass(frozen=True)
+class LoopEvent:
+    """A decision on a loop closure or prior, for the node's echo topics.
+
+    Attributes:
+        kind: ``LOOP_CLOSURE`` or ``POSE_PRIOR``.
+        accepted: True when added to the graph.
+        stamp_i_ns, stamp_j_ns: the input's stamps (equal for a prior).
+        z_xyt: ``(3,)`` measurement as received.
+        cov_xyt: ``(3, 3)`` covariance as used (None: rejected before the default applied).
+        reason: ``"ok"`` or the rejection reason.
+    """
+
+    kind: str
+    accepted: bool
+    stamp_i_ns: int
+    stamp_j_ns: int
+    z_xyt: FloatArray
+    cov_xyt: FloatArray | None
+    reason: str
+
+
+@dataclass
+class RejectedLog:
+    """Bounded history of rejected stamped inputs, for markers.
+
+    ``odom_i_xyt``/``odom_j_xyt`` hold the odom-frame poses at the stamps when
+    odometry covered them (NaN otherwise), so markers can draw the rejected
+    edge on the current map estimate.
+    """
+
+    max_size: int
+    entries: deque = field(default_factory=deque)
+
+    def add(
+        self,
+        event: LoopEvent,
+        odom_i_xyt: FloatArray,
+        odom_j_xyt: FloatArray,
+    ) -> None:
+        """Record one rejection (oldest dropped beyond ``max_size``)."""
+        if self.max_size <= 0:
+            return
+        self.entries.append((event, odom_i_xyt, odom_j_xyt))
+        while len(self.entries) > self.max_size:
+            self.entries.popleft()
+
+
+@dataclass(frozen=True)
+class LoopEdges:
+    """Loop edges for markers.
+
+    Attributes:
+        accepted_ij: ``(A, 2)`` pose indices of the accepted loop factors.
+        accepted_stamps_ns: ``(A, 2)`` their pose stamps.
+        accepted_xyt_i: ``(A, 3)`` current map pose of state i.
+        accepted_xyt_j: ``(A, 3)`` current map pose of state j.
+        rejected_stamps_ns: ``(R, 2)`` stamps of rejected closures.
+        rejected_xyt_i: ``(R, 3)`` map pose at stamp i (NaN when unknown).
+        rejected_xyt_j: ``(R, 3)`` map pose at stamp j (NaN when unknown).
+        rejected_reasons: ``R`` reasons.
+    """
+
+    accepted_ij: IntArray
+    accepted_stamps_ns: IntArray
+    accepted_xyt_i: FloatArray
+    accepted_xyt_j: FloatArray
+    rejected_stamps_ns: IntArray
+    rejected_xyt_i: FloatArray
+    rejected_xyt_j: FloatArray
+    rejected_reasons: list[str]

@@ -1,0 +1,396 @@
+"""Every parameter of the back end and the node, in one frozen dataclass.
+
+Each field carries its ROS parameter metadata (description, numeric range or
+string choices, read-only flag) so the node can declare parameters with
+descriptors straight from :meth:`Config.parameter_specs`, and the same checks
+run when a configuration is built from a dict or a ROS 2 parameter file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+NODE_NAME = "posegraph_node"
+
+# Parameters every rclpy node may carry; a parameter file may set them for our node.
+_ROS_STANDARD_PARAMS = ("use_sim_time", "start_type_description_service")
+
+
+class ConfigError(ValueError):
+    """An invalid parameter value or file; the message names the parameter."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """ROS parameter descriptor data of one Config field.
+
+    Attributes:
+        name: flat parameter name.
+        default: default value; its Python type fixes the ROS parameter type.
+        description: one-line description with units.
+        min: inclusive lower bound for numbers, else None.
+        max: inclusive upper bound for numbers, else None.
+        choices: allowed strings, else None.
+        read_only: True when the value may only be set at start-up.
+    """
+
+    name: str
+    default: Any
+    description: str
+    min: float | int | None = None
+    max: float | int | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = False
+
+
+def _param(
+    default: Any,
+    description: str,
+    *,
+    min: float | None = None,
+    max: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    read_only: bool = False,
+) -> Any:
+    """Dataclass field with parameter metadata."""
+    meta = {
+        "description": description,
+        "min": min,
+        "max": max,
+        "choices": choices,
+        "read_only": read_only,
+    }
+    return field(default=default, metadata=meta)
+
+
+_BIG = 1.0e9  # upper bound for "practically unbounded" numeric parameters
+
+
+@dataclass(frozen=True)
+class Config:
+    """All parameters (flat ROS names); build with from_dict / from_yaml to validate."""
+
+    # ------------------------------------------------------------ topics, QoS, frames
+    odom_topic: str = _param("odom", "odometry input topic (nav_msgs/Odometry)", read_only=True)
+    loop_closure_topic: str = _param(
+        "loop_closures",
+        "loop-closure input topic (nav_msgs/Odometry, DESIGN.md convention)",
+        read_only=True,
+    )
+    pose_prior_topic: str = _param(
+        "pose_priors",
+        "absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)",
+        read_only=True,
+    )
+    odom_qos_depth: int = _param(
+        100, "history depth of the odometry subscription", min=1, max=100000, read_only=True
+    )
+    odom_qos_reliability: str = _param(
+        "reliable",
+        "reliability of the odometry subscription",
+        choices=("reliable", "best_effort"),
+        read_only=True,
+    )
+    map_frame: str = _param("map", "global frame of the Path and priors", read_only=True)
+    odom_frame: str = _param("odom", "odometry frame (child of map_frame)", read_only=True)
+    base_frame: str = _param("base_link", "robot body frame", read_only=True)
+    publish_tf: bool = _param(True, "publish map->odom on /tf when tf2_msgs is available")
+
+    # ------------------------------------------------------------------- keyframes
+    min_translation_m: float = _param(
+        0.2, "new keyframe when translation since the last one reaches this (m)", min=0.0, max=_BIG
+    )
+    min_rotation_rad: float = _param(
+        0.2, "new keyframe when rotation since the last one reaches this (rad)", min=0.0, max=_BIG
+    )
+    max_interval_sec: float = _param(
+        0.0,
+        "new keyframe when this much time passed since the last one (s); 0 = off",
+        min=0.0,
+        max=_BIG,
+    )
+
+    # ------------------------------------------------------- odometry covariance
+    covariance_mode: str = _param(
+        "motion_scaled",
+        "odometry factor covariance: fixed sigmas, motion-scaled sigmas, or the message's",
+        choices=("fixed", "motion_scaled", "message"),
+    )
+    fixed_sigma_x_m: float = _param(
+        0.05, "fixed mode: forward sigma per keyframe step (m)", min=1e-9, max=_BIG
+    )
+    fixed_sigma_y_m: float = _param(
+        0.05, "fixed mode: lateral sigma per keyframe step (m)", min=1e-9, max=_BIG
+    )
+    fixed_sigma_yaw_rad: float = _param(
+        0.02, "fixed mode: yaw sigma per keyframe step (rad)", min=1e-9, max=_BIG
+    )
+    motion_sigma_xy_floor_m: float = _param(
+        0.005, "motion_scaled: translation sigma of a step without motion (m)", min=1e-9, max=_BIG
+    )
+    motion_sigma_yaw_floor_rad: float = _param(
+        0.002, "motion_scaled: yaw sigma of a step without motion (rad)", min=1e-9, max=_BIG
+    )
+    motion_sigma_xy_per_m: float = _param(
+        0.05, "motion_scaled: translation sigma per metre travelled (m/m)", min=0.0, max=_BIG
+    )
+    motion_sigma_xy_per_rad: float = _param(
+        0.01, "motion_scaled: translation sigma per radian turned (m/rad)", min=0.0, max=_BIG
+    )
+    motion_sigma_yaw_per_m: float = _param(
+        0.01, "motion_scaled: yaw sigma per metre travelled (rad/m)", min=0.0, max=_BIG
+    )
+    motion_sigma_yaw_per_rad: float = _param(
+        0.05, "motion_scaled: yaw sigma per radian turned (rad/rad)", min=0.0, max=_BIG
+    )
+    min_covariance_eigenvalue: float = _param(
+        1e-12,
+        "floor applied to the eigenvalues of message covariances (units^2)",
+        min=1e-300,
+        max=_BIG,
+    )
+
+    # ------------------------------------------------- loop closures and priors
+    loop_sigma_x_m: float = _param(
+        0.1, "loop closure x sigma when the message has none (m, frame i)", min=1e-9, max=_BIG
+    )
+    loop_sigma_y_m: float = _param(
+        0.1, "loop closure y sigma when the message has none (m, frame i)", min=1e-9, max=_BIG
+    )
+    loop_sigma_yaw_rad: float = _param(
+        0.05, "loop closure yaw sigma when the message has none (rad)", min=1e-9, max=_BIG
+    )
+    prior_sigma_xy_m: float = _param(
+        0.5, "pose prior x/y sigma when the message has none (m, map frame)", min=1e-9, max=_BIG
+    )
+    prior_sigma_yaw_rad: float = _param(
+        0.1, "pose prior yaw sigma when the message has none (rad)", min=1e-9, max=_BIG
+    )
+    first_pose_prior_sigma_xy_m: float = _param(
+        0.001,
+        "sigma of the prior fixing the first keyframe at its odometry pose (m)",
+        min=1e-9,
+        max=_BIG,
+    )
+    first_pose_prior_sigma_yaw_rad: float = _param(
+        0.001, "yaw sigma of the prior on the first keyframe (rad)", min=1e-9, max=_BIG
+    )
+    stamp_tolerance_sec: float = _param(
+        0.01, "a stamp this close to a keyframe uses that keyframe (s)", min=0.0, max=_BIG
+    )
+    odom_buffer_size: int = _param(
+        20000,
+        "odometry messages kept for interpolation (count)",
+        min=2,
+        max=10_000_000,
+        read_only=True,
+    )
+    odom_buffer_sec: float = _param(
+        300.0, "odometry kept for interpolation (s of stamps); 0 = count only", min=0.0, max=_BIG
+    )
+    loop_queue_size: int = _param(
+        100,
+        "closures and priors waiting for odometry (count)",
+        min=1,
+        max=1_000_000,
+        read_only=True,
+    )
+    loop_queue_timeout_sec: float = _param(
+        5.0, "a waiting closure is dropped after this much stamp time (s)", min=0.0, max=_BIG
+    )
+    rejected_history_size: int = _param(
+        1000,
+        "rejected closures kept for markers and diagnostics (count)",
+        min=0,
+        max=1_000_000,
+        read_only=True,
+    )
+    loop_chi2_gate: float = _param(
+        0.0,
+        "reject a new closure whose chi2 against the current estimate exceeds this; 0 = off",
+        min=0.0,
+        max=_BIG,
+    )
+    optimize_on_loop_closure: bool = _param(
+        True, "solve right away when a loop closure is accepted"
+    )
+
+    # -------------------------------------------------------------------- solver
+    optimize_period_sec: float = _param(
+        1.0, "period of the optimize timer (s)", min=0.001, max=_BIG
+    )
+    max_iterations: int = _param(50, "solver iteration cap per solve", min=1, max=100000)
+    robust_kernel: str = _param(
+        "none",
+        "robust kernel on loop closures",
+        choices=("none", "huber", "cauchy", "dcs"),
+    )
+    robust_scale: float = _param(
+        1.0, "robust kernel width in sqrt(chi2) units (DCS: Phi)", min=1e-9, max=_BIG
+    )
+
+    # ---------------------------------------------------------------------- time
+    clock_jump_threshold_sec: float = _param(
+        1.0,
+        "a backwards clock or odometry-stamp jump larger than this is a jump (s)",
+        min=0.0,
+        max=_BIG,
+    )
+    clock_jump_action: str = _param(
+        "reset", "what a backwards clock jump does", choices=("reset", "ignore")
+    )
+
+    # --------------------------------------------------------------- persistence
+    save_path: str = _param("", "~/save_graph and autosave write <save_path> (.g2o) + .json")
+    load_path: str = _param(
+        "", "resume from this saved graph at start-up; empty = start fresh", read_only=True
+    )
+    autosave_period_sec: float = _param(
+        0.0, "autosave to save_path every this many seconds; 0 = off", min=0.0, max=_BIG
+    )
+    log_throttle_sec: float = _param(
+        5.0, "at most one warning per reason per this many seconds", min=0.0, max=_BIG
+    )
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            # Direct construction may pass an int for a float field: store the float.
+            object.__setattr__(self, f.name, _coerce(f, getattr(self, f.name)))
+            _check_value(f, getattr(self, f.name))
+
+    # ------------------------------------------------------------------ loaders
+    @classmethod
+    def parameter_specs(cls) -> list[ParamSpec]:
+        """Descriptors of every parameter, in declaration order."""
+        return [
+            ParamSpec(
+                name=f.name,
+                default=f.default,
+                description=f.metadata["description"],
+                min=f.metadata["min"],
+                max=f.metadata["max"],
+                choices=f.metadata["choices"],
+                read_only=f.metadata["read_only"],
+            )
+            for f in dataclasses.fields(cls)
+        ]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, ignore_unknown: bool = False) -> Config:
+        """Validated Config from ``{name: value}``; missing names keep their defaults.
+
+        Raises:
+            ConfigError: unknown name (unless ``ignore_unknown``), wrong type or out of range.
+        """
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for name, value in values.items():
+            if name not in fields:
+                if ignore_unknown or name in _ROS_STANDARD_PARAMS or name.startswith("qos_"):
+                    continue
+                raise ConfigError(f"unknown parameter '{name}'")
+            kwargs[name] = _coerce(fields[name], value)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, node_name: str = NODE_NAME) -> Config:
+        """Load a ROS 2 parameter file (``node: ros__parameters: {...}``).
+
+        The ``/**`` wildcard section applies first, then ``/**/node_name``,
+        ``node_name`` and ``/node_name`` (later sections override earlier ones).
+
+        Raises:
+            ConfigError: unreadable file, bad structure, or an invalid value.
+        """
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+            doc = yaml.safe_load(text) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"cannot read parameter file {path}: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise ConfigError(f"{path}: top level must be a mapping of node names")
+        merged: dict[str, Any] = {}
+        bare = node_name.lstrip("/")
+        for key in ("/**", f"/**/{bare}", bare, f"/{bare}"):
+            section = doc.get(key)
+            if section is None:
+                continue
+            if not isinstance(section, dict) or not isinstance(
+                section.get("ros__parameters", {}), dict
+            ):
+                raise ConfigError(f"{path}: section '{key}' needs a ros__parameters mapping")
+            merged.update(_flatten(section.get("ros__parameters") or {}))
+        return cls.from_dict(merged)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{name: value}`` of every parameter."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> Config:
+        """Validated copy with some parameters changed."""
+        return Config.from_dict({**self.to_dict(), **changes})
+
+
+def _flatten(params: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested ROS parameter mapping to dotted flat names."""
+    out: dict[str, Any] = {}
+    for key, value in params.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _range_text(f: dataclasses.Field) -> str:
+    meta = f.metadata
+    if meta["choices"]:
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    if meta["min"] is not None or meta["max"] is not None:
+        return f"a {type(f.default).__name__} in [{meta['min']}, {meta['max']}]"
+    return f"a {type(f.default).__name__}"
+
+
+def _coerce(f: dataclasses.Field, value: Any) -> Any:
+    """Value converted to the field's type (int -> float allowed), else ConfigError."""
+    kind = type(f.default)
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+    elif kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+    elif kind is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif kind is str and isinstance(value, str):
+        return value
+    raise ConfigError(f"parameter '{f.name}' = {value!r} is invalid: expected {_range_text(f)}")
+
+
+def _check_value(f: dataclasses.Field, value: Any) -> None:
+    """Raise ConfigError when ``value`` breaks the field's type, range or choices."""
+    _coerce(f, value)
+    meta = f.metadata
+    bad = False
+    if isinstance(value, float) and not math.isfinite(value):
+        bad = True
+    if meta["min"] is not None and value < meta["min"]:
+        bad = True
+    if meta["max"] is not None and value > meta["max"]:
+        bad = True
+    if meta["choices"] is not None and value not in meta["choices"]:
+        bad = True
+    if bad:
+        raise ConfigError(
+            f"parameter '{f.name}' = {value!r} is out of range: expected {_range_text(f)}"
+        )
