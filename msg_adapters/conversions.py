@@ -156,40 +156,42 @@ def planar_to_covariance36(cov_xyt: ArrayLike | None) -> FloatArray:
 
 
 def is_unknown_covariance(cov_xyt: FloatArray) -> bool:
-    """True when a 3x3 block means "unknown": all zero, or a negative diagonal entry."""
-    return bool(np.all(cov_xyt == 0.0) or np.any(np.diag(cov_xyt) < 0.0))
+    """True when a 3x3 block means "unknown": all zero, or a diagonal entry <= 0.
+
+    A zero variance is as unusable as a negative one, and the back end treats
+    both as "use the configured default"; this keeps the two in agreement.
+    """
+    return bool(np.all(cov_xyt == 0.0) or np.any(np.diag(cov_xyt) <= 0.0))
 
 
 def covariance_problem(cov_xyt: FloatArray) -> str:
-    """Why a known 3x3 covariance is unusable, or ``""`` when it is fine."""
+    """Why a 3x3 covariance is unusable (non-finite), or ``""`` when it is fine.
+
+    Positive definiteness is not demanded here: the back end raises small or
+    negative eigenvalues to its configured floor.
+    """
     if not np.all(np.isfinite(cov_xyt)):
         return "covariance is not finite"
-    sym = 0.5 * (cov_xyt + cov_xyt.T)
-    # Cholesky is the cheapest exact test of positive definiteness.
-    try:
-        np.linalg.cholesky(sym)
-    except np.linalg.LinAlgError:
-        return "covariance is not positive definite"
     return ""
 
 
 def planar_covariance(covariance36: ArrayLike) -> FloatArray | None:
-    """Validated x, y, yaw covariance of a message, ``None`` when unknown.
+    """Symmetrized x, y, yaw covariance of a message, ``None`` when unknown.
 
     Args:
         covariance36: ``(36,)`` row-major 6x6 covariance.
 
     Returns:
-        ``(3, 3)`` symmetric positive-definite block, or None for "unknown"
-        (all zero or a negative diagonal entry: the configured default applies).
+        ``(3, 3)`` symmetric block, or None for "unknown" (all zero or a
+        diagonal entry <= 0: the configured default applies).
 
     Raises:
-        AdapterError: the block is non-finite or not positive definite.
+        AdapterError: the block has a NaN or infinite entry.
     """
     block = planar_block(covariance36)
-    if is_unknown_covariance(block):
-        return None
     problem = covariance_problem(block)
     if problem:
         raise AdapterError(problem, "bad_covariance")
+    if is_unknown_covariance(block):
+        return None
     return 0.5 * (block + block.T)

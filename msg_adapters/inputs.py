@@ -34,8 +34,8 @@ _INT64_MAX = 2**63 - 1
 class OdometrySample(NamedTuple):
     """One odometry message in core units.
 
-    ``cov_xyt`` is None when the message gives none (all zero / negative
-    diagonal) or an unusable one; ``cov_problem`` then says which ("" if fine).
+    ``cov_xyt`` is None when the message gives none (all zero, or a diagonal
+    entry <= 0) or a non-finite one; ``cov_problem`` then says which ("" if fine).
     """
 
     stamp_ns: int
@@ -77,13 +77,11 @@ def odometry_from_msg(msg: Any) -> OdometrySample:
     pose_xyt = pose_msg_to_xyt(msg.pose.pose)
     block = planar_block(msg.pose.covariance)
     cov: FloatArray | None = None
-    problem = ""
-    if is_unknown_covariance(block):
+    problem = covariance_problem(block)
+    if not problem and is_unknown_covariance(block):
         problem = "covariance unknown"
-    else:
-        problem = covariance_problem(block)
-        if not problem:
-            cov = 0.5 * (block + block.T)
+    elif not problem:
+        cov = 0.5 * (block + block.T)
     return OdometrySample(
         stamp_ns=stamp_to_ns(msg.header.stamp),
         pose_xyt=pose_xyt,
@@ -120,7 +118,7 @@ def loop_closure_from_msg(msg: Any) -> LoopClosure:
 
     Raises:
         AdapterError: malformed ids, t_i not older than t_j, a non-finite pose or
-            an unusable covariance.
+            covariance, or a zero quaternion.
     """
     stamp_i = parse_stamp_id(msg.header.frame_id, "frame_id")
     child = msg.child_frame_id
@@ -143,7 +141,7 @@ def pose_prior_from_msg(msg: Any, map_frame: str = "map") -> PosePrior:
     """Decode a ``geometry_msgs/PoseWithCovarianceStamped`` prior.
 
     Raises:
-        AdapterError: frame is not ``map_frame``, non-finite pose, bad covariance.
+        AdapterError: frame is not ``map_frame``, non-finite pose or covariance.
     """
     frame = normalize_frame_id(msg.header.frame_id)
     if frame != normalize_frame_id(map_frame):

@@ -157,24 +157,24 @@ def test_planar_to_covariance36_inverts_block() -> None:
 
 @pytest.mark.parametrize(
     "diag",
-    [(0.0, 0.0, 0.0), (-1.0, 0.1, 0.1), (0.1, 0.1, -1.0)],
-    ids=["all-zero", "negative-x", "negative-yaw"],
+    [(0.0, 0.0, 0.0), (-1.0, 0.1, 0.1), (0.1, 0.1, -1.0), (0.1, 0.1, 0.0)],
+    ids=["all-zero", "negative-x", "negative-yaw", "zero-yaw"],
 )
 def test_unknown_covariance_is_none(diag) -> None:
     assert ma.planar_covariance(ma.planar_to_covariance36(np.diag(diag))) is None
 
 
-@pytest.mark.parametrize(
-    ("cov", "reason"),
-    [
-        (np.diag([0.1, np.nan, 0.1]), "finite"),
-        (np.diag([0.1, 0.1, 0.0]), "positive definite"),
-        (np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), "positive definite"),
-    ],
-)
-def test_unusable_covariance_raises(cov, reason) -> None:
-    with pytest.raises(ma.AdapterError, match=reason):
-        ma.planar_covariance(ma.planar_to_covariance36(cov))
+def test_non_finite_covariance_raises() -> None:
+    with pytest.raises(ma.AdapterError, match="finite") as info:
+        ma.planar_covariance(ma.planar_to_covariance36(np.diag([0.1, np.nan, 0.1])))
+    assert info.value.code == "bad_covariance"
+
+
+def test_covariance_is_symmetrized_not_judged() -> None:
+    # Positive definiteness is the back end's business (it floors eigenvalues).
+    cov = np.array([[1.0, 2.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    got = ma.planar_covariance(ma.planar_to_covariance36(cov))
+    np.testing.assert_array_equal(got, 0.5 * (cov + cov.T))
 
 
 # ---------------------------------------------------------------- odometry
@@ -192,9 +192,9 @@ def test_odometry_from_msg(types) -> None:
 def test_odometry_without_covariance(types) -> None:
     sample = ma.odometry_from_msg(odometry_msg(types, 7, [0.0, 0.0, 0.0]))
     assert sample.cov_xyt is None and sample.cov_problem == "covariance unknown"
-    bad = ma.planar_to_covariance36(np.diag([1.0, 1.0, 0.0]))
+    bad = ma.planar_to_covariance36(np.diag([1.0, np.inf, 1.0]))
     sample = ma.odometry_from_msg(odometry_msg(types, 7, [0.0, 0.0, 0.0], bad))
-    assert sample.cov_xyt is None and "positive definite" in sample.cov_problem
+    assert sample.cov_xyt is None and "finite" in sample.cov_problem
 
 
 # ----------------------------------------------------------- loop closures
@@ -270,8 +270,8 @@ def test_closure_i_must_be_older(types, stamp_i, stamp_j) -> None:
 
 
 def test_closure_bad_covariance_rejected(types) -> None:
-    msg = ma.loop_closure_to_msg(types["Odometry"], 1, 2, [1.0, 0.0, 0.0], np.diag([1, 1, 0.0]))
-    with pytest.raises(ma.AdapterError, match="positive definite"):
+    msg = ma.loop_closure_to_msg(types["Odometry"], 1, 2, [1.0, 0.0, 0.0], np.diag([1, 1, np.nan]))
+    with pytest.raises(ma.AdapterError, match="finite"):
         ma.loop_closure_from_msg(msg)
 
 
