@@ -1,0 +1,206 @@
+"""``posegraph-record``: record DDS topics into a rosbag2 (MCAP) bag.
+
+Subscriptions are raw (``raw=True``): the CDR bytes go into the bag as
+received, with the Jazzy message definition embedded so ``mcap_ros2`` and
+Foxglove decode the bag. A topic is subscribed once a publisher of it is
+discovered, with QoS adapted to the publishers' (reliable unless one of them
+is best effort; transient local when all are, so latched messages arrive),
+as ``ros2 bag record`` does. The log time of a message is its receive time on
+the node's clock (system time, or sim time with ``use_sim_time``).
+
+Stops cleanly on SIGINT / SIGTERM or after ``--duration``: the bag is closed
+(MCAP summary and ``metadata.yaml`` written) and the exit code is 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from posegraph_ros import bags
+from posegraph_ros.play import message_class
+
+DEFAULT_TOPICS: tuple[str, ...] = tuple(bags.NODE_TOPIC_TYPES)
+_DISCOVERY_PERIOD_SEC = 0.2
+
+
+def _absolute(topic: str) -> str:
+    return topic if topic.startswith("/") else f"/{topic}"
+
+
+def adapted_qos(publisher_qos: Iterable[QoSProfile], depth: int) -> QoSProfile:
+    """Subscription QoS that matches every given publisher QoS.
+
+    Reliable unless some publisher is best effort; transient local only when
+    every publisher is (a transient-local reader does not match a volatile
+    writer).
+    """
+    offered = list(publisher_qos)
+    best_effort = any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered)
+    latched = bool(offered) and all(
+        q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered
+    )
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+class BagRecorder:
+    """Records topics of a node's graph into an open :class:`bags.BagWriter`.
+
+    Call :meth:`discover` periodically (the recorder's own timer does it when
+    the node spins); every callback runs in the node's executor, so writes
+    are serialized without a lock when that executor is single threaded.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        writer: bags.BagWriter,
+        topics: Iterable[str],
+        *,
+        qos_depth: int = 1000,
+        discovery_period_sec: float = _DISCOVERY_PERIOD_SEC,
+    ) -> None:
+        """Start watching for ``topics`` (names made absolute)."""
+        self.node = node
+        self.writer = writer
+        self.topics = sorted({_absolute(t) for t in topics})
+        self.qos_depth = qos_depth
+        self.counts: dict[str, int] = {}
+        self.skipped: dict[str, str] = {}
+        self._subscriptions: dict[str, Any] = {}
+        self._closed = False
+        self.discover()
+        self._timer = node.create_timer(discovery_period_sec, self.discover)
+
+    @property
+    def subscribed(self) -> list[str]:
+        """Topics currently recorded."""
+        return sorted(self._subscriptions)
+
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that has a publisher now."""
+        if self._closed:
+            return
+        graph = dict(self.node.get_topic_names_and_types())
+        for topic in self.topics:
+            if topic in self._subscriptions or topic in self.skipped or topic not in graph:
+                continue
+            types = graph[topic]
+            if len(types) != 1:
+                self._skip(topic, f"published with several types {types}")
+                continue
+            self._subscribe(topic, types[0])
+
+    def _skip(self, topic: str, reason: str) -> None:
+        self.skipped[topic] = reason
+        self.node.get_logger().warning(f"not recording {topic}: {reason}")
+
+    def _subscribe(self, topic: str, msgtype: str) -> None:
+        if msgtype not in bags.TYPESTORE.fielddefs:
+            self._skip(topic, f"no message definition of {msgtype} in the Jazzy typestore")
+            return
+        try:
+            cls = message_class(msgtype)
+        except (ImportError, ValueError) as err:
+            self._skip(topic, f"{msgtype} is not importable ({err})")
+            return
+        infos = self.node.get_publishers_info_by_topic(topic)
+        qos = adapted_qos((i.qos_profile for i in infos), self.qos_depth)
+        self.writer.add_topic(topic, msgtype)
+        self.counts[topic] = 0
+        self._subscriptions[topic] = self.node.create_subscription(
+            cls, topic, lambda data, topic=topic: self._on_message(topic, data), qos, raw=True
+        )
+        self.node.get_logger().info(f"recording {topic} ({msgtype})")
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        if self._closed:
+            return
+        self.writer.write_raw(topic, self.node.get_clock().now().nanoseconds, data)
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Stop recording and close the bag (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.node.destroy_timer(self._timer)
+        for sub in self._subscriptions.values():
+            self.node.destroy_subscription(sub)
+        self.writer.close()
+
+
+# ------------------------------------------------------------------ CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="posegraph-record", description="Record DDS topics into a rosbag2 (MCAP) bag."
+    )
+    p.add_argument("out", type=Path, help="bag directory to create (must not exist)")
+    p.add_argument(
+        "--topics",
+        nargs="+",
+        default=list(DEFAULT_TOPICS),
+        help="topics to record (default: the posegraph node's inputs and outputs)",
+    )
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = off)")
+    p.add_argument("--no-compress", action="store_true", help="no zstd chunk compression")
+    p.add_argument("--qos-depth", type=int, default=1000)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``posegraph-record``; ROS arguments after ``--ros-args``."""
+    argv = sys.argv[1:] if argv is None else argv
+    ros_args = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    args = _parser().parse_args(argv[: len(argv) - len(ros_args)])
+    if args.out.exists():
+        print(f"posegraph-record: {args.out} exists already, not overwriting", file=sys.stderr)
+        return 2
+    stop = {"requested": False}
+
+    def request_stop(*_: object) -> None:
+        stop["requested"] = True
+
+    # Own handlers: the spin loop sees the flag, then the bag is closed normally.
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    rclpy.init(args=["posegraph-record", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("posegraph_record")
+    writer = bags.BagWriter(args.out, compress=not args.no_compress).open()
+    recorder = BagRecorder(node, writer, args.topics, qos_depth=args.qos_depth)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    deadline = time.monotonic() + args.duration if args.duration > 0 else None
+    try:
+        while not stop["requested"] and (deadline is None or time.monotonic() < deadline):
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        recorder.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    total = sum(recorder.counts.values())
+    print(f"recorded {total} messages on {len(recorder.counts)} topics into {args.out}")
+    for topic, count in sorted(recorder.counts.items()):
+        print(f"  {topic}: {count}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,314 @@
+"""posegraph-play and posegraph-record through rclpy, launch-less, in their own DDS domain."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from rosbags.highlevel import AnyReader
+from rosgraph_msgs.msg import Clock
+
+from posegraph_ros import bags
+from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps
+from posegraph_ros.record import BagRecorder, adapted_qos
+
+REPO = Path(__file__).resolve().parent.parent
+DOMAIN_ID = os.getpid() % 50 + 50
+T0_NS = 1_700_000_000_000_000_000
+PERIOD_NS = 100_000_000
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@pytest.fixture
+def context() -> Iterator[rclpy.context.Context]:
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    yield ctx
+    ctx.try_shutdown()
+
+
+class Spinner:
+    """An executor spinning nodes in a thread until stopped."""
+
+    def __init__(self, ctx: rclpy.context.Context, *nodes: Node) -> None:
+        self.executor = SingleThreadedExecutor(context=ctx)
+        for node in nodes:
+            self.executor.add_node(node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.executor.shutdown()
+
+
+def _wait_until(predicate: Callable[[], bool], timeout_sec: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_sec
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def _write_bag(path: Path, n: int = 40) -> Path:
+    rng = np.random.default_rng(0)
+    stamps = T0_NS + PERIOD_NS * np.arange(n, dtype=np.int64)
+    poses = rng.uniform(-3, 3, (n, 3))
+    with bags.BagWriter(path) as writer:
+        bags.write_streams(
+            writer,
+            [
+                bags.odometry_stream("/odom", stamps, poses, np.tile(np.eye(3) * 1e-2, (n, 1, 1))),
+                bags.loop_closure_stream(
+                    "/loop_closures",
+                    stamps[:5],
+                    stamps[-5:],
+                    poses[:5],
+                    log_times_ns=stamps[-5:] + 1000,
+                ),
+                bags.odometry_stream("/ground_truth", stamps[::4], poses[::4], frame_id="map"),
+            ],
+        )
+    return path
+
+
+def _raw_by_topic(path: Path) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = {}
+    for item in bags.read_messages(path, raw=True):
+        out.setdefault(item.topic, []).append(item.msg)
+    return out
+
+
+class Listener:
+    """Raw subscriptions on some topics, collecting what arrives per topic."""
+
+    def __init__(self, ctx: rclpy.context.Context, topics: dict[str, type]) -> None:
+        self.node = Node("listener", context=ctx)
+        self.received: dict[str, list[bytes]] = {t: [] for t in topics}
+        for topic, cls in topics.items():
+            self.node.create_subscription(
+                cls, topic, lambda d, t=topic: self.received[t].append(d), RELIABLE, raw=True
+            )
+
+    def count(self) -> int:
+        return sum(len(v) for v in self.received.values())
+
+
+# ------------------------------------------------------------------ play
+def test_play_delivers_every_message_in_order_as_the_bag_bytes(tmp_path, context):
+    bag = _write_bag(tmp_path / "bag")
+    expected = _raw_by_topic(bag)
+    listener = Listener(context, {"/odom": Odometry, "/loop_closures": Odometry})
+    player_node = Node("player", context=context)
+    player = BagPlayer(player_node, bag, PlayOptions(rate=0.0, wait_subscribers_sec=10.0))
+    spinner = Spinner(context, listener.node)
+    try:
+        assert player.wait_for_subscribers()
+        result = player.play()
+        assert _wait_until(lambda: listener.count() >= 45)
+    finally:
+        spinner.stop()
+        player_node.destroy_node()
+        listener.node.destroy_node()
+    assert result.published == {"/odom": 40, "/loop_closures": 5, "/ground_truth": 10}
+    assert listener.received["/odom"] == expected["/odom"]
+    assert listener.received["/loop_closures"] == expected["/loop_closures"]
+
+
+def test_play_with_clock_and_remap(tmp_path, context):
+    bag = _write_bag(tmp_path / "bag", n=10)
+    received: dict[str, list] = {"clock": [], "odom": []}
+    node = Node("listener", context=context)
+    node.create_subscription(Clock, "/clock", lambda m: received["clock"].append(m), RELIABLE)
+    node.create_subscription(
+        Odometry, "/robot/odom", lambda m: received["odom"].append(m), RELIABLE
+    )
+    player_node = Node("player", context=context)
+    options = PlayOptions(
+        rate=50.0,
+        clock=True,
+        topics=["odom"],
+        remaps=parse_remaps(["odom:=/robot/odom"]),
+        wait_subscribers_sec=10.0,
+    )
+    player = BagPlayer(player_node, bag, options)
+    spinner = Spinner(context, node)
+    try:
+        assert player.output_topics == {"/odom": "/robot/odom"}
+        assert player.wait_for_subscribers()
+        result = player.play()
+        assert _wait_until(lambda: len(received["odom"]) >= 10 and len(received["clock"]) >= 11)
+    finally:
+        spinner.stop()
+        player_node.destroy_node()
+        node.destroy_node()
+    assert result.published == {"/odom": 10}
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in received["odom"]]
+    assert stamps == (T0_NS + PERIOD_NS * np.arange(10)).tolist()
+    clock = [m.clock.sec * 10**9 + m.clock.nanosec for m in received["clock"]]
+    # One tick per message (10 Hz bag, 100 Hz clock cap) plus the final one.
+    assert clock == sorted(clock) and clock[0] == T0_NS and clock[-1] == stamps[-1]
+    assert result.clock_messages == len(clock) == 11
+
+
+def test_parse_remaps_rejects_malformed_entries():
+    assert parse_remaps(["a:=b", "/c:=/d/e"]) == {"/a": "/b", "/c": "/d/e"}
+    for bad in ["a=b", ":=b", "a:="]:
+        with pytest.raises(ValueError, match="old:=new"):
+            parse_remaps([bad])
+
+
+# ---------------------------------------------------------------- record
+def test_record_in_process_and_read_back(tmp_path, context):
+    pub_node = Node("talker", context=context)
+    odom_pub = pub_node.create_publisher(Odometry, "/odom", RELIABLE)
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    pose_pub = pub_node.create_publisher(PoseWithCovarianceStamped, "/posegraph_node/pose", 10)
+    path_pub = pub_node.create_publisher(PathMsg, "/posegraph_node/path", best_effort)
+    rec_node = Node("recorder", context=context)
+    out = tmp_path / "recorded"
+    writer = bags.BagWriter(out).open()
+    recorder = BagRecorder(rec_node, writer, ["odom", "/posegraph_node/path"], qos_depth=1000)
+    spinner = Spinner(context, rec_node)
+    sent = []
+    try:
+        assert _wait_until(lambda: len(recorder.subscribed) == 2)
+        assert _wait_until(lambda: odom_pub.get_subscription_count() == 1)
+        assert _wait_until(lambda: path_pub.get_subscription_count() == 1)
+        for k in range(30):
+            msg = Odometry()
+            msg.header.stamp.sec = 1_700_000_000 + k
+            msg.header.frame_id = "odom"
+            msg.child_frame_id = "base_link"
+            msg.pose.pose.position.x = 0.5 * k
+            msg.pose.pose.orientation.w = 1.0
+            msg.pose.covariance[0] = 0.01 * (k + 1)
+            odom_pub.publish(msg)
+            sent.append(serialize_message(msg))
+            pose_pub.publish(PoseWithCovarianceStamped())
+        path = PathMsg()
+        path.header.frame_id = "map"
+        path_pub.publish(path)
+        assert _wait_until(lambda: recorder.counts["/odom"] == 30)
+        _wait_until(lambda: recorder.counts["/posegraph_node/path"] == 1, 3.0)
+    finally:
+        spinner.stop()
+        recorder.close()
+        rec_node.destroy_node()
+        pub_node.destroy_node()
+    assert "/posegraph_node/pose" not in recorder.counts  # not asked for
+    raw = _raw_by_topic(out)
+    assert raw["/odom"] == sent
+    with AnyReader([out]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        xs = [
+            reader.deserialize(d, c.msgtype).pose.pose.position.x
+            for c, _, d in reader.messages()
+            if c.topic == "/odom"
+        ]
+    assert types["/odom"] == bags.ODOMETRY
+    assert xs == [0.5 * k for k in range(30)]
+    (mcap_file,) = out.glob("*.mcap")
+    with open(mcap_file, "rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        decoded = [(ch.topic, m) for _, ch, _, m in reader.iter_decoded_messages()]
+    covs = [m.pose.covariance[0] for t, m in decoded if t == "/odom"]
+    np.testing.assert_allclose(covs, 0.01 * np.arange(1, 31))
+
+
+def test_adapted_qos_matches_the_publishers():
+    reliable = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    latched = QoSProfile(depth=1, durability=rclpy.qos.DurabilityPolicy.TRANSIENT_LOCAL)
+    assert adapted_qos([reliable], 5).reliability == ReliabilityPolicy.RELIABLE
+    assert adapted_qos([reliable, best_effort], 5).reliability == ReliabilityPolicy.BEST_EFFORT
+    transient = rclpy.qos.DurabilityPolicy.TRANSIENT_LOCAL
+    assert adapted_qos([latched], 5).durability == transient
+    assert adapted_qos([latched, reliable], 5).durability != transient
+
+
+# ------------------------------------------------------ command lines
+def _cli(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", module, *args, "--ros-args", "-r", "__node:=cli_under_test"]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+    env["PYTHONPATH"] = str(REPO)
+    return env
+
+
+def test_record_cli_stops_cleanly_on_sigint(tmp_path):
+    out = tmp_path / "rec"
+    proc = subprocess.Popen(
+        _cli("posegraph_ros.record", str(out)),
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert _wait_until(lambda: (out / "metadata.yaml").exists() or out.exists(), 20.0)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "recorded 0 messages" in stdout
+    assert bags.bag_summary(out).message_count == 0
+
+
+def test_play_cli_plays_a_bag_and_exits_zero(tmp_path):
+    bag = _write_bag(tmp_path / "bag", n=8)
+    proc = subprocess.run(
+        _cli("posegraph_ros.play", str(bag), "--rate", "max", "--wait-subscribers", "0"),
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "published 15 messages on 3 topics" in proc.stdout
+
+
+def test_play_cli_refuses_a_missing_bag(tmp_path):
+    proc = subprocess.run(
+        _cli("posegraph_ros.play", str(tmp_path / "nope")),
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "posegraph-play:" in proc.stderr
