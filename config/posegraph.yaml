@@ -83,6 +83,10 @@ posegraph_node:
     optimize_period_sec: 1.0
     # solver iteration cap per solve
     max_iterations: 50
+    # solver stops when a step lowers chi2 by less than this fraction (tight: the online estimate equals the batch optimum)
+    solver_rel_chi2_tol: 1.0e-10
+    # solver stops when the step norm is below this
+    solver_step_tol: 1.0e-9
     # robust kernel on loop closures [none, huber, cauchy, dcs]
     robust_kernel: "none"
     # robust kernel width in sqrt(chi2) units (DCS: Phi)

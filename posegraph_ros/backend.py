@@ -743,6 +743,8 @@ class Backend:
             self._solver = Solver(
                 SolverOptions(
                     max_iterations=cfg.max_iterations,
+                    rel_chi2_tol=cfg.solver_rel_chi2_tol,
+                    step_tol=cfg.solver_step_tol,
                     robust_kernel=cfg.robust_kernel,
                     robust_scale=cfg.robust_scale,
                 )

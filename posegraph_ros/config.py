@@ -226,6 +226,16 @@ class Config:
         1.0, "period of the optimize timer (s)", min=0.001, max=_BIG
     )
     max_iterations: int = _param(50, "solver iteration cap per solve", min=1, max=100000)
+    solver_rel_chi2_tol: float = _param(
+        1e-10,
+        "solver stops when a step lowers chi2 by less than this fraction "
+        "(tight: the online estimate equals the batch optimum)",
+        min=0.0,
+        max=1.0,
+    )
+    solver_step_tol: float = _param(
+        1e-9, "solver stops when the step norm is below this", min=0.0, max=_BIG
+    )
     robust_kernel: str = _param(
         "none",
         "robust kernel on loop closures",

@@ -21,6 +21,8 @@ FloatArray = NDArray[np.float64]
 # A split of a factor never gives one part less than this fraction of the
 # motion, so neither part's information becomes numerically unbounded.
 _MIN_SPLIT_FRACTION = 1e-3
+# Motion within this of a threshold counts as reaching it (round-off of summed steps).
+_THRESHOLD_SLACK = 1e-9
 # Rotation and translation are mixed into one "motion" scalar at 1 m per rad.
 _METRES_PER_RADIAN = 1.0
 
@@ -38,9 +40,9 @@ def is_keyframe_due(config: Config, rel_xyt: FloatArray, elapsed_ns: int) -> boo
     min_t, min_r = config.min_translation_m, config.min_rotation_rad
     if min_t <= 0.0 and min_r <= 0.0:
         return True
-    if min_t > 0.0 and math.hypot(rel_xyt[0], rel_xyt[1]) >= min_t:
+    if min_t > 0.0 and math.hypot(rel_xyt[0], rel_xyt[1]) >= min_t - _THRESHOLD_SLACK:
         return True
-    if min_r > 0.0 and abs(rel_xyt[2]) >= min_r:
+    if min_r > 0.0 and abs(rel_xyt[2]) >= min_r - _THRESHOLD_SLACK:
         return True
     max_interval_ns = config.max_interval_sec * 1e9
     return max_interval_ns > 0.0 and elapsed_ns >= max_interval_ns
