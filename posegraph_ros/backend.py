@@ -14,6 +14,7 @@ estimate away; :meth:`Backend.map_to_odom` is the correction.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -1023,7 +1024,7 @@ class Backend:
                 "solve_failures": self._solve_failures,
                 "resets": self._resets,
                 "changed": self.changed,
-                "last_solve": None if last is None else dataclasses_asdict(last),
+                "last_solve": None if last is None else dataclasses.asdict(last),
                 "received": dict(self._received),
                 "accepted": dict(self._accepted),
                 "rejected": {k: dict(v) for k, v in self._rejected.items()},
@@ -1052,6 +1053,7 @@ class Backend:
                 "odom_xyt": self._latest_odom_xyt.tolist(),
                 "travel": self._latest_travel.tolist(),
             },
+            "odom_buffer": self._buffer.to_dict(),
             "open_cov": self._open_cov.tolist(),
             "tail_cov": self._tail_cov.tolist(),
             "pending": [item.to_dict() for item in self._queue.items()],
@@ -1073,7 +1075,7 @@ class Backend:
         """
         graph, state = persistence.read_save(path)
         try:
-            restored = _restore_state(graph, state)
+            restored = _restore_state(graph, state, self._config)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise PersistenceError(f"save {path} is inconsistent: {exc}") from exc
         with self._lock:
@@ -1093,10 +1095,16 @@ class Backend:
                 self._latest_stamp_ns = stamp
                 self._latest_odom_xyt = odom
                 self._latest_travel = travel
-                self._buffer.restore(stamp, odom, travel[0], travel[1])
+            self._buffer = restored["odom_buffer"]
             for item in restored["pending"]:
                 self._queue.push(item)
             self._seen = restored["seen"]
+            counters = restored["counters"]
+            self._received = Counter(counters.get("received", {}))
+            self._accepted = Counter(counters.get("accepted", {}))
+            self._rejected = defaultdict(
+                Counter, {k: Counter(v) for k, v in counters.get("rejected", {}).items()}
+            )
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
 
@@ -1131,20 +1139,6 @@ class Backend:
         return True
 
 
-def dataclasses_asdict(record: SolveRecord) -> dict[str, Any]:
-    """Plain dict of a SolveRecord."""
-    return {
-        "applied": record.applied,
-        "reason": record.reason,
-        "iterations": record.iterations,
-        "initial_chi2": record.initial_chi2,
-        "final_chi2": record.final_chi2,
-        "time_s": record.time_s,
-        "num_poses": record.num_poses,
-        "num_factors": record.num_factors,
-    }
-
-
 def _result_problem(result: Any, num_poses: int) -> str:
     """Why a SolveResult must not replace the estimate ("" when it is sound)."""
     if result is None:
@@ -1165,7 +1159,7 @@ def _result_problem(result: Any, num_poses: int) -> str:
     return ""
 
 
-def _restore_state(graph: PoseGraph, state: dict[str, Any]) -> dict[str, Any]:
+def _restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> dict[str, Any]:
     """Arrays of a saved state, checked against the graph."""
     n = graph.num_poses
     odom = np.asarray(state["odom_xyt"], dtype=np.float64).reshape(n, 3)
@@ -1179,6 +1173,8 @@ def _restore_state(graph: PoseGraph, state: dict[str, Any]) -> dict[str, Any]:
     stamps = graph.stamps_ns[indices]
     if np.any(np.diff(stamps) <= 0):
         raise ValueError("chain stamps are not increasing")
+    buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
+    buffer.restore(state["odom_buffer"])
     latest = state.get("latest")
     if latest is not None:
         latest = (
@@ -1193,6 +1189,8 @@ def _restore_state(graph: PoseGraph, state: dict[str, Any]) -> dict[str, Any]:
         "open_cov": np.asarray(state["open_cov"], dtype=np.float64).reshape(3, 3),
         "tail_cov": np.asarray(state["tail_cov"], dtype=np.float64).reshape(3, 3),
         "latest": latest,
+        "odom_buffer": buffer,
+        "counters": state.get("counters", {}),
         "pending": [PendingInput.from_dict(d) for d in state.get("pending", [])],
         "seen": {
             (str(k), int(si), int(sj)): np.asarray(z, dtype=np.float64).reshape(3)

@@ -73,12 +73,39 @@ class OdomBuffer:
         self.total_distance_m = 0.0
         self.total_rotation_rad = 0.0
 
-    def restore(self, stamp_ns: int, pose_xyt: FloatArray, distance_m: float, rotation_rad: float):
-        """Restart from one message with given travel totals (resume from a save)."""
+    def to_dict(self) -> dict:
+        """JSON-ready contents (for save files)."""
+        live = slice(self._start, self._end)
+        return {
+            "stamps_ns": self._stamps[live].tolist(),
+            "poses_xyt": self._poses[live].tolist(),
+            "travel": self._travel[live].tolist(),
+            "total_distance_m": self.total_distance_m,
+            "total_rotation_rad": self.total_rotation_rad,
+        }
+
+    def restore(self, d: dict) -> None:
+        """Replace the contents by :meth:`to_dict` output (limits stay as configured).
+
+        Raises:
+            ValueError: inconsistent or unsorted arrays.
+        """
+        stamps = np.asarray(d["stamps_ns"], dtype=np.int64).reshape(-1)
+        poses = np.asarray(d["poses_xyt"], dtype=np.float64).reshape(len(stamps), 3)
+        travel = np.asarray(d["travel"], dtype=np.float64).reshape(len(stamps), 2)
+        if np.any(np.diff(stamps) <= 0) or not np.all(np.isfinite(poses)):
+            raise ValueError("odometry buffer stamps must increase and poses be finite")
+        keep = slice(max(0, len(stamps) - self.max_count), len(stamps))
         self.clear()
-        self.total_distance_m = float(distance_m)
-        self.total_rotation_rad = float(rotation_rad)
-        self._store(int(stamp_ns), np.asarray(pose_xyt, dtype=np.float64))
+        self.total_distance_m = float(d["total_distance_m"])
+        self.total_rotation_rad = float(d["total_rotation_rad"])
+        n = len(stamps[keep])
+        self._stamps[:n] = stamps[keep]
+        self._poses[:n] = poses[keep]
+        self._travel[:n] = travel[keep]
+        self._end = n
+        if n:
+            self._trim()
 
     def append(self, stamp_ns: int, pose_xyt: FloatArray) -> tuple[float, float]:
         """Add the newest message; the caller guarantees the stamp increases.

@@ -148,11 +148,11 @@ def read_save(path: str | Path) -> tuple[PoseGraph, dict[str, Any]]:
     side = sidecar_path(path)
     try:
         text = side.read_text(encoding="utf-8")
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise PersistenceError(f"cannot read save sidecar {side}: {exc}") from exc
     try:
         record = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise PersistenceError(f"save sidecar {side} is truncated or corrupted: {exc}") from exc
     if not isinstance(record, dict) or record.get("format") != SIDECAR_FORMAT:
         raise PersistenceError(f"{side} is not a posegraph_ros save file")
