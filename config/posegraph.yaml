@@ -87,6 +87,8 @@ posegraph_node:
     solver_rel_chi2_tol: 1.0e-10
     # solver stops when the step norm is below this
     solver_step_tol: 1.0e-9
+    # after each solve, ~/pose covariance from the marginal of the newest keyframe (one more sparse factorization); false: odometry-propagated covariance only
+    compute_pose_covariance: true
     # robust kernel on loop closures [none, huber, cauchy, dcs]
     robust_kernel: "none"
     # robust kernel width in sqrt(chi2) units (DCS: Phi)

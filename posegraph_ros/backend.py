@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import keyframes as kf
-from posegraph_ros import persistence, se2
+from posegraph_ros import marginals, persistence, se2
 from posegraph_ros.association import (
     BEFORE_FIRST_POSE,
     CHI2_GATE,
@@ -132,7 +132,7 @@ def _as_pose(value: Any) -> tuple[FloatArray | None, str]:
     if not np.all(np.isfinite(pose)):
         return None, NONFINITE_POSE
     pose = pose.copy()
-    pose[2] = se2.wrap_angle(pose[2])
+    pose[2] = kf.wrap_scalar(float(pose[2]))
     return pose, ""
 
 
@@ -370,7 +370,7 @@ class Backend:
         if self._config.covariance_mode == "message" and not first_message:
             self._accumulate_message_covariance(prev_odom, prev_travel, pose, travel, cov)
         tail = self._chain.tail_index
-        rel = se2.between(self._odom_xyt[tail], pose)
+        rel = kf.between_scalar(self._odom_xyt[tail], pose)
         if not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
             return False
         self._add_keyframe(stamp, pose, travel)
@@ -391,11 +391,11 @@ class Backend:
         the covariance of tail -> this message in the tail keyframe's frame.
         A message without a usable covariance contributes the motion-scaled one.
         """
-        step = se2.between(prev_odom, pose)
+        step = kf.between_scalar(prev_odom, pose)
         if cov is None:
             d_travel = travel - prev_travel
             cov = kf.motion_scaled_covariance(self._config, d_travel[0], d_travel[1])
-        so_far = se2.between(self._odom_xyt[self._chain.tail_index], prev_odom)
+        so_far = kf.between_scalar(self._odom_xyt[self._chain.tail_index], prev_odom)
         self._open_cov = kf.compound_covariance(so_far, self._open_cov, step, cov)
 
     def _add_first_keyframe(self, stamp: int, pose: FloatArray, travel: FloatArray) -> None:
@@ -446,12 +446,13 @@ class Backend:
     def _add_keyframe(self, stamp: int, odom_xyt: FloatArray, travel: FloatArray) -> int:
         """Append a keyframe after the tail, linked by an odometry factor; returns its index."""
         tail = self._chain.tail_index
-        z = se2.between(self._odom_xyt[tail], odom_xyt)
+        z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
         cov = self._segment_covariance(tail, stamp, odom_xyt, travel)
-        # An all-zero covariance (message mode, no message since) would be singular.
-        cov = self._floor_covariance(cov)
+        if self._config.covariance_mode == "message":
+            # Accumulated message covariances can be singular (e.g. all-zero yaw).
+            cov = self._floor_covariance(cov)
         tail_map = self._graph.poses_xyt[tail].copy()
-        index = self._new_pose(se2.compose(tail_map, z), stamp, odom_xyt, travel)
+        index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
         factor = self._graph.add_factor(
             tail, index, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY
         )
@@ -775,9 +776,20 @@ class Backend:
                 self._loop_since_solve = False
                 solver = self._get_solver()
             result, problem = self._run_solver(solver, snapshot)
+            tail_cov = None
+            if not problem and self._config.compute_pose_covariance:
+                tail_cov = marginals.pose_marginal(
+                    snapshot,
+                    np.asarray(result.poses_xyt),
+                    tail,
+                    getattr(result, "loop_weights", None),
+                )
             with self._lock:
                 if generation == self._generation:
-                    self._apply_result(snapshot, result, problem, tail)
+                    self._apply_result(snapshot, result, problem)
+                    # Keyframes added during the solve keep their propagated covariance.
+                    if tail_cov is not None and self._chain.tail_index == tail:
+                        self._tail_cov = tail_cov
             return result
         finally:
             self._solve_lock.release()
@@ -793,7 +805,7 @@ class Backend:
         self._solve_time_s = time.perf_counter() - started
         return result, _result_problem(result, snapshot.num_poses)
 
-    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str, tail: int) -> None:
+    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str) -> None:
         """Install a sound result and place the poses added during the solve."""
         self._solve_count += 1
         n = snapshot.num_poses
@@ -932,11 +944,12 @@ class Backend:
         """Newest odometry stamp, its map pose and an approximate covariance.
 
         The pose is the newest keyframe's estimate composed with the odometry
-        since. The covariance is the keyframe's covariance (propagated along
-        the odometry chain from the first pose; the first-order compounding
-        of the odometry factors' covariances) compounded with the open
-        segment's, so it grows with travel and does not shrink after loop
-        closures (a conservative approximation, not the marginal).
+        since. The covariance is the newest keyframe's covariance compounded
+        (first order) with the covariance of the odometry since it. The
+        keyframe's covariance is its marginal from the last solve
+        (``compute_pose_covariance``); keyframes added after that solve, or
+        with the option off, carry the covariance propagated along the
+        odometry factors from the last known one.
 
         Returns:
             ``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` or None when empty.

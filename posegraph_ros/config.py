@@ -236,6 +236,11 @@ class Config:
     solver_step_tol: float = _param(
         1e-9, "solver stops when the step norm is below this", min=0.0, max=_BIG
     )
+    compute_pose_covariance: bool = _param(
+        True,
+        "after each solve, ~/pose covariance from the marginal of the newest keyframe "
+        "(one more sparse factorization); false: odometry-propagated covariance only",
+    )
     robust_kernel: str = _param(
         "none",
         "robust kernel on loop closures",

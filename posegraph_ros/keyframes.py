@@ -27,6 +27,30 @@ _THRESHOLD_SLACK = 1e-9
 _METRES_PER_RADIAN = 1.0
 
 
+def wrap_scalar(theta: float) -> float:
+    """One angle wrapped to (-pi, pi] (the scalar twin of ``se2.wrap_angle``)."""
+    wrapped = math.fmod(theta + math.pi, 2.0 * math.pi)
+    if wrapped < 0.0:
+        wrapped += 2.0 * math.pi
+    wrapped -= math.pi
+    return math.pi if wrapped <= -math.pi else wrapped
+
+
+def between_scalar(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a^-1 * b`` of two ``(3,)`` poses with scalar math (per-message hot path)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_scalar(b[2] - a[2])])
+
+
+def compose_scalar(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a * b`` of two ``(3,)`` poses with scalar math (per-keyframe hot path)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array(
+        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_scalar(a[2] + b[2])]
+    )
+
+
 def is_keyframe_due(config: Config, rel_xyt: FloatArray, elapsed_ns: int) -> bool:
     """Whether the motion since the last keyframe makes the current message one.
 

@@ -148,6 +148,8 @@ class OdomBuffer:
         self._start = max(self._start, self._end - self.max_count)
         if self.max_age_ns > 0:
             oldest_kept = self._stamps[self._end - 1] - self.max_age_ns
+            if self._stamps[self._start] >= oldest_kept:
+                return  # common case: nothing too old
             live = self._stamps[self._start : self._end]
             self._start += int(np.searchsorted(live, oldest_kept, side="left"))
 

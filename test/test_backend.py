@@ -673,3 +673,23 @@ def test_reset_clears_graph_and_queue():
     assert d["poses"] == 0 and d["loop_queue"] == 0 and d["factors"] == 0
     assert b.latest_pose() is None and b.optimize() is None
     np.testing.assert_array_equal(b.map_to_odom(), np.zeros(3))
+
+
+# ------------------------------------------------------------- covariance
+def test_latest_covariance_marginal_equals_propagation_on_a_chain_and_shrinks_with_loops():
+    chain = make(compute_pose_covariance=False)
+    marginal = make(compute_pose_covariance=True)
+    poses = square_odometry(80)
+    for b in (chain, marginal):
+        feed(b, poses)
+        assert b.optimize().success
+    # Odometry only: the graph is a tree, so the marginal of the newest keyframe
+    # equals the first-order propagation of the odometry covariances.
+    np.testing.assert_allclose(marginal.latest_pose()[2], chain.latest_pose()[2], rtol=1e-6)
+    before = marginal.latest_pose()[2]
+    assert marginal.add_loop_closure(stamp(0), stamp(79), np.zeros(3), np.eye(3) * 1e-4).accepted
+    assert marginal.optimize().success
+    after = marginal.latest_pose()[2]
+    # A tight closure to the first pose makes the newest pose much more certain.
+    assert np.trace(after) < 0.2 * np.trace(before)
+    assert np.all(np.linalg.eigvalsh(after) > 0)
