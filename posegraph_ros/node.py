@@ -1,0 +1,416 @@
+"""The rclpy node: ROS wiring around one ROS-free :class:`~posegraph_ros.backend.Backend`.
+
+Threading: subscriptions and the cheap services share one mutually exclusive
+callback group (so odometry is applied in arrival order); the optimize timer,
+the ``~/optimize`` service and the immediate-solve trigger share another. Under
+a ``MultiThreadedExecutor`` the two run in parallel: the back end solves a
+snapshot outside its lock, so messages keep being ingested during a solve and
+are applied after it.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import Counter, defaultdict
+from typing import Any
+
+import rclpy
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
+from rclpy.duration import Duration
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.rcutils_logger import RcutilsLogger
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from std_srvs.srv import SetBool, Trigger
+
+import msg_adapters as ma
+from posegraph_ros.association import LOOP_CLOSURE, ODOMETRY, POSE_PRIOR
+from posegraph_ros.backend import Backend
+from posegraph_ros.config import NODE_NAME, Config, ConfigError
+from posegraph_ros.node_outputs import NodeOutputs
+from posegraph_ros.node_params import (
+    check_parameter_changes,
+    config_from_node,
+    declare_config_parameters,
+    set_parameters_result,
+)
+
+# Path, pose and map->odom go out at most this often as odometry arrives (steady
+# clock, so it also holds in fast replays); every solve publishes at once.
+LIVE_PUBLISH_PERIOD_SEC = 0.1
+# Executor threads: ingestion, solving, and the default group (clock, parameters).
+EXECUTOR_THREADS = 3
+# At exit, a solve still running gets this long to finish before the node goes.
+SHUTDOWN_WAIT_SEC = 30.0
+
+
+class PoseGraphNode(Node):
+    """Online pose-graph back end: odometry and loop closures in, Path and map->odom out."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        """Create the node; keyword arguments go to ``rclpy.node.Node``.
+
+        Raises:
+            ParameterException: a start-up parameter value is invalid.
+        """
+        super().__init__(NODE_NAME, **kwargs)
+        self._config = Config()
+        # Registered before declaring, so start-up overrides pass the same checks.
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        declare_config_parameters(self)
+        self._config = config_from_node(self)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+
+        self._backend = Backend(self._config, logger=self.get_logger())
+        self._paused = False
+        self._input_rejects: dict[str, Counter[str]] = defaultdict(Counter)
+        self._throttled_loggers: dict[str, RcutilsLogger] = {}
+        self._last_live_publish = -math.inf
+        self._published_version = -1
+
+        self._ingest_group = MutuallyExclusiveCallbackGroup()
+        self._solve_group = MutuallyExclusiveCallbackGroup()
+        self._outputs = NodeOutputs(self, self._config)
+        self._create_subscriptions()
+        self._create_services()
+        self._timer = self._create_optimize_timer()
+        # Trailing edge of the live-publish throttle, on the steady clock so it
+        # also runs while a simulated clock stands still.
+        self._live_timer = self.create_timer(
+            LIVE_PUBLISH_PERIOD_SEC,
+            self._on_live_timer,
+            callback_group=self._ingest_group,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
+        self._solve_request = self.create_guard_condition(
+            self._on_solve_request, callback_group=self._solve_group
+        )
+        # Any backwards jump is reported; the back end applies its threshold.
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1)),
+            post_callback=self._on_clock_jump,
+        )
+        if self._backend.resume_from_load_path():
+            self._publish_all()
+
+    # ============================================================== set-up
+    def _create_subscriptions(self) -> None:
+        cfg = self._config
+        reliability = (
+            ReliabilityPolicy.BEST_EFFORT
+            if cfg.odom_qos_reliability == "best_effort"
+            else ReliabilityPolicy.RELIABLE
+        )
+        self.create_subscription(
+            Odometry,
+            cfg.odom_topic,
+            self._on_odometry,
+            QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
+            callback_group=self._ingest_group,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        )
+        stamped_qos = QoSProfile(
+            depth=max(100, cfg.loop_queue_size), reliability=ReliabilityPolicy.RELIABLE
+        )
+        self.create_subscription(
+            Odometry,
+            cfg.loop_closure_topic,
+            self._on_loop_closure,
+            stamped_qos,
+            callback_group=self._ingest_group,
+        )
+        self.create_subscription(
+            PoseWithCovarianceStamped,
+            cfg.pose_prior_topic,
+            self._on_pose_prior,
+            stamped_qos,
+            callback_group=self._ingest_group,
+        )
+
+    def _create_services(self) -> None:
+        self.create_service(
+            Trigger, "~/optimize", self._on_optimize_service, callback_group=self._solve_group
+        )
+        self.create_service(
+            Trigger, "~/reset", self._on_reset_service, callback_group=self._ingest_group
+        )
+        self.create_service(
+            SetBool, "~/pause", self._on_pause_service, callback_group=self._ingest_group
+        )
+        self.create_service(
+            Trigger, "~/save_graph", self._on_save_service, callback_group=self._ingest_group
+        )
+
+    def _create_optimize_timer(self) -> Any:
+        return self.create_timer(
+            self._config.optimize_period_sec,
+            self._on_optimize_timer,
+            callback_group=self._solve_group,
+        )
+
+    @property
+    def backend(self) -> Backend:
+        """The back end this node drives (tests and tools inspect it)."""
+        return self._backend
+
+    @property
+    def paused(self) -> bool:
+        """True while automatic optimization is paused (``~/pause``)."""
+        return self._paused
+
+    # ========================================================== parameters
+    def _on_set_parameters(self, params: list[Parameter]) -> Any:
+        """Refuse values that do not make a valid Config (the reason names the parameter)."""
+        reason = check_parameter_changes(self._config.to_dict(), params)
+        return set_parameters_result(reason)
+
+    def _on_parameters_set(self, params: list[Parameter]) -> None:
+        """Apply accepted runtime changes to the back end and the timer."""
+        if not hasattr(self, "_backend"):
+            return  # still declaring in __init__
+        old_period = self._config.optimize_period_sec
+        try:
+            self._config = config_from_node(self)
+        except ConfigError as exc:  # cannot happen after validation; keep running
+            self.get_logger().error(f"parameter update ignored: {exc}")
+            return
+        self._backend.update_config(self._config)
+        if self._config.optimize_period_sec != old_period:
+            self.destroy_timer(self._timer)
+            self._timer = self._create_optimize_timer()
+
+    # =============================================================== inputs
+    def _warn_input(self, key: str, message: str) -> None:
+        """Warning throttled per reason (rclpy throttles per logger object and call site)."""
+        logger = self._throttled_loggers.get(key)
+        if logger is None:
+            logger = get_logger(self.get_logger().name)
+            self._throttled_loggers[key] = logger
+        logger.warning(message, throttle_duration_sec=self._config.log_throttle_sec)
+
+    def _drop_input(self, kind: str, topic: str, error: ma.AdapterError) -> None:
+        """Count and log a message the adapters refused; it never reaches the back end."""
+        self._input_rejects[kind][error.code] += 1
+        self._warn_input(f"{kind}:{error.code}", f"dropped message on {topic}: {error.reason}")
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        try:
+            sample = ma.odometry_from_msg(msg)
+        except ma.AdapterError as exc:
+            self._drop_input(ODOMETRY, self._config.odom_topic, exc)
+            return
+        cfg = self._config
+        if cfg.covariance_mode == "message" and sample.cov_problem:
+            self._warn_input(
+                "odometry:covariance",
+                f"odometry at {sample.stamp_ns} ns: {sample.cov_problem}; the default applies",
+            )
+        if sample.frame_id and sample.frame_id != cfg.odom_frame:
+            self._warn_input(
+                "odometry:frame",
+                f"odometry frame {sample.frame_id!r} is not odom_frame {cfg.odom_frame!r}",
+            )
+        self._backend.add_odometry(sample.stamp_ns, sample.pose_xyt, sample.cov_xyt)
+        self._after_input()
+
+    def _on_loop_closure(self, msg: Odometry) -> None:
+        try:
+            closure = ma.loop_closure_from_msg(msg)
+        except ma.AdapterError as exc:
+            self._drop_input(LOOP_CLOSURE, self._config.loop_closure_topic, exc)
+            self._outputs.echo_rejected(msg)
+            return
+        self._backend.add_loop_closure(
+            closure.stamp_i_ns, closure.stamp_j_ns, closure.z_xyt, closure.cov_xyt
+        )
+        self._after_input(force_events=True)
+
+    def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
+        try:
+            prior = ma.pose_prior_from_msg(msg, self._config.map_frame)
+        except ma.AdapterError as exc:
+            self._drop_input(POSE_PRIOR, self._config.pose_prior_topic, exc)
+            return
+        self._backend.add_pose_prior(prior.stamp_ns, prior.pose_xyt, prior.cov_xyt)
+        self._after_input(force_events=True)
+
+    def _after_input(self, force_events: bool = False) -> None:
+        """Echo decisions, request a solve after an accepted closure, publish (throttled)."""
+        now = time.monotonic()
+        live_due = now - self._last_live_publish >= LIVE_PUBLISH_PERIOD_SEC
+        if force_events or live_due:
+            # Queued closures are decided inside add_odometry, so odometry drains too.
+            self._outputs.publish_loop_events(self._backend.pop_loop_events())
+        if self._backend.wants_immediate_solve and not self._paused:
+            self._solve_request.trigger()
+        if live_due:
+            self._publish_estimate(now)
+
+    def _publish_estimate(self, now: float) -> None:
+        self._last_live_publish = now
+        self._published_version = self._backend.graph_version
+        self._outputs.publish_estimate(self._backend)
+
+    def _on_live_timer(self) -> None:
+        """Publish what the throttle held back (the last messages of a burst)."""
+        if self._backend.graph_version != self._published_version:
+            self._outputs.publish_loop_events(self._backend.pop_loop_events())
+            self._publish_estimate(time.monotonic())
+
+    # ========================================================= optimization
+    def _solve_and_publish(self) -> Any:
+        """One back-end solve (None when nothing changed), then every output."""
+        result = self._backend.optimize()
+        if result is not None:
+            self._publish_all()
+        return result
+
+    def _on_optimize_timer(self) -> None:
+        now_ns = self.get_clock().now().nanoseconds
+        if self._backend.handle_clock(now_ns):
+            self._outputs.publish_empty_path(now_ns)
+        if not self._paused:
+            self._solve_and_publish()
+        self._backend.maybe_autosave(now_ns)
+        self._publish_diagnostics()
+
+    def _on_solve_request(self) -> None:
+        if not self._paused and self._backend.wants_immediate_solve:
+            self._solve_and_publish()
+
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        """A backwards jump of the node clock (a looping bag): let the back end reset."""
+        now_ns = self.get_clock().now().nanoseconds
+        before_ns = now_ns - jump.delta.nanoseconds
+        self._backend.handle_clock(before_ns)
+        if self._backend.handle_clock(now_ns):
+            self._outputs.publish_empty_path(now_ns)
+
+    def _publish_all(self) -> None:
+        now_ns = self.get_clock().now().nanoseconds
+        self._outputs.publish_loop_events(self._backend.pop_loop_events())
+        self._publish_estimate(time.monotonic())
+        self._outputs.publish_markers(self._backend, now_ns)
+        self._publish_diagnostics()
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Back-end diagnostics plus the node's adapter-level rejections and state."""
+        values = self._backend.diagnostics()
+        rejected = values.setdefault("rejected", {})
+        for kind, counts in self._input_rejects.items():
+            merged = Counter(rejected.get(kind, {}))
+            merged.update(counts)
+            rejected[kind] = dict(merged)
+        values["rejected_total"] = sum(sum(v.values()) for v in rejected.values())
+        values["paused"] = self._paused
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        now_ns = self.get_clock().now().nanoseconds
+        self._outputs.publish_diagnostics(now_ns, self.diagnostics(), self._paused)
+
+    # ============================================================= services
+    def _on_optimize_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
+        result = self._solve_and_publish()
+        response.success = True
+        if result is None:
+            response.message = "nothing new to optimize"
+        else:
+            response.success = bool(getattr(result, "success", True))
+            response.message = (
+                f"{result.reason}: {result.iterations} iterations, "
+                f"chi2 {result.initial_chi2:.6g} -> {result.final_chi2:.6g}"
+            )
+        return response
+
+    def _on_reset_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
+        self._backend.reset()
+        now_ns = self.get_clock().now().nanoseconds
+        self._outputs.publish_empty_path(now_ns)
+        self._outputs.publish_markers(self._backend, now_ns)
+        self.get_logger().info("graph reset on request")
+        response.success, response.message = True, "graph reset"
+        return response
+
+    def _on_pause_service(self, request: SetBool.Request, response: SetBool.Response) -> Any:
+        self._paused = bool(request.data)
+        state = "paused" if self._paused else "resumed"
+        self.get_logger().info(f"automatic optimization {state}")
+        response.success, response.message = True, f"optimization {state}"
+        return response
+
+    def _on_save_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
+        path = self._config.save_path
+        if not path:
+            response.success, response.message = False, "save_path is empty"
+            return response
+        try:
+            self._backend.save(path)
+        except (OSError, ValueError) as exc:
+            response.success, response.message = False, f"saving to {path} failed: {exc}"
+            self.get_logger().error(response.message)
+            return response
+        response.success, response.message = (
+            True,
+            f"saved {self._backend.num_poses} poses to {path}",
+        )
+        return response
+
+
+def wait_for_callbacks(executor: MultiThreadedExecutor, timeout_sec: float) -> bool:
+    """Wait until callbacks already handed to the executor's threads have finished.
+
+    Jazzy's ``Executor.shutdown`` stops dispatching but does not wait for
+    running callbacks (a solve may be in flight), and destroying the node under
+    them makes their publishers raise. The executor keeps its in-flight tasks
+    in ``_futures``; without it (another rclpy), there is nothing to wait for.
+
+    Returns:
+        True when everything finished within the timeout.
+    """
+    deadline = time.monotonic() + timeout_sec
+    for task in list(getattr(executor, "_futures", [])):
+        while not task.done():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+    return True
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until SIGINT or external shutdown; 0 on a clean exit, 1 on bad parameters."""
+    rclpy.init(args=args)
+    node: PoseGraphNode | None = None
+    executor: MultiThreadedExecutor | None = None
+    exit_code = 0
+    try:
+        node = PoseGraphNode()
+        executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterException, ConfigError) as exc:
+        get_logger(NODE_NAME).fatal(f"invalid parameters: {exc}")
+        exit_code = 1
+    finally:
+        if executor is not None:
+            executor.shutdown()
+            wait_for_callbacks(executor, SHUTDOWN_WAIT_SEC)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Publishers of the node and the messages they carry, built from Backend arrays.
+
+Kept apart from ``node.py`` so the wiring there stays short. The Path goes out
+as raw CDR bytes built in numpy (``msg_adapters.encode_path_cdr``): a 10,000
+pose Path costs about 2 ms instead of about 0.2 s of message objects. Markers
+are built only when someone subscribes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from nav_msgs.msg import Odometry, Path
+from numpy.typing import NDArray
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from visualization_msgs.msg import MarkerArray
+
+import msg_adapters as ma
+from posegraph_ros.association import LOOP_CLOSURE, LoopEvent
+from posegraph_ros.backend import Backend
+from posegraph_ros.config import Config
+
+try:  # generated at install time (tools/gen_tf2_msgs.sh); optional
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - depends on the install
+    TFMessage = None
+
+FloatArray = NDArray[np.float64]
+
+# Late subscribers (RViz, tests) get the last Path, pose and markers at once.
+LATCHED_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+# tf2 listeners subscribe with depth 100, reliable, volatile.
+TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+ECHO_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_NAME = "posegraph_node: pose graph"
+
+
+def tf2_msgs_available() -> bool:
+    """True when the generated ``tf2_msgs`` package imports."""
+    return TFMessage is not None
+
+
+def segments_xy(a_xyt: FloatArray, b_xyt: FloatArray) -> FloatArray:
+    """``(K, 2, 2)`` segments between matching rows of two pose arrays, NaN rows dropped."""
+    seg = np.stack([np.asarray(a_xyt)[:, :2], np.asarray(b_xyt)[:, :2]], axis=1).reshape(-1, 2, 2)
+    return seg[np.all(np.isfinite(seg), axis=(1, 2))]
+
+
+class NodeOutputs:
+    """Every publisher of the node, and what it publishes from a Backend."""
+
+    def __init__(self, node: Node, config: Config) -> None:
+        self._node = node
+        self._config = config
+        self.path = node.create_publisher(Path, "~/path", LATCHED_QOS)
+        self.pose = node.create_publisher(PoseWithCovarianceStamped, "~/pose", LATCHED_QOS)
+        self.map_to_odom = node.create_publisher(TransformStamped, "~/map_to_odom", LATCHED_QOS)
+        self.markers = node.create_publisher(MarkerArray, "~/graph_markers", LATCHED_QOS)
+        self.accepted = node.create_publisher(Odometry, "~/loop_closures/accepted", ECHO_QOS)
+        self.rejected = node.create_publisher(Odometry, "~/loop_closures/rejected", ECHO_QOS)
+        self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self.tf = None
+        if config.publish_tf and tf2_msgs_available():
+            self.tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
+        elif config.publish_tf:
+            node.get_logger().warning(
+                "tf2_msgs is not installed, so map->odom goes to ~/map_to_odom only "
+                "(run tools/gen_tf2_msgs.sh VENV, as make install does)"
+            )
+
+    # ------------------------------------------------------------ estimate
+    def publish_estimate(self, backend: Backend) -> None:
+        """Path, latest pose and map->odom (Path and /tf stamped with the newest odometry)."""
+        stamps_ns, poses_xyt = backend.path()
+        cfg = self._config
+        self.path.publish(ma.encode_path_cdr(cfg.map_frame, stamps_ns, poses_xyt))
+        latest = backend.latest_pose()
+        if latest is None:
+            return
+        stamp_ns, pose_xyt, cov_xyt = latest
+        self.pose.publish(
+            ma.build_pose_with_covariance(
+                PoseWithCovarianceStamped, stamp_ns, cfg.map_frame, pose_xyt, cov_xyt
+            )
+        )
+        transform = ma.build_transform(
+            TransformStamped, stamp_ns, cfg.map_frame, cfg.odom_frame, backend.map_to_odom()
+        )
+        self.map_to_odom.publish(transform)
+        if self.tf is not None:
+            self.tf.publish(ma.build_tf_message(TFMessage, [transform]))
+
+    def publish_empty_path(self, stamp_ns: int) -> None:
+        """An empty Path after a reset, so viewers drop the old trajectory."""
+        empty = np.zeros(0, np.int64)
+        self.path.publish(
+            ma.encode_path_cdr(self._config.map_frame, empty, np.zeros((0, 3)), stamp_ns)
+        )
+
+    # ------------------------------------------------------------- markers
+    def publish_markers(self, backend: Backend, stamp_ns: int) -> None:
+        """Graph markers, only when someone listens (thousands of points are costly)."""
+        if self.markers.get_subscription_count() == 0:
+            return
+        _, poses_xyt = backend.path()
+        edges = backend.loop_edges()
+        odometry = segments_xy(poses_xyt[:-1], poses_xyt[1:])
+        accepted = segments_xy(edges.accepted_xyt_i, edges.accepted_xyt_j)
+        rejected = segments_xy(edges.rejected_xyt_i, edges.rejected_xyt_j)
+        self.markers.publish(
+            ma.build_graph_markers(
+                MarkerArray,
+                stamp_ns,
+                self._config.map_frame,
+                poses_xyt,
+                odometry,
+                accepted,
+                rejected,
+            )
+        )
+
+    # --------------------------------------------------------------- echoes
+    def publish_loop_events(self, events: list[LoopEvent]) -> None:
+        """Echo decided loop closures in the input convention (priors are only counted)."""
+        for event in events:
+            if event.kind != LOOP_CLOSURE:
+                continue
+            msg = ma.loop_closure_to_msg(
+                Odometry, event.stamp_i_ns, event.stamp_j_ns, event.z_xyt, event.cov_xyt
+            )
+            (self.accepted if event.accepted else self.rejected).publish(msg)
+
+    def echo_rejected(self, msg: Odometry) -> None:
+        """Echo a closure the adapter refused (malformed ids) exactly as received."""
+        self.rejected.publish(msg)
+
+    # ---------------------------------------------------------- diagnostics
+    def publish_diagnostics(self, stamp_ns: int, values: Mapping[str, Any], paused: bool) -> None:
+        """One DiagnosticStatus of the back end's key/values; WARN when solves fail."""
+        last = values.get("last_solve") or {}
+        level, message = 0, "paused" if paused else "ok"
+        if last and not last.get("applied", True):
+            level, message = 1, f"last solve not applied: {last.get('reason', '')}"
+        self.diagnostics.publish(
+            ma.build_diagnostic_array(
+                DiagnosticArray, stamp_ns, DIAGNOSTICS_NAME, values, level, message
+            )
+        )

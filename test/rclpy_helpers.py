@@ -1,0 +1,160 @@
+"""Launch-less rclpy test support: one Context and DDS domain per test, spin-until.
+
+Every test gets its own ``rclpy.context.Context`` on a domain id derived from
+the process id and a per-process counter (other engineers run tests on this
+machine at the same time), and a namespace of its own for the relative topics.
+``RosEnv.close`` always shuts the executor and the context down, so no
+executor is left spinning at interpreter exit (which aborts with code 134).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+import msg_adapters as ma
+from posegraph_ros.node import wait_for_callbacks
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+FASTDDS_PROFILE = REPO_ROOT / "tools" / "fastdds_profile.xml"
+# Faster discovery for subprocess tests; Fast DDS 2.14 reads this name only.
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+_sequence = itertools.count()
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+RELIABLE_100 = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def next_domain_id() -> int:
+    """A domain id in 10..99, distinct for consecutive tests of this process."""
+    return 10 + (os.getpid() + next(_sequence)) % 90
+
+
+class RosEnv:
+    """A context, an executor and the nodes of one test."""
+
+    def __init__(self) -> None:
+        self.domain_id = next_domain_id()
+        self.namespace = f"/t{os.getpid()}_{next(_sequence)}"
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=self.domain_id)
+        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        self.nodes: list[Node] = []
+        self._spinner: threading.Thread | None = None
+
+    def add(self, node: Node) -> Node:
+        """Let the executor serve ``node`` (destroyed in ``close``)."""
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, name: str) -> Node:
+        """A plain helper node in this test's context and namespace."""
+        return self.add(Node(name, context=self.context, namespace=self.namespace))
+
+    def spin_until(self, predicate: Callable[[], bool], timeout_sec: float = 10.0) -> bool:
+        """Spin (in this thread) until ``predicate()`` holds; False on timeout."""
+        deadline = time.monotonic() + timeout_sec
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            if self._spinner is None:
+                self.executor.spin_once(timeout_sec=0.02)
+            else:
+                time.sleep(0.01)
+        return predicate()
+
+    def spin_for(self, seconds: float) -> None:
+        """Spin for a fixed time."""
+        self.spin_until(lambda: False, seconds)
+
+    def spin_in_background(self) -> None:
+        """Spin in a (non-daemon) thread until ``close``; for publish-heavy tests."""
+        self._spinner = threading.Thread(target=self._spin, name="ros-env-spin")
+        self._spinner.start()
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:
+            pass
+
+    def call(self, client: Any, request: Any, timeout_sec: float = 10.0) -> Any:
+        """Call a service and spin until the response arrives."""
+        assert client.wait_for_service(timeout_sec=timeout_sec), f"{client.srv_name} not up"
+        future = client.call_async(request)
+        assert self.spin_until(future.done, timeout_sec), f"{client.srv_name} timed out"
+        return future.result()
+
+    def close(self) -> None:
+        """Stop spinning, destroy the nodes, shut the context down."""
+        self.executor.shutdown(timeout_sec=30.0)
+        wait_for_callbacks(self.executor, 30.0)
+        if self._spinner is not None:
+            self.context.try_shutdown()
+            self._spinner.join(timeout=30.0)
+        for node in self.nodes:
+            node.destroy_node()
+        self.context.try_shutdown()
+
+    def __enter__(self) -> RosEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Inbox:
+    """Messages received on one topic, in order."""
+
+    def __init__(
+        self, node: Node, msg_type: type, topic: str, qos: QoSProfile = RELIABLE_100
+    ) -> None:
+        self.messages: list[Any] = []
+        self._lock = threading.Lock()
+        self.subscription = node.create_subscription(msg_type, topic, self._on_msg, qos)
+
+    def _on_msg(self, msg: Any) -> None:
+        with self._lock:
+            self.messages.append(msg)
+
+    @property
+    def last(self) -> Any:
+        """The newest message, or None."""
+        with self._lock:
+            return self.messages[-1] if self.messages else None
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self.messages)
+
+
+def odometry(stamp_ns: int, pose_xyt: Any, frame: str = "odom") -> Odometry:
+    """An rclpy Odometry with a planar pose (no covariance)."""
+    msg = ma.loop_closure_to_msg(Odometry, 0, stamp_ns, np.asarray(pose_xyt, dtype=float))
+    msg.header.frame_id = frame
+    msg.child_frame_id = "base_link"
+    return msg
+
+
+def path_arrays(path_msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(stamps_ns (K,), poses_xyt (K, 3))`` of a received Path."""
+    stamps = np.array([ma.stamp_to_ns(p.header.stamp) for p in path_msg.poses], dtype=np.int64)
+    poses = np.array([ma.pose_msg_to_xyt(p.pose) for p in path_msg.poses]).reshape(-1, 3)
+    return stamps, poses
