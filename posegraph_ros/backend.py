@@ -270,7 +270,7 @@ class Backend:
             self._rejected[kind][reason] += 1
             self._warn(f"{kind}:{reason}", f"dropped {kind} ({reason}): {detail}")
             if stamps is not None:
-                z = _NAN3 if z_xyt is None else z_xyt
+                z = np.full(3, np.nan) if z_xyt is None else z_xyt
                 event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason)
                 self._events.append(event)
                 self._rejected_log.add(event, self._odom_at(stamps[0]), self._odom_at(stamps[1]))

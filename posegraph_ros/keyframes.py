@@ -28,7 +28,9 @@ _METRES_PER_RADIAN = 1.0
 
 
 def wrap_scalar(theta: float) -> float:
-    """One angle wrapped to (-pi, pi] (the scalar twin of ``se2.wrap_angle``)."""
+    """One angle wrapped to (-pi, pi]; in-range angles are returned bit-exact."""
+    if -math.pi < theta <= math.pi:
+        return theta
     wrapped = math.fmod(theta + math.pi, 2.0 * math.pi)
     if wrapped < 0.0:
         wrapped += 2.0 * math.pi

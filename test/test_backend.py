@@ -693,3 +693,44 @@ def test_latest_covariance_marginal_equals_propagation_on_a_chain_and_shrinks_wi
     # A tight closure to the first pose makes the newest pose much more certain.
     assert np.trace(after) < 0.2 * np.trace(before)
     assert np.all(np.linalg.eigvalsh(after) > 0)
+
+
+def test_reset_during_solve_discards_the_result():
+    holder = {}
+    b, _ = loop_backend()
+    b._solver = _HookSolver(lambda: holder["b"].reset())
+    holder["b"] = b
+    assert b.optimize() is not None
+    assert b.num_poses == 0 and b.path()[0].size == 0
+
+
+def test_message_mode_early_keyframe_splits_open_segment_covariance():
+    step_cov = np.diag([0.01**2, 0.01**2, 0.002**2])
+    poses = np.column_stack([0.1 * np.arange(11), np.zeros(11), np.zeros(11)])
+    backends = []
+    for with_closure in (False, True):
+        b = make(covariance_mode="message", min_translation_m=10.0, min_rotation_rad=10.0)
+        feed(b, poses, covs=[None] + [step_cov] * 10)
+        if with_closure:
+            # A closure at message 4 makes it a keyframe before the latest message (10).
+            assert b.add_loop_closure(stamp(0), stamp(4), np.array([0.4, 0.0, 0.0])).accepted
+        assert b.add_pose_prior(stamp(10), poses[10], np.eye(3)).accepted
+        backends.append(odometry_factor_covariances(b))
+    (whole,), (first, second) = backends
+    # 10 steps of 0.1 m accumulated vs. a split after 4 of them: motion fractions 0.4 / 0.6
+    # (straight motion, so re-expressing the rest in the new keyframe's frame is the identity).
+    assert whole[1, 1] > 10 * step_cov[1, 1]  # yaw uncertainty leaks into lateral
+    np.testing.assert_allclose(first, 0.4 * whole, rtol=1e-9)
+    np.testing.assert_allclose(second, 0.6 * whole, rtol=1e-9)
+
+
+def test_closure_given_newer_to_older_is_kept_as_given():
+    b = make()
+    feed(b, square_odometry(60))
+    z = np.array([0.3, -0.1, 0.2])
+    assert b.add_loop_closure(stamp(50), stamp(5), z).accepted
+    g = b.graph_snapshot()
+    loop = int(np.flatnonzero(g.factor_kind == FactorKind.LOOP)[0])
+    assert g.stamps_ns[g.factor_i[loop]] == stamp(50)
+    assert g.stamps_ns[g.factor_j[loop]] == stamp(5)
+    np.testing.assert_array_equal(g.factor_z_xyt[loop], z)
