@@ -49,8 +49,8 @@ def next_domain_id() -> int:
 class RosEnv:
     """A context, an executor and the nodes of one test."""
 
-    def __init__(self) -> None:
-        self.domain_id = next_domain_id()
+    def __init__(self, domain_id: int | None = None) -> None:
+        self.domain_id = next_domain_id() if domain_id is None else domain_id
         self.namespace = f"/t{os.getpid()}_{next(_sequence)}"
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain_id)
