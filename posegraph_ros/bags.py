@@ -466,7 +466,7 @@ def bag_summary(path: str | Path) -> BagSummary:
         )
 
 
-def _absolute(topic: str) -> str:
+def absolute_topic(topic: str) -> str:
     """Topic name resolved in the root namespace: ``odom`` and ``/odom`` are one topic."""
     return topic if topic.startswith("/") else f"/{topic}"
 
@@ -484,10 +484,10 @@ def read_messages(
     Yields:
         :class:`BagMessage` per message.
     """
-    wanted = None if topics is None else {_absolute(t) for t in topics}
+    wanted = None if topics is None else {absolute_topic(t) for t in topics}
     with AnyReader([Path(path)], default_typestore=TYPESTORE) as reader:
         connections = [
-            c for c in reader.connections if wanted is None or _absolute(c.topic) in wanted
+            c for c in reader.connections if wanted is None or absolute_topic(c.topic) in wanted
         ]
         if not connections:
             return
@@ -671,7 +671,7 @@ class Stream(NamedTuple):
         topic: topic name.
         msgtype: message type.
         log_times_ns: ``(K,)`` log time of each message.
-        build: ``k -> rosbags message``.
+        build: ``k -> rosbags message`` (or CDR ``bytes``).
     """
 
     topic: str
@@ -683,7 +683,8 @@ class Stream(NamedTuple):
 def write_streams(writer: BagWriter, streams: Sequence[Stream]) -> None:
     """Write several streams merged in log-time order, building each message when written.
 
-    Ties keep the order of ``streams``, then the order within a stream.
+    ``build`` may return a rosbags message or CDR bytes (copied as is). Ties
+    keep the order of ``streams``, then the order within a stream.
     """
     for stream in streams:
         writer.add_topic(stream.topic, stream.msgtype)
@@ -692,7 +693,11 @@ def write_streams(writer: BagWriter, streams: Sequence[Stream]) -> None:
     local = np.concatenate([np.arange(len(s.log_times_ns)) for s in streams])
     for k in np.argsort(logs, kind="stable").tolist():
         stream = streams[which[k]]
-        writer.write(stream.topic, int(logs[k]), stream.build(int(local[k])))
+        msg = stream.build(int(local[k]))
+        if isinstance(msg, (bytes, memoryview)):
+            writer.write_raw(stream.topic, int(logs[k]), msg)
+        else:
+            writer.write(stream.topic, int(logs[k]), msg)
 
 
 def odometry_stream(

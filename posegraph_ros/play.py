@@ -60,12 +60,8 @@ def parse_remaps(remaps: Iterable[str]) -> dict[str, str]:
         old, sep, new = entry.partition(":=")
         if not sep or not old.strip() or not new.strip():
             raise ValueError(f"remap {entry!r} is not of the form old:=new")
-        out[_absolute(old.strip())] = _absolute(new.strip())
+        out[bags.absolute_topic(old.strip())] = bags.absolute_topic(new.strip())
     return out
-
-
-def _absolute(topic: str) -> str:
-    return topic if topic.startswith("/") else f"/{topic}"
 
 
 @dataclass
@@ -135,10 +131,12 @@ class BagPlayer:
         )
         summary = bags.bag_summary(self.bag)
         wanted = (
-            None if self.options.topics is None else {_absolute(t) for t in self.options.topics}
+            None
+            if self.options.topics is None
+            else {bags.absolute_topic(t) for t in self.options.topics}
         )
         for topic, info in summary.topics.items():
-            name = _absolute(topic)
+            name = bags.absolute_topic(topic)
             if wanted is not None and name not in wanted:
                 continue
             if self.options.clock and name == CLOCK_TOPIC:

@@ -35,10 +35,6 @@ DEFAULT_TOPICS: tuple[str, ...] = tuple(bags.NODE_TOPIC_TYPES)
 _DISCOVERY_PERIOD_SEC = 0.2
 
 
-def _absolute(topic: str) -> str:
-    return topic if topic.startswith("/") else f"/{topic}"
-
-
 def adapted_qos(publisher_qos: Iterable[QoSProfile], depth: int) -> QoSProfile:
     """Subscription QoS that matches every given publisher QoS.
 
@@ -79,7 +75,7 @@ class BagRecorder:
         """Start watching for ``topics`` (names made absolute)."""
         self.node = node
         self.writer = writer
-        self.topics = sorted({_absolute(t) for t in topics})
+        self.topics = sorted({bags.absolute_topic(t) for t in topics})
         self.qos_depth = qos_depth
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, str] = {}

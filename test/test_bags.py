@@ -341,3 +341,140 @@ def test_simulation_bag(tmp_path):
     assert json.loads(custom["posegraph_ros.simulation"])["num_poses"] == 300
     with pytest.raises(ValueError, match="needs"):
         bags.write_simulation_bag(sim, tmp_path / "too_many", false_fraction=5.0)
+
+
+# ------------------------------------------------- conversion, bundled bags
+BAGS_DIR = Path(__file__).resolve().parent.parent / "bags"
+BUNDLED = ["intel", "m3500", "jackal", "turtlebot", "ardrone", "simulated"]
+
+
+def _topic_rows(readme: str) -> dict[str, int]:
+    rows = {}
+    for line in readme.splitlines():
+        parts = [p.strip() for p in line.strip().strip("|").split("|")]
+        if len(parts) == 3 and parts[0].startswith("`/"):
+            rows[parts[0].strip("`")] = int(parts[2])
+    return rows
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_bundled_bag_matches_its_readme(name):
+    bag = BAGS_DIR / name
+    summary = bags.bag_summary(bag)
+    readme = (bag / "README.md").read_text()
+    assert _topic_rows(readme) == {t: i.count for t, i in summary.topics.items()}
+    assert "## Expected result" in readme and "python -m posegraph_ros.bag_convert" in readme
+
+
+def test_bundled_bags_stay_small():
+    total = sum(f.stat().st_size for f in BAGS_DIR.rglob("*") if f.is_file())
+    assert total < 20 * 1024 * 1024
+
+
+def test_bundled_intel_bag_is_reproducible(tmp_path, graphs_dir):
+    from posegraph_ros.bag_convert import convert_g2o
+
+    out = tmp_path / "intel"
+    convert_g2o(graphs_dir / "intel.g2o", out)
+    fresh = [(m.topic, m.log_time_ns, m.msg) for m in bags.read_messages(out, raw=True)]
+    bundled = [
+        (m.topic, m.log_time_ns, m.msg) for m in bags.read_messages(BAGS_DIR / "intel", raw=True)
+    ]
+    assert fresh == bundled
+
+
+def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
+    from posegraph_ros.bag_convert import check_bag
+    from posegraph_ros.g2o import read_graph
+    from posegraph_ros.solver import Solver, factor_chi2
+
+    params = {
+        "min_translation_m": "0",
+        "min_rotation_rad": "0",
+        "max_interval_sec": "0",
+        "covariance_mode": "message",
+        "optimize_on_loop_closure": "false",
+        "optimize_period_sec": "100000",
+    }
+    result = check_bag(BAGS_DIR / "intel", params=params)
+    graph = read_graph(graphs_dir / "intel.g2o").graph
+    graph.set_fixed([0])
+    batch = Solver().solve(graph, initial_xyt=graph.poses_xyt.copy())
+    optimum = float(factor_chi2(graph, batch.poses_xyt).sum())
+    assert result["poses"] == 1728 and result["loop_factors"] == 785
+    assert result["rejected"] == {} and result["undecodable_messages"] == 0
+    assert result["chi2"] == pytest.approx(optimum, rel=1e-6)
+
+
+def test_zero_pose_ardrone_bag_is_dropped_without_crashing():
+    from posegraph_ros.bag_convert import check_bag
+
+    result = check_bag(BAGS_DIR / "ardrone", odom_topic="/ardrone/odometry/raw")
+    assert result["poses"] == 0
+    assert result["undecodable_messages"] == bags.bag_summary(BAGS_DIR / "ardrone").message_count
+
+
+def test_find_revisits_pairs_and_covariance():
+    from posegraph_ros.bag_convert import find_revisits, relative_pose_covariance
+
+    s = 1_000_000_000
+    stamps = np.array([0, 5, 25, 30, 50], dtype=np.int64) * s
+    poses = np.array(
+        [[0.0, 0.0, 0.0], [5.0, 0.0, 1.0], [0.3, 0.2, 2.0], [5.0, 0.5, 0.0], [0.1, 0.0, -1.0]]
+    )
+    covs = np.tile(np.diag([0.01, 0.02, 0.03]), (5, 1, 1))
+    every = find_revisits(
+        stamps, poses, covs, min_gap_ns=20 * s, max_distance_m=1.0, nearest_only=False
+    )
+    assert list(zip(every.index_i.tolist(), every.index_j.tolist(), strict=True)) == [
+        (0, 2),
+        (1, 3),
+        (0, 4),
+        (2, 4),
+    ]
+    nearest = find_revisits(stamps, poses, covs, min_gap_ns=20 * s, max_distance_m=1.0)
+    assert list(zip(nearest.index_i.tolist(), nearest.index_j.tolist(), strict=True)) == [
+        (0, 2),
+        (1, 3),
+        (0, 4),
+    ]
+    np.testing.assert_allclose(nearest.z_xyt, se2.between(poses[[0, 1, 0]], poses[[2, 3, 4]]))
+    windowed = find_revisits(
+        stamps, poses, covs, min_gap_ns=20 * s, max_distance_m=1.0, window_ns=(1, 60 * s)
+    )
+    assert windowed.index_i.tolist() == [1, 2] and windowed.index_j.tolist() == [3, 4]
+    # First-order covariance against a numeric Jacobian of between().
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3)
+    ca, cb = _random_covs(rng, 2)
+    h = 1e-6
+    jac_a, jac_b = np.zeros((3, 3)), np.zeros((3, 3))
+    for c in range(3):
+        step = np.zeros(3)
+        step[c] = h
+        jac_a[:, c] = (se2.between(a + step, b) - se2.between(a - step, b)) / (2 * h)
+        jac_b[:, c] = (se2.between(a, b + step) - se2.between(a, b - step)) / (2 * h)
+    expected = jac_a @ ca @ jac_a.T + jac_b @ cb @ jac_b.T
+    got = relative_pose_covariance(a[None], b[None], ca[None], cb[None])[0]
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-10)
+
+
+def test_raw_copy_keeps_bytes_and_retimes_to_stamps(tmp_path):
+    from posegraph_ros.bag_convert import convert_jackal
+
+    src = tmp_path / "src"
+    stamps = np.array([50, 10, 30], dtype=np.int64) * 1_000_000
+    with bags.BagWriter(src) as writer:
+        for k, stamp in enumerate(stamps.tolist()):
+            msg = bags.odometry_msg(stamp, [k, 0, 0])
+            writer.write("/jackal_velocity_controller/odom", 1_000_000_000 + k, msg)
+        writer.write("/imu/data", 1_000_000_000, bags.clock_msg(0))
+    out = tmp_path / "out"
+    assert convert_jackal(src, out) == 3
+    copied = list(bags.read_messages(out, raw=True))
+    assert [m.log_time_ns for m in copied] == sorted(stamps.tolist())
+    original = {
+        m.msg for m in bags.read_messages(src, ["/jackal_velocity_controller/odom"], raw=True)
+    }
+    assert {m.msg for m in copied} == original
+    assert {m.topic for m in copied} == {"/jackal_velocity_controller/odom"}
