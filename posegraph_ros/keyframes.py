@@ -131,9 +131,18 @@ def compound_covariance(
     c, s = math.cos(a_xyt[2]), math.sin(a_xyt[2])
     lever_x = c * b_xyt[0] - s * b_xyt[1]
     lever_y = s * b_xyt[0] + c * b_xyt[1]
-    j_a = np.array([[1.0, 0.0, -lever_y], [0.0, 1.0, lever_x], [0.0, 0.0, 1.0]])
-    j_b = rotation_block(a_xyt[2])
-    out = j_a @ cov_a @ j_a.T + j_b @ cov_b @ j_b.T
+    jac = np.array(
+        [
+            [1.0, 0.0, -lever_y, c, -s, 0.0],
+            [0.0, 1.0, lever_x, s, c, 0.0],
+            [0.0, 0.0, 1.0, 0.0, 0.0, 1.0],
+        ]
+    )
+    # [J_A J_B] blockdiag(Sigma_A, Sigma_B) [J_A J_B]^T in one product.
+    stacked = np.zeros((6, 6))
+    stacked[:3, :3] = cov_a
+    stacked[3:, 3:] = cov_b
+    out = jac @ stacked @ jac.T
     return 0.5 * (out + out.T)
 
 
@@ -198,16 +207,35 @@ def sanitize_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | Non
         return None, "malformed_covariance"
     if cov.shape != (3, 3):
         return None, "malformed_covariance"
-    if not np.all(np.isfinite(cov)):
+    entries = cov.ravel().tolist()  # scalar checks: this runs for every odometry message
+    if not all(math.isfinite(v) for v in entries):
         return None, "nonfinite_covariance"
-    if not np.any(cov) or np.any(np.diag(cov) <= 0.0):
-        return None, ""
+    if entries[0] <= 0.0 or entries[4] <= 0.0 or entries[8] <= 0.0:
+        return None, ""  # all-zero is covered: its diagonal is zero
     cov = 0.5 * (cov + cov.T)
+    if _eigenvalues_above(cov, floor):
+        return cov, ""
     values, vectors = np.linalg.eigh(cov)
     if values.min() < floor:
         cov = (vectors * np.maximum(values, floor)) @ vectors.T
         cov = 0.5 * (cov + cov.T)
     return cov, ""
+
+
+def _eigenvalues_above(cov: FloatArray, floor: float) -> bool:
+    """Cheap sufficient test that a symmetric 3x3 matrix has all eigenvalues >= floor.
+
+    Positive leading minors (Sylvester) make it positive definite; then
+    ``lambda_min >= det / lambda_max^2 >= det / trace^2``.
+    """
+    a, b, c = cov[0, 0], cov[0, 1], cov[0, 2]
+    d, e, f = cov[1, 1], cov[1, 2], cov[2, 2]
+    minor2 = a * d - b * b
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    if a <= 0.0 or minor2 <= 0.0 or det <= 0.0:
+        return False
+    trace = a + d + f
+    return det / (trace * trace) >= floor
 
 
 def split_fraction(
