@@ -123,6 +123,8 @@ class SolveResult:
         rejected_steps: steps rejected by the LM safeguard.
         linear_solver: back end used.
         anchored_pose0: True when pose 0 was held to fix the gauge.
+        factorizations: numeric factorizations run (failed ones included).
+        linearizations: residual + Jacobian evaluations run.
     """
 
     poses_xyt: FloatArray
@@ -141,6 +143,8 @@ class SolveResult:
     rejected_steps: int = 0
     linear_solver: str = ""
     anchored_pose0: bool = False
+    factorizations: int = 0
+    linearizations: int = 0
 
     def to_dict(self, include_arrays: bool = False) -> dict:
         """JSON-ready dict; poses and weights only when ``include_arrays``."""
@@ -294,21 +298,73 @@ class _Structure:
         )
 
 
-def _block_entries(bi: IntArray, bj: IntArray) -> tuple[IntArray, IntArray, BoolArray]:
-    """Row, column and validity ``(21, M)`` of every block value in the lower triangle."""
+@dataclass
+class _Pattern:
+    """Lower-triangular CSC pattern of a 3x3-block matrix and the scatter map."""
+
+    indptr: IntArray  # (n + 1,)
+    indices: IntArray  # (nnz,)
+    h_scatter: IntArray  # (21, M) slot of every per-factor block value, nnz = dropped
+
+
+def _block_pattern(n_blocks: int, bi: IntArray, bj: IntArray) -> _Pattern:
+    """Scalar CSC pattern and scatter map built at block level (no scalar sort).
+
+    Block column ``c`` holds its diagonal block (lower part) and the dense 3x3
+    blocks below it, sorted by block row. Scalar column ``3c + t`` therefore
+    lists rows ``3c + t .. 3c + 2`` first (so its first entry is the
+    diagonal), then rows ``3r + 0..2`` of each off-diagonal block ``r``.
+
+    Args:
+        n_blocks: number of free poses F.
+        bi: ``(M,)`` block index of each factor's first pose, -1 if not free.
+        bj: ``(M,)`` same for the second pose.
+
+    Returns:
+        The pattern over ``n = 3F`` unknowns.
+    """
     m = bi.shape[0]
-    rows = np.empty((_N_BLOCK_VALUES, m), dtype=np.int64)
-    cols = np.empty_like(rows)
-    valid = np.empty((_N_BLOCK_VALUES, m), dtype=bool)
-    for k, (r, c) in enumerate(_LOWER_3X3):
-        rows[k], cols[k], valid[k] = 3 * bi + r, 3 * bi + c, bi >= 0
-        rows[6 + k], cols[6 + k], valid[6 + k] = 3 * bj + r, 3 * bj + c, bj >= 0
-    i_below = bi > bj  # Hij sits below the diagonal as is, otherwise transposed
-    for k, (r, c) in enumerate(_FULL_3X3):
-        rows[12 + k] = np.where(i_below, 3 * bi + r, 3 * bj + c)
-        cols[12 + k] = np.where(i_below, 3 * bj + c, 3 * bi + r)
-        valid[12 + k] = (bi >= 0) & (bj >= 0)
-    return rows, cols, valid
+    if n_blocks == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return _Pattern(np.zeros(1, np.int64), empty, np.zeros((_N_BLOCK_VALUES, m), np.int64))
+    coupled = (bi >= 0) & (bj >= 0) & (bi != bj)
+    lo, hi = np.minimum(bi, bj), np.maximum(bi, bj)
+    block_keys, block_of_factor = np.unique(
+        lo[coupled] * n_blocks + hi[coupled], return_inverse=True
+    )
+    block_col, block_row = block_keys // max(n_blocks, 1), block_keys % max(n_blocks, 1)
+    per_col = np.bincount(block_col, minlength=n_blocks)
+    col_start = np.concatenate([[0], np.cumsum(per_col)[:-1]])
+    rank = np.arange(block_keys.shape[0]) - col_start[block_col]  # position within its column
+
+    offset_in_col = np.array([3, 2, 1])  # lower part of the diagonal block per scalar column
+    lengths = (offset_in_col[None, :] + 3 * per_col[:, None]).ravel()
+    indptr = np.zeros(3 * n_blocks + 1, dtype=np.int64)
+    np.cumsum(lengths, out=indptr[1:])
+    nnz = int(indptr[-1])
+    indices = np.empty(nnz, dtype=np.int64)
+    blocks = np.arange(n_blocks)
+    for t in range(3):
+        for r in range(t, 3):
+            indices[indptr[3 * blocks + t] + r - t] = 3 * blocks + r
+        for a in range(3):
+            slot = indptr[3 * block_col + t] + offset_in_col[t] + 3 * rank + a
+            indices[slot] = 3 * block_row + a
+
+    h_scatter = np.full((_N_BLOCK_VALUES, m), nnz, dtype=np.int64)
+    for k, (r, t) in enumerate(_LOWER_3X3):
+        h_scatter[k] = np.where(bi >= 0, indptr[3 * bi + t] + r - t, nnz)
+        h_scatter[6 + k] = np.where(bj >= 0, indptr[3 * bj + t] + r - t, nnz)
+    factor_rank = np.zeros(m, dtype=np.int64)
+    factor_rank[coupled] = rank[block_of_factor]
+    i_below = bi > bj
+    for k, (a, c) in enumerate(_FULL_3X3):
+        # Hij[a, c] sits at (3bi + a, 3bj + c) when block i is below j, else
+        # transposed at (3bj + c, 3bi + a).
+        below = indptr[3 * bj + c] + offset_in_col[c] + 3 * factor_rank + a
+        above = indptr[3 * bi + a] + offset_in_col[a] + 3 * factor_rank + c
+        h_scatter[12 + k] = np.where(coupled, np.where(i_below, below, above), nnz)
+    return _Pattern(indptr, indices, h_scatter)
 
 
 def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
@@ -328,28 +384,16 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
     self_loop = (fi == fj) & ~prior
     bi, bj = np.where(self_loop, -1, bi), np.where(self_loop, -1, bj)
 
-    rows, cols, valid = _block_entries(bi, bj)
-    # Every diagonal block is in the pattern, so damping always has a slot.
-    diag_blocks = np.arange(free_rows.shape[0])
-    diag_rows = np.concatenate([3 * diag_blocks + r for r, _ in _LOWER_3X3])
-    diag_cols = np.concatenate([3 * diag_blocks + c for _, c in _LOWER_3X3])
-    keys = np.concatenate([cols[valid] * n + rows[valid], diag_cols * n + diag_rows])
-    unique_keys, inverse = np.unique(keys, return_inverse=True)
-    nnz = unique_keys.shape[0]
-    h_scatter = np.full((_N_BLOCK_VALUES, fi.shape[0]), nnz, dtype=np.int64)
-    h_scatter[valid] = inverse[: int(valid.sum())]
-    pattern_cols = unique_keys // max(n, 1)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pattern_cols, minlength=n), out=indptr[1:])
-    indices = unique_keys % max(n, 1)
-    diag_pos = np.searchsorted(unique_keys, np.arange(n) * n + np.arange(n))
+    pattern = _block_pattern(free_rows.shape[0], bi, bj)
+    nnz = pattern.indices.shape[0]
+    diag_pos = pattern.indptr[:-1]  # each scalar column starts at its diagonal
 
     g_scatter = np.full((6, fi.shape[0]), n, dtype=np.int64)
     for r in range(3):
         g_scatter[r] = np.where(bi >= 0, 3 * bi + r, n)
         g_scatter[3 + r] = np.where(bj >= 0, 3 * bj + r, n)
 
-    backend = linear.make_cholesky(linear_solver, n, indptr, indices) if n else None
+    backend = linear.make_cholesky(linear_solver, n, pattern.indptr, pattern.indices) if n else None
     return _Structure(
         key_version=graph.structure_version,
         key_fi=graph.factor_i.copy(),
@@ -362,7 +406,7 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         free_rows=free_rows,
         n=n,
         nnz=nnz,
-        h_scatter=h_scatter.ravel(),
+        h_scatter=pattern.h_scatter.ravel(),
         g_scatter=g_scatter.ravel(),
         diag_pos=diag_pos,
         backend=backend,
@@ -473,6 +517,7 @@ class _Timers:
 
     def __init__(self) -> None:
         self.linearize = self.assemble = self.factorize = self.solve = self.setup = 0.0
+        self.n_linearize = self.n_factorize = 0
 
 
 class Solver:
@@ -511,14 +556,16 @@ class Solver:
         return data[: st.nnz], grad[: st.n]
 
     def _load(self, st: _Structure, data: FloatArray, lam: float) -> None:
-        """Refill the factorization's values with ``H + lam * diag(H)``."""
+        """Refill the factorization's values with ``H + lam * D``.
+
+        ``D`` is ``diag(H)`` (Marquardt scaling keeps the damping invariant
+        to the very different magnitudes of the information entries, csail:
+        1 to 4e8) with a floor for an exactly zero diagonal.
+        """
         assert st.backend is not None
         if lam > 0.0:
             data = data.copy()
             diag = data[st.diag_pos]
-            # Marquardt scaling keeps the damping invariant to the very
-            # different units/magnitudes of the information entries (csail:
-            # 1 to 4e8); the floor covers an exactly zero diagonal.
             floor = 1e-12 * max(float(diag.max()), 1e-300)
             data[st.diag_pos] = diag + lam * np.maximum(diag, floor)
         st.backend.set_values(data)
@@ -574,6 +621,7 @@ class Solver:
         start = time.perf_counter()
         lin = _linearize(st, graph, poses_ext, self.options)
         timers.linearize += time.perf_counter() - start
+        timers.n_linearize += 1
         return lin
 
     def _iterate(
@@ -584,7 +632,7 @@ class Solver:
         lin = self._linearize_timed(st, graph, poses_ext, timers)
         initial_cost = lin.cost
         reason, success, iterations, rejected, retries = "max_iterations", True, 0, 0, 0
-        lam = 0.0
+        damping = _Damping(opts)
         if st.n == 0:
             reason = "no_free_poses"
         elif lin.cost == 0.0:
@@ -595,18 +643,17 @@ class Solver:
             data, grad = self._assemble(st, lin)
             timers.assemble += time.perf_counter() - start
             while True:  # one outer iteration: retry with more damping until accepted
-                step = self._damped_step(st, data, grad, lam, timers)
-                if step is None:
+                solved = self._damped_step(st, data, grad, damping.lam, timers)
+                if solved is None:
                     retries += 1
-                    lam = max(lam * opts.lambda_factor, opts.initial_lambda)
-                    if retries > opts.max_factorization_retries or lam > opts.max_lambda:
-                        reason, success = (
-                            f"error: system not positive definite after {retries} damping "
-                            "increases",
-                            False,
+                    if not damping.reject() or retries > opts.max_factorization_retries:
+                        reason = (
+                            f"error: system not positive definite after {retries} damping increases"
                         )
+                        success = False
                         break
                     continue
+                step = solved
                 if float(np.linalg.norm(step)) < opts.step_tol:
                     reason = "step"
                     break
@@ -614,10 +661,10 @@ class Solver:
                 candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
                 new = self._linearize_timed(st, graph, candidate, timers)
                 if np.isfinite(new.cost) and new.cost < lin.cost:
-                    decrease = (lin.cost - new.cost) / lin.cost
+                    decrease = lin.cost - new.cost
+                    damping.accept()
                     poses_ext[:], lin = candidate, new
-                    lam = lam / opts.lambda_factor if lam > opts.initial_lambda else 0.0
-                    if decrease < opts.rel_chi2_tol:
+                    if decrease < opts.rel_chi2_tol * (lin.cost + decrease):
                         reason = "rel_chi2"
                     break
                 if np.isfinite(new.cost) and new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost:
@@ -625,8 +672,7 @@ class Solver:
                     reason = "rel_chi2"
                     break
                 rejected += 1
-                lam = max(lam * opts.lambda_factor, opts.initial_lambda)
-                if lam > opts.max_lambda:
+                if not damping.reject():
                     reason = "max_lambda"
                     break
         weights = None
@@ -648,6 +694,8 @@ class Solver:
             rejected_steps=rejected,
             linear_solver=st.linear_solver,
             anchored_pose0=st.anchored_pose0,
+            factorizations=timers.n_factorize,
+            linearizations=timers.n_linearize,
         )
 
     def _damped_step(
@@ -658,12 +706,13 @@ class Solver:
         lam: float,
         timers: _Timers,
     ) -> FloatArray | None:
-        """Solve ``(H + lam diag H) dx = -g``; None when not positive definite."""
+        """Solve ``(H + lam D) dx = -g``; None when not positive definite or not finite."""
         assert st.backend is not None
         start = time.perf_counter()
         self._load(st, data, lam)
         timers.assemble += time.perf_counter() - start
         start = time.perf_counter()
+        timers.n_factorize += 1
         try:
             st.backend.factorize()
         except linear.NotPositiveDefiniteError as err:
@@ -677,3 +726,30 @@ class Solver:
         if not np.isfinite(step).all():
             return None
         return step
+
+
+class _Damping:
+    """Levenberg-Marquardt damping: 0 (pure Gauss-Newton) until a step fails.
+
+    A rejected step (or a failed factorization) raises lambda to
+    ``initial_lambda``, then by ``lambda_factor``; an accepted step lowers it
+    by the same factor, back to 0 once it reaches ``initial_lambda``. (Tried
+    on the shared datasets: Nielsen's gain-ratio update needed 2x the
+    iterations on MIT from the chordal start and did no better elsewhere.)
+    """
+
+    def __init__(self, options: SolverOptions) -> None:
+        self.options = options
+        self.lam = 0.0
+
+    def accept(self) -> None:
+        """Lower the damping after an accepted step."""
+        if self.lam > self.options.initial_lambda:
+            self.lam /= self.options.lambda_factor
+        else:
+            self.lam = 0.0
+
+    def reject(self) -> bool:
+        """Raise the damping; False once it exceeds ``max_lambda``."""
+        self.lam = max(self.lam * self.options.lambda_factor, self.options.initial_lambda)
+        return self.lam <= self.options.max_lambda
