@@ -101,6 +101,7 @@ class OursRun:
     floor_s: float
     factorize_s: float
     linearize_s: float
+    floor_in_run_s: float
     split: dict = field(default_factory=dict)
 
 
@@ -109,6 +110,10 @@ def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) ->
     median = sorted(results, key=lambda r: r.time_s)[len(results) // 2]
     per_iteration = (median.time_s - median.time_setup_s) / max(median.iterations, 1)
     factorize_s, linearize_s = measure_floor(graph, median.poses_xyt, repeat)
+    # The same two costs as measured inside the median run (same machine load).
+    floor_in_run = median.time_factorize_s / max(median.factorizations, 1) + (
+        median.time_linearize_s / max(median.linearizations, 1)
+    )
     split = {
         key: getattr(median, key)
         for key in (
@@ -127,6 +132,7 @@ def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) ->
         floor_s=factorize_s + linearize_s,
         factorize_s=factorize_s,
         linearize_s=linearize_s,
+        floor_in_run_s=floor_in_run,
         split=split,
     )
 
@@ -191,6 +197,7 @@ class GtsamSolve:
         self.result = None
 
     def __call__(self) -> None:
+        """One LM solve from the initial values (optimizer construction included)."""
         self.optimizer = gtsam.LevenbergMarquardtOptimizer(
             self.factors, self.values, gtsam.LevenbergMarquardtParams()
         )
@@ -277,6 +284,7 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
                     f"{ours.per_iteration_s * 1e3:.2f}",
                     f"{ours.floor_s * 1e3:.2f} ({ours.factorize_s * 1e3:.2f}+"
                     f"{ours.linearize_s * 1e3:.2f})",
+                    f"{ours.per_iteration_s / ours.floor_in_run_s:.2f} / "
                     f"{ours.per_iteration_s / ours.floor_s:.2f}",
                 ]
             )
@@ -291,7 +299,7 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
         "chi2 GTSAM (g2o residual)",
         "ours ms/iter",
         "floor ms (fact+lin)",
-        "iter/floor",
+        "iter/floor (in-run / isolated)",
     ]
     return _format_table(headers, rows), records
 

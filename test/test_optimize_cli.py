@@ -119,3 +119,33 @@ def test_module_entry_point_runs():
     )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["success"]
+
+
+def test_bench_quick_smoke(tmp_path, capsys):
+    from posegraph_ros import bench
+
+    out = tmp_path / "bench.json"
+    argv = [
+        "--quick",
+        "--datasets",
+        "csail",
+        "--repeat",
+        "1",
+        "--inits",
+        "chordal",
+        "--json",
+        str(out),
+    ]
+    assert bench.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "| csail" in text and "ours ms" in text
+    records = json.loads(out.read_text())
+    solve = records["solve"][0]
+    assert solve["ours"]["final_chi2"] == pytest.approx(40.5551, abs=5e-5)
+    assert records["inits"][0]["reaches_best_known"]
+
+
+def test_bench_finds_graphs():
+    from posegraph_ros import bench
+
+    assert (bench.find_graphs_dir() / "intel.g2o").exists()
