@@ -5,7 +5,9 @@ received, with the Jazzy message definition embedded so ``mcap_ros2`` and
 Foxglove decode the bag. A topic is subscribed once a publisher of it is
 discovered, with QoS adapted to the publishers' (reliable unless one of them
 is best effort; transient local when all are, so latched messages arrive),
-as ``ros2 bag record`` does. The log time of a message is its receive time on
+as ``ros2 bag record`` does; the node's topics (known types) are subscribed
+right away, reliable, and downgraded to best effort if such a publisher
+appears. The log time of a message is its receive time on
 the node's clock (system time, or sim time with ``use_sim_time``).
 
 Stops cleanly on SIGINT / SIGTERM or after ``--duration``: the bag is closed
@@ -32,6 +34,8 @@ from posegraph_ros import bags
 from posegraph_ros.play import message_class
 
 DEFAULT_TOPICS: tuple[str, ...] = tuple(bags.NODE_TOPIC_TYPES)
+# Topics whose type is known before any publisher is seen.
+KNOWN_TOPIC_TYPES: dict[str, str] = {**bags.NODE_TOPIC_TYPES, "/clock": bags.CLOCK}
 _DISCOVERY_PERIOD_SEC = 0.2
 
 
@@ -80,6 +84,8 @@ class BagRecorder:
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, str] = {}
         self._subscriptions: dict[str, Any] = {}
+        self._qos: dict[str, QoSProfile] = {}
+        self._msgtypes: dict[str, str] = {}
         self._closed = False
         self.discover()
         self._timer = node.create_timer(discovery_period_sec, self.discover)
@@ -89,41 +95,81 @@ class BagRecorder:
         """Topics currently recorded."""
         return sorted(self._subscriptions)
 
+    @property
+    def subscription_qos(self) -> dict[str, QoSProfile]:
+        """QoS of each current subscription."""
+        return dict(self._qos)
+
     def discover(self) -> None:
-        """Subscribe to every wanted topic that has a publisher now."""
+        """Subscribe to wanted topics; adapt reliability to newly seen publishers.
+
+        A topic with a publisher is subscribed with QoS adapted to them; a
+        topic of known type (the node's, ``/clock``) is subscribed at once,
+        reliable and volatile, so nothing published before discovery
+        completes is missed. When a best-effort publisher appears on a topic
+        subscribed reliably, the subscription is re-created best effort (a
+        reliable reader would not match it).
+        """
         if self._closed:
             return
         graph = dict(self.node.get_topic_names_and_types())
         for topic in self.topics:
-            if topic in self._subscriptions or topic in self.skipped or topic not in graph:
+            if topic in self.skipped:
                 continue
-            types = graph[topic]
-            if len(types) != 1:
-                self._skip(topic, f"published with several types {types}")
+            infos = self.node.get_publishers_info_by_topic(topic) if topic in graph else []
+            offered = [i.qos_profile for i in infos]
+            if topic in self._subscriptions:
+                self._maybe_downgrade(topic, offered)
                 continue
-            self._subscribe(topic, types[0])
+            if topic in graph:
+                types = graph[topic]
+                if len(types) != 1:
+                    self._skip(topic, f"published with several types {types}")
+                    continue
+                self._subscribe(topic, types[0], adapted_qos(offered, self.qos_depth))
+            elif topic in KNOWN_TOPIC_TYPES:
+                self._subscribe(topic, KNOWN_TOPIC_TYPES[topic], adapted_qos([], self.qos_depth))
+
+    def _maybe_downgrade(self, topic: str, offered: list[QoSProfile]) -> None:
+        current = self._qos[topic]
+        wanted = adapted_qos(offered, self.qos_depth)
+        if (
+            current.reliability == ReliabilityPolicy.RELIABLE
+            and wanted.reliability == ReliabilityPolicy.BEST_EFFORT
+        ):
+            self.node.destroy_subscription(self._subscriptions.pop(topic))
+            downgraded = QoSProfile(
+                history=current.history,
+                depth=current.depth,
+                reliability=ReliabilityPolicy.BEST_EFFORT,
+                durability=current.durability,
+            )
+            self._subscribe(topic, self._msgtypes[topic], downgraded)
 
     def _skip(self, topic: str, reason: str) -> None:
         self.skipped[topic] = reason
         self.node.get_logger().warning(f"not recording {topic}: {reason}")
 
-    def _subscribe(self, topic: str, msgtype: str) -> None:
+    def _subscribe(self, topic: str, msgtype: str, qos: QoSProfile) -> None:
         if msgtype not in bags.TYPESTORE.fielddefs:
             self._skip(topic, f"no message definition of {msgtype} in the Jazzy typestore")
             return
         try:
             cls = message_class(msgtype)
+            self.writer.add_topic(topic, msgtype)
         except (ImportError, ValueError) as err:
-            self._skip(topic, f"{msgtype} is not importable ({err})")
+            self._skip(topic, f"{msgtype} cannot be recorded ({err})")
             return
-        infos = self.node.get_publishers_info_by_topic(topic)
-        qos = adapted_qos((i.qos_profile for i in infos), self.qos_depth)
-        self.writer.add_topic(topic, msgtype)
-        self.counts[topic] = 0
+        self.counts.setdefault(topic, 0)
+        self._qos[topic] = qos
+        self._msgtypes[topic] = msgtype
         self._subscriptions[topic] = self.node.create_subscription(
             cls, topic, lambda data, topic=topic: self._on_message(topic, data), qos, raw=True
         )
-        self.node.get_logger().info(f"recording {topic} ({msgtype})")
+        self.node.get_logger().info(
+            f"recording {topic} ({msgtype}, {qos.reliability.name.lower()},"
+            f" {qos.durability.name.lower()})"
+        )
 
     def _on_message(self, topic: str, data: bytes) -> None:
         if self._closed:

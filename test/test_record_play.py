@@ -215,13 +215,19 @@ def test_record_in_process_and_read_back(tmp_path, context):
         path.header.frame_id = "map"
         path_pub.publish(path)
         assert _wait_until(lambda: recorder.counts["/odom"] == 30)
-        _wait_until(lambda: recorder.counts["/posegraph_node/path"] == 1, 3.0)
+        assert _wait_until(lambda: recorder.counts["/posegraph_node/path"] == 1)
     finally:
         spinner.stop()
         recorder.close()
         rec_node.destroy_node()
         pub_node.destroy_node()
     assert "/posegraph_node/pose" not in recorder.counts  # not asked for
+    # Known topics start reliable; the best-effort publisher made the path one best effort.
+    assert recorder.subscription_qos["/odom"].reliability == ReliabilityPolicy.RELIABLE
+    assert (
+        recorder.subscription_qos["/posegraph_node/path"].reliability
+        == ReliabilityPolicy.BEST_EFFORT
+    )
     raw = _raw_by_topic(out)
     assert raw["/odom"] == sent
     with AnyReader([out]) as reader:
