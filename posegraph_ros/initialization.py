@@ -26,7 +26,13 @@ from numpy.typing import NDArray
 
 from posegraph_ros import g2o, linear, se2
 from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.solver import Solver, SolverOptions, anchor_mask, check_connected
+from posegraph_ros.solver import (
+    Solver,
+    SolverError,
+    SolverOptions,
+    anchor_mask,
+    check_connected,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -119,8 +125,19 @@ def _apply(blocks: FloatArray, vectors: FloatArray) -> FloatArray:
 
 
 def _rotation_precision(info: FloatArray) -> FloatArray:
-    """``(K,)`` heading precision ``1 / Sigma_theta_theta`` (marginal of ``Omega^-1``)."""
-    return 1.0 / np.linalg.inv(info)[:, 2, 2]
+    """``(K,)`` heading precision ``1 / Sigma_theta_theta`` (marginal of ``Omega^-1``).
+
+    Computed as the Schur complement ``o22 - o_t^T Omega_tt^-1 o_t``, which
+    needs no inverse of a possibly singular ``Omega``; where ``Omega_tt`` is
+    singular the conditional precision ``o22`` is used.
+    """
+    o00, o01, o02 = info[:, 0, 0], info[:, 0, 1], info[:, 0, 2]
+    o11, o12, o22 = info[:, 1, 1], info[:, 1, 2], info[:, 2, 2]
+    det = o00 * o11 - o01 * o01
+    regular = det > 1e-12 * np.maximum(o00 * o11, 1e-300)
+    quad = o11 * o02 * o02 - 2.0 * o01 * o02 * o12 + o00 * o12 * o12
+    kappa = np.where(regular, o22 - quad / np.where(regular, det, 1.0), o22)
+    return np.maximum(kappa, 0.0)
 
 
 def init_chordal(graph: PoseGraph) -> FloatArray:
@@ -131,7 +148,20 @@ def init_chordal(graph: PoseGraph) -> FloatArray:
 
     Raises:
         DisconnectedGraphError: some poses cannot reach an anchor.
+        SolverError: a linear system is singular (some pose has no heading or
+            no translation information).
     """
+    try:
+        return _chordal(graph)
+    except linear.NotPositiveDefiniteError:
+        raise SolverError(
+            "chordal initialization: singular system (some pose lacks heading or translation "
+            "information); try --init odometry or file"
+        ) from None
+
+
+def _chordal(graph: PoseGraph) -> FloatArray:
+    """Body of :func:`init_chordal`."""
     n_poses = graph.num_poses
     if graph.num_factors == 0 or n_poses == 0:
         return graph.poses_xyt.copy()

@@ -136,3 +136,25 @@ def test_incremental_on_mit_reaches_best_minimum():
     poses = init_incremental(graph)
     result = solver.Solver().solve(graph, poses)
     assert result.final_chi2 == pytest.approx(41.1633, abs=5e-5)
+
+
+def test_rotation_precision_is_marginal_heading_precision():
+    from posegraph_ros.initialization import _rotation_precision
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(10, 3, 3))
+    info = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    np.testing.assert_allclose(_rotation_precision(info), 1.0 / np.linalg.inv(info)[:, 2, 2])
+    singular_t = np.diag([0.0, 0.0, 4.0])[None]
+    np.testing.assert_allclose(_rotation_precision(singular_t), [4.0])
+
+
+def test_chordal_singular_system_is_a_clear_error():
+    from posegraph_ros.solver import SolverError
+
+    graph = PoseGraph()
+    graph.add_poses(np.zeros((3, 3)))
+    graph.add_factor(0, 1, [1.0, 0.0, 0.0], np.eye(3))
+    graph.add_factor(1, 2, [1.0, 0.0, 0.0], np.diag([1.0, 1.0, 0.0]))  # no heading for pose 2
+    with pytest.raises(SolverError, match="singular"):
+        init_chordal(graph)
