@@ -81,6 +81,8 @@ class PlayOptions:
             many messages.
         ack_timeout_sec: bound of each acknowledgement wait.
         qos_depth: publisher history depth (reliable, volatile).
+        wait_for: ``{published topic: count}``: instead of the default rule, wait
+            until each of these topics has at least that many subscribers.
     """
 
     rate: float = 1.0
@@ -93,6 +95,7 @@ class PlayOptions:
     batch: int = 100
     ack_timeout_sec: float = 5.0
     qos_depth: int = 1000
+    wait_for: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -176,6 +179,8 @@ class BagPlayer:
         """
         opts = self.options
         deadline = time.monotonic() + opts.wait_subscribers_sec
+        if opts.wait_for:
+            return self._wait_for_counts(deadline)
         first_match: float | None = None
         while not self._stop and time.monotonic() < deadline:
             counts = [p.get_subscription_count() for p in self._publishers.values()]
@@ -187,6 +192,20 @@ class BagPlayer:
                 return True
             time.sleep(_WAIT_POLL_SEC)
         return first_match is not None
+
+    def _wait_for_counts(self, deadline: float) -> bool:
+        by_output = {out: self._publishers[t] for t, out in self._out_topic.items()}
+        if self._clock_pub is not None:
+            by_output[CLOCK_TOPIC] = self._clock_pub
+        unknown = set(self.options.wait_for) - set(by_output)
+        if unknown:
+            self.node.get_logger().warning(f"--wait-for names unplayed topics {sorted(unknown)}")
+        wanted = {t: n for t, n in self.options.wait_for.items() if t in by_output}
+        while not self._stop and time.monotonic() < deadline:
+            if all(by_output[t].get_subscription_count() >= n for t, n in wanted.items()):
+                return True
+            time.sleep(_WAIT_POLL_SEC)
+        return all(by_output[t].get_subscription_count() >= n for t, n in wanted.items())
 
     def play(self) -> PlayResult:
         """Publish every message in bag-time order; returns the counts."""
@@ -246,6 +265,22 @@ class BagPlayer:
 
 
 # ------------------------------------------------------------------ CLI
+def parse_wait_for(entries: Iterable[str]) -> dict[str, int]:
+    """``["/odom=2", "loop_closures"]`` -> ``{"/odom": 2, "/loop_closures": 1}``.
+
+    Raises:
+        ValueError: a count that is not a positive integer.
+    """
+    out: dict[str, int] = {}
+    for entry in entries:
+        topic, sep, count = entry.partition("=")
+        value = int(count) if sep else 1
+        if value < 1 or not topic.strip():
+            raise ValueError(f"--wait-for {entry!r}: expected TOPIC or TOPIC=N with N >= 1")
+        out[bags.absolute_topic(topic.strip())] = value
+    return out
+
+
 def _rate(text: str) -> float:
     if text.strip().lower() == "max":
         return 0.0
@@ -280,6 +315,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="SEC",
         help="wait at most this long for subscribers before starting (default %(default)g)",
     )
+    p.add_argument(
+        "--wait-for",
+        nargs="+",
+        default=[],
+        metavar="TOPIC[=N]",
+        help="wait until each (published) topic has N subscribers (default rule: all topics"
+        " matched, or 0.5 s after the first match)",
+    )
     p.add_argument("--qos-depth", type=int, default=defaults.qos_depth)
     return p
 
@@ -295,6 +338,7 @@ def _options(args: argparse.Namespace) -> PlayOptions:
         remaps=parse_remaps(args.remap),
         wait_subscribers_sec=args.wait_subscribers,
         qos_depth=args.qos_depth,
+        wait_for=parse_wait_for(args.wait_for),
     )
 
 

@@ -8,7 +8,8 @@ is best effort; transient local when all are, so latched messages arrive),
 as ``ros2 bag record`` does; the node's topics (known types) are subscribed
 right away, reliable, and downgraded to best effort if such a publisher
 appears. The log time of a message is its receive time on
-the node's clock (system time, or sim time with ``use_sim_time``).
+the node's clock (system time, or sim time with ``use_sim_time``; messages
+received before the first ``/clock`` are logged at the first clock time).
 
 Stops cleanly on SIGINT / SIGTERM or after ``--duration``: the bag is closed
 (MCAP summary and ``metadata.yaml`` written) and the exit code is 0.
@@ -86,6 +87,7 @@ class BagRecorder:
         self._subscriptions: dict[str, Any] = {}
         self._qos: dict[str, QoSProfile] = {}
         self._msgtypes: dict[str, str] = {}
+        self._before_clock: list[tuple[str, bytes]] = []
         self._closed = False
         self.discover()
         self._timer = node.create_timer(discovery_period_sec, self.discover)
@@ -174,14 +176,30 @@ class BagRecorder:
     def _on_message(self, topic: str, data: bytes) -> None:
         if self._closed:
             return
-        self.writer.write_raw(topic, self.node.get_clock().now().nanoseconds, data)
+        now_ns = self.node.get_clock().now().nanoseconds
         self.counts[topic] += 1
+        if now_ns == 0:
+            # Sim time before the first /clock: hold the message until time starts,
+            # so the bag does not begin at t = 0 (decades before its other messages).
+            self._before_clock.append((topic, data))
+            return
+        self._flush_before_clock(now_ns)
+        self.writer.write_raw(topic, now_ns, data)
+
+    def _flush_before_clock(self, now_ns: int) -> None:
+        for topic, data in self._before_clock:
+            self.writer.write_raw(topic, now_ns, data)
+        self._before_clock.clear()
 
     def close(self) -> None:
         """Stop recording and close the bag (idempotent)."""
         if self._closed:
             return
         self._closed = True
+        if self._before_clock:
+            # If time never started, log them at system time rather than lose them.
+            now_ns = self.node.get_clock().now().nanoseconds
+            self._flush_before_clock(now_ns or time.time_ns())
         self.node.destroy_timer(self._timer)
         for sub in self._subscriptions.values():
             self.node.destroy_subscription(sub)

@@ -27,7 +27,7 @@ from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
 from posegraph_ros import bags
-from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps
+from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_for
 from posegraph_ros.record import BagRecorder, adapted_qos
 
 REPO = Path(__file__).resolve().parent.parent
@@ -125,7 +125,10 @@ def test_play_delivers_every_message_in_order_as_the_bag_bytes(tmp_path, context
     expected = _raw_by_topic(bag)
     listener = Listener(context, {"/odom": Odometry, "/loop_closures": Odometry})
     player_node = Node("player", context=context)
-    player = BagPlayer(player_node, bag, PlayOptions(rate=0.0, wait_subscribers_sec=10.0))
+    options = PlayOptions(
+        rate=0.0, wait_subscribers_sec=10.0, wait_for={"/odom": 1, "/loop_closures": 1}
+    )
+    player = BagPlayer(player_node, bag, options)
     spinner = Spinner(context, listener.node)
     try:
         assert player.wait_for_subscribers()
@@ -245,6 +248,48 @@ def test_record_in_process_and_read_back(tmp_path, context):
         decoded = [(ch.topic, m) for _, ch, _, m in reader.iter_decoded_messages()]
     covs = [m.pose.covariance[0] for t, m in decoded if t == "/odom"]
     np.testing.assert_allclose(covs, 0.01 * np.arange(1, 31))
+
+
+def test_record_with_sim_time_holds_messages_until_the_clock_starts(tmp_path, context):
+    from rclpy.parameter import Parameter
+
+    pub_node = Node("talker", context=context)
+    odom_pub = pub_node.create_publisher(Odometry, "/odom", RELIABLE)
+    clock_pub = pub_node.create_publisher(Clock, "/clock", RELIABLE)
+    rec_node = Node(
+        "recorder",
+        context=context,
+        parameter_overrides=[Parameter("use_sim_time", Parameter.Type.BOOL, True)],
+    )
+    out = tmp_path / "sim_time"
+    recorder = BagRecorder(rec_node, bags.BagWriter(out).open(), ["/odom"])
+    spinner = Spinner(context, rec_node)
+    try:
+        assert _wait_until(lambda: odom_pub.get_subscription_count() == 1)
+        for _ in range(3):
+            odom_pub.publish(Odometry())
+        assert _wait_until(lambda: recorder.counts["/odom"] == 3)
+        clock = Clock()
+        clock.clock.sec = 1_700_000_123
+        assert _wait_until(lambda: clock_pub.get_subscription_count() >= 1)
+        clock_pub.publish(clock)
+        assert _wait_until(lambda: rec_node.get_clock().now().nanoseconds > 0)
+        odom_pub.publish(Odometry())
+        assert _wait_until(lambda: recorder.counts["/odom"] == 4)
+    finally:
+        spinner.stop()
+        recorder.close()
+        rec_node.destroy_node()
+        pub_node.destroy_node()
+    times = [m.log_time_ns for m in bags.read_messages(out)]
+    assert times == [1_700_000_123 * 10**9] * 4
+
+
+def test_parse_wait_for():
+    assert parse_wait_for(["/odom=2", "loop_closures"]) == {"/odom": 2, "/loop_closures": 1}
+    for bad in ["/odom=0", "=3", "/odom=x"]:
+        with pytest.raises(ValueError):
+            parse_wait_for([bad])
 
 
 def test_adapted_qos_matches_the_publishers():
