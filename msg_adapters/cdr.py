@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from msg_adapters.conversions import NS_PER_SEC
+from msg_adapters.conversions import NS_PER_SEC, ns_to_sec_nanosec
 
 # Encapsulation header: CDR, little endian, no options.
 _CDR_LE_HEADER = b"\x00\x01\x00\x00"
@@ -73,13 +73,16 @@ def encode_path_cdr(
 
     Returns:
         The serialized message (encapsulation header included).
+
+    Raises:
+        ValueError: a stamp does not fit ``builtin_interfaces/Time``.
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
     if header_stamp_ns is None:
         header_stamp_ns = int(stamps[-1]) if stamps.size else 0
     frame = _cdr_string(frame_id)
-    head_sec, head_nanosec = divmod(int(header_stamp_ns), NS_PER_SEC)
+    head_sec, head_nanosec = ns_to_sec_nanosec(header_stamp_ns)
     payload = bytearray(np.array([head_sec], "<i4").tobytes())
     payload += np.array([head_nanosec, len(frame)], "<u4").tobytes()
     payload += frame
@@ -87,6 +90,8 @@ def encode_path_cdr(
     payload += np.array([len(stamps)], "<u4").tobytes()
 
     secs, nanosecs = np.divmod(stamps, NS_PER_SEC)
+    if secs.size and (secs.min() < -(2**31) or secs.max() > 2**31 - 1):
+        raise ValueError("a pose stamp is outside builtin_interfaces/Time (int32 seconds)")
     pose7 = np.zeros((len(stamps), 7))
     pose7[:, 0:2] = poses[:, :2]
     pose7[:, 5] = np.sin(0.5 * poses[:, 2])

@@ -7,6 +7,7 @@ with those attributes.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,8 @@ NS_PER_SEC = 1_000_000_000
 # Indices of x, y and yaw in a row-major 6x6 ROS covariance (x, y, z, roll, pitch, yaw).
 PLANAR_COV_INDICES = (0, 1, 5)
 _PLANAR_FLAT = np.array([6 * r + c for r in PLANAR_COV_INDICES for c in PLANAR_COV_INDICES])
+
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
 # Below this norm a quaternion carries no orientation (an all-zero message).
 _MIN_QUATERNION_NORM = 1e-6
@@ -47,8 +50,14 @@ def stamp_to_ns(stamp: Any) -> int:
 
 
 def ns_to_sec_nanosec(stamp_ns: int) -> tuple[int, int]:
-    """Integer ns -> ``(sec, nanosec)`` with nanosec in [0, 1e9) as ROS requires."""
+    """Integer ns -> ``(sec, nanosec)`` with nanosec in [0, 1e9) as ROS requires.
+
+    Raises:
+        ValueError: ``sec`` does not fit ``builtin_interfaces/Time`` (int32).
+    """
     sec, nanosec = divmod(int(stamp_ns), NS_PER_SEC)
+    if not _INT32_MIN <= sec <= _INT32_MAX:
+        raise ValueError(f"stamp {stamp_ns} ns is outside builtin_interfaces/Time (int32 seconds)")
     return sec, nanosec
 
 
@@ -101,15 +110,20 @@ def quaternion_to_yaw(xyzw: ArrayLike) -> FloatArray:
 def quaternion_msg_to_yaw(q: Any) -> float:
     """Heading of a ``geometry_msgs/Quaternion``-like object.
 
+    Scalar ``math`` on purpose: this runs once per odometry message, where
+    small numpy calls would cost more than the arithmetic.
+
     Raises:
         AdapterError: the quaternion is non-finite or (near) zero.
     """
-    xyzw = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    if not np.all(np.isfinite(xyzw)):
+    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
+    norm_sq = x * x + y * y + z * z + w * w
+    if not math.isfinite(norm_sq):
         raise AdapterError("orientation is not finite", "non_finite")
-    if np.linalg.norm(xyzw) < _MIN_QUATERNION_NORM:
+    if norm_sq < _MIN_QUATERNION_NORM**2:
         raise AdapterError("orientation quaternion is zero", "zero_quaternion")
-    return float(quaternion_to_yaw(xyzw))
+    # atan2 is scale invariant, so a non-unit quaternion still gives its heading.
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def pose_msg_to_xyt(pose: Any) -> FloatArray:
@@ -119,7 +133,7 @@ def pose_msg_to_xyt(pose: Any) -> FloatArray:
         AdapterError: position or orientation is non-finite, or the quaternion is zero.
     """
     x, y = float(pose.position.x), float(pose.position.y)
-    if not (np.isfinite(x) and np.isfinite(y)):
+    if not (math.isfinite(x) and math.isfinite(y)):
         raise AdapterError("position is not finite", "non_finite")
     return np.array([x, y, quaternion_msg_to_yaw(pose.orientation)])
 
@@ -161,7 +175,7 @@ def is_unknown_covariance(cov_xyt: FloatArray) -> bool:
     A zero variance is as unusable as a negative one, and the back end treats
     both as "use the configured default"; this keeps the two in agreement.
     """
-    return bool(np.all(cov_xyt == 0.0) or np.any(np.diag(cov_xyt) <= 0.0))
+    return bool(not cov_xyt.any() or min(cov_xyt[0, 0], cov_xyt[1, 1], cov_xyt[2, 2]) <= 0.0)
 
 
 def covariance_problem(cov_xyt: FloatArray) -> str:
@@ -170,7 +184,7 @@ def covariance_problem(cov_xyt: FloatArray) -> str:
     Positive definiteness is not demanded here: the back end raises small or
     negative eigenvalues to its configured floor.
     """
-    if not np.all(np.isfinite(cov_xyt)):
+    if not np.isfinite(cov_xyt).all():
         return "covariance is not finite"
     return ""
 

@@ -47,10 +47,27 @@ from posegraph_ros.node_params import (
 # Path, pose and map->odom go out at most this often as odometry arrives (steady
 # clock, so it also holds in fast replays); every solve publishes at once.
 LIVE_PUBLISH_PERIOD_SEC = 0.1
+# Odometry messages taken per callback after the dispatched one; bounded so the
+# closures and services of the same callback group are not held up long.
+ODOM_DRAIN_MAX = 1000
 # Executor threads: ingestion, solving, and the default group (clock, parameters).
 EXECUTOR_THREADS = 3
 # At exit, a solve still running gets this long to finish before the node goes.
 SHUTDOWN_WAIT_SEC = 30.0
+
+
+def take_pending(subscription: Any) -> Any | None:
+    """Take the next waiting message of a subscription without the executor, or None.
+
+    The same call the executor makes (``handle.take_message``); a destroyed
+    subscription just ends the draining.
+    """
+    try:
+        with subscription.handle:
+            taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    except RuntimeError:  # InvalidHandle: the node is being destroyed
+        return None
+    return None if taken is None else taken[0]
 
 
 class PoseGraphNode(Node):
@@ -110,7 +127,7 @@ class PoseGraphNode(Node):
             if cfg.odom_qos_reliability == "best_effort"
             else ReliabilityPolicy.RELIABLE
         )
-        self.create_subscription(
+        self._odom_subscription = self.create_subscription(
             Odometry,
             cfg.odom_topic,
             self._on_odometry,
@@ -203,6 +220,21 @@ class PoseGraphNode(Node):
         self._warn_input(f"{kind}:{error.code}", f"dropped message on {topic}: {error.reason}")
 
     def _on_odometry(self, msg: Odometry) -> None:
+        """Ingest one message, then whatever else already waits on the subscription.
+
+        Each executor dispatch costs a few hundred microseconds in rclpy, more
+        than the ingestion itself; taking the queued messages here, in order, in
+        the same callback, is what lets a burst go in at thousands per second.
+        """
+        self._ingest_odometry(msg)
+        for _ in range(ODOM_DRAIN_MAX):
+            pending = take_pending(self._odom_subscription)
+            if pending is None:
+                break
+            self._ingest_odometry(pending)
+        self._after_input()
+
+    def _ingest_odometry(self, msg: Odometry) -> None:
         try:
             sample = ma.odometry_from_msg(msg)
         except ma.AdapterError as exc:
@@ -220,7 +252,6 @@ class PoseGraphNode(Node):
                 f"odometry frame {sample.frame_id!r} is not odom_frame {cfg.odom_frame!r}",
             )
         self._backend.add_odometry(sample.stamp_ns, sample.pose_xyt, sample.cov_xyt)
-        self._after_input()
 
     def _on_loop_closure(self, msg: Odometry) -> None:
         try:
@@ -262,7 +293,8 @@ class PoseGraphNode(Node):
 
     def _on_live_timer(self) -> None:
         """Publish what the throttle held back (the last messages of a burst)."""
-        if self._backend.graph_version != self._published_version:
+        version = self._backend.graph_version
+        if version != self._published_version or self._outputs.path_pending(version):
             self._outputs.publish_loop_events(self._backend.pop_loop_events())
             self._publish_estimate(time.monotonic())
 

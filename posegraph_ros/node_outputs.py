@@ -67,6 +67,7 @@ class NodeOutputs:
         self.accepted = node.create_publisher(Odometry, "~/loop_closures/accepted", ECHO_QOS)
         self.rejected = node.create_publisher(Odometry, "~/loop_closures/rejected", ECHO_QOS)
         self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self._path_version = -1
         self.tf = None
         if config.publish_tf and tf2_msgs_available():
             self.tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
@@ -78,10 +79,17 @@ class NodeOutputs:
 
     # ------------------------------------------------------------ estimate
     def publish_estimate(self, backend: Backend) -> None:
-        """Path, latest pose and map->odom (Path and /tf stamped with the newest odometry)."""
-        stamps_ns, poses_xyt = backend.path()
+        """Path, latest pose and map->odom (Path and /tf stamped with the newest odometry).
+
+        The Path is skipped while nobody subscribes (it is the big one);
+        ``path_pending`` then tells the caller to send it once someone does.
+        """
+        version = backend.graph_version
+        if self.path.get_subscription_count() > 0:
+            stamps_ns, poses_xyt = backend.path()
+            self.path.publish(ma.encode_path_cdr(self._config.map_frame, stamps_ns, poses_xyt))
+            self._path_version = version
         cfg = self._config
-        self.path.publish(ma.encode_path_cdr(cfg.map_frame, stamps_ns, poses_xyt))
         latest = backend.latest_pose()
         if latest is None:
             return
@@ -97,6 +105,10 @@ class NodeOutputs:
         self.map_to_odom.publish(transform)
         if self.tf is not None:
             self.tf.publish(ma.build_tf_message(TFMessage, [transform]))
+
+    def path_pending(self, version: int) -> bool:
+        """True when the Path of ``version`` was held back and a subscriber now waits."""
+        return version != self._path_version and self.path.get_subscription_count() > 0
 
     def publish_empty_path(self, stamp_ns: int) -> None:
         """An empty Path after a reset, so viewers drop the old trajectory."""

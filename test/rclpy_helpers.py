@@ -24,6 +24,7 @@ from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
 import msg_adapters as ma
 from posegraph_ros.node import wait_for_callbacks
@@ -121,14 +122,25 @@ class RosEnv:
 
 
 class Inbox:
-    """Messages received on one topic, in order."""
+    """Messages received on one topic, in order.
+
+    With ``raw=True`` the serialized bytes are kept and only ``last`` is
+    deserialized: a 10,000-pose Path costs about 0.2 s to turn into objects.
+    """
 
     def __init__(
-        self, node: Node, msg_type: type, topic: str, qos: QoSProfile = RELIABLE_100
+        self,
+        node: Node,
+        msg_type: type,
+        topic: str,
+        qos: QoSProfile = RELIABLE_100,
+        raw: bool = False,
     ) -> None:
         self.messages: list[Any] = []
+        self._msg_type = msg_type
+        self._raw = raw
         self._lock = threading.Lock()
-        self.subscription = node.create_subscription(msg_type, topic, self._on_msg, qos)
+        self.subscription = node.create_subscription(msg_type, topic, self._on_msg, qos, raw=raw)
 
     def _on_msg(self, msg: Any) -> None:
         with self._lock:
@@ -138,7 +150,10 @@ class Inbox:
     def last(self) -> Any:
         """The newest message, or None."""
         with self._lock:
-            return self.messages[-1] if self.messages else None
+            msg = self.messages[-1] if self.messages else None
+        if msg is not None and self._raw:
+            return deserialize_message(msg, self._msg_type)
+        return msg
 
     def __len__(self) -> int:
         with self._lock:

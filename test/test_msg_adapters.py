@@ -77,11 +77,21 @@ def odometry_msg(types: dict[str, type], stamp_ns: int, pose_xyt, cov36=None, fr
 
 
 # ------------------------------------------------------------------ stamps
-@given(st.integers(min_value=0, max_value=2**62))
+MAX_STAMP_NS = (2**31 - 1) * ma.NS_PER_SEC  # builtin_interfaces/Time has int32 seconds
+
+
+@given(st.integers(min_value=0, max_value=MAX_STAMP_NS))
 def test_stamp_ns_roundtrip(stamp_ns: int) -> None:
     sec, nanosec = ma.ns_to_sec_nanosec(stamp_ns)
     assert 0 <= nanosec < ma.NS_PER_SEC
     assert ma.stamp_to_ns(SimpleNamespace(sec=sec, nanosec=nanosec)) == stamp_ns
+
+
+def test_stamp_beyond_int32_seconds_refused() -> None:
+    with pytest.raises(ValueError, match="int32"):
+        ma.ns_to_sec_nanosec(2**31 * ma.NS_PER_SEC)
+    with pytest.raises(ValueError, match="int32"):
+        ma.encode_path_cdr("map", [1, 2**31 * ma.NS_PER_SEC], np.zeros((2, 3)), header_stamp_ns=1)
 
 
 def test_stamps_to_ns_vectorized() -> None:
@@ -200,7 +210,7 @@ def test_odometry_without_covariance(types) -> None:
 # ----------------------------------------------------------- loop closures
 @settings(max_examples=40, deadline=None)
 @given(
-    st.integers(min_value=0, max_value=2**62),
+    st.integers(min_value=0, max_value=MAX_STAMP_NS - 10**12),
     st.integers(min_value=1, max_value=10**12),
     st.tuples(
         st.floats(-50, 50), st.floats(-50, 50), st.floats(min_value=-3.14159, max_value=3.14159)
