@@ -20,6 +20,7 @@ from posegraph_ros import se2
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.node import PoseGraphNode
+from posegraph_ros.node_outputs import tf2_msgs_available
 from posegraph_ros.persistence import sidecar_path
 from posegraph_ros.solver import Solver, SolverOptions
 
@@ -430,3 +431,67 @@ def test_bad_odometry_dropped_with_count(env) -> None:
     assert env.spin_until(lambda: node.backend.num_poses == 1)
     rejected = node.diagnostics()["rejected"]["odometry"]
     assert rejected == {"zero_quaternion": 1, "non_finite": 1}
+
+
+def test_sim_time_drives_the_timer_and_a_backwards_jump_resets(env) -> None:
+    from rosgraph_msgs.msg import Clock
+
+    node = make_node(
+        env,
+        use_sim_time=True,
+        min_translation_m=0.0,
+        min_rotation_rad=0.0,
+        optimize_period_sec=1.0,
+        optimize_on_loop_closure=False,
+    )
+    drive = Driver(env)
+    clock = drive.node.create_publisher(Clock, "/clock", 10)
+    assert env.spin_until(lambda: clock.get_subscription_count() > 0)
+
+    def set_clock(sec: float) -> None:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = ma.ns_to_sec_nanosec(int(sec * 1e9))
+        clock.publish(msg)
+
+    set_clock(100.0)
+    assert env.spin_until(lambda: node.get_clock().now().nanoseconds == 100 * 10**9)
+    stamps, true, odom = square_run(8)
+    drive.send_odometry(stamps, odom)
+    drive.send_loop(int(stamps[0]), int(stamps[7]), se2.between(true[0], true[7]))
+    assert env.spin_until(lambda: node.backend.diagnostics()["loop_factors"] == 1)
+    env.spin_for(0.3)
+    assert node.backend.diagnostics()["solves"] == 0  # simulated time stands still
+    for sec in (100.5, 101.0, 101.5, 102.0, 102.5):
+        set_clock(sec)
+        env.spin_for(0.05)
+    assert env.spin_until(lambda: node.backend.diagnostics()["solves"] >= 1, 5.0)
+
+    set_clock(50.0)  # the bag looped
+    assert env.spin_until(lambda: node.backend.num_poses == 0, 5.0)
+    assert node.backend.diagnostics()["resets"] == 1
+    assert env.spin_until(lambda: drive.path.last is not None and not drive.path.last.poses)
+
+
+@pytest.mark.skipif(
+    not tf2_msgs_available(), reason="tf2_msgs not generated (make install does it)"
+)
+def test_tf_carries_map_to_odom(env) -> None:
+    from tf2_msgs.msg import TFMessage
+
+    make_node(env, **EVERY_MESSAGE_A_KEYFRAME)
+    drive = Driver(env)
+    tf_inbox = Inbox(drive.node, TFMessage, "/tf")
+    stamps, _, odom = square_run(3)
+    drive.send_odometry(stamps, odom)
+    assert env.spin_until(
+        lambda: any(
+            t.child_frame_id == "odom" and ma.stamp_to_ns(t.header.stamp) == stamps[-1]
+            for m in tf_inbox.messages
+            for t in m.transforms
+        )
+    )
+    transform = drive.map_to_odom.last
+    tf = next(t for m in tf_inbox.messages for t in m.transforms if t.child_frame_id == "odom")
+    assert tf.header.frame_id == "map"
+    # No loop closure yet: map and odom coincide.
+    assert abs(transform.transform.translation.x) < 1e-9 and abs(tf.transform.rotation.z) < 1e-9
