@@ -345,7 +345,7 @@ def test_simulation_bag(tmp_path):
 
 # ------------------------------------------------- conversion, bundled bags
 BAGS_DIR = Path(__file__).resolve().parent.parent / "bags"
-BUNDLED = ["intel", "m3500", "jackal", "turtlebot", "ardrone", "simulated"]
+BUNDLED = ["intel", "m3500", "jackal", "turtlebot", "ardrone", "simulated", "live_sim"]
 
 
 def _topic_rows(readme: str) -> dict[str, int]:
@@ -478,3 +478,28 @@ def test_raw_copy_keeps_bytes_and_retimes_to_stamps(tmp_path):
     }
     assert {m.msg for m in copied} == original
     assert {m.topic for m in copied} == {"/jackal_velocity_controller/odom"}
+
+
+def test_live_bag_inputs_replayed_offline_give_the_recorded_path():
+    from posegraph_ros.bag_convert import check_bag
+
+    bag = BAGS_DIR / "live_sim"
+    repo = BAGS_DIR.parent
+    result = check_bag(
+        bag, params={"robust_kernel": "cauchy"}, params_file=repo / "config" / "posegraph.yaml"
+    )
+    last = [m.msg for m in bags.read_messages(bag, ["/posegraph_node/path"])][-1]
+    stamps = [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in last.poses]
+    q = np.array([[p.pose.orientation.z, p.pose.orientation.w] for p in last.poses])
+    live = np.column_stack(
+        [
+            [p.pose.position.x for p in last.poses],
+            [p.pose.position.y for p in last.poses],
+            2 * np.arctan2(q[:, 0], q[:, 1]),
+        ]
+    )
+    assert stamps == result["path_stamps_ns"]
+    offline = np.array(result["path_xyt"])
+    np.testing.assert_allclose(live[:, :2], offline[:, :2], atol=1e-3)
+    np.testing.assert_allclose(se2.wrap_angle(live[:, 2] - offline[:, 2]), 0.0, atol=1e-3)
+    assert result["ate_rmse_m"] < 0.25 * result["odometry_ate_rmse_m"]
