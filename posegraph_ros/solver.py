@@ -73,6 +73,12 @@ class SolverOptions:
         max_lambda: give up raising the damping beyond this.
         max_factorization_retries: damping raises allowed for non-positive
             definite systems within one solve before failing.
+        reuse_factorization: once an undamped step lowered the cost by less
+            than ``chord_rel_decrease`` (relative), try the next step with
+            that factorization before computing a new one (a chord step: one
+            triangular solve instead of a factorization; with quadratic
+            convergence it is usually the final, confirming step).
+        chord_rel_decrease: threshold for the chord step.
     """
 
     max_iterations: int = 100
@@ -85,6 +91,8 @@ class SolverOptions:
     lambda_factor: float = 10.0
     max_lambda: float = 1e10
     max_factorization_retries: int = 20
+    reuse_factorization: bool = True
+    chord_rel_decrease: float = 1e-2
 
     def __post_init__(self) -> None:
         if self.robust_kernel not in ROBUST_KERNELS:
@@ -125,6 +133,7 @@ class SolveResult:
         anchored_pose0: True when pose 0 was held to fix the gauge.
         factorizations: numeric factorizations run (failed ones included).
         linearizations: residual + Jacobian evaluations run.
+        chord_steps: iterations that reused the previous factorization.
     """
 
     poses_xyt: FloatArray
@@ -145,6 +154,7 @@ class SolveResult:
     anchored_pose0: bool = False
     factorizations: int = 0
     linearizations: int = 0
+    chord_steps: int = 0
 
     def to_dict(self, include_arrays: bool = False) -> dict:
         """JSON-ready dict; poses and weights only when ``include_arrays``."""
@@ -637,14 +647,25 @@ class Solver:
             reason = "no_free_poses"
         elif lin.cost == 0.0:
             reason = "zero_chi2"
+        # A factorization of the undamped system from the previous iteration,
+        # reusable for one chord step once the iteration has nearly converged.
+        chord_ready, last_rel_decrease, chord_steps = False, np.inf, 0
         while reason == "max_iterations" and iterations < opts.max_iterations:
             iterations += 1
             start = time.perf_counter()
             data, grad = self._assemble(st, lin)
             timers.assemble += time.perf_counter() - start
+            if chord_ready and last_rel_decrease < opts.chord_rel_decrease:
+                chord_ready = False  # at most one chord step per factorization
+                outcome = self._try_chord_step(st, graph, poses_ext, lin, grad, timers)
+                if outcome is not None:
+                    lin, last_rel_decrease, reason = outcome
+                    chord_steps += 1
+                    continue
             while True:  # one outer iteration: retry with more damping until accepted
-                solved = self._damped_step(st, data, grad, damping.lam, timers)
-                if solved is None:
+                lam_used = damping.lam
+                step = self._damped_step(st, data, grad, lam_used, timers)
+                if step is None:
                     retries += 1
                     if not damping.reject() or retries > opts.max_factorization_retries:
                         reason = (
@@ -653,7 +674,6 @@ class Solver:
                         success = False
                         break
                     continue
-                step = solved
                 if float(np.linalg.norm(step)) < opts.step_tol:
                     reason = "step"
                     break
@@ -661,10 +681,11 @@ class Solver:
                 candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
                 new = self._linearize_timed(st, graph, candidate, timers)
                 if np.isfinite(new.cost) and new.cost < lin.cost:
-                    decrease = lin.cost - new.cost
+                    last_rel_decrease = (lin.cost - new.cost) / lin.cost
                     damping.accept()
                     poses_ext[:], lin = candidate, new
-                    if decrease < opts.rel_chi2_tol * (lin.cost + decrease):
+                    chord_ready = lam_used == 0.0 and opts.reuse_factorization
+                    if last_rel_decrease < opts.rel_chi2_tol:
                         reason = "rel_chi2"
                     break
                 if np.isfinite(new.cost) and new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost:
@@ -696,7 +717,44 @@ class Solver:
             anchored_pose0=st.anchored_pose0,
             factorizations=timers.n_factorize,
             linearizations=timers.n_linearize,
+            chord_steps=chord_steps,
         )
+
+    def _try_chord_step(
+        self,
+        st: _Structure,
+        graph: PoseGraph,
+        poses_ext: FloatArray,
+        lin: _Linearization,
+        grad: FloatArray,
+        timers: _Timers,
+    ) -> tuple[_Linearization, float, str] | None:
+        """A step with the previous iteration's factorization (simplified Newton).
+
+        Near the minimum the Hessian barely changes between iterations, so
+        the last factorization gives almost the Gauss-Newton step for the
+        new gradient at the cost of one triangular solve. Accepted only if
+        it lowers the cost; then ``poses_ext`` is updated in place.
+
+        Returns:
+            ``(new linearization, relative decrease, reason)``, or None when
+            the step is not usable (a fresh factorization follows).
+        """
+        assert st.backend is not None
+        start = time.perf_counter()
+        step = st.backend.solve(-grad)
+        timers.solve += time.perf_counter() - start
+        if not np.isfinite(step).all():
+            return None
+        candidate = poses_ext.copy()
+        candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
+        new = self._linearize_timed(st, graph, candidate, timers)
+        if not (np.isfinite(new.cost) and new.cost < lin.cost):
+            return None
+        rel_decrease = (lin.cost - new.cost) / lin.cost
+        poses_ext[:] = candidate
+        reason = "rel_chi2" if rel_decrease < self.options.rel_chi2_tol else "max_iterations"
+        return new, rel_decrease, reason
 
     def _damped_step(
         self,

@@ -398,3 +398,14 @@ def test_options_are_validated():
         SolverOptions(robust_kernel="tukey")
     with pytest.raises(ValueError):
         SolverOptions(linear_solver="umfpack")
+
+
+def test_chord_step_saves_a_factorization_without_changing_the_answer(intel):
+    start = g2o.odometry_chain(intel)
+    fresh = Solver(SolverOptions(reuse_factorization=False)).solve(intel, start)
+    reused = Solver().solve(intel, start)
+    assert fresh.chord_steps == 0 and fresh.factorizations == fresh.iterations
+    assert reused.chord_steps >= 1
+    assert reused.factorizations == reused.iterations - reused.chord_steps
+    assert reused.final_chi2 == pytest.approx(fresh.final_chi2, rel=1e-9)
+    np.testing.assert_allclose(reused.poses_xyt, fresh.poses_xyt, atol=1e-6)
