@@ -6,9 +6,13 @@ carries the bag time, so nodes with ``use_sim_time`` follow the bag. Before
 the first message the player waits (bounded) until subscribers have matched.
 
 Pacing: message k is published at ``wall_start + (t_k - t_0) / rate``; rate 0
-(or ``max``) publishes as fast as the subscribers acknowledge, waiting for
-every reliable subscriber's acknowledgement after each batch of messages so
-a slow subscriber is not overrun.
+(or ``max``) publishes as fast as DDS takes the messages, waiting after each
+batch until every reliable subscriber has acknowledged it. An acknowledgement
+means "in the subscriber's queue", not "processed": a subscriber whose
+callbacks fall behind by more than its queue depth drops the oldest messages
+(the node's default depth is 100). For a loss-free fast replay over DDS give
+the subscriptions a deep queue (the node: ``odom_qos_depth``) or use a finite
+rate; ``posegraph-replay`` is the deterministic offline path.
 """
 
 from __future__ import annotations
