@@ -3,13 +3,22 @@
 For every dataset and two starting points (the file's values and our default
 initialization) it runs our solver and GTSAM's Levenberg-Marquardt from the
 same initial values, with pose 0 held (ours: fixed; GTSAM: a prior of
-information 1e6 I), repeats, and prints medians side by side: solve times,
-their ratio, iterations and final chi2 of both, and our time per iteration
-against the floor (one numeric factorization plus one linearization, timed
-in isolation). A second table gives the cost and outcome of every
-initialization; a third the simulated large-scale run (time and peak RSS,
-measured in a fresh subprocess). GTSAM columns are left out when gtsam is not
-importable (``pip install .[bench]``).
+information 1e6 I), interleaved, and prints medians side by side: solve
+times (ours include building the pattern and the symbolic factorization),
+their ratio, iterations and final chi2 of both, and our cost per iteration
+against the floor. Definitions:
+
+* floor: one numeric factorization plus one linearization (residuals,
+  Jacobians, block products). "isolated": medians timed alone at the
+  solution; "in-run": the mean of each inside the same solve (same load).
+* per iteration: (solve time - setup) / iterations; per factorization: the
+  same divided by the number of numeric factorizations instead (the
+  conservative figure: chord steps reuse a factorization).
+
+A second table gives the cost and outcome of every initialization; a third
+the simulated large-scale run (time and peak RSS, measured in a fresh
+subprocess). GTSAM columns are left out when gtsam is not importable
+(``pip install .[bench]``).
 """
 
 from __future__ import annotations
@@ -96,8 +105,10 @@ class OursRun:
 
     time_s: float
     iterations: int
+    factorizations: int
     final_chi2: float
     per_iteration_s: float
+    per_factorization_s: float
     floor_s: float
     factorize_s: float
     linearize_s: float
@@ -108,7 +119,8 @@ class OursRun:
 def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) -> OursRun:
     """Median of our runs, plus the floor timed in isolation at the solution."""
     median = sorted(results, key=lambda r: r.time_s)[len(results) // 2]
-    per_iteration = (median.time_s - median.time_setup_s) / max(median.iterations, 1)
+    loop_s = median.time_s - median.time_setup_s
+    per_iteration = loop_s / max(median.iterations, 1)
     factorize_s, linearize_s = measure_floor(graph, median.poses_xyt, repeat)
     # The same two costs as measured inside the median run (same machine load).
     floor_in_run = median.time_factorize_s / max(median.factorizations, 1) + (
@@ -127,8 +139,10 @@ def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) ->
     return OursRun(
         time_s=median.time_s,
         iterations=median.iterations,
+        factorizations=median.factorizations,
         final_chi2=median.final_chi2,
         per_iteration_s=per_iteration,
+        per_factorization_s=loop_s / max(median.factorizations, 1),
         floor_s=factorize_s + linearize_s,
         factorize_s=factorize_s,
         linearize_s=linearize_s,
@@ -278,14 +292,15 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
                     f"{ours.time_s * 1e3:.1f}",
                     "-" if theirs is None else f"{theirs.time_s * 1e3:.1f}",
                     ratio,
-                    f"{ours.iterations} / " + ("-" if theirs is None else f"{theirs.iterations}"),
+                    f"{ours.iterations} ({ours.factorizations}) / "
+                    + ("-" if theirs is None else f"{theirs.iterations}"),
                     f"{ours.final_chi2:.4f}",
                     "-" if theirs is None else f"{theirs.chi2_gtsam:.4f} ({theirs.chi2_g2o:.4f})",
                     f"{ours.per_iteration_s * 1e3:.2f}",
                     f"{ours.floor_s * 1e3:.2f} ({ours.factorize_s * 1e3:.2f}+"
                     f"{ours.linearize_s * 1e3:.2f})",
                     f"{ours.per_iteration_s / ours.floor_in_run_s:.2f} / "
-                    f"{ours.per_iteration_s / ours.floor_s:.2f}",
+                    f"{ours.per_factorization_s / ours.floor_in_run_s:.2f}",
                 ]
             )
     headers = [
@@ -294,12 +309,12 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
         "ours ms",
         "GTSAM ms",
         "ratio",
-        "iters ours / GTSAM",
+        "iters ours (factorizations) / GTSAM",
         "chi2 ours",
         "chi2 GTSAM (g2o residual)",
         "ours ms/iter",
-        "floor ms (fact+lin)",
-        "iter/floor (in-run / isolated)",
+        "floor ms (fact+lin, isolated)",
+        "per iter / per fact. vs in-run floor",
     ]
     return _format_table(headers, rows), records
 
