@@ -1,6 +1,7 @@
 """ament_python package setup for posegraph_ros (also installable with pip)."""
 
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
@@ -28,6 +29,12 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/graphs", glob("test/data/graphs/*.g2o")),
+        # Each bundled bag directory lands in share/posegraph_ros/bags/<name>/.
+        *[
+            (f"share/{PACKAGE}/{d}", sorted(glob(f"{d}/*")))
+            for d in sorted(glob("bags/*"))
+            if Path(d).is_dir()
+        ],
     ],
     install_requires=["setuptools"],
     extras_require={"bench": ["gtsam==4.3.0"]},
