@@ -1,0 +1,687 @@
+"""``posegraph-replay``: deterministic offline replay of a bag through the node's back end.
+
+The bag is read in log-time order, the order in which the live node would
+receive it. Each message first advances the clock: ``Backend.handle_clock``
+and ``Backend.tick`` run at its log time, so the optimize timer fires every
+``optimize_period_sec`` of bag time exactly as the node's timer on sim time
+would; then the message is decoded by ``msg_adapters`` and fed to the Backend;
+then, if configured, an accepted loop closure triggers the immediate solve.
+After the last message one final solve runs. Nothing depends on wall time,
+so two replays give the same trajectory byte for byte.
+
+Outputs (in ``--out``, default ``./replay_out/<bag name>``): ``trajectory.tum``,
+``odometry.tum``, ``ground_truth.tum`` (with ``--gt-topic``), ``graph.g2o``,
+``report.json``, ``trajectory.png`` and ``output_bag/`` (see README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import msg_adapters as ma
+from posegraph_ros import bags, g2o, solver, trajectory_io  # noqa: F401  (solver: imported before timing)
+from posegraph_ros.backend import Backend
+from posegraph_ros.config import Config, ConfigError
+from posegraph_ros.graph import PoseGraph
+from posegraph_ros.progress import ProgressBar
+from posegraph_ros.replay_outputs import OutputBag
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+ODOMETRY = "odometry"
+LOOP_CLOSURE = "loop_closure"
+POSE_PRIOR = "pose_prior"
+GROUND_TRUTH = "ground_truth"
+ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH)
+
+TRAJECTORY_FILE = "trajectory.tum"
+ODOMETRY_FILE = "odometry.tum"
+GROUND_TRUTH_FILE = "ground_truth.tum"
+GRAPH_FILE = "graph.g2o"
+REPORT_FILE = "report.json"
+PLOT_FILE = "trajectory.png"
+OUTPUT_BAG_DIR = "output_bag"
+# The node publishes Path, pose and map->odom at most this often as inputs arrive
+# (node.LIVE_PUBLISH_PERIOD_SEC, steady clock); the replay applies it in bag time.
+LIVE_PUBLISH_PERIOD_SEC = 0.1
+
+_LOG = logging.getLogger("posegraph_ros.replay")
+
+
+class ReplayError(Exception):
+    """A usage problem or an unreadable bag (exit code 2)."""
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What to replay and where to write.
+
+    Attributes:
+        bag: rosbag2 directory (or ROS 1 ``.bag``).
+        out_dir: output directory (created).
+        config: back-end parameters.
+        params_file: the parameter file ``config`` came from, for the report.
+        topics: ``{role: absolute topic or None}`` for the roles in ``ROLES``.
+        duration_sec: replay only this much bag time from the start; None = all.
+        output_bag: write ``output_bag/``.
+        markers: write ``graph_markers`` into the output bag.
+        plot: write ``trajectory.png``.
+        progress: progress bar on/off; None = only when stderr is a TTY.
+        live_publish_period_sec: bag time between estimate publishes as inputs
+            arrive (the node's live-publish throttle); 0 = only after solves.
+    """
+
+    bag: Path
+    out_dir: Path
+    config: Config
+    params_file: str | None
+    topics: dict[str, str | None]
+    duration_sec: float | None = None
+    output_bag: bool = True
+    markers: bool = True
+    plot: bool = True
+    progress: bool | None = None
+    live_publish_period_sec: float = LIVE_PUBLISH_PERIOD_SEC
+
+
+@dataclass(frozen=True)
+class SolveEntry:
+    """One solve of the replay.
+
+    Attributes:
+        log_time_ns: bag time at which it ran.
+        trigger: ``timer``, ``loop_closure`` or ``final``.
+        time_s: solver wall time (s).
+        iterations: solver iterations.
+        initial_chi2: chi2 at the warm start.
+        final_chi2: chi2 of the result.
+        applied: the result replaced the estimate.
+        reason: stop reason, or why it was not applied.
+        num_poses: poses solved.
+        num_factors: factors solved.
+    """
+
+    log_time_ns: int
+    trigger: str
+    time_s: float
+    iterations: int
+    initial_chi2: float
+    final_chi2: float
+    applied: bool
+    reason: str
+    num_poses: int
+    num_factors: int
+
+
+@dataclass
+class InputStats:
+    """What the replay saw per role, beyond the Backend's own counters.
+
+    Attributes:
+        seen: messages read per role.
+        decode_rejected: per role, adapter error code -> count (never reached the Backend).
+        zero_pose_odometry: odometry messages whose pose is exactly (0, 0, 0).
+        moving_twist_odometry: of those, the ones with a non-zero twist (velocity-only odometry).
+    """
+
+    seen: Counter[str] = field(default_factory=Counter)
+    decode_rejected: dict[str, Counter[str]] = field(
+        default_factory=lambda: {role: Counter() for role in ROLES}
+    )
+    zero_pose_odometry: int = 0
+    moving_twist_odometry: int = 0
+
+
+@dataclass
+class ReplayResult:
+    """Everything the artifacts and the report are made of.
+
+    Attributes:
+        backend: the Backend after the final solve.
+        graph: its final graph (snapshot).
+        order: ``(N,)`` graph indices in stamp order (the keyframes' order).
+        odom_xyt: ``(N, 3)`` odom-frame pose of each graph pose (graph index order).
+        gt_stamps_ns: ``(G,)`` ground-truth stamps (empty without ``--gt-topic``).
+        gt_xyt: ``(G, 3)`` ground-truth poses.
+        solves: every solve in bag-time order.
+        stats: input statistics.
+        messages: messages replayed.
+        first_log_ns: log time of the first replayed message (0 if none).
+        last_log_ns: log time of the last replayed message (0 if none).
+        wall_time_s: wall time of the replay loop and final solve (s).
+        summary: the bag's index summary.
+        output_counts: messages written per output-bag topic.
+        warnings: user-facing warnings collected during the run.
+    """
+
+    backend: Backend
+    graph: PoseGraph
+    order: IntArray
+    odom_xyt: FloatArray
+    gt_stamps_ns: IntArray
+    gt_xyt: FloatArray
+    solves: list[SolveEntry]
+    stats: InputStats
+    messages: int
+    first_log_ns: int
+    last_log_ns: int
+    wall_time_s: float
+    summary: bags.BagSummary
+    output_counts: dict[str, int]
+    warnings: list[str]
+
+    @property
+    def stamps_ns(self) -> IntArray:
+        """``(N,)`` keyframe stamps in stamp order."""
+        return self.graph.stamps_ns[self.order]
+
+    @property
+    def optimized_xyt(self) -> FloatArray:
+        """``(N, 3)`` optimized keyframe poses (map frame) in stamp order."""
+        return self.graph.poses_xyt[self.order]
+
+    @property
+    def odometry_xyt(self) -> FloatArray:
+        """``(N, 3)`` raw odometry poses (odom frame) at the keyframes, in stamp order."""
+        return self.odom_xyt[self.order]
+
+
+def absolute_topic(topic: str) -> str:
+    """Topic resolved in the root namespace, as the node resolves its relative names."""
+    topic = topic.strip()
+    return topic if topic.startswith("/") else f"/{topic}"
+
+
+# ============================================================== the loop
+class _PeriodTimer:
+    """When the Backend's optimize timer fires (the rule of ``Backend.tick``), for diagnostics.
+
+    The node publishes diagnostics on every timer period, solve or not; the
+    Backend's ``tick`` only reports solves, so the replay keeps the same phase.
+    """
+
+    def __init__(self, period_sec: float) -> None:
+        self.period_ns = max(1, round(period_sec * 1e9))
+        self.next_due_ns: int | None = None
+
+    def restart(self) -> None:
+        """Forget the phase (the Backend's was reset)."""
+        self.next_due_ns = None
+
+    def fires(self, now_ns: int) -> bool:
+        """Advance to ``now_ns``; True when a period boundary was crossed."""
+        period = self.period_ns
+        if self.next_due_ns is None or now_ns < self.next_due_ns - period:
+            self.next_due_ns = now_ns + period
+            return False
+        if now_ns < self.next_due_ns:
+            return False
+        self.next_due_ns += ((now_ns - self.next_due_ns) // period + 1) * period
+        return True
+
+
+class _Replayer:
+    """One replay run: the Backend, the output bag and the bookkeeping.
+
+    Publishing follows ``node.PoseGraphNode`` with bag time for its clocks:
+    after every solve (timer, immediate, final) everything (echoes, estimate,
+    markers, diagnostics); diagnostics on every timer period; the estimate
+    after an input at most every ``live_publish_period_sec`` (the node's
+    live-publish throttle); closure echoes after each closure or prior.
+    """
+
+    def __init__(self, options: ReplayOptions, summary: bags.BagSummary) -> None:
+        self._opts = options
+        self._cfg = options.config
+        self._summary = summary
+        self.backend = Backend(self._cfg, _LOG)
+        self.stats = InputStats()
+        self.solves: list[SolveEntry] = []
+        self.warnings: list[str] = []
+        self._gt_msgs: list[Any] = []
+        self._out: OutputBag | None = None
+        self._timer = _PeriodTimer(self._cfg.optimize_period_sec)
+        self._live_period_ns = round(options.live_publish_period_sec * 1e9)
+        self._last_live_ns: int | None = None
+        self._published_version = -1
+        self._logged_codes: set[tuple[str, str]] = set()
+        # One topic may serve several roles (e.g. odometry also used as ground truth).
+        self._roles: dict[str, list[str]] = {}
+        for role in ROLES:
+            topic = options.topics.get(role)
+            if topic:
+                self._roles.setdefault(topic, []).append(role)
+
+    # ------------------------------------------------------------ driving
+    def run(self) -> ReplayResult:
+        opts = self._opts
+        start_ns, end_ns = self._summary.start_ns, self._summary.end_ns
+        stop_ns = None
+        if opts.duration_sec is not None:
+            stop_ns = start_ns + round(opts.duration_sec * 1e9)
+        span_ns = max(1, (stop_ns if stop_ns is not None else end_ns) - start_ns)
+        progress = ProgressBar("replay", enabled=opts.progress)
+        count, first_log, last_log = 0, 0, 0
+        started = time.perf_counter()
+        if opts.output_bag:
+            out_path = opts.out_dir / OUTPUT_BAG_DIR
+            self._out = OutputBag(out_path, self._cfg, markers=opts.markers).__enter__()
+        try:
+            for item in bags.read_messages(opts.bag, list(self._roles)):
+                t = item.log_time_ns
+                if stop_ns is not None and t > stop_ns:
+                    break
+                if not count:
+                    first_log = t
+                count += 1
+                last_log = t
+                self._advance_clock(t)
+                roles = self._roles[absolute_topic(item.topic)]
+                for role in roles:
+                    self._feed(role, item.msg, t)
+                self._after_input(roles, t)
+                progress.update((t - start_ns) / span_ns, count)
+            if count:
+                self._finish(last_log)
+        finally:
+            progress.close(count)
+            if self._out is not None:
+                self._out.close()
+        wall = time.perf_counter() - started
+        return self._result(count, first_log, last_log, wall)
+
+    def _advance_clock(self, t: int) -> None:
+        """The node's clock reaches ``t``: jump watch, the optimize timer, its diagnostics."""
+        if self.backend.handle_clock(t):
+            self._timer.restart()
+            if self._out is not None:
+                self._out.write_empty_path(t)
+        fires = self._timer.fires(t)
+        if self.backend.tick(t) is not None:
+            self._after_solve("timer", t)
+        if fires and self._out is not None:
+            self._out.write_diagnostics(self._diagnostics(), t)
+
+    def _after_input(self, roles: list[str], t: int) -> None:
+        """Echo decided closures, publish the estimate when due, solve at once if asked."""
+        if self._out is not None:
+            live_due = self._last_live_ns is None or t - self._last_live_ns >= self._live_period_ns
+            if live_due or ODOMETRY not in roles:
+                self._write_events(t)
+            if live_due and self._live_period_ns > 0:
+                self._publish_estimate(t)
+        if self.backend.wants_immediate_solve:
+            self._solve("loop_closure", t)
+
+    def _finish(self, t: int) -> None:
+        """The final solve; the estimate goes out even without one (the node's trailing edge)."""
+        self._solve("final", t)
+        if self._out is not None and self.backend.graph_version != self._published_version:
+            self._write_events(t)
+            self._publish_estimate(t)
+
+    def _solve(self, trigger: str, t: int) -> None:
+        if self.backend.optimize() is not None:
+            self._after_solve(trigger, t)
+
+    def _after_solve(self, trigger: str, t: int) -> None:
+        self._record_solve(trigger, t)
+        if self._out is not None:
+            self._write_events(t)
+            self._publish_estimate(t)
+            self._out.write_markers(self.backend, t)
+            self._out.write_diagnostics(self._diagnostics(), t)
+
+    def _publish_estimate(self, t: int) -> None:
+        assert self._out is not None
+        self._last_live_ns = t
+        self._published_version = self.backend.graph_version
+        self._out.write_estimate(self.backend, t)
+
+    def _diagnostics(self) -> dict[str, Any]:
+        """The node's diagnostics: the Backend's plus adapter-level rejections."""
+        values = self.backend.diagnostics()
+        rejected = values.setdefault("rejected", {})
+        for role, counts in self.stats.decode_rejected.items():
+            if counts:
+                merged = Counter(rejected.get(role, {}))
+                merged.update(counts)
+                rejected[role] = dict(merged)
+        values["rejected_total"] = sum(sum(v.values()) for v in rejected.values())
+        values["paused"] = False
+        return values
+
+    def _record_solve(self, trigger: str, t: int) -> None:
+        last = self.backend.diagnostics()["last_solve"] or {}
+        self.solves.append(
+            SolveEntry(
+                log_time_ns=t,
+                trigger=trigger,
+                time_s=float(last.get("time_s", float("nan"))),
+                iterations=int(last.get("iterations", 0)),
+                initial_chi2=float(last.get("initial_chi2", float("nan"))),
+                final_chi2=float(last.get("final_chi2", float("nan"))),
+                applied=bool(last.get("applied", False)),
+                reason=str(last.get("reason", "")),
+                num_poses=int(last.get("num_poses", 0)),
+                num_factors=int(last.get("num_factors", 0)),
+            )
+        )
+
+    def _write_events(self, t: int) -> None:
+        events = self.backend.pop_loop_events()
+        if events and self._out is not None:
+            self._out.write_loop_events(events, t)
+
+    # ------------------------------------------------------------ inputs
+    def _feed(self, role: str, msg: Any, t: int) -> None:
+        self.stats.seen[role] += 1
+        try:
+            if role == ODOMETRY:
+                self._feed_odometry(msg)
+            elif role == LOOP_CLOSURE:
+                lc = ma.loop_closure_from_msg(msg)
+                self.backend.add_loop_closure(lc.stamp_i_ns, lc.stamp_j_ns, lc.z_xyt, lc.cov_xyt)
+            elif role == POSE_PRIOR:
+                prior = ma.pose_prior_from_msg(msg, self._cfg.map_frame)
+                self.backend.add_pose_prior(prior.stamp_ns, prior.pose_xyt, prior.cov_xyt)
+            else:
+                self._gt_msgs.append(msg)
+        except ma.AdapterError as exc:
+            self._decode_rejected(role, exc, msg, t)
+        except AttributeError as exc:  # a message of another type on the topic
+            self._decode_rejected(role, ma.AdapterError(str(exc), "wrong_type"), msg, t)
+
+    def _feed_odometry(self, msg: Any) -> None:
+        self._check_velocity_only(msg)
+        sample = ma.odometry_from_msg(msg)
+        self.backend.add_odometry(sample.stamp_ns, sample.pose_xyt, sample.cov_xyt)
+
+    def _check_velocity_only(self, msg: Any) -> None:
+        """Count messages whose planar pose is zero (x = y = 0, no heading), and those moving.
+
+        A zero heading is an identity or an all-zero quaternion (the AR.Drone
+        bag's: velocity-only odometry leaves the pose unset).
+        """
+        pose = msg.pose.pose
+        q = pose.orientation
+        no_heading = float(q.z) == 0.0 and float(q.x) == 0.0 and float(q.y) == 0.0
+        if float(pose.position.x) != 0.0 or float(pose.position.y) != 0.0 or not no_heading:
+            return
+        self.stats.zero_pose_odometry += 1
+        twist = msg.twist.twist
+        if any(float(v) != 0.0 for v in (twist.linear.x, twist.linear.y, twist.angular.z)):
+            self.stats.moving_twist_odometry += 1
+
+    def _decode_rejected(self, role: str, exc: ma.AdapterError, msg: Any, t: int) -> None:
+        """Count a message the adapter refused; log the first of each kind (the rest counted)."""
+        self.stats.decode_rejected[role][exc.code] += 1
+        if (role, exc.code) not in self._logged_codes:
+            self._logged_codes.add((role, exc.code))
+            _LOG.warning(
+                f"dropped {role} message at bag time {t} ({exc.code}): {exc.reason}; "
+                "further ones of this kind are only counted"
+            )
+        if role == LOOP_CLOSURE and self._out is not None and exc.code != "wrong_type":
+            self._out.echo_rejected(msg, t)
+
+    # ------------------------------------------------------------ result
+    def _result(self, count: int, first_log: int, last_log: int, wall: float) -> ReplayResult:
+        backend = self.backend
+        graph = backend.graph_snapshot()
+        order = np.argsort(graph.stamps_ns, kind="stable").astype(np.int64)
+        gt_stamps, gt_xyt = self._ground_truth_arrays()
+        self._odometry_warnings()
+        return ReplayResult(
+            backend=backend,
+            graph=graph,
+            order=order,
+            odom_xyt=backend.odom_poses(),
+            gt_stamps_ns=gt_stamps,
+            gt_xyt=gt_xyt,
+            solves=self.solves,
+            stats=self.stats,
+            messages=count,
+            first_log_ns=first_log,
+            last_log_ns=last_log,
+            wall_time_s=wall,
+            summary=self._summary,
+            output_counts=dict(self._out.counts) if self._out is not None else {},
+            warnings=self.warnings,
+        )
+
+    def _ground_truth_arrays(self) -> tuple[IntArray, FloatArray]:
+        """Valid ground-truth poses in stamp order (Odometry or PoseWithCovarianceStamped)."""
+        if not self._gt_msgs:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        arrays = ma.pose_with_covariance_arrays(self._gt_msgs)
+        invalid = int(np.count_nonzero(~arrays.valid))
+        if invalid:
+            self._warn(f"{invalid} ground-truth messages with a non-finite pose were ignored")
+        stamps, poses = arrays.stamps_ns[arrays.valid], arrays.poses_xyt[arrays.valid]
+        order = np.argsort(stamps, kind="stable")
+        return stamps[order], poses[order]
+
+    def _odometry_warnings(self) -> None:
+        """Say clearly when the odometry could not build a trajectory (e.g. velocity-only)."""
+        stats, seen = self.stats, self.stats.seen[ODOMETRY]
+        if seen >= 2 and stats.zero_pose_odometry == seen:
+            self._warn(
+                f"odometry pose is zero in all {seen} messages "
+                f"({stats.moving_twist_odometry} with a non-zero twist): velocity-only "
+                "odometry; the back end takes poses, not twists, so it is not integrated"
+            )
+        accepted = self.backend.diagnostics()["accepted"].get(ODOMETRY, 0)
+        if seen and not accepted:
+            reasons = Counter(stats.decode_rejected[ODOMETRY])
+            reasons.update(self.backend.diagnostics()["rejected"].get(ODOMETRY, {}))
+            listed = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+            self._warn(
+                f"none of the {seen} odometry messages was accepted ({listed}): "
+                "the graph and the trajectory are empty"
+            )
+        elif not seen:
+            self._warn(f"no message on the odometry topic {self._opts.topics[ODOMETRY]}")
+
+    def _warn(self, text: str) -> None:
+        self.warnings.append(text)
+        _LOG.warning(text)
+
+
+# ========================================================== entry points
+def check_bag(bag: Path) -> bags.BagSummary:
+    """The bag's summary, or ReplayError when it cannot be read."""
+    if not bag.exists():
+        raise ReplayError(f"bag {bag} does not exist")
+    try:
+        return bags.bag_summary(bag)
+    except Exception as exc:  # rosbags raises several unrelated types for broken bags
+        raise ReplayError(f"cannot read bag {bag}: {type(exc).__name__}: {exc}") from None
+
+
+def _check_topics(options: ReplayOptions, summary: bags.BagSummary) -> None:
+    """Odometry and ground-truth topics must be in the bag; closures and priors may be absent."""
+    present = {absolute_topic(t) for t in summary.topics}
+    listing = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(summary.topics.items()))
+    odom = options.topics.get(ODOMETRY)
+    if not odom or odom not in present:
+        raise ReplayError(
+            f"odometry topic {odom} is not in bag {options.bag}; its topics: {listing or 'none'} "
+            "(choose one with --odom-topic)"
+        )
+    gt = options.topics.get(GROUND_TRUTH)
+    if gt and gt not in present:
+        raise ReplayError(
+            f"ground-truth topic {gt} is not in bag {options.bag}; its topics: {listing}"
+        )
+
+
+def _prepare_out_dir(out_dir: Path, output_bag: bool) -> None:
+    """Create the output directory; replace a previous ``output_bag/`` (a bag dir only)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    old = out_dir / OUTPUT_BAG_DIR
+    if output_bag and old.exists():
+        if not old.is_dir() or any(
+            p.name != "metadata.yaml" and p.suffix != ".mcap" for p in old.iterdir()
+        ):
+            raise ReplayError(f"{old} exists and is not a bag written by posegraph-replay")
+        shutil.rmtree(old)
+
+
+def replay(options: ReplayOptions) -> ReplayResult:
+    """Replay a bag through the Backend; writes ``output_bag/`` only (see :func:`write_outputs`).
+
+    Raises:
+        ReplayError: unreadable bag, missing odometry topic, bad output directory.
+    """
+    summary = check_bag(options.bag)
+    _check_topics(options, summary)
+    _prepare_out_dir(options.out_dir, options.output_bag)
+    return _Replayer(options, summary).run()
+
+
+def write_outputs(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]:
+    """Write the trajectories, graph, report and picture; returns the report dict."""
+    from posegraph_ros import report as report_mod
+
+    out = options.out_dir
+    trajectory_io.write_tum(out / TRAJECTORY_FILE, result.stamps_ns, result.optimized_xyt)
+    trajectory_io.write_tum(out / ODOMETRY_FILE, result.stamps_ns, result.odometry_xyt)
+    if options.topics.get(GROUND_TRUTH):
+        trajectory_io.write_tum(out / GROUND_TRUTH_FILE, result.gt_stamps_ns, result.gt_xyt)
+    g2o.write_g2o(out / GRAPH_FILE, result.graph)
+    report = report_mod.build_report(options, result)
+    if options.plot:
+        from posegraph_ros import plot
+
+        plot.plot_trajectories(out / PLOT_FILE, result, report)
+        report["outputs"]["plot"] = PLOT_FILE
+    report_mod.write_report(out / REPORT_FILE, report)
+    return report
+
+
+# =================================================================== CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="posegraph-replay",
+        description="Replay a rosbag2 bag through the pose-graph back end, deterministically "
+        "and as fast as possible, and write trajectories, the graph, a report, a picture "
+        "and a bag of what the live node would have published.",
+    )
+    p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap) or ROS 1 .bag")
+    p.add_argument("--params", help="ROS 2 parameter file (the /** section included)")
+    p.add_argument("--out", help="output directory (default: ./replay_out/<bag name>)")
+    p.add_argument("--odom-topic", help="odometry topic (default: the odom_topic parameter)")
+    p.add_argument(
+        "--loop-topic", help="loop-closure topic (default: the loop_closure_topic parameter)"
+    )
+    p.add_argument(
+        "--prior-topic", help="pose-prior topic (default: the pose_prior_topic parameter)"
+    )
+    p.add_argument(
+        "--gt-topic",
+        help="ground-truth topic (nav_msgs/Odometry or PoseWithCovarianceStamped); default none",
+    )
+    p.add_argument(
+        "--duration", type=float, metavar="SEC", help="replay only the first SEC of bag time"
+    )
+    p.add_argument("--no-output-bag", action="store_true", help="do not write output_bag/")
+    p.add_argument(
+        "--no-markers", action="store_true", help="leave graph_markers out of output_bag/"
+    )
+    p.add_argument("--no-plot", action="store_true", help="do not write trajectory.png")
+    p.add_argument(
+        "--live-publish-period",
+        type=float,
+        default=LIVE_PUBLISH_PERIOD_SEC,
+        metavar="SEC",
+        help="output bag: bag time between estimate publishes as inputs arrive, as the node's "
+        f"live-publish throttle (default {LIVE_PUBLISH_PERIOD_SEC}); 0 = only after solves",
+    )
+    p.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress bar on stderr (auto: only on a terminal)",
+    )
+    return p
+
+
+def _bag_name(bag: Path) -> str:
+    resolved = bag.resolve()
+    return resolved.stem if resolved.is_file() else resolved.name
+
+
+def options_from_args(args: argparse.Namespace) -> ReplayOptions:
+    """Options of parsed arguments.
+
+    Raises:
+        ReplayError: bad parameter file or option value.
+    """
+    try:
+        config = Config.from_yaml(args.params) if args.params else Config()
+    except ConfigError as exc:
+        raise ReplayError(str(exc)) from None
+    if args.duration is not None and not args.duration > 0:
+        raise ReplayError(f"--duration must be > 0, got {args.duration}")
+    if not args.live_publish_period >= 0:
+        raise ReplayError(f"--live-publish-period must be >= 0, got {args.live_publish_period}")
+    bag = Path(args.bag)
+    topics: dict[str, str | None] = {
+        ODOMETRY: absolute_topic(args.odom_topic or config.odom_topic),
+        LOOP_CLOSURE: absolute_topic(args.loop_topic or config.loop_closure_topic),
+        POSE_PRIOR: absolute_topic(args.prior_topic or config.pose_prior_topic),
+        GROUND_TRUTH: absolute_topic(args.gt_topic) if args.gt_topic else None,
+    }
+    out = Path(args.out) if args.out else Path("replay_out") / _bag_name(bag)
+    return ReplayOptions(
+        bag=bag,
+        out_dir=out,
+        config=config,
+        params_file=args.params,
+        topics=topics,
+        duration_sec=args.duration,
+        output_bag=not args.no_output_bag,
+        markers=not args.no_markers,
+        plot=not args.no_plot,
+        progress={"auto": None, "on": True, "off": False}[args.progress],
+        live_publish_period_sec=args.live_publish_period,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code (0 ok, 2 usage or unreadable bag)."""
+    from posegraph_ros import report as report_mod
+
+    args = _parser().parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        options = options_from_args(args)
+        result = replay(options)
+    except ReplayError as exc:
+        print(f"posegraph-replay: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    report = write_outputs(options, result)
+    print(report_mod.summary_text(report, options.out_dir))
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
