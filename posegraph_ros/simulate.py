@@ -418,6 +418,12 @@ def _parser() -> argparse.ArgumentParser:
         help="minimum pose-index distance of a loop closure",
     )
     p.add_argument("--rate", type=float, default=defaults.rate_hz, help="pose rate (Hz)")
+    p.add_argument(
+        "--bag",
+        type=Path,
+        help="also write a rosbag2 MCAP bag here: odom, loop_closures (false ones included), "
+        "ground_truth (nav_msgs/Odometry)",
+    )
     return p
 
 
@@ -446,6 +452,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     generated = time.perf_counter() - start
     sidecar = write_simulation(sim, args.out, gt_path)
+    if args.bag is not None:
+        # Imported here: the bag writer pulls in rosbags, which plain .g2o output does not need.
+        from posegraph_ros.bags import write_simulation_bag
+
+        write_simulation_bag(sim, args.bag)
+        sidecar = f"{sidecar}, {args.bag}"
     n_loops = int(sim.loop_mask.sum())
     print(
         f"{sim.num_poses} poses, {sim.factor_i.shape[0]} edges ({n_loops} loop closures, "

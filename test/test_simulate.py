@@ -146,3 +146,34 @@ def test_cli_rejects_bad_parameters(tmp_path, capsys):
     assert main([str(tmp_path / "x.g2o"), "--poses", "1"]) == 2
     assert "num_poses" in capsys.readouterr().err
     assert not (tmp_path / "x.g2o").exists()
+
+
+def test_cli_bag_output_matches_the_graph(tmp_path):
+    from posegraph_ros.bags import read_messages
+
+    out = tmp_path / "sim.g2o"
+    bag = tmp_path / "sim_bag"
+    assert (
+        main(
+            [
+                str(out),
+                "--poses",
+                "120",
+                "--seed",
+                "4",
+                "--false-fraction",
+                "0.2",
+                "--bag",
+                str(bag),
+            ]
+        )
+        == 0
+    )
+    data = read_graph(out)
+    counts = {}
+    for topic, _type, _t, _msg in read_messages(bag):
+        counts[topic] = counts.get(topic, 0) + 1
+    n_loops = int((data.graph.factor_kind == FactorKind.LOOP).sum())
+    assert counts["/odom"] == data.graph.num_poses
+    assert counts["/ground_truth"] == data.graph.num_poses
+    assert counts["/loop_closures"] == n_loops
