@@ -21,6 +21,10 @@ posegraph_node:
     base_frame: "base_link"
     # publish map->odom on /tf when tf2_msgs is available
     publish_tf: true
+    # drop a pose whose roll or pitch exceeds this (rad): the robot is not planar
+    max_tilt_rad: 0.3
+    # a quaternion with | |q| - 1 | up to this is normalized, beyond it dropped
+    quaternion_norm_tolerance: 0.01
     # new keyframe when translation since the last one reaches this (m)
     min_translation_m: 0.2
     # new keyframe when rotation since the last one reaches this (rad)
@@ -97,6 +101,12 @@ posegraph_node:
     clock_jump_threshold_sec: 1.0
     # what a backwards clock jump does [reset, ignore]
     clock_jump_action: "reset"
+    # odometry silent longer than this (s) is a gap: the motion across it gets a weak factor (odom_gap_sigma_*); 0 = off
+    max_odom_gap_sec: 2.0
+    # x/y sigma added to the odometry factor across a gap (m)
+    odom_gap_sigma_xy_m: 10.0
+    # yaw sigma added to the odometry factor across a gap (rad)
+    odom_gap_sigma_yaw_rad: 1.0
     # ~/save_graph and autosave write <save_path> (.g2o) + .json
     save_path: ""
     # resume from this saved graph at start-up; empty = start fresh

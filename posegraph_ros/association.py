@@ -39,6 +39,29 @@ MALFORMED_POSE = "malformed_pose"
 STAMP_NOT_INCREASING = "stamp_not_increasing"
 DUPLICATE_STAMP = "duplicate_stamp"
 RESET = "reset"
+ZERO_STAMP = "zero_stamp"
+NONFINITE_COVARIANCE = "nonfinite_covariance"
+MALFORMED_COVARIANCE = "malformed_covariance"
+ZERO_QUATERNION = "zero_quaternion"
+NON_UNIT_QUATERNION = "non_unit_quaternion"
+NOT_PLANAR = "not_planar"
+WRONG_FRAME = "wrong_frame"
+WRONG_CHILD_FRAME = "wrong_child_frame"
+MALFORMED_ID = "malformed_id"
+STAMP_ORDER = "stamp_order"
+MALFORMED_MESSAGE = "malformed_message"
+IN_ODOM_GAP = "in_odom_gap"
+
+# Inputs the back end repaired instead of dropping (diagnostics "adjusted").
+COVARIANCE_DEFAULT = "covariance_default"
+COVARIANCE_ASYMMETRIC = "covariance_asymmetric"
+COVARIANCE_FLOORED = "covariance_floored"
+
+# Time events (diagnostics "time_events").
+ODOM_GAP = "odom_gap"
+CLOCK_JUMP_RESET = "clock_jump_reset"
+CLOCK_JUMP_IGNORED = "clock_jump_ignored"
+ODOM_STAMP_RESET = "odom_stamp_jump_reset"
 
 
 @dataclass(frozen=True)

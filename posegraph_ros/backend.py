@@ -28,17 +28,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import keyframes as kf
-from posegraph_ros import marginals, persistence, se2
+from posegraph_ros import marginals, persistence, se2, validation
 from posegraph_ros.association import (
     BEFORE_FIRST_POSE,
     CHI2_GATE,
+    CLOCK_JUMP_IGNORED,
+    CLOCK_JUMP_RESET,
     DUPLICATE,
     DUPLICATE_STAMP,
     FUTURE_STAMP,
+    IN_ODOM_GAP,
     INVALID_STAMP,
     LOOP_CLOSURE,
     MALFORMED_POSE,
     NONFINITE_POSE,
+    ODOM_GAP,
+    ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
     OUTSIDE_ODOM_BUFFER,
@@ -48,6 +53,7 @@ from posegraph_ros.association import (
     QUEUED,
     SELF_LOOP,
     STAMP_NOT_INCREASING,
+    ZERO_STAMP,
     LoopEdges,
     LoopEvent,
     PendingInput,
@@ -121,6 +127,12 @@ def _as_stamp(value: Any) -> int | None:
     return stamp if stamp > 0 else None
 
 
+def _stamp_reason(value: Any) -> str:
+    """Why a stamp was refused by :func:`_as_stamp`: zero (unset clock) or otherwise invalid."""
+    is_int = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    return ZERO_STAMP if is_int and int(value) == 0 else INVALID_STAMP
+
+
 def _as_pose(value: Any) -> tuple[FloatArray | None, str]:
     """``(3,)`` finite float pose, else ``(None, reason)``."""
     try:
@@ -162,6 +174,8 @@ class Backend:
         self._received: Counter[str] = Counter()
         self._accepted: Counter[str] = Counter()
         self._rejected: dict[str, Counter[str]] = defaultdict(Counter)
+        self._adjusted: dict[str, Counter[str]] = defaultdict(Counter)
+        self._time_events: Counter[str] = Counter()
         self._solve_count = 0
         self._solve_failures = 0
         self._resets = 0
@@ -301,7 +315,16 @@ class Backend:
         self._version += 1
 
     # ============================================================ odometry
-    def add_odometry(self, stamp_ns: int, pose_xyt: Any, cov_xyt: Any | None = None) -> Status:
+    def add_odometry(
+        self,
+        stamp_ns: int,
+        pose_xyt: Any,
+        cov_xyt: Any | None = None,
+        *,
+        frame_id: str | None = None,
+        child_frame_id: str | None = None,
+        quaternion_xyzw: Any | None = None,
+    ) -> Status:
         """Ingest one odometry message.
 
         Args:
@@ -309,23 +332,36 @@ class Backend:
             pose_xyt: ``(3,)`` pose of the base in the odom frame.
             cov_xyt: ``(3, 3)`` covariance of the motion since the previous
                 message in the previous pose's frame (used in ``message`` mode).
+            frame_id: the message's ``header.frame_id``; checked against
+                ``odom_frame`` when given ("" = not stated, accepted).
+            child_frame_id: checked against ``base_frame`` the same way.
+            quaternion_xyzw: ``(4,)`` orientation of the message; when given,
+                checked for zero / non-unit norm and for tilt beyond ``max_tilt_rad``.
 
         Returns:
             Status; ``keyframe`` tells whether the message became a keyframe.
         """
+        cfg = self._config
         stamp = _as_stamp(stamp_ns)
         pose, why_pose = _as_pose(pose_xyt)
-        cov, why_cov = None, ""
-        if self._config.covariance_mode == "message":
-            cov, why_cov = kf.sanitize_covariance(cov_xyt, self._config.min_covariance_eigenvalue)
+        why, detail = "", ""
+        if quaternion_xyzw is not None:
+            why, detail = validation.quaternion_problem(quaternion_xyzw, cfg)
+        if not why and (frame_id is not None or child_frame_id is not None):
+            why, detail = validation.odometry_frames_problem(frame_id, child_frame_id, cfg)
+        cov, why_cov, adjusted = None, "", ""
+        if cfg.covariance_mode == "message":
+            cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
         with self._lock:
             self._received[ODOMETRY] += 1
             if stamp is None:
                 return self._reject(
-                    ODOMETRY, INVALID_STAMP, f"stamp {stamp_ns!r} is not a positive int"
+                    ODOMETRY, _stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
                 )
             if pose is None:
                 return self._reject(ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}")
+            if why:
+                return self._reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
             if why_cov:
                 return self._reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
             latest = self._latest_stamp_ns
@@ -333,11 +369,24 @@ class Backend:
                 status = self._odometry_backwards(stamp, latest)
                 if status is not None:
                     return status
+            if adjusted:
+                self._note_adjusted(ODOMETRY, adjusted, stamp)
             keyframe = self._ingest_odometry(stamp, pose, cov)
             self._process_queue()
             self._version += 1
             self._accepted[ODOMETRY] += 1
         return Status(True, OK, keyframe)
+
+    def _note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
+        """Count and log (throttled) an input covariance the back end repaired."""
+        self._adjusted[kind][adjustment] += 1
+        what = {
+            "covariance_default": "unknown (all zero or a diagonal entry <= 0): default used",
+            "covariance_asymmetric": "not symmetric: its symmetric part used",
+            "covariance_floored": "not positive definite: eigenvalues raised to "
+            "min_covariance_eigenvalue",
+        }.get(adjustment, adjustment)
+        self._warn(f"adjusted:{kind}:{adjustment}", f"{kind} at {stamp}: covariance {what}")
 
     def _odometry_backwards(self, stamp: int, latest: int) -> Status | None:
         """Reject a non-increasing stamp, or reset on a large backwards jump (looping bag)."""
@@ -347,6 +396,7 @@ class Backend:
                 f"odometry stamp jumped back {(latest - stamp) / 1e9:.3f} s "
                 f"(> clock_jump_threshold_sec): resetting the graph"
             )
+            self._time_events[ODOM_STAMP_RESET] += 1
             self._reset_locked()
             return None
         if stamp == latest:
@@ -355,8 +405,35 @@ class Backend:
             ODOMETRY, STAMP_NOT_INCREASING, f"stamp {stamp} is before the latest {latest}"
         )
 
+    def _is_gap(self, prev_stamp: int | None, stamp: int) -> bool:
+        """True when the odometry was silent for longer than ``max_odom_gap_sec``."""
+        max_gap_ns = self._config.max_odom_gap_sec * 1e9
+        return prev_stamp is not None and max_gap_ns > 0.0 and stamp - prev_stamp > max_gap_ns
+
+    def _start_gap(self, prev_stamp: int, stamp: int) -> None:
+        """Report a gap and end the keyframe segment at the last message before it.
+
+        The motion across the gap is not measured (the robot may have been
+        carried, the driver restarted), so it must not become an ordinary
+        odometry factor: the message after the gap becomes a keyframe whose
+        factor gets ``odom_gap_sigma_*`` added (a weak link keeps the graph
+        connected for the solver). Making the last message before the gap a
+        keyframe keeps the measured motion up to it at its full weight.
+        """
+        self._time_events[ODOM_GAP] += 1
+        self._warn(
+            ODOM_GAP,
+            f"odometry silent for {(stamp - prev_stamp) / 1e9:.3f} s (> max_odom_gap_sec) "
+            f"between {prev_stamp} and {stamp}: weak odometry factor across the gap",
+        )
+        if len(self._chain) and prev_stamp > self._chain.tail_stamp_ns:
+            self._add_keyframe(prev_stamp, self._latest_odom_xyt, self._latest_travel)
+
     def _ingest_odometry(self, stamp: int, pose: FloatArray, cov: FloatArray | None) -> bool:
         """Buffer a valid message and make it a keyframe when due; True if it became one."""
+        gap = self._is_gap(self._latest_stamp_ns, stamp)
+        if gap:
+            self._start_gap(int(self._latest_stamp_ns), stamp)
         prev_odom = self._latest_odom_xyt
         prev_travel = self._latest_travel
         travel = np.asarray(self._buffer.append(stamp, pose))
@@ -371,9 +448,9 @@ class Backend:
             self._accumulate_message_covariance(prev_odom, prev_travel, pose, travel, cov)
         tail = self._chain.tail_index
         rel = kf.between_scalar(self._odom_xyt[tail], pose)
-        if not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
+        if not gap and not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
             return False
-        self._add_keyframe(stamp, pose, travel)
+        self._add_keyframe(stamp, pose, travel, across_gap=gap)
         return True
 
     def _accumulate_message_covariance(
@@ -443,14 +520,24 @@ class Backend:
         cov, self._open_cov = kf.split_covariance(self._open_cov, z, fraction)
         return cov
 
-    def _add_keyframe(self, stamp: int, odom_xyt: FloatArray, travel: FloatArray) -> int:
-        """Append a keyframe after the tail, linked by an odometry factor; returns its index."""
+    def _add_keyframe(
+        self, stamp: int, odom_xyt: FloatArray, travel: FloatArray, across_gap: bool = False
+    ) -> int:
+        """Append a keyframe after the tail, linked by an odometry factor; returns its index.
+
+        ``across_gap`` weakens the factor by the ``odom_gap_sigma_*`` covariance.
+        """
+        cfg = self._config
         tail = self._chain.tail_index
         z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
         cov = self._segment_covariance(tail, stamp, odom_xyt, travel)
-        if self._config.covariance_mode == "message":
+        if cfg.covariance_mode == "message":
             # Accumulated message covariances can be singular (e.g. all-zero yaw).
             cov = self._floor_covariance(cov)
+        if across_gap:
+            cov = cov + kf.sigmas_covariance(
+                cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_yaw_rad
+            )
         tail_map = self._graph.poses_xyt[tail].copy()
         index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
         factor = self._graph.add_factor(
@@ -508,6 +595,10 @@ class Backend:
         found = self._buffer.lookup(stamp)
         if found is None:
             return _Location("reject", stamp, reason=OUTSIDE_ODOM_BUFFER)
+        max_gap_ns = self._config.max_odom_gap_sec * 1e9
+        if max_gap_ns > 0.0 and self._buffer.spacing_around_ns(stamp) > max_gap_ns:
+            # Interpolating across a silence of the odometry would invent the pose.
+            return _Location("reject", stamp, reason=IN_ODOM_GAP)
         odom_p, travel_p = found
         pos = int(np.searchsorted(stamps, stamp))
         anchor = int(self._chain.indices[pos - 1])
@@ -569,7 +660,13 @@ class Backend:
 
     # ================================================ loop closures, priors
     def add_loop_closure(
-        self, stamp_i_ns: int, stamp_j_ns: int, z_xyt: Any, cov_xyt: Any | None = None
+        self,
+        stamp_i_ns: int,
+        stamp_j_ns: int,
+        z_xyt: Any,
+        cov_xyt: Any | None = None,
+        *,
+        quaternion_xyzw: Any | None = None,
     ) -> Status:
         """Ingest a relative measurement between the states at two stamps.
 
@@ -579,22 +676,71 @@ class Backend:
             z_xyt: ``(3,)`` pose of j in the frame of i.
             cov_xyt: ``(3, 3)`` covariance in frame i; None, all-zero or a
                 non-positive diagonal means the configured default.
+            quaternion_xyzw: ``(4,)`` orientation of the message, checked when given.
 
         Returns:
             Status: accepted, ``queued`` (odometry does not cover the stamps
             yet) or rejected with the reason.
         """
-        return self._add_stamped(LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt)
+        why = ("", "")
+        if quaternion_xyzw is not None:
+            why = validation.quaternion_problem(quaternion_xyzw, self._config)
+        return self._add_stamped(LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, why)
 
-    def add_pose_prior(self, stamp_ns: int, pose_xyt: Any, cov_xyt: Any | None = None) -> Status:
+    def add_pose_prior(
+        self,
+        stamp_ns: int,
+        pose_xyt: Any,
+        cov_xyt: Any | None = None,
+        *,
+        frame_id: str | None = None,
+        quaternion_xyzw: Any | None = None,
+    ) -> Status:
         """Ingest an absolute pose of the state at a stamp (map frame).
 
         Args:
             stamp_ns: stamp of the state.
             pose_xyt: ``(3,)`` map pose.
             cov_xyt: ``(3, 3)`` covariance in the map frame; None/all-zero: default.
+            frame_id: the message's frame; when given it must be ``map_frame``.
+            quaternion_xyzw: ``(4,)`` orientation of the message, checked when given.
         """
-        return self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt)
+        why = ("", "")
+        if quaternion_xyzw is not None:
+            why = validation.quaternion_problem(quaternion_xyzw, self._config)
+        if not why[0] and frame_id is not None:
+            why = validation.prior_frame_problem(frame_id, self._config)
+        return self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
+
+    # ====================================================== whole messages
+    def add_odometry_msg(self, msg: Any) -> Status:
+        """Ingest a ``nav_msgs/Odometry`` (rclpy or rosbags) with every input check.
+
+        Decodes with msg_adapters, then checks the quaternion, the tilt and the
+        frames (see ``validation``); anything refused is counted and logged
+        like the array inputs.
+        """
+        return self._add_decoded(ODOMETRY, validation.decode_odometry(msg, self._config))
+
+    def add_loop_closure_msg(self, msg: Any) -> Status:
+        """Ingest a loop closure in the ``nav_msgs/Odometry`` wire convention (DESIGN.md)."""
+        return self._add_decoded(LOOP_CLOSURE, validation.decode_loop_closure(msg, self._config))
+
+    def add_pose_prior_msg(self, msg: Any) -> Status:
+        """Ingest a ``geometry_msgs/PoseWithCovarianceStamped`` prior (must be in ``map_frame``)."""
+        return self._add_decoded(POSE_PRIOR, validation.decode_pose_prior(msg, self._config))
+
+    def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
+        if decoded.reason:
+            with self._lock:
+                self._received[kind] += 1
+                return self._reject(kind, decoded.reason, decoded.detail)
+        method = {
+            ODOMETRY: self.add_odometry,
+            LOOP_CLOSURE: self.add_loop_closure,
+            POSE_PRIOR: self.add_pose_prior,
+        }[kind]
+        return method(*decoded.args, **decoded.kwargs)
 
     def _default_covariance(self, kind: str) -> FloatArray:
         cfg = self._config
@@ -607,9 +753,19 @@ class Backend:
         )
 
     def _add_stamped(
-        self, kind: str, stamp_i_ns: Any, stamp_j_ns: Any, z_xyt: Any, cov_xyt: Any
+        self,
+        kind: str,
+        stamp_i_ns: Any,
+        stamp_j_ns: Any,
+        z_xyt: Any,
+        cov_xyt: Any,
+        problem: tuple[str, str] = ("", ""),
     ) -> Status:
-        """Validate a loop closure or prior, then apply, queue or reject it."""
+        """Validate a loop closure or prior, then apply, queue or reject it.
+
+        ``problem`` is ``(reason, detail)`` of a check the caller already ran
+        on the message (quaternion, frame); a non-empty reason rejects it.
+        """
         si, sj = _as_stamp(stamp_i_ns), _as_stamp(stamp_j_ns)
         raw_stamps = (
             si if si is not None else 0,
@@ -618,15 +774,24 @@ class Backend:
         with self._lock:
             self._received[kind] += 1
             if si is None or sj is None:
+                bad = stamp_i_ns if si is None else stamp_j_ns
                 return self._reject(
-                    kind, INVALID_STAMP, f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}", raw_stamps
+                    kind,
+                    _stamp_reason(bad),
+                    f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}",
+                    raw_stamps,
                 )
             z, why = _as_pose(z_xyt)
             if z is None:
                 return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
-            cov, why = kf.sanitize_covariance(cov_xyt, self._config.min_covariance_eigenvalue)
+            if problem[0]:
+                return self._reject(kind, problem[0], f"{problem[1]} ({si}->{sj})", raw_stamps, z)
+            floor = self._config.min_covariance_eigenvalue
+            cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
             if why:
                 return self._reject(kind, why, f"covariance of {kind} {si}->{sj}", raw_stamps, z)
+            if adjusted:
+                self._note_adjusted(kind, adjusted, sj)
             if cov is None:
                 cov = self._default_covariance(kind)
             if kind == LOOP_CLOSURE and abs(si - sj) <= self._config.stamp_tolerance_sec * 1e9:
@@ -850,9 +1015,13 @@ class Backend:
         boundary was crossed (missed periods are skipped, as a ROS timer does).
         Also expires the waiting queue and runs the autosave.
 
+        A clock at 0 (sim time before the first /clock) is no time yet: ignored.
+
         Returns:
             The SolveResult when a solve ran, else None.
         """
+        if now_ns <= 0:
+            return None
         due = False
         with self._lock:
             period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
@@ -871,8 +1040,8 @@ class Backend:
     def maybe_autosave(self, now_ns: int) -> bool:
         """Save to ``save_path`` when ``autosave_period_sec`` passed; True when it saved."""
         cfg = self._config
-        if cfg.autosave_period_sec <= 0.0 or not cfg.save_path:
-            return False
+        if cfg.autosave_period_sec <= 0.0 or not cfg.save_path or now_ns <= 0:
+            return False  # off, or sim time before the first /clock
         with self._lock:
             last = self._last_autosave_ns
             if (
@@ -905,8 +1074,10 @@ class Backend:
                 return False
             jump = (last - now_ns) / 1e9
             if self._config.clock_jump_action != "reset":
+                self._time_events[CLOCK_JUMP_IGNORED] += 1
                 self._warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
                 return False
+            self._time_events[CLOCK_JUMP_RESET] += 1
             self._log.warning(f"clock jumped back {jump:.3f} s: resetting the graph")
             self._reset_locked()
             self._last_clock_ns = now_ns
@@ -1042,6 +1213,8 @@ class Backend:
                 "accepted": dict(self._accepted),
                 "rejected": {k: dict(v) for k, v in self._rejected.items()},
                 "rejected_total": sum(sum(v.values()) for v in self._rejected.values()),
+                "adjusted": {k: dict(v) for k, v in self._adjusted.items()},
+                "time_events": dict(self._time_events),
             }
 
     # =========================================================== persistence
@@ -1089,8 +1262,10 @@ class Backend:
         graph, state = persistence.read_save(path)
         try:
             restored = _restore_state(graph, state, self._config)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise PersistenceError(f"save {path} is inconsistent: {exc}") from exc
+        except _RESTORE_ERRORS as exc:
+            raise PersistenceError(
+                f"save {path} is inconsistent: {type(exc).__name__}: {exc}"
+            ) from exc
         with self._lock:
             self._reset_locked()
             self._resets -= 1  # a load is not a reset
@@ -1113,10 +1288,10 @@ class Backend:
                 self._queue.push(item)
             self._seen = restored["seen"]
             counters = restored["counters"]
-            self._received = Counter(counters.get("received", {}))
-            self._accepted = Counter(counters.get("accepted", {}))
+            self._received = Counter(counters["received"])
+            self._accepted = Counter(counters["accepted"])
             self._rejected = defaultdict(
-                Counter, {k: Counter(v) for k, v in counters.get("rejected", {}).items()}
+                Counter, {k: Counter(v) for k, v in counters["rejected"].items()}
             )
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
@@ -1172,41 +1347,97 @@ def _result_problem(result: Any, num_poses: int) -> str:
     return ""
 
 
+# What a well-formed JSON document of the wrong shape raises while it is restored.
+_RESTORE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError)
+
+
+def _finite(name: str, values: Any, shape: tuple[int, ...]) -> FloatArray:
+    """A float array of a save, reshaped; ValueError when it holds NaN or inf."""
+    arr = np.asarray(values, dtype=np.float64).reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"'{name}' holds non-finite values")
+    return arr
+
+
+def _counters(d: Any) -> dict[str, Any]:
+    """Saved counters as ``{received, accepted, rejected}`` of str -> int."""
+    if d is None:
+        d = {}
+
+    def flat(m: Any) -> dict[str, int]:
+        return {str(k): int(v) for k, v in dict(m).items()}
+
+    return {
+        "received": flat(d.get("received", {})),
+        "accepted": flat(d.get("accepted", {})),
+        "rejected": {str(k): flat(v) for k, v in dict(d.get("rejected", {})).items()},
+    }
+
+
+def _check_chain_links(graph: PoseGraph, indices: NDArray[np.int64], next_factor: Any) -> None:
+    """Each chain entry's factor must be the odometry factor to the next entry."""
+    n = len(indices)
+    if not n:
+        return
+    if next_factor[-1] != -1:
+        raise ValueError("the last chain entry has a next factor")
+    links = next_factor[:-1]
+    if np.any(links < 0) or np.any(links >= graph.num_factors):
+        raise ValueError("chain refers to unknown factors")
+    ok = (
+        (graph.factor_kind[links] == FactorKind.ODOMETRY)
+        & (graph.factor_i[links] == indices[:-1])
+        & (graph.factor_j[links] == indices[1:])
+    )
+    if not np.all(ok):
+        raise ValueError("chain factors do not link consecutive keyframes")
+
+
 def _restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> dict[str, Any]:
-    """Arrays of a saved state, checked against the graph."""
+    """Arrays of a saved state, checked against the graph (ValueError & co. when broken)."""
     n = graph.num_poses
-    odom = np.asarray(state["odom_xyt"], dtype=np.float64).reshape(n, 3)
-    travel = np.asarray(state["travel"], dtype=np.float64).reshape(n, 2)
+    odom = _finite("odom_xyt", state["odom_xyt"], (n, 3))
+    travel = _finite("travel", state["travel"], (n, 2))
     indices = np.asarray(state["chain_indices"], dtype=np.int64).reshape(-1)
     next_factor = np.asarray(state["chain_next_factor"], dtype=np.int64).reshape(-1)
     if len(indices) != n or len(next_factor) != n:
         raise ValueError("chain length differs from the number of poses")
-    if n and (indices.min() < 0 or indices.max() >= n or next_factor.max() >= graph.num_factors):
-        raise ValueError("chain refers to unknown poses or factors")
+    if n and (indices.min() < 0 or indices.max() >= n or len(np.unique(indices)) != n):
+        raise ValueError("chain refers to unknown or repeated poses")
+    _check_chain_links(graph, indices, next_factor)
     stamps = graph.stamps_ns[indices]
-    if np.any(np.diff(stamps) <= 0):
-        raise ValueError("chain stamps are not increasing")
+    if np.any(np.diff(stamps) <= 0) or (n and stamps[0] <= 0):
+        raise ValueError("chain stamps are not positive and increasing")
     buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
     buffer.restore(state["odom_buffer"])
+    if not (math.isfinite(buffer.total_distance_m) and math.isfinite(buffer.total_rotation_rad)):
+        raise ValueError("odometry buffer totals are not finite")
     latest = state.get("latest")
     if latest is not None:
         latest = (
             int(latest["stamp_ns"]),
-            np.asarray(latest["odom_xyt"], dtype=np.float64).reshape(3),
-            np.asarray(latest["travel"], dtype=np.float64).reshape(2),
+            _finite("latest.odom_xyt", latest["odom_xyt"], (3,)),
+            _finite("latest.travel", latest["travel"], (2,)),
         )
+        if n and latest[0] < stamps[-1]:
+            raise ValueError("latest odometry stamp is older than the newest keyframe")
+    pending = [PendingInput.from_dict(d) for d in state.get("pending", [])]
+    for item in pending:
+        _finite("pending.z_xyt", item.z_xyt, (3,))
+        if item.cov_xyt is not None:
+            _finite("pending.cov_xyt", item.cov_xyt, (3, 3))
     return {
         "odom_xyt": odom,
         "travel": travel,
         "chain": kf.KeyframeChain.from_arrays(stamps, indices, next_factor),
-        "open_cov": np.asarray(state["open_cov"], dtype=np.float64).reshape(3, 3),
-        "tail_cov": np.asarray(state["tail_cov"], dtype=np.float64).reshape(3, 3),
+        "open_cov": _finite("open_cov", state["open_cov"], (3, 3)),
+        "tail_cov": _finite("tail_cov", state["tail_cov"], (3, 3)),
         "latest": latest,
         "odom_buffer": buffer,
-        "counters": state.get("counters", {}),
-        "pending": [PendingInput.from_dict(d) for d in state.get("pending", [])],
+        "counters": _counters(state.get("counters")),
+        "pending": pending,
         "seen": {
-            (str(k), int(si), int(sj)): np.asarray(z, dtype=np.float64).reshape(3)
+            (str(k), int(si), int(sj)): _finite("seen", z, (3,))
             for k, si, sj, z in state.get("seen", [])
         },
     }

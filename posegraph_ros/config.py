@@ -102,6 +102,20 @@ class Config:
     base_frame: str = _param("base_link", "robot body frame", read_only=True)
     publish_tf: bool = _param(True, "publish map->odom on /tf when tf2_msgs is available")
 
+    # ------------------------------------------------------------ input checks
+    max_tilt_rad: float = _param(
+        0.3,
+        "drop a pose whose roll or pitch exceeds this (rad): the robot is not planar",
+        min=0.0,
+        max=math.pi,
+    )
+    quaternion_norm_tolerance: float = _param(
+        0.01,
+        "a quaternion with | |q| - 1 | up to this is normalized, beyond it dropped",
+        min=0.0,
+        max=1.0,
+    )
+
     # ------------------------------------------------------------------- keyframes
     min_translation_m: float = _param(
         0.2, "new keyframe when translation since the last one reaches this (m)", min=0.0, max=_BIG
@@ -259,6 +273,19 @@ class Config:
     )
     clock_jump_action: str = _param(
         "reset", "what a backwards clock jump does", choices=("reset", "ignore")
+    )
+    max_odom_gap_sec: float = _param(
+        2.0,
+        "odometry silent longer than this (s) is a gap: the motion across it gets a weak "
+        "factor (odom_gap_sigma_*); 0 = off",
+        min=0.0,
+        max=_BIG,
+    )
+    odom_gap_sigma_xy_m: float = _param(
+        10.0, "x/y sigma added to the odometry factor across a gap (m)", min=1e-9, max=_BIG
+    )
+    odom_gap_sigma_yaw_rad: float = _param(
+        1.0, "yaw sigma added to the odometry factor across a gap (rad)", min=1e-9, max=_BIG
     )
 
     # --------------------------------------------------------------- persistence

@@ -184,42 +184,68 @@ def sigmas_covariance(sigma_x: float, sigma_y: float, sigma_yaw: float) -> Float
     return np.diag([sigma_x**2, sigma_y**2, sigma_yaw**2])
 
 
+# Asymmetry below this fraction of the largest entry is round-off (float32 sources), not an error.
+_ASYMMETRY_RTOL = 1e-6
+
+
 def sanitize_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | None, str]:
-    """Check an input covariance.
+    """Check an input covariance (see :func:`check_covariance`).
+
+    Returns:
+        ``(cov, "")`` with a usable covariance, ``(None, "")`` for unknown, or
+        ``(None, reason)`` when the input must be rejected.
+    """
+    cov, reason, _ = check_covariance(cov_xyt, floor)
+    return cov, reason
+
+
+def check_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | None, str, str]:
+    """Check an input covariance and say what was repaired.
 
     All-zero or a non-positive diagonal means "unknown" (the configured default
-    applies); an asymmetric matrix is symmetrized; eigenvalues below ``floor``
-    are raised to it, so any accepted covariance is positive definite.
+    applies); an asymmetric matrix is replaced by its symmetric part;
+    eigenvalues below ``floor`` are raised to it, so any accepted covariance is
+    positive definite. Only a non-finite or wrongly shaped one is rejected.
 
     Args:
         cov_xyt: ``(3, 3)`` covariance or None.
         floor: smallest allowed eigenvalue.
 
     Returns:
-        ``(cov, "")`` with a usable covariance, ``(None, "")`` for unknown, or
-        ``(None, reason)`` when the input must be rejected.
+        ``(cov, reject_reason, adjustment)``: ``cov`` None for unknown or
+        rejected; ``reject_reason`` "" unless rejected; ``adjustment`` "" or
+        ``covariance_default`` / ``covariance_asymmetric`` / ``covariance_floored``
+        (None input is a plain "no covariance": no adjustment reported).
     """
     if cov_xyt is None:
-        return None, ""
+        return None, "", ""
     try:
         cov = np.asarray(cov_xyt, dtype=np.float64)
     except (TypeError, ValueError):
-        return None, "malformed_covariance"
+        return None, "malformed_covariance", ""
     if cov.shape != (3, 3):
-        return None, "malformed_covariance"
+        return None, "malformed_covariance", ""
     entries = cov.ravel().tolist()  # scalar checks: this runs for every odometry message
     if not all(math.isfinite(v) for v in entries):
-        return None, "nonfinite_covariance"
+        return None, "nonfinite_covariance", ""
     if entries[0] <= 0.0 or entries[4] <= 0.0 or entries[8] <= 0.0:
-        return None, ""  # all-zero is covered: its diagonal is zero
+        return None, "", "covariance_default"  # all-zero is covered: its diagonal is zero
+    adjustment = ""
+    scale = max(abs(v) for v in entries)
+    asymmetry = max(
+        abs(entries[1] - entries[3]), abs(entries[2] - entries[6]), abs(entries[5] - entries[7])
+    )
+    if asymmetry > _ASYMMETRY_RTOL * scale:
+        adjustment = "covariance_asymmetric"
     cov = 0.5 * (cov + cov.T)
     if _eigenvalues_above(cov, floor):
-        return cov, ""
+        return cov, "", adjustment
     values, vectors = np.linalg.eigh(cov)
     if values.min() < floor:
         cov = (vectors * np.maximum(values, floor)) @ vectors.T
         cov = 0.5 * (cov + cov.T)
-    return cov, ""
+        adjustment = adjustment or "covariance_floored"
+    return cov, "", adjustment
 
 
 def _eigenvalues_above(cov: FloatArray, floor: float) -> bool:

@@ -153,6 +153,20 @@ class OdomBuffer:
             live = self._stamps[self._start : self._end]
             self._start += int(np.searchsorted(live, oldest_kept, side="left"))
 
+    def spacing_around_ns(self, stamp_ns: int) -> int:
+        """Stamp spacing of the two messages around ``stamp_ns`` (0 on a message or outside).
+
+        Interpolating across a long silence of the odometry would invent a pose,
+        so the back end compares this with ``max_odom_gap_sec``.
+        """
+        if len(self) < 2:
+            return 0
+        stamps = self._stamps[self._start : self._end]
+        k = int(np.searchsorted(stamps, stamp_ns, side="left"))
+        if k == 0 or k == len(stamps) or stamps[k] == stamp_ns:
+            return 0
+        return int(stamps[k] - stamps[k - 1])
+
     def lookup(self, stamp_ns: int) -> tuple[FloatArray, FloatArray] | None:
         """Odom pose and travel totals at a stamp, interpolated between neighbours.
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from posegraph_ros.graph import PoseGraph
+from posegraph_ros.graph import FactorKind, PoseGraph
 
 SIDECAR_FORMAT = "posegraph_ros.backend.save"
 SIDECAR_VERSION = 1
@@ -102,6 +102,10 @@ def graph_from_dict(d: dict[str, Any]) -> PoseGraph:
         raise PersistenceError("graph record has inconsistent array lengths")
     if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(z)) and np.all(np.isfinite(info))):
         raise PersistenceError("graph record holds non-finite values")
+    if not np.all(np.isin(kind, [int(k) for k in FactorKind])):
+        raise PersistenceError("graph record holds unknown factor kinds")
+    if len(info) and not _positive_definite(info):
+        raise PersistenceError("graph record holds information matrices that are not SPD")
     graph = PoseGraph()
     graph.add_poses(poses, stamps)
     try:
@@ -111,6 +115,14 @@ def graph_from_dict(d: dict[str, Any]) -> PoseGraph:
     except IndexError as exc:
         raise PersistenceError(f"graph record is inconsistent: {exc}") from exc
     return graph
+
+
+def _positive_definite(info: np.ndarray) -> bool:
+    """True when every ``(M, 3, 3)`` block is symmetric positive definite."""
+    scale = np.abs(info).max(axis=(1, 2), keepdims=True)
+    if not np.all(np.abs(info - np.transpose(info, (0, 2, 1))) <= 1e-9 * scale):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(info)[:, 0] > 0.0))
 
 
 def write_save(path: str | Path, graph: PoseGraph, state: dict[str, Any]) -> None:

@@ -373,7 +373,7 @@ def test_before_first_pose_rejected():
         ((stamp(3), stamp(50), [0.0, 0.0, 0.0], np.full((3, 3), np.nan)), "nonfinite_covariance"),
         ((stamp(3), stamp(50), [0.0, 0.0, 0.0], np.eye(2)), "malformed_covariance"),
         ((stamp(30), stamp(30), [0.0, 0.0, 0.0], None), "self_loop"),
-        ((0, stamp(50), [0.0, 0.0, 0.0], None), "invalid_stamp"),
+        ((0, stamp(50), [0.0, 0.0, 0.0], None), "zero_stamp"),
         ((-5, stamp(50), [0.0, 0.0, 0.0], None), "invalid_stamp"),
         ((1.5e18, stamp(50), [0.0, 0.0, 0.0], None), "invalid_stamp"),
     ],
@@ -420,7 +420,7 @@ def test_closure_older_than_odometry_buffer_rejected():
 @pytest.mark.parametrize(
     ("stamp_ns", "pose", "reason"),
     [
-        (0, [0.0, 0.0, 0.0], "invalid_stamp"),
+        (0, [0.0, 0.0, 0.0], "zero_stamp"),
         (stamp(100), [np.nan, 0.0, 0.0], "nonfinite_pose"),
         (stamp(100), [1.0, 2.0], "malformed_pose"),
         (stamp(59), [0.0, 0.0, 0.0], "duplicate_stamp"),
