@@ -123,9 +123,10 @@ class CholmodCholesky:
 
     def solve(self, rhs: FloatArray) -> FloatArray:
         """Forward/back substitution; returns a new ``(n,)`` array."""
-        rhs_matrix = cvxopt.matrix(np.array(rhs, dtype=np.float64).reshape(-1, 1))
+        rhs_matrix = cvxopt.matrix(np.ascontiguousarray(rhs, dtype=np.float64))
         cholmod.solve(self._factor, rhs_matrix)
-        return np.frombuffer(rhs_matrix, dtype=np.float64).copy()
+        # A view of the solved cvxopt buffer; the array keeps it alive.
+        return np.frombuffer(rhs_matrix, dtype=np.float64)
 
 
 class ScipyCholesky:
