@@ -6,7 +6,7 @@ messages for the node and rosbags messages for bags.
 """
 
 from msg_adapters.bulk import PoseArrays, odometry_arrays, pose_with_covariance_arrays
-from msg_adapters.cdr import encode_path_cdr
+from msg_adapters.cdr import decode_odometry_cdr, encode_path_cdr
 from msg_adapters.construct import field_class, make, set_rosbags_typestore
 from msg_adapters.conversions import (
     NS_PER_SEC,
@@ -30,6 +30,7 @@ from msg_adapters.inputs import (
     loop_closure_from_msg,
     normalize_frame_id,
     odometry_from_msg,
+    odometry_sample,
     parse_stamp_id,
     pose_prior_from_msg,
 )
@@ -67,6 +68,7 @@ __all__ = [
     "build_pose_with_covariance",
     "build_tf_message",
     "build_transform",
+    "decode_odometry_cdr",
     "encode_path_cdr",
     "field_class",
     "fill_pose",
@@ -79,6 +81,7 @@ __all__ = [
     "ns_to_sec_nanosec",
     "odometry_arrays",
     "odometry_from_msg",
+    "odometry_sample",
     "parse_stamp_id",
     "planar_block",
     "planar_covariance",

@@ -1,18 +1,30 @@
-"""Vectorized CDR encoding of ``nav_msgs/Path`` for publishing raw bytes.
+"""CDR without message objects: encode ``nav_msgs/Path``, decode ``nav_msgs/Odometry``.
 
 A Path of N poses built as Python message objects costs about N * 15 us plus
-serialization; this writes the same bytes from numpy arrays directly (a
-publisher accepts raw serialized bytes, and so does a bag writer). The layout
-is plain little-endian CDR (XCDR1) as Fast DDS and rosbags produce it; a test
-checks byte equality with both.
+serialization; ``encode_path_cdr`` writes the same bytes from numpy arrays
+directly (a publisher accepts raw serialized bytes, and so does a bag writer).
+Deserializing an Odometry into rclpy objects costs about 45 us, more than the
+back end spends on it; ``decode_odometry_cdr`` reads the few fields the node
+needs from a raw subscription's bytes in a few microseconds. The layout is
+plain CDR (XCDR1) as Fast DDS and rosbags produce it; tests check both
+directions against rclpy and rosbags.
 """
 
 from __future__ import annotations
 
+import math
+import struct
+
 import numpy as np
 from numpy.typing import ArrayLike
 
-from msg_adapters.conversions import NS_PER_SEC, ns_to_sec_nanosec
+from msg_adapters.conversions import (
+    NS_PER_SEC,
+    AdapterError,
+    ns_to_sec_nanosec,
+    quaternion_msg_to_yaw,
+)
+from msg_adapters.inputs import OdometrySample, normalize_frame_id, odometry_sample
 
 # Encapsulation header: CDR, little endian, no options.
 _CDR_LE_HEADER = b"\x00\x01\x00\x00"
@@ -103,3 +115,71 @@ def encode_path_cdr(
         payload += _elements(frame, secs[:1], nanosecs[:1], pose7[:1], start)
         payload += _elements(frame, secs[1:], nanosecs[1:], pose7[1:], len(payload))
     return _CDR_LE_HEADER + bytes(payload)
+
+
+class _Quaternion:
+    """The four numbers ``quaternion_msg_to_yaw`` reads, without a message object."""
+
+    __slots__ = ("w", "x", "y", "z")
+
+    def __init__(self, x: float, y: float, z: float, w: float) -> None:
+        self.x, self.y, self.z, self.w = x, y, z, w
+
+
+def _cdr_text(data: bytes, offset: int, end: str, field: str) -> tuple[str, int]:
+    """A CDR string at ``offset`` (4-aligned length incl. NUL); returns text and next offset."""
+    (length,) = struct.unpack_from(end + "I", data, offset)
+    start, stop = offset + 4, offset + 4 + length
+    if length == 0 or stop > len(data):
+        raise AdapterError(f"malformed CDR: {field} length {length}", "malformed_cdr")
+    return data[start : stop - 1].decode("utf-8", "replace"), stop
+
+
+def decode_odometry_cdr(data: bytes, with_covariance: bool = True) -> OdometrySample:
+    """Decode the fields of a serialized ``nav_msgs/Odometry`` the back end uses.
+
+    Args:
+        data: serialized message with its 4-byte encapsulation header (what a
+            raw subscription delivers or a bag stores).
+        with_covariance: False skips the covariance (``cov_xyt`` None,
+            ``cov_problem`` ""), for covariance modes that do not read it.
+
+    Returns:
+        The same OdometrySample as ``odometry_from_msg`` of the decoded message.
+
+    Raises:
+        AdapterError: truncated or malformed bytes (``malformed_cdr``), or the
+            checks of ``odometry_from_msg``.
+    """
+    data = bytes(data)
+    try:
+        # Encapsulation 0x0001 is little endian, 0x0000 big endian (byte 1, bit 0).
+        end = "<" if data[1] & 1 else ">"
+        sec, nanosec = struct.unpack_from(end + "iI", data, 4)
+        frame_id, offset = _cdr_text(data, 12, end, "frame_id")
+        offset += -(offset - 4) % 4
+        child_frame_id, offset = _cdr_text(data, offset, end, "child_frame_id")
+        offset += -(offset - 4) % 8  # doubles are 8-aligned relative to the payload
+        values = struct.unpack_from(end + "43d", data, offset)
+    except (struct.error, IndexError) as exc:
+        raise AdapterError(f"malformed CDR: {exc}", "malformed_cdr") from exc
+    x, y = values[0], values[1]
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise AdapterError("position is not finite", "non_finite")
+    yaw = quaternion_msg_to_yaw(_Quaternion(*values[3:7]))
+    if not with_covariance:
+        return OdometrySample(
+            sec * NS_PER_SEC + nanosec,
+            np.array([x, y, yaw]),
+            None,
+            normalize_frame_id(frame_id),
+            normalize_frame_id(child_frame_id),
+            "",
+        )
+    return odometry_sample(
+        sec * NS_PER_SEC + nanosec,
+        np.array([x, y, yaw]),
+        np.array(values[7:43]),
+        frame_id,
+        child_frame_id,
+    )

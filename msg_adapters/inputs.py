@@ -74,8 +74,28 @@ def odometry_from_msg(msg: Any) -> OdometrySample:
     Raises:
         AdapterError: non-finite pose or zero quaternion.
     """
-    pose_xyt = pose_msg_to_xyt(msg.pose.pose)
-    block = planar_block(msg.pose.covariance)
+    return odometry_sample(
+        stamp_to_ns(msg.header.stamp),
+        pose_msg_to_xyt(msg.pose.pose),
+        msg.pose.covariance,
+        msg.header.frame_id,
+        msg.child_frame_id,
+    )
+
+
+def odometry_sample(
+    stamp_ns: int, pose_xyt: FloatArray, covariance36: Any, frame_id: str, child_frame_id: str
+) -> OdometrySample:
+    """OdometrySample of decoded fields (shared by the message and the CDR decoders).
+
+    Args:
+        stamp_ns: header stamp.
+        pose_xyt: ``(3,)`` validated planar pose.
+        covariance36: ``(36,)`` row-major pose covariance.
+        frame_id: header frame.
+        child_frame_id: child frame.
+    """
+    block = planar_block(covariance36)
     cov: FloatArray | None = None
     problem = covariance_problem(block)
     if not problem and is_unknown_covariance(block):
@@ -83,11 +103,11 @@ def odometry_from_msg(msg: Any) -> OdometrySample:
     elif not problem:
         cov = 0.5 * (block + block.T)
     return OdometrySample(
-        stamp_ns=stamp_to_ns(msg.header.stamp),
+        stamp_ns=stamp_ns,
         pose_xyt=pose_xyt,
         cov_xyt=cov,
-        frame_id=normalize_frame_id(msg.header.frame_id),
-        child_frame_id=normalize_frame_id(msg.child_frame_id),
+        frame_id=normalize_frame_id(frame_id),
+        child_frame_id=normalize_frame_id(child_frame_id),
         cov_problem=problem,
     )
 

@@ -134,6 +134,7 @@ class PoseGraphNode(Node):
             QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
             callback_group=self._ingest_group,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+            raw=True,  # decoded by msg_adapters.decode_odometry_cdr, 5x cheaper
         )
         stamped_qos = QoSProfile(
             depth=max(100, cfg.loop_queue_size), reliability=ReliabilityPolicy.RELIABLE
@@ -219,7 +220,7 @@ class PoseGraphNode(Node):
         self._input_rejects[kind][error.code] += 1
         self._warn_input(f"{kind}:{error.code}", f"dropped message on {topic}: {error.reason}")
 
-    def _on_odometry(self, msg: Odometry) -> None:
+    def _on_odometry(self, msg: bytes) -> None:
         """Ingest one message, then whatever else already waits on the subscription.
 
         Each executor dispatch costs a few hundred microseconds in rclpy, more
@@ -234,9 +235,13 @@ class PoseGraphNode(Node):
             self._ingest_odometry(pending)
         self._after_input()
 
-    def _ingest_odometry(self, msg: Odometry) -> None:
+    def _ingest_odometry(self, msg: bytes) -> None:
+        """One serialized odometry message into the back end (bad ones counted, dropped)."""
         try:
-            sample = ma.odometry_from_msg(msg)
+            # Only the message covariance mode reads the covariance.
+            sample = ma.decode_odometry_cdr(
+                msg, with_covariance=self._config.covariance_mode == "message"
+            )
         except ma.AdapterError as exc:
             self._drop_input(ODOMETRY, self._config.odom_topic, exc)
             return
@@ -436,8 +441,10 @@ def main(args: list[str] | None = None) -> int:
         exit_code = 1
     finally:
         if executor is not None:
-            executor.shutdown()
+            # spin() has returned, so nothing new is dispatched: let running
+            # callbacks finish first, then release the executor's resources.
             wait_for_callbacks(executor, SHUTDOWN_WAIT_SEC)
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -105,11 +105,17 @@ class RosEnv:
 
     def close(self) -> None:
         """Stop spinning, destroy the nodes, shut the context down."""
-        self.executor.shutdown(timeout_sec=30.0)
-        wait_for_callbacks(self.executor, 30.0)
-        if self._spinner is not None:
+        if self._spinner is None:
+            # Nothing dispatches while this thread is here: drain, then shut down
+            # (shutting down first destroys the guard condition that callbacks
+            # still running want to trigger).
+            wait_for_callbacks(self.executor, 30.0)
+            self.executor.shutdown(timeout_sec=30.0)
+        else:
+            self.executor.shutdown(timeout_sec=30.0)
             self.context.try_shutdown()
             self._spinner.join(timeout=30.0)
+            wait_for_callbacks(self.executor, 30.0)
         for node in self.nodes:
             node.destroy_node()
         self.context.try_shutdown()

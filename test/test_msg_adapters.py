@@ -436,3 +436,70 @@ def test_adapters_do_not_import_rclpy() -> None:
 
     code = "import sys, msg_adapters; sys.exit(1 if 'rclpy' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+frame_names = st.text(alphabet="abcdefghijklmnopqrstuvwxyz_/0123456789", max_size=12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(min_value=1, max_value=MAX_STAMP_NS),
+    st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-3.14, 3.14)),
+    frame_names,
+    frame_names,
+    st.booleans(),
+)
+def test_decode_odometry_cdr_matches_message_path(stamp, pose, frame, child, with_cov) -> None:
+    from rclpy.serialization import serialize_message
+
+    cov36 = ma.planar_to_covariance36(np.diag([0.1, 0.2, 0.3])) if with_cov else None
+    msg = odometry_msg(rclpy_types(), stamp, np.array(pose), cov36, frame=frame)
+    msg.child_frame_id = child
+    msg.twist.twist.linear.x = 7.0  # ignored, but must not shift anything
+    expected = ma.odometry_from_msg(msg)
+    got = ma.decode_odometry_cdr(serialize_message(msg))
+    assert (got.stamp_ns, got.frame_id, got.child_frame_id, got.cov_problem) == (
+        expected.stamp_ns,
+        expected.frame_id,
+        expected.child_frame_id,
+        expected.cov_problem,
+    )
+    np.testing.assert_array_equal(got.pose_xyt, expected.pose_xyt)
+    if with_cov:
+        np.testing.assert_array_equal(got.cov_xyt, expected.cov_xyt)
+    else:
+        assert got.cov_xyt is None
+    lean = ma.decode_odometry_cdr(serialize_message(msg), with_covariance=False)
+    assert lean.cov_xyt is None and lean.cov_problem == "" and lean.stamp_ns == stamp
+    np.testing.assert_array_equal(lean.pose_xyt, expected.pose_xyt)
+
+
+def test_decode_odometry_cdr_big_endian_and_bag_bytes() -> None:
+    msg = odometry_msg(rosbags_types(), 123_456_789_012, [1.5, -2.5, 0.7], frame="odom")
+    for little_endian in (True, False):
+        data = bytes(
+            TYPESTORE.serialize_cdr(msg, "nav_msgs/msg/Odometry", little_endian=little_endian)
+        )
+        got = ma.decode_odometry_cdr(data)
+        assert got.stamp_ns == 123_456_789_012 and got.frame_id == "odom"
+        np.testing.assert_allclose(got.pose_xyt, [1.5, -2.5, 0.7], atol=1e-12)
+
+
+@pytest.mark.parametrize("cut", [3, 10, 20, 60, 200])
+def test_decode_odometry_cdr_truncated(cut: int) -> None:
+    from rclpy.serialization import serialize_message
+
+    data = serialize_message(odometry_msg(rclpy_types(), 5, [0.0, 0.0, 0.0]))
+    with pytest.raises(ma.AdapterError) as info:
+        ma.decode_odometry_cdr(data[:cut])
+    assert info.value.code == "malformed_cdr"
+
+
+def test_decode_odometry_cdr_validates_like_messages() -> None:
+    from rclpy.serialization import serialize_message
+
+    msg = odometry_msg(rclpy_types(), 5, [0.0, 0.0, 0.0])
+    msg.pose.pose.orientation.w = 0.0
+    with pytest.raises(ma.AdapterError) as info:
+        ma.decode_odometry_cdr(serialize_message(msg))
+    assert info.value.code == "zero_quaternion"
