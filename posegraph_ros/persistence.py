@@ -172,5 +172,8 @@ def read_save(path: str | Path) -> tuple[PoseGraph, dict[str, Any]]:
         raise PersistenceError(f"{side}: unsupported save version {record.get('version')!r}")
     if not isinstance(record.get("graph"), dict):
         raise PersistenceError(f"{side}: no graph record")
-    graph = graph_from_dict(record.pop("graph"))
+    try:
+        graph = graph_from_dict(record.pop("graph"))
+    except PersistenceError as exc:
+        raise PersistenceError(f"{side}: {exc}") from exc
     return graph, record

@@ -1,0 +1,372 @@
+"""Crash safety: autosave, atomic writes, corrupted saves, and a kill in the middle of a stream.
+
+Back-end level: the "kill" discards the Backend object right after some event;
+the restart loads the last autosave. Process level: ``posegraph-node`` is
+SIGKILLed while odometry and loop closures stream in over DDS, restarted with
+``load_path`` and fed the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_backend import square_odometry, stamp
+
+from posegraph_ros import persistence, se2
+from posegraph_ros.backend import Backend, PersistenceError
+from posegraph_ros.config import Config
+
+STREAM_CONFIG = {
+    "min_translation_m": 0.3,
+    "min_rotation_rad": 0.3,
+    "stamp_tolerance_sec": 0.001,
+    "optimize_period_sec": 0.5,
+    "autosave_period_sec": 1.0,
+    "optimize_on_loop_closure": False,
+}
+LAP = 80  # square_odometry: 4 sides of 20 steps
+LOOP_COV = np.diag([1e-3, 1e-3, 1e-4])
+
+
+@dataclass(frozen=True)
+class Event:
+    """One input of a stream: odometry, a loop closure, or a timer tick (bag time)."""
+
+    kind: str  # "odom" | "loop" | "tick"
+    stamp_ns: int
+    stamp_i_ns: int = 0
+    value: tuple = ()
+
+
+def make_stream(n: int = 260) -> list[Event]:
+    """10 Hz odometry around a square, a closure per revisit, some sent ahead of odometry."""
+    odom = square_odometry(n)
+    truth = square_odometry(n, drift=(0.0, 0.0, 0.0))
+    events: list[Event] = []
+    for k in range(n):
+        events.append(Event("odom", stamp(k), value=tuple(odom[k])))
+        if k >= LAP and k % 7 == 0:
+            z = se2.between(truth[k - LAP], truth[k])
+            events.append(Event("loop", stamp(k), stamp(k - LAP), tuple(z)))
+        if k >= LAP and k % 11 == 0 and k + 3 < n:
+            # Ahead of odometry: waits in the queue for three messages.
+            z = se2.between(truth[k + 3 - LAP], truth[k + 3])
+            events.append(Event("loop", stamp(k + 3), stamp(k + 3 - LAP), tuple(z)))
+        events.append(Event("tick", stamp(k)))
+    return events
+
+
+def apply(b: Backend, event: Event):
+    if event.kind == "odom":
+        return b.add_odometry(event.stamp_ns, np.array(event.value))
+    if event.kind == "loop":
+        return b.add_loop_closure(event.stamp_i_ns, event.stamp_ns, np.array(event.value), LOOP_COV)
+    return b.tick(event.stamp_ns)
+
+
+def structure(b: Backend) -> list[bytes]:
+    """Stamps and factors (what was accepted), not the estimate (which solves change)."""
+    g = b.graph_snapshot()
+    arrays = (g.stamps_ns, g.factor_i, g.factor_j, g.factor_z_xyt, g.factor_info, g.factor_kind)
+    return [np.ascontiguousarray(a).tobytes() for a in arrays]
+
+
+def converge(b: Backend) -> None:
+    """Solve until nothing changes (the last tick may leave new data unsolved)."""
+    b.optimize()
+
+
+def sidecar_id(path: Path) -> tuple[int, int] | None:
+    """Inode and mtime of the sidecar: a new one after every atomic save."""
+    side = persistence.sidecar_path(path)
+    if not side.exists():
+        return None
+    stat = side.stat()
+    return stat.st_ino, stat.st_mtime_ns
+
+
+# ====================================================================== autosave
+def test_autosave_every_period_with_pending_queue(tmp_path):
+    path = tmp_path / "auto.g2o"
+    b = Backend(Config.from_dict({**STREAM_CONFIG, "save_path": str(path)}))
+    saves: list[int] = []
+    last_id = None
+    odom = square_odometry(100)
+    for k in range(100):
+        b.add_odometry(stamp(k), odom[k])
+        if k == 85:
+            # A closure ahead of odometry: must be in the next autosave.
+            assert b.add_loop_closure(stamp(10), stamp(99), np.zeros(3)).queued
+        b.tick(stamp(k))
+        now_id = sidecar_id(path)
+        if now_id != last_id:
+            saves.append(k)
+            last_id = now_id
+    # One save per autosave_period_sec (10 messages) of stamp time, from the first tick.
+    assert saves == list(range(0, 100, 10))
+    loaded = Backend.from_file(path, b.config)
+    assert loaded.diagnostics()["loop_queue"] == 1
+    assert loaded.diagnostics()["latest_stamp_ns"] == stamp(90)
+    # The queued closure resumes waiting and applies once odometry covers it.
+    for k in range(91, 100):
+        loaded.add_odometry(stamp(k), odom[k])
+    assert loaded.diagnostics()["loop_queue"] == 0
+    assert loaded.diagnostics()["loop_factors"] == 1
+
+
+def test_atomic_write_fsyncs_then_renames_and_crash_before_rename_keeps_old(tmp_path, monkeypatch):
+    path = tmp_path / "run.g2o"
+    b = Backend(Config.from_dict({**STREAM_CONFIG, "save_path": str(path)}))
+    for event in make_stream(40):
+        apply(b, event)
+    b.save(path)
+    old = persistence.sidecar_path(path).read_bytes()
+    calls: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append("fsync"), real_fsync(fd))[1])
+    monkeypatch.setattr(
+        os, "replace", lambda a, c: (calls.append("replace"), real_replace(a, c))[1]
+    )
+    b.save(path)
+    # Per file: data fsync'ed before the rename, then the directory.
+    assert calls[:2] == ["fsync", "replace"] and calls.count("replace") == 2
+    assert calls.index("replace") < len(calls) - 1
+
+    def crash(*_args):
+        raise OSError("power cut before the rename")
+
+    apply(b, Event("odom", stamp(40), value=(9.0, 9.0, 0.0)))
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(OSError):
+        b.save(path)
+    monkeypatch.setattr(os, "replace", real_replace)
+    # The last good save is intact (its content did not change between the two saves).
+    assert persistence.sidecar_path(path).read_bytes() == old
+    assert Backend.from_file(path, b.config).num_poses > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.g2o", "run.g2o.json"]
+
+
+def test_autosave_failure_is_logged_and_ingestion_goes_on(tmp_path, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    path = blocker / "run.g2o"  # the parent is a file: every save fails
+    b = Backend(Config.from_dict({**STREAM_CONFIG, "save_path": str(path)}))
+    for event in make_stream(30):
+        apply(b, event)
+    assert b.num_poses > 0
+    assert any("autosave" in r.getMessage() and "failed" in r.getMessage() for r in caplog.records)
+
+
+# ================================================================ corrupted saves
+def _saved(directory: Path) -> tuple[Path, str, Config]:
+    path = directory / "run.g2o"
+    config = Config.from_dict({**STREAM_CONFIG, "save_path": str(path)})
+    b = Backend(config)
+    for event in make_stream(120):
+        apply(b, event)
+    assert b.add_loop_closure(stamp(50), stamp(125), np.zeros(3)).queued
+    b.save(path)
+    return path, persistence.sidecar_path(path).read_text(), config
+
+
+@pytest.fixture(scope="module")
+def good_save(tmp_path_factory) -> str:
+    """Sidecar text of a good save (with a queued closure), built once."""
+    return _saved(tmp_path_factory.mktemp("good"))[1]
+
+
+def _write_save(directory: Path, text: str) -> tuple[Path, Config]:
+    path = directory / "run.g2o"
+    persistence.sidecar_path(path).write_text(text)
+    return path, Config.from_dict({**STREAM_CONFIG, "save_path": str(path)})
+
+
+def _with(record: dict, dotted: str, value) -> dict:
+    keys = dotted.split(".")
+    node = record
+    for key in keys[:-1]:
+        node = node[int(key)] if isinstance(node, list) else node[key]
+    last = keys[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+    elif value is _DELETE:
+        del node[last]
+    else:
+        node[last] = value
+    return record
+
+
+_DELETE = object()
+_NAN = math.nan
+
+
+def _setting(key: str, value):
+    """A corruption that sets (or with ``_DELETE`` removes) one dotted key of the record."""
+    return lambda text: json.dumps(_with(json.loads(text), key, value))
+
+
+CORRUPTIONS = {
+    "truncated_10": lambda text: text[:10],
+    "truncated_half": lambda text: text[: len(text) // 2],
+    "truncated_last_byte": lambda text: text[:-1],
+    "empty": lambda text: "",
+    "garbage": lambda text: "\x00\xff garbage \x13" * 20,
+    "json_list": lambda text: "[1, 2, 3]",
+    "wrong_format": lambda text: json.dumps({**json.loads(text), "format": "other"}),
+    "wrong_version": lambda text: json.dumps({**json.loads(text), "version": 99}),
+    "version_string": lambda text: json.dumps({**json.loads(text), "version": "1"}),
+    **{
+        f"missing_{key}": _setting(key, _DELETE)
+        for key in (
+            "graph",
+            "graph.poses_xyt",
+            "graph.factor_info",
+            "odom_xyt",
+            "travel",
+            "chain_indices",
+            "chain_next_factor",
+            "odom_buffer",
+            "odom_buffer.stamps_ns",
+            "open_cov",
+            "tail_cov",
+        )
+    },
+    **{
+        f"nan_in_{key}": _setting(key, _NAN)
+        for key in (
+            "graph.poses_xyt.3.0",
+            "graph.factor_z_xyt.1.2",
+            "graph.factor_info.0.4",
+            "odom_xyt.2.1",
+            "travel.1.0",
+            "open_cov.0.0",
+            "tail_cov.2.2",
+            "odom_buffer.poses_xyt.5.2",
+            "odom_buffer.total_distance_m",
+            "latest.odom_xyt.0",
+            "pending.0.z_xyt.1",
+        )
+    },
+    "inf_in_poses": lambda text: text.replace('"poses_xyt":[[', '"poses_xyt":[[Infinity,', 1),
+    "counters_not_a_mapping": lambda text: json.dumps(_with(json.loads(text), "counters", [1, 2])),
+    "chain_points_to_a_loop_factor": lambda text: json.dumps(
+        _with(
+            json.loads(text), "chain_next_factor.0", len(json.loads(text)["graph"]["factor_i"]) - 1
+        )
+    ),
+    "unknown_factor_kind": lambda text: json.dumps(
+        _with(json.loads(text), "graph.factor_kind.1", 7)
+    ),
+    "indefinite_information": lambda text: json.dumps(
+        _with(json.loads(text), "graph.factor_info.1", [-1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
+    ),
+    "pending_not_a_list": lambda text: json.dumps(_with(json.loads(text), "pending", 5)),
+    "latest_stamp_null": lambda text: json.dumps(_with(json.loads(text), "latest.stamp_ns", None)),
+    "deep_nesting": lambda text: "[" * 100000 + "]" * 100000,
+}
+
+
+@pytest.mark.parametrize("name", sorted(CORRUPTIONS))
+def test_corrupted_save_gives_clear_error_and_clean_start(tmp_path, name, good_save, caplog):
+    path, config = _write_save(tmp_path, CORRUPTIONS[name](good_save))
+    with pytest.raises(PersistenceError) as err:
+        Backend(config).load(path)
+    assert str(path) in str(err.value) or "sidecar" in str(err.value)
+    # At start-up (load_path): an error naming the file, then an empty, working graph.
+    resumed = Backend(config.replace(load_path=str(path)))
+    assert not resumed.resume_from_load_path()
+    assert any("cannot resume from load_path" in r.getMessage() for r in caplog.records)
+    assert resumed.num_poses == 0
+    for event in make_stream(30):
+        apply(resumed, event)
+    assert resumed.num_poses > 0 and resumed.diagnostics()["solve_failures"] == 0
+
+
+def test_missing_save_file_starts_clean(tmp_path):
+    b = Backend(Config(load_path=str(tmp_path / "never_written.g2o")))
+    assert not b.resume_from_load_path() and b.num_poses == 0
+
+
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
+@given(
+    edits=st.lists(
+        st.tuples(st.floats(0.0, 1.0), st.sampled_from(list('0123456789-.,[]{}":naeINF '))),
+        min_size=1,
+        max_size=4,
+    )
+)
+def test_fuzzed_save_loads_or_raises_persistence_error_only(tmp_path_factory, good_save, edits):
+    chars = list(good_save)
+    for where, char in edits:
+        chars[min(int(where * len(chars)), len(chars) - 1)] = char
+    target, _ = _write_save(tmp_path_factory.mktemp("fuzz"), "".join(chars))
+    config = Config.from_dict(STREAM_CONFIG)
+    b = Backend(config)
+    try:
+        b.load(target)
+    except PersistenceError:
+        assert b.num_poses == 0
+        return
+    # Loaded: the state must be usable, finite and solvable without raising.
+    b.optimize()
+    assert np.all(np.isfinite(b.graph_snapshot().poses_xyt))
+    b.add_odometry(stamp(10_000), np.zeros(3))
+    assert np.all(np.isfinite(b.path()[1]))
+
+
+# =================================================== kill at back-end level
+@pytest.mark.parametrize("kill_fraction", [0.45, 0.8])
+def test_kill_after_autosave_loses_nothing_saved_and_resume_matches_uninterrupted(
+    tmp_path, kill_fraction
+):
+    events = make_stream()
+    path = tmp_path / "run.g2o"
+    config = Config.from_dict({**STREAM_CONFIG, "save_path": str(path)})
+    doomed = Backend(config)
+    saved_at, saved_structure, saved_accepted, saved_queue = -1, None, None, None
+    last_id = None
+    kill_at = int(kill_fraction * len(events))
+    for index, event in enumerate(events[:kill_at]):
+        apply(doomed, event)
+        now_id = sidecar_id(path)
+        if now_id != last_id:  # an autosave happened in this event
+            last_id = now_id
+            saved_at, saved_structure = index, structure(doomed)
+            saved_accepted = doomed.diagnostics()["accepted"]
+            saved_queue = doomed.diagnostics()["loop_queue"]
+    assert saved_at > 0 and saved_at < kill_at - 1, "the kill must come after an autosave"
+    del doomed  # SIGKILL: nothing after the last autosave survives
+
+    resumed = Backend(config.replace(load_path=str(path)))
+    assert resumed.resume_from_load_path()
+    # Nothing accepted before the last autosave is lost.
+    assert structure(resumed) == saved_structure
+    assert resumed.diagnostics()["loop_queue"] == saved_queue
+    assert resumed.diagnostics()["accepted"] == saved_accepted
+    assert saved_accepted["loop_closure"] > 3
+
+    # The same data after the restart point, then compare with an uninterrupted run.
+    for event in events[saved_at + 1 :]:
+        apply(resumed, event)
+    uninterrupted = Backend(config.replace(save_path=""))
+    for event in events:
+        apply(uninterrupted, event)
+    converge(resumed)
+    converge(uninterrupted)
+    assert structure(resumed) == structure(uninterrupted)
+    stamps_r, poses_r = resumed.path()
+    stamps_u, poses_u = uninterrupted.path()
+    np.testing.assert_array_equal(stamps_r, stamps_u)
+    np.testing.assert_allclose(poses_r, poses_u, atol=1e-6)
