@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
 import msg_adapters as ma
@@ -586,6 +587,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap) or ROS 1 .bag")
     p.add_argument("--params", help="ROS 2 parameter file (the /** section included)")
+    p.add_argument(
+        "-p",
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="set one parameter after --params (repeatable; VALUE read as YAML)",
+    )
     p.add_argument("--out", help="output directory (default: ./replay_out/<bag name>)")
     p.add_argument("--odom-topic", help="odometry topic (default: the odom_topic parameter)")
     p.add_argument(
@@ -628,6 +637,25 @@ def _bag_name(bag: Path) -> str:
     return resolved.stem if resolved.is_file() else resolved.name
 
 
+def parse_param_overrides(entries: Sequence[str]) -> dict[str, Any]:
+    """``["name:=value", ...]`` (``=`` also accepted) -> ``{name: value}``, values as YAML.
+
+    Raises:
+        ReplayError: an entry without a name or a separator, or a value YAML cannot read.
+    """
+    out: dict[str, Any] = {}
+    for entry in entries:
+        sep = ":=" if ":=" in entry else "="
+        name, found, text = entry.partition(sep)
+        if not found or not name.strip():
+            raise ReplayError(f"-p {entry!r}: expected NAME:=VALUE")
+        try:
+            out[name.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ReplayError(f"-p {entry!r}: cannot read the value: {exc}") from None
+    return out
+
+
 def options_from_args(args: argparse.Namespace) -> ReplayOptions:
     """Options of parsed arguments.
 
@@ -636,6 +664,8 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
     """
     try:
         config = Config.from_yaml(args.params) if args.params else Config()
+        if args.param:
+            config = config.replace(**parse_param_overrides(args.param))
     except ConfigError as exc:
         raise ReplayError(str(exc)) from None
     if args.duration is not None and not args.duration > 0:

@@ -162,6 +162,39 @@ def test_simulated_false_closures_need_the_robust_kernel(tmp_path, kernel):
         assert opt > odo
 
 
+@needs_bag("live_sim")
+def test_live_recorded_bag_replays_to_the_recorded_path(tmp_path):
+    bag = BAGS / "live_sim"
+    report = run_replay(
+        bag,
+        tmp_path,
+        "--params",
+        str(REPO_ROOT / "config" / "posegraph.yaml"),
+        "-p",
+        "robust_kernel:=cauchy",
+        "--gt-topic",
+        "/ground_truth",
+        "--no-output-bag",
+        "--no-plot",
+    )
+    assert report["parameters"]["robust_kernel"] == "cauchy"
+    stamps, optimized = trajectory_io.read_tum_xyt(tmp_path / "trajectory.tum")
+    with AnyReader([bag]) as reader:
+        (conn,) = [c for c in reader.connections if c.topic == PATH_TOPIC]
+        *_, (_, _, data) = reader.messages(connections=[conn])
+        recorded = reader.deserialize(data, conn.msgtype)
+    rec_stamps = np.array([ma.stamp_to_ns(p.header.stamp) for p in recorded.poses])
+    rec_xyt = np.array([ma.pose_msg_to_xyt(p.pose) for p in recorded.poses])
+    # README: the same keyframe stamps as the last recorded Path, poses within 1 mm
+    # and 1 mrad; ATE 0.105 m against the odometry's 0.554 m.
+    k = len(stamps)
+    np.testing.assert_array_equal(rec_stamps[:k], stamps)
+    assert np.abs(rec_xyt[:k, :2] - optimized[:, :2]).max() < 1e-3
+    assert yaw_diff(rec_xyt[:k, 2], optimized[:, 2]).max() < 1e-3
+    m = report["metrics"]
+    assert m["odometry"]["ate"]["rmse"] / m["optimized"]["ate"]["rmse"] > 5.0
+
+
 @needs_bag("ardrone")
 def test_ardrone_velocity_only_odometry_is_reported_not_fatal(tmp_path, capsys):
     report = run_replay(BAGS / "ardrone", tmp_path, "--odom-topic", ARDRONE_ODOM)
@@ -432,6 +465,8 @@ def _error_case_args(case: str, tmp: Path) -> list[str]:
         "ground truth absent": [bag, "--gt-topic", "/nope"],
         "params file missing": [bag, "--params", str(tmp / "none.yaml")],
         "bad duration": [bag, "--duration", "-1"],
+        "override without separator": [bag, "-p", "robust_kernel"],
+        "unknown override": [bag, "-p", "no_such_parameter:=1"],
     }[case]
 
 
@@ -444,6 +479,8 @@ def _error_case_args(case: str, tmp: Path) -> list[str]:
         ("ground truth absent", "ground-truth topic /nope"),
         ("params file missing", "cannot read parameter file"),
         ("bad duration", "--duration"),
+        ("override without separator", "expected NAME:=VALUE"),
+        ("unknown override", "unknown parameter 'no_such_parameter'"),
     ],
 )
 def test_cli_errors_exit_2_with_a_clear_message(tmp_path, capsys, case, message):
