@@ -24,6 +24,8 @@ Methods (``--methods``, comma separated):
 
 * ``batch:<kernel>:<init>``: one solve of the whole graph with the kernel,
   started from ``odometry`` or ``chordal`` (built on the corrupted graph).
+* ``init:<init>``: no solve, the initialization itself (to see how much the
+  false closures corrupt e.g. ``chordal``).
 * ``online:<kernel>[:gate]``: the way the node meets the data: poses arrive
   in windows of ``--window`` poses; each window's odometry is chained from
   the last estimate, its closures (by newer pose) are optionally chi2-gated
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import statistics
 import sys
 import time
@@ -67,8 +70,10 @@ DEFAULT_METHODS = (
     "batch:cauchy:odometry",
     "batch:dcs:odometry",
     "batch:dcs:chordal",
+    "online:cauchy",
     "online:dcs",
     "online:none:gate",
+    "online:cauchy:gate",
     "online:dcs:gate",
 )
 WEIGHT_THRESHOLD = 0.1
@@ -302,8 +307,13 @@ def run_online(
 
 
 def run_method(problem: Problem, method: str, settings: BenchSettings) -> MethodOutcome:
-    """Dispatch a method spec ``batch:<kernel>:<init>`` or ``online:<kernel>[:gate]``."""
+    """Run one method: ``batch:<kernel>:<init>``, ``init:<init>`` or ``online:<kernel>[:gate]``."""
     parts = method.split(":")
+    if parts[0] == "init":
+        start = time.perf_counter()
+        poses = initialization.initialize(problem.graph, parts[1])
+        no_rejections = np.zeros(problem.graph.num_factors, dtype=bool)
+        return MethodOutcome(poses, no_rejections, 0, time.perf_counter() - start)
     kernel = parts[1]
     scale = settings.scales.get(kernel, DEFAULT_SCALES[kernel])
     if parts[0] == "batch":
@@ -315,6 +325,12 @@ def run_method(problem: Problem, method: str, settings: BenchSettings) -> Method
 def validate_method(method: str) -> None:
     """Raise ValueError for a malformed method spec."""
     parts = method.split(":")
+    if parts[0] == "init":
+        if len(parts) != 2 or parts[1] not in initialization.INIT_METHODS:
+            raise ValueError(
+                f"bad method {method!r}: use init:<{'|'.join(initialization.INIT_METHODS)}>"
+            )
+        return
     ok = len(parts) >= 2 and parts[1] in DEFAULT_SCALES
     if ok and parts[0] == "batch":
         ok = len(parts) == 3 and parts[2] in initialization.INIT_METHODS
@@ -502,6 +518,8 @@ def _settings_from_args(argv: list[str] | None) -> tuple[BenchSettings, str | No
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m posegraph_ros.bench_robust``."""
+    # Pose 0 holds the gauge on purpose here; the solver's notice about it is noise.
+    logging.getLogger("posegraph_ros.solver").setLevel(logging.ERROR)
     try:
         settings, json_path = _settings_from_args(argv)
     except ValueError as err:

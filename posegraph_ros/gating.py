@@ -192,12 +192,20 @@ def mahalanobis_chi2(e: FloatArray, info_xyt: FloatArray, cov_poses: FloatArray)
         & np.isfinite(info_xyt).all(axis=(1, 2))
         & np.isfinite(cov_poses).all(axis=(1, 2))
     )
-    for k in np.flatnonzero(finite):
-        try:
-            total = np.linalg.inv(info_xyt[k]) + cov_poses[k]
-            out[k] = float(e[k] @ np.linalg.solve(total, e[k]))
-        except np.linalg.LinAlgError:
-            continue  # a singular information matrix: leave it rejected
+    # A singular information matrix (or total covariance) leaves its candidate at inf.
+    finite &= np.linalg.det(info_xyt) > 0.0
+    k = np.flatnonzero(finite)
+    if k.size == 0:
+        return out
+    total = np.linalg.inv(info_xyt[k]) + cov_poses[k]
+    try:
+        out[k] = np.einsum("ki,ki->k", e[k], np.linalg.solve(total, e[k][:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:
+        for row, kk in enumerate(k):  # rare: find the singular one(s) individually
+            try:
+                out[kk] = float(e[kk] @ np.linalg.solve(total[row], e[kk]))
+            except np.linalg.LinAlgError:
+                continue
     return out
 
 

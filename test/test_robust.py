@@ -286,6 +286,10 @@ def test_gate_rejects_bad_indices_and_non_finite_input(solved_sim) -> None:
         graph, poses, 0, 30, np.array([np.nan, 0.0, 0.0]), info, 10.0
     )
     assert not accepted and chi2 == np.inf
+    accepted, chi2 = gating.gate_loop_closure(
+        graph, poses, 0, 30, np.zeros(3), np.zeros((3, 3)), 10.0
+    )
+    assert not accepted and chi2 == np.inf
 
 
 def test_gate_without_pose_covariance_falls_back_to_the_measurement() -> None:
@@ -329,7 +333,7 @@ def test_benchmark_runs_and_prints_a_table(capsys) -> None:
             "--fractions",
             "0.3",
             "--methods",
-            "batch:none:odometry,online:cauchy:gate",
+            "init:chordal,batch:none:odometry,online:cauchy:gate",
             "--window",
             "100",
         ]
@@ -337,10 +341,11 @@ def test_benchmark_runs_and_prints_a_table(capsys) -> None:
     out = capsys.readouterr().out
     assert code == 0
     rows = [line for line in out.splitlines() if line.startswith("| manhattan")]
-    assert len(rows) == 2 and "online:cauchy:gate" in rows[1]
+    assert len(rows) == 3 and "online:cauchy:gate" in rows[2]
 
 
 def test_benchmark_rejects_a_bad_method() -> None:
     assert bench_robust.main(["--methods", "batch:dcs"]) == 2
+    assert bench_robust.main(["--methods", "init:magic"]) == 2
     with pytest.raises(ValueError):
         bench_robust.validate_method("online:tukey")
