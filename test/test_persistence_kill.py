@@ -11,6 +11,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,7 +84,9 @@ def structure(b: Backend) -> list[bytes]:
 
 def converge(b: Backend) -> None:
     """Solve until nothing changes (the last tick may leave new data unsolved)."""
-    b.optimize()
+    for _ in range(5):
+        if b.optimize() is None:
+            return
 
 
 def sidecar_id(path: Path) -> tuple[int, int] | None:
@@ -370,3 +375,211 @@ def test_kill_after_autosave_loses_nothing_saved_and_resume_matches_uninterrupte
     stamps_u, poses_u = uninterrupted.path()
     np.testing.assert_array_equal(stamps_r, stamps_u)
     np.testing.assert_allclose(poses_r, poses_u, atol=1e-6)
+
+
+# ====================================================== kill at process level
+NODE_SCRIPT = Path(sys.executable).parent / "posegraph-node"
+PROCESS_PARAMS = {
+    "min_translation_m": 0.0,  # every message a keyframe: the graph is fixed by the data
+    "min_rotation_rad": 0.0,
+    "covariance_mode": "fixed",
+    "optimize_period_sec": 0.2,
+    "autosave_period_sec": 0.4,
+    "optimize_on_loop_closure": False,
+}
+N_PROCESS = 240
+KILL_AFTER = 150
+SEND_PERIOD_SEC = 0.01
+
+
+def _node_command() -> list[str]:
+    """The console script when installed, else the same ``main()`` run as a module."""
+    if NODE_SCRIPT.exists():
+        return [str(NODE_SCRIPT)]
+    return [sys.executable, "-m", "posegraph_ros.node"]
+
+
+def _start_node(domain_id: int, params: dict) -> subprocess.Popen:
+    from rclpy_helpers import FASTDDS_PROFILE, REPO_ROOT
+
+    env = {
+        **os.environ,
+        "ROS_DOMAIN_ID": str(domain_id),
+        "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
+    args = [arg for name, value in params.items() for arg in ("-p", f"{name}:={value}")]
+    return subprocess.Popen(
+        [*_node_command(), "--ros-args", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _process_stream() -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray]]]:
+    """Stamps and odometry of a drifting walk, closures (k - LAP, k) at revisits."""
+    odom = square_odometry(N_PROCESS)
+    truth = square_odometry(N_PROCESS, drift=(0.0, 0.0, 0.0))
+    stamps = np.array([stamp(k) for k in range(N_PROCESS)], dtype=np.int64)
+    loops = [(k - LAP, k, se2.between(truth[k - LAP], truth[k])) for k in range(LAP, N_PROCESS, 9)]
+    return stamps, odom, loops
+
+
+def _saved_record(path: Path) -> dict:
+    return json.loads(persistence.sidecar_path(path).read_text())
+
+
+def _loop_pairs(record: dict) -> set[tuple[int, int]]:
+    graph = record["graph"]
+    stamps = graph["stamps_ns"]
+    return {
+        (stamps[i], stamps[j])
+        for i, j, kind in zip(
+            graph["factor_i"], graph["factor_j"], graph["factor_kind"], strict=True
+        )
+        if kind == 1
+    }
+
+
+def _stop(proc: subprocess.Popen, sig: int) -> str:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(tmp_path):
+    pytest.importorskip("rclpy", reason="the node process needs rclpy")
+    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, path_arrays
+    from std_srvs.srv import Trigger
+
+    import msg_adapters as ma
+
+    save = tmp_path / "run.g2o"
+    params = {**PROCESS_PARAMS, "save_path": str(save)}
+    stamps, odom, loops = _process_stream()
+    loops_at = {j: (i, j, z) for i, j, z in loops}
+    domain = next_domain_id()
+
+    def loop_msg(i: int, j: int, z: np.ndarray):
+        return ma.loop_closure_to_msg(Odometry, int(stamps[i]), int(stamps[j]), z, LOOP_COV)
+
+    with RosEnv(domain_id=domain) as env:
+        driver = env.node("driver")
+        odom_pub = driver.create_publisher(Odometry, "/odom", 100)
+        loop_pub = driver.create_publisher(Odometry, "/loop_closures", 100)
+        path_inbox = Inbox(driver, PathMsg, "/posegraph_node/path", LATCHED)
+
+        # ---- first run, killed mid-stream
+        proc = _start_node(domain, params)
+        try:
+            assert env.spin_until(
+                lambda: odom_pub.get_subscription_count() and loop_pub.get_subscription_count(),
+                30.0,
+            ), "posegraph-node not discovered"
+            for k in range(KILL_AFTER):
+                odom_pub.publish(odometry(int(stamps[k]), odom[k]))
+                if k in loops_at:
+                    loop_pub.publish(loop_msg(*loops_at[k]))
+                env.spin_for(SEND_PERIOD_SEC)
+            env.spin_for(0.5)  # at least one autosave after the last message
+        finally:
+            first_out = _stop(proc, signal.SIGKILL)
+        assert proc.returncode == -signal.SIGKILL, first_out
+        record = _saved_record(save)
+        restart_ns = record["latest"]["stamp_ns"]
+        restart = int(np.searchsorted(stamps, restart_ns))
+        assert stamps[restart] == restart_ns and restart > 0
+        # Nothing accepted before the autosave is lost: every odometry message up to
+        # the restart point is a pose; every saved closure is one that was sent.
+        assert record["graph"]["stamps_ns"] == stamps[: restart + 1].tolist()
+        saved_loops = _loop_pairs(record)
+        sent = {(int(stamps[i]), int(stamps[j])) for i, j, _ in loops if j <= KILL_AFTER - 1}
+        assert saved_loops <= sent
+        assert {p for p in sent if p[1] < restart_ns - 500_000_000} <= saved_loops
+
+        # ---- restart from the save, then the data after the restart point
+        path_inbox.messages.clear()  # only the restarted node's paths count from here
+        proc = _start_node(domain, {**params, "load_path": str(save)})
+        try:
+            assert env.spin_until(
+                lambda: path_inbox.last is not None and len(path_inbox.last.poses) == restart + 1,
+                30.0,
+            ), "the restarted node did not publish the resumed path"
+            # The killed node's reader lingers in discovery until its lease expires, so
+            # matching cannot be read off the publisher: repeat the first message until
+            # the node has it (the repeats are dropped as duplicate stamps).
+            first = restart + 1
+
+            def has_first() -> bool:
+                return path_inbox.last is not None and len(path_inbox.last.poses) > first
+
+            for _ in range(100):
+                odom_pub.publish(odometry(int(stamps[first]), odom[first]))
+                if env.spin_until(has_first, 0.2):
+                    break
+            assert has_first(), "the restarted node does not receive odometry"
+            if first in loops_at:
+                loop_pub.publish(loop_msg(*loops_at[first]))
+            for k in range(first + 1, N_PROCESS):
+                odom_pub.publish(odometry(int(stamps[k]), odom[k]))
+                if k in loops_at:
+                    loop_pub.publish(loop_msg(*loops_at[k]))
+                env.spin_for(SEND_PERIOD_SEC)
+            for i, j, z in loops:
+                if (
+                    restart_ns >= int(stamps[j])
+                    and (int(stamps[i]), int(stamps[j])) not in saved_loops
+                ):
+                    loop_pub.publish(loop_msg(i, j, z))  # sent after the autosave: lost, resent
+            client = driver.create_client(Trigger, "/posegraph_node/optimize")
+            assert env.spin_until(
+                lambda: path_inbox.last is not None and len(path_inbox.last.poses) == N_PROCESS,
+                20.0,
+            )
+            env.spin_for(0.5)  # let the last closures arrive before the final solve
+            response = env.call(client, Trigger.Request(), 30.0)
+            assert response.success, response.message
+            expected = _uninterrupted_path(stamps, odom, loops)
+
+            def final_path_matches() -> bool:
+                got = path_inbox.last
+                return got is not None and np.allclose(path_arrays(got)[1], expected, atol=1e-6)
+
+            env.spin_until(final_path_matches, 10.0)
+            got_stamps, got_poses = path_arrays(path_inbox.last)
+        finally:
+            second_out = _stop(proc, signal.SIGINT)
+    assert got_stamps.tolist() == stamps.tolist()
+    np.testing.assert_allclose(got_poses, expected, atol=1e-6, err_msg=second_out[-2000:])
+
+
+def _uninterrupted_path(stamps, odom, loops) -> np.ndarray:
+    """The Path of one uninterrupted back end fed the same data, solved to convergence."""
+    from posegraph_ros.solver import Solver, SolverOptions
+
+    config = Config.from_dict(
+        {k: v for k, v in PROCESS_PARAMS.items() if k not in ("autosave_period_sec",)}
+    )
+    b = Backend(config)
+    loops_at = {j: (i, j, z) for i, j, z in loops}
+    for k, stamp_ns in enumerate(stamps):
+        assert b.add_odometry(int(stamp_ns), odom[k]).accepted
+        if k in loops_at:
+            i, j, z = loops_at[k]
+            assert b.add_loop_closure(int(stamps[i]), int(stamps[j]), z, LOOP_COV).accepted
+    graph = b.graph_snapshot()
+    tight = SolverOptions(max_iterations=200, rel_chi2_tol=1e-15, step_tol=1e-13)
+    solved = Solver(tight).solve(graph).poses_xyt
+    order = np.argsort(graph.stamps_ns)
+    return solved[order]
