@@ -412,6 +412,9 @@ def test_read_only_parameter_refused_and_valid_change_applied(env) -> None:
     (result,) = node.set_parameters([Parameter("min_translation_m", value=0.9)])
     assert result.successful
     assert node.backend.config.min_translation_m == 0.9
+    (result,) = node.set_parameters([Parameter("optimize_period_sec", value=0.5)])
+    assert result.successful
+    assert node._timer.timer_period_ns == 500_000_000  # the timer follows the parameter
 
 
 def test_invalid_startup_parameter_names_it(env) -> None:
