@@ -452,9 +452,9 @@ def run(settings: BenchSettings, out: TextIO | None = None) -> list[Row]:
 
 def _header() -> str:
     return (
-        "| dataset | false | method | #false | RMSE m | % of odom RMSE | false rejected % "
+        "| dataset | false | method | #false | RMSE m | odom RMSE m | % of odom | false rejected % "
         "| true kept % | precision % | iters | time s | target |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
 
 
@@ -463,7 +463,8 @@ def _format(row: Row) -> str:
     precision = "-" if np.isnan(s.precision) else f"{100 * s.precision:.1f}"
     return (
         f"| {row.dataset} | {100 * row.fraction:.0f}% | {row.method} | {row.false_closures} "
-        f"| {s.rmse_m:.4g} | {100 * s.rmse_ratio:.2f} | {100 * s.false_rejected:.1f} "
+        f"| {s.rmse_m:.4g} | {s.odometry_rmse_m:.4g} | {100 * s.rmse_ratio:.2f} "
+        f"| {100 * s.false_rejected:.1f} "
         f"| {100 * s.true_kept:.1f} | {precision} | {s.iterations} | {s.time_s:.2f} "
         f"| {'yes' if s.meets_target() else 'no'} |"
     )
