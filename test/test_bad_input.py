@@ -470,3 +470,33 @@ def test_node_drops_counts_and_keeps_graph(ros_node, kind, case):
     assert got == 1, d["rejected"]
     assert graph_arrays(node.backend) == before
     assert "odometry" in d["received"]  # diagnostics carry the per-kind counters
+
+
+def test_node_publishes_per_reason_counters_on_diagnostics(ros_node):
+    """Runs last in this module: it moves the node's odometry far ahead."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy_helpers import Inbox
+    from std_srvs.srv import Trigger
+
+    env, node, pubs = ros_node
+    driver = env.nodes[-1]
+    inbox = Inbox(driver, DiagnosticArray, "/diagnostics")
+    client = driver.create_client(Trigger, "posegraph_node/optimize")
+    pubs["odometry"].publish(odom_msg("rclpy", 0, NEXT_POSE))  # zero stamp: dropped
+    later = stamp(1000)
+    pubs["odometry"].publish(odom_msg("rclpy", later, NEXT_POSE))
+    assert env.spin_until(lambda: node.backend.latest_pose()[0] == later)
+    assert env.call(client, Trigger.Request()).success
+
+    def counters() -> dict[str, str]:
+        found: dict[str, str] = {}
+        for msg in list(inbox.messages):
+            for status in msg.status:
+                found.update({kv.key: kv.value for kv in status.values})
+        return found
+
+    assert env.spin_until(lambda: "rejected.odometry.zero_stamp" in counters(), 10.0)
+    values = counters()
+    assert int(values["rejected.odometry.zero_stamp"]) >= 1
+    # The gap before the last message is reported there too.
+    assert int(values["time_events.odom_gap"]) >= 1
