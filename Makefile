@@ -9,7 +9,7 @@ DEPS_STAMP := $(VENV)/.deps-installed
 
 $(DEPS_STAMP): requirements.txt constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade "pip==26.3" "setuptools==84.2.1" "wheel==0.48.0"
+	$(PY) -m pip install --quiet --upgrade "pip==26.3" "setuptools==79.0.1" "wheel==0.48.0"
 	$(PY) -m pip install --quiet -r requirements.txt -c constraints.txt
 	bash tools/gen_tf2_msgs.sh $(VENV)
 	touch $@
