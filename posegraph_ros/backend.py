@@ -1248,6 +1248,8 @@ class Backend:
                 "received": dict(self._received),
                 "accepted": dict(self._accepted),
                 "rejected": {k: dict(v) for k, v in self._rejected.items()},
+                "adjusted": {k: dict(v) for k, v in self._adjusted.items()},
+                "time_events": dict(self._time_events),
             },
             "parameters": self._config.to_dict(),
         }
@@ -1293,6 +1295,10 @@ class Backend:
             self._rejected = defaultdict(
                 Counter, {k: Counter(v) for k, v in counters["rejected"].items()}
             )
+            self._adjusted = defaultdict(
+                Counter, {k: Counter(v) for k, v in counters["adjusted"].items()}
+            )
+            self._time_events = Counter(counters["time_events"])
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
 
@@ -1360,7 +1366,7 @@ def _finite(name: str, values: Any, shape: tuple[int, ...]) -> FloatArray:
 
 
 def _counters(d: Any) -> dict[str, Any]:
-    """Saved counters as ``{received, accepted, rejected}`` of str -> int."""
+    """Saved counters (``received``, ``accepted``, ``rejected``, ...) of str -> int."""
     if d is None:
         d = {}
 
@@ -1371,6 +1377,8 @@ def _counters(d: Any) -> dict[str, Any]:
         "received": flat(d.get("received", {})),
         "accepted": flat(d.get("accepted", {})),
         "rejected": {str(k): flat(v) for k, v in dict(d.get("rejected", {})).items()},
+        "adjusted": {str(k): flat(v) for k, v in dict(d.get("adjusted", {})).items()},
+        "time_events": flat(d.get("time_events", {})),
     }
 
 

@@ -170,6 +170,23 @@ def test_autosave_failure_is_logged_and_ingestion_goes_on(tmp_path, caplog):
     assert any("autosave" in r.getMessage() and "failed" in r.getMessage() for r in caplog.records)
 
 
+def test_save_keeps_every_counter_and_gap_across_resume(tmp_path):
+    path = tmp_path / "run.g2o"
+    b = Backend(Config.from_dict({**STREAM_CONFIG, "save_path": str(path)}))
+    odom = square_odometry(80)
+    for k in [*range(30), *range(60, 80)]:  # a 3 s gap
+        b.add_odometry(stamp(k), odom[k])
+    b.add_odometry(0, np.zeros(3))  # zero stamp: dropped
+    b.add_loop_closure(stamp(2), stamp(70), np.zeros(3), np.zeros((3, 3)))  # default covariance
+    b.save(path)
+    loaded = Backend.from_file(path, b.config)
+    for key in ("received", "accepted", "rejected", "adjusted", "time_events"):
+        assert loaded.diagnostics()[key] == b.diagnostics()[key], key
+    assert loaded.diagnostics()["time_events"] == {"odom_gap": 1}
+    # A closure inside the gap stays refused after the resume.
+    assert loaded.add_loop_closure(stamp(45), stamp(75), np.zeros(3)).reason == "in_odom_gap"
+
+
 # ================================================================ corrupted saves
 def _saved(directory: Path) -> tuple[Path, str, Config]:
     path = directory / "run.g2o"
