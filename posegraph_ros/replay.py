@@ -22,7 +22,7 @@ import shutil
 import sys
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,12 @@ LOOP_CLOSURE = "loop_closure"
 POSE_PRIOR = "pose_prior"
 GROUND_TRUTH = "ground_truth"
 ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH)
+ROLE_TYPES: dict[str, tuple[str, ...]] = {
+    ODOMETRY: (bags.ODOMETRY,),
+    LOOP_CLOSURE: (bags.ODOMETRY,),
+    POSE_PRIOR: (bags.POSE_WITH_COVARIANCE_STAMPED,),
+    GROUND_TRUTH: (bags.ODOMETRY, bags.POSE_WITH_COVARIANCE_STAMPED),
+}
 
 TRAJECTORY_FILE = "trajectory.tum"
 ODOMETRY_FILE = "odometry.tum"
@@ -67,6 +73,10 @@ _LOG = logging.getLogger("posegraph_ros.replay")
 
 class ReplayError(Exception):
     """A usage problem or an unreadable bag (exit code 2)."""
+
+
+class _BagReadError(Exception):
+    """The bag failed to read part-way (its outputs hold what came before)."""
 
 
 @dataclass(frozen=True)
@@ -169,6 +179,7 @@ class ReplayResult:
         summary: the bag's index summary.
         output_counts: messages written per output-bag topic.
         warnings: user-facing warnings collected during the run.
+        read_error: why reading stopped early, None when the whole bag was read.
     """
 
     backend: Backend
@@ -186,6 +197,7 @@ class ReplayResult:
     summary: bags.BagSummary
     output_counts: dict[str, int]
     warnings: list[str]
+    read_error: str | None = None
 
     @property
     def stamps_ns(self) -> IntArray:
@@ -262,6 +274,7 @@ class _Replayer:
         self._last_live_ns: int | None = None
         self._published_version = -1
         self._logged_codes: set[tuple[str, str]] = set()
+        self.read_error: str | None = None
         # One topic may serve several roles (e.g. odometry also used as ground truth).
         self._roles: dict[str, list[str]] = {}
         for role in ROLES:
@@ -284,7 +297,7 @@ class _Replayer:
             out_path = opts.out_dir / OUTPUT_BAG_DIR
             self._out = OutputBag(out_path, self._cfg, markers=opts.markers).__enter__()
         try:
-            for item in bags.read_messages(opts.bag, list(self._roles)):
+            for item in self._messages():
                 t = item.log_time_ns
                 if stop_ns is not None and t > stop_ns:
                     break
@@ -298,6 +311,13 @@ class _Replayer:
                     self._feed(role, item.msg, t)
                 self._after_input(roles, t)
                 progress.update((t - start_ns) / span_ns, count)
+        except _BagReadError as exc:
+            self.read_error = str(exc)
+            self._warn(
+                f"bag unreadable after {count} messages (bag time {last_log} ns): {exc}; "
+                "the outputs hold what was read"
+            )
+        try:
             if count:
                 self._finish(last_log)
         finally:
@@ -306,6 +326,18 @@ class _Replayer:
                 self._out.close()
         wall = time.perf_counter() - started
         return self._result(count, first_log, last_log, wall)
+
+    def _messages(self) -> Iterator[bags.BagMessage]:
+        """The bag's messages on the replayed topics; a read failure becomes _BagReadError."""
+        messages = bags.read_messages(self._opts.bag, list(self._roles))
+        while True:
+            try:
+                item = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:  # corrupted chunk, bad compression, truncated record
+                raise _BagReadError(f"{type(exc).__name__}: {exc}") from exc
+            yield item
 
     def _advance_clock(self, t: int) -> None:
         """The node's clock reaches ``t``: jump watch, the optimize timer, its diagnostics."""
@@ -465,6 +497,7 @@ class _Replayer:
             summary=self._summary,
             output_counts=dict(self._out.counts) if self._out is not None else {},
             warnings=self.warnings,
+            read_error=self.read_error,
         )
 
     def _ground_truth_arrays(self) -> tuple[IntArray, FloatArray]:
@@ -517,7 +550,10 @@ def check_bag(bag: Path) -> bags.BagSummary:
 
 
 def _check_topics(options: ReplayOptions, summary: bags.BagSummary) -> None:
-    """Odometry and ground-truth topics must be in the bag; closures and priors may be absent."""
+    """Odometry and ground-truth topics must be in the bag; closures and priors may be absent.
+
+    Every topic present must have its role's message type.
+    """
     present = {absolute_topic(t) for t in summary.topics}
     listing = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(summary.topics.items()))
     odom = options.topics.get(ODOMETRY)
@@ -531,6 +567,14 @@ def _check_topics(options: ReplayOptions, summary: bags.BagSummary) -> None:
         raise ReplayError(
             f"ground-truth topic {gt} is not in bag {options.bag}; its topics: {listing}"
         )
+    types = {absolute_topic(t): info.msgtype for t, info in summary.topics.items()}
+    for role, allowed in ROLE_TYPES.items():
+        topic = options.topics.get(role)
+        if topic in types and types[topic] not in allowed:
+            raise ReplayError(
+                f"{role.replace('_', ' ')} topic {topic} has type {types[topic]}, "
+                f"expected {' or '.join(allowed)}"
+            )
 
 
 def _prepare_out_dir(out_dir: Path, output_bag: bool) -> None:
@@ -710,6 +754,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     report = write_outputs(options, result)
     print(report_mod.summary_text(report, options.out_dir))
+    if result.read_error is not None:
+        print(f"posegraph-replay: error: the bag is damaged: {result.read_error}", file=sys.stderr)
+        return EXIT_USAGE
     return EXIT_OK
 
 

@@ -148,6 +148,7 @@ def _bag_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]:
         "replayed_from_ns": result.first_log_ns,
         "replayed_until_ns": result.last_log_ns,
         "duration_limit_sec": options.duration_sec,
+        "read_error": result.read_error,
     }
 
 

@@ -466,6 +466,7 @@ def _error_case_args(case: str, tmp: Path) -> list[str]:
         "params file missing": [bag, "--params", str(tmp / "none.yaml")],
         "bad duration": [bag, "--duration", "-1"],
         "override without separator": [bag, "-p", "robust_kernel"],
+        "wrong topic type": [bag, "--loop-topic", "/pose_priors"],
         "unknown override": [bag, "-p", "no_such_parameter:=1"],
     }[case]
 
@@ -480,6 +481,7 @@ def _error_case_args(case: str, tmp: Path) -> list[str]:
         ("params file missing", "cannot read parameter file"),
         ("bad duration", "--duration"),
         ("override without separator", "expected NAME:=VALUE"),
+        ("wrong topic type", "loop closure topic /pose_priors has type geometry_msgs"),
         ("unknown override", "unknown parameter 'no_such_parameter'"),
     ],
 )
@@ -489,6 +491,29 @@ def test_cli_errors_exit_2_with_a_clear_message(tmp_path, capsys, case, message)
     err = capsys.readouterr().err
     assert "posegraph-replay: error:" in err
     assert message in err
+
+
+@needs_bag("turtlebot")
+def test_damaged_bag_keeps_what_was_read_and_exits_2(tmp_path, capsys):
+    import shutil
+
+    bag = tmp_path / "damaged"
+    shutil.copytree(BAGS / "turtlebot", bag)
+    (mcap_file,) = bag.glob("*.mcap")
+    data = bytearray(mcap_file.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 2000] = bytes(b ^ 0x5A for b in data[middle : middle + 2000])
+    mcap_file.write_bytes(bytes(data))
+    out = tmp_path / "out"
+    assert replay.main([str(bag), "--out", str(out), "--progress", "off", "--no-plot"]) == 2
+    assert "the bag is damaged" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["bag"]["read_error"]
+    assert 0 < report["bag"]["replayed_messages"] < report["bag"]["message_count"]
+    stamps, _ = trajectory_io.read_tum_xyt(out / "trajectory.tum")
+    assert len(stamps) == report["graph"]["poses"] > 0
+    with AnyReader([out / "output_bag"]) as reader:
+        assert reader.message_count > 0
 
 
 def test_bad_parameter_value_names_the_parameter(tmp_path, capsys):
