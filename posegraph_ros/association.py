@@ -51,6 +51,7 @@ MALFORMED_ID = "malformed_id"
 STAMP_ORDER = "stamp_order"
 MALFORMED_MESSAGE = "malformed_message"
 IN_ODOM_GAP = "in_odom_gap"
+OUT_OF_RANGE_POSE = "out_of_range_pose"
 
 # Inputs the back end repaired instead of dropping (diagnostics "adjusted").
 COVARIANCE_DEFAULT = "covariance_default"

@@ -46,6 +46,7 @@ from posegraph_ros.association import (
     ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
+    OUT_OF_RANGE_POSE,
     OUTSIDE_ODOM_BUFFER,
     POSE_PRIOR,
     QUEUE_FULL,
@@ -78,6 +79,9 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 _NAN3 = np.full(3, np.nan)
 _EVENTS_KEPT = 10000  # undrained decision events kept for the node's echoes
+# A coordinate beyond this (a million km) is a sensor fault; accepted, it would overflow
+# compositions to inf and leave a factor that no solve can ever use.
+MAX_COORDINATE_M = 1e9
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,8 @@ def _as_pose(value: Any) -> tuple[FloatArray | None, str]:
         return None, MALFORMED_POSE
     if not np.all(np.isfinite(pose)):
         return None, NONFINITE_POSE
+    if abs(pose[0]) > MAX_COORDINATE_M or abs(pose[1]) > MAX_COORDINATE_M:
+        return None, OUT_OF_RANGE_POSE
     pose = pose.copy()
     pose[2] = kf.wrap_scalar(float(pose[2]))
     return pose, ""

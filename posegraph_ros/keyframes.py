@@ -254,8 +254,8 @@ def _eigenvalues_above(cov: FloatArray, floor: float) -> bool:
     Positive leading minors (Sylvester) make it positive definite; then
     ``lambda_min >= det / lambda_max^2 >= det / trace^2``.
     """
-    a, b, c = cov[0, 0], cov[0, 1], cov[0, 2]
-    d, e, f = cov[1, 1], cov[1, 2], cov[2, 2]
+    # Python floats: faster than numpy scalars here, and overflow gives inf without a warning.
+    a, b, c, _, d, e, _, _, f = cov.ravel().tolist()
     minor2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     if a <= 0.0 or minor2 <= 0.0 or det <= 0.0:

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nav_msgs.msg import Odometry
 from rosbags.typesys import Stores, get_typestore
 from test_backend import square_odometry, stamp
@@ -163,6 +165,8 @@ ODOMETRY_CASES = [
     Case("roll", lambda f: tilted(odom_msg(f, NEXT, NEXT_POSE), roll=0.5), "not_planar"),
     Case("pitch", lambda f: tilted(odom_msg(f, NEXT, NEXT_POSE), pitch=-0.5), "not_planar"),
     Case("upside_down", lambda f: tilted(odom_msg(f, NEXT, NEXT_POSE), roll=math.pi), "not_planar"),
+    Case("huge_x", lambda f: with_position(odom_msg(f, NEXT, NEXT_POSE), 1e12, 0.0),
+         "out_of_range_pose"),
     Case("stamp_zero", lambda f: odom_msg(f, 0, NEXT_POSE), "zero_stamp"),
     Case("stamp_backwards", lambda f: odom_msg(f, stamp(55), NEXT_POSE), "stamp_not_increasing"),
     Case("duplicate_stamp", lambda f: odom_msg(f, stamp(59), NEXT_POSE), "duplicate_stamp"),
@@ -204,6 +208,8 @@ LOOP_CASES = [
          prepare=_send_original_loop),
     Case("nan_pose", lambda f: with_position(loop_msg(f, stamp(4), stamp(50)), math.nan, 0.0),
          "nonfinite_pose", "non_finite"),
+    Case("huge_y", lambda f: with_position(loop_msg(f, stamp(4), stamp(50)), 0.0, -1e300),
+         "out_of_range_pose"),
     Case("nan_covariance", lambda f: with_cov_entry(loop_msg(f, stamp(4), stamp(50)), 35, math.nan),
          "nonfinite_covariance", "bad_covariance"),
     Case("zero_quaternion", lambda f: set_quaternion(loop_msg(f, stamp(4), stamp(50)), 0, 0, 0, 0),
@@ -500,3 +506,69 @@ def test_node_publishes_per_reason_counters_on_diagnostics(ros_node):
     assert int(values["rejected.odometry.zero_stamp"]) >= 1
     # The gap before the last message is reported there too.
     assert int(values["time_events.odom_gap"]) >= 1
+
+
+# ========================================================================= fuzz
+_floats = st.one_of(
+    st.floats(-10.0, 10.0),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1e12, 0.0, 5e-324]),
+)
+_stamps = st.one_of(
+    st.integers(0, 400).map(lambda k: stamp(k / 4)),
+    st.sampled_from([0, -1, 1, 2**63 - 1]),
+)
+_covs = st.one_of(
+    st.none(),
+    st.lists(_floats, min_size=9, max_size=9).map(lambda v: np.array(v).reshape(3, 3)),
+    st.just(np.eye(2)),
+)
+_calls = st.one_of(
+    st.tuples(
+        st.just("odom"),
+        _stamps,
+        st.lists(_floats, min_size=3, max_size=3),
+        _covs,
+        st.one_of(st.none(), st.lists(_floats, min_size=4, max_size=4)),
+        st.sampled_from([None, "", "odom", "/odom", "map"]),
+    ),
+    st.tuples(st.just("loop"), _stamps, _stamps, st.lists(_floats, min_size=3, max_size=3), _covs),
+    st.tuples(st.just("prior"), _stamps, st.lists(_floats, min_size=3, max_size=3), _covs),
+    st.tuples(st.just("tick"), _stamps),
+    st.tuples(st.just("clock"), _stamps),
+    st.tuples(st.just("optimize")),
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    mode=st.sampled_from(["fixed", "motion_scaled", "message"]),
+    calls=st.lists(_calls, min_size=1, max_size=30),
+)
+def test_random_input_never_raises_and_estimate_stays_finite(mode, calls):
+    b = Backend(Config.from_dict({**BASE, "covariance_mode": mode, "max_odom_gap_sec": 5.0}))
+    # A valid start, so that later inputs meet a non-empty graph.
+    for k in range(8):
+        b.add_odometry(stamp(k), ODOM_POSES[k])
+    for call in calls:
+        op = call[0]
+        if op == "odom":
+            _, t, pose, cov, quat, frame = call
+            b.add_odometry(t, pose, cov, frame_id=frame, quaternion_xyzw=quat)
+        elif op == "loop":
+            b.add_loop_closure(call[1], call[2], call[3], call[4])
+        elif op == "prior":
+            b.add_pose_prior(call[1], call[2], call[3])
+        elif op == "tick":
+            b.tick(call[1])
+        elif op == "clock":
+            b.handle_clock(call[1])
+        else:
+            b.optimize()
+    b.optimize()
+    g = b.graph_snapshot()
+    assert np.all(np.isfinite(g.poses_xyt))
+    assert np.all(np.isfinite(g.factor_z_xyt)) and np.all(np.isfinite(g.factor_info))
+    assert np.all(np.isfinite(b.path()[1]))
+    assert np.all(np.isfinite(b.map_to_odom()))
+    latest = b.latest_pose()
+    assert latest is None or np.all(np.isfinite(latest[2]))
