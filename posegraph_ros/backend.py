@@ -1,8 +1,11 @@
 """The ROS-free back end: keyframes, stamp association, scheduling, persistence.
 
 One :class:`Backend` is driven the same way by the live node and by offline
-replay. Inputs are plain arrays with integer-nanosecond stamps; every input
-method returns a :class:`Status` and never raises on bad data. All methods are
+replay. Inputs are plain arrays with integer-nanosecond stamps (optionally with
+the message's frames and quaternion, checked by ``validation``), or whole
+messages (``add_*_msg``); every input method returns a :class:`Status` and
+never raises on bad data: a refused input is counted per reason
+(``diagnostics()["rejected"]``), logged (throttled) and leaves the graph as it was. All methods are
 thread-safe: one re-entrant lock guards the state, and :meth:`Backend.optimize`
 solves a snapshot outside it, so ingestion continues during a solve.
 
