@@ -80,8 +80,9 @@ def _draw(ax: Any, result: ReplayResult) -> None:
             LineCollection(
                 accepted,
                 colors="tab:green",
-                linewidths=0.5,
-                alpha=0.5,
+                linewidths=0.6,
+                alpha=0.6,
+                zorder=3,
                 label=f"loop closures accepted ({len(accepted)})",
             )
         )
@@ -92,7 +93,8 @@ def _draw(ax: Any, result: ReplayResult) -> None:
                 colors="tab:red",
                 linewidths=0.6,
                 linestyles="dashed",
-                alpha=0.7,
+                alpha=0.8,
+                zorder=4,
                 label=f"loop closures rejected ({len(rejected)})",
             )
         )
