@@ -9,8 +9,10 @@ posegraph_node:
     loop_closure_topic: "loop_closures"
     # absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)
     pose_prior_topic: "pose_priors"
-    # history depth of the odometry subscription
-    odom_qos_depth: 100
+    # history depth of the odometry subscription (a burst beyond it is lost)
+    odom_qos_depth: 1000
+    # history depth of the loop-closure and pose-prior subscriptions
+    loop_closure_qos_depth: 1000
     # reliability of the odometry subscription [reliable, best_effort]
     odom_qos_reliability: "reliable"
     # global frame of the Path and priors
@@ -79,7 +81,7 @@ posegraph_node:
     loop_queue_timeout_sec: 5.0
     # rejected closures kept for markers and diagnostics (count)
     rejected_history_size: 1000
-    # reject a new closure whose chi2 against the current estimate exceeds this; 0 = off
+    # reject a new closure whose Mahalanobis chi2 against the current estimate, with the joint pose uncertainty, exceeds this (3 dof: 16.27 keeps 99.9% of true ones); 0 = off
     loop_chi2_gate: 0.0
     # solve right away when a loop closure is accepted
     optimize_on_loop_closure: true

@@ -145,7 +145,8 @@ def decode_odometry_cdr(data: bytes, with_covariance: bool = True) -> OdometrySa
             ``cov_problem`` ""), for covariance modes that do not read it.
 
     Returns:
-        The same OdometrySample as ``odometry_from_msg`` of the decoded message.
+        The same OdometrySample as ``odometry_from_msg`` of the decoded message,
+        ``quaternion_xyzw`` included (so the back end can check planarity).
 
     Raises:
         AdapterError: truncated or malformed bytes (``malformed_cdr``), or the
@@ -166,7 +167,8 @@ def decode_odometry_cdr(data: bytes, with_covariance: bool = True) -> OdometrySa
     x, y = values[0], values[1]
     if not (math.isfinite(x) and math.isfinite(y)):
         raise AdapterError("position is not finite", "non_finite")
-    yaw = quaternion_msg_to_yaw(_Quaternion(*values[3:7]))
+    quaternion_xyzw = values[3:7]
+    yaw = quaternion_msg_to_yaw(_Quaternion(*quaternion_xyzw))
     if not with_covariance:
         return OdometrySample(
             sec * NS_PER_SEC + nanosec,
@@ -175,6 +177,7 @@ def decode_odometry_cdr(data: bytes, with_covariance: bool = True) -> OdometrySa
             normalize_frame_id(frame_id),
             normalize_frame_id(child_frame_id),
             "",
+            quaternion_xyzw,
         )
     return odometry_sample(
         sec * NS_PER_SEC + nanosec,
@@ -182,4 +185,5 @@ def decode_odometry_cdr(data: bytes, with_covariance: bool = True) -> OdometrySa
         np.array(values[7:43]),
         frame_id,
         child_frame_id,
+        quaternion_xyzw,
     )

@@ -36,6 +36,10 @@ class OdometrySample(NamedTuple):
 
     ``cov_xyt`` is None when the message gives none (all zero, or a diagonal
     entry <= 0) or a non-finite one; ``cov_problem`` then says which ("" if fine).
+    ``cov_block_xyt`` is the ``(3, 3)`` x, y, yaw block exactly as received (None
+    when the decoder skipped the covariance), for checks that count repairs.
+    ``quaternion_xyzw`` is the orientation as received, for the planarity and
+    unit-norm checks of the back end.
     """
 
     stamp_ns: int
@@ -44,6 +48,8 @@ class OdometrySample(NamedTuple):
     frame_id: str
     child_frame_id: str
     cov_problem: str
+    quaternion_xyzw: tuple[float, float, float, float] | None = None
+    cov_block_xyt: FloatArray | None = None
 
 
 class LoopClosure(NamedTuple):
@@ -74,17 +80,24 @@ def odometry_from_msg(msg: Any) -> OdometrySample:
     Raises:
         AdapterError: non-finite pose or zero quaternion.
     """
+    q = msg.pose.pose.orientation
     return odometry_sample(
         stamp_to_ns(msg.header.stamp),
         pose_msg_to_xyt(msg.pose.pose),
         msg.pose.covariance,
         msg.header.frame_id,
         msg.child_frame_id,
+        (float(q.x), float(q.y), float(q.z), float(q.w)),
     )
 
 
 def odometry_sample(
-    stamp_ns: int, pose_xyt: FloatArray, covariance36: Any, frame_id: str, child_frame_id: str
+    stamp_ns: int,
+    pose_xyt: FloatArray,
+    covariance36: Any,
+    frame_id: str,
+    child_frame_id: str,
+    quaternion_xyzw: tuple[float, float, float, float] | None = None,
 ) -> OdometrySample:
     """OdometrySample of decoded fields (shared by the message and the CDR decoders).
 
@@ -94,6 +107,7 @@ def odometry_sample(
         covariance36: ``(36,)`` row-major pose covariance.
         frame_id: header frame.
         child_frame_id: child frame.
+        quaternion_xyzw: orientation ``(x, y, z, w)`` as received.
     """
     block = planar_block(covariance36)
     cov: FloatArray | None = None
@@ -109,6 +123,8 @@ def odometry_sample(
         frame_id=normalize_frame_id(frame_id),
         child_frame_id=normalize_frame_id(child_frame_id),
         cov_problem=problem,
+        quaternion_xyzw=quaternion_xyzw,
+        cov_block_xyt=block,
     )
 
 

@@ -74,11 +74,14 @@ class Status:
         reason: ``"ok"``, ``"queued"`` (waiting for odometry; not yet accepted)
             or why it was rejected.
         keyframe: for odometry, True when the message became a keyframe.
+        decoded: False when a whole message could not be read into arrays
+            (malformed ids, NaN, bad bytes): there are no stamps to echo it by.
     """
 
     accepted: bool
     reason: str = OK
     keyframe: bool = False
+    decoded: bool = True
 
     @property
     def queued(self) -> bool:

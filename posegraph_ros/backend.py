@@ -248,6 +248,11 @@ class Backend:
         return self._config.optimize_on_loop_closure and self._loop_since_solve
 
     @property
+    def latest_odometry_stamp_ns(self) -> int | None:
+        """Stamp of the newest accepted odometry message (ns), None before any."""
+        return self._latest_stamp_ns
+
+    @property
     def num_poses(self) -> int:
         """Poses in the graph."""
         return self._graph.num_poses
@@ -731,6 +736,14 @@ class Backend:
         """
         return self._add_decoded(ODOMETRY, validation.decode_odometry(msg, self._config))
 
+    def add_odometry_cdr(self, data: bytes) -> Status:
+        """Ingest a serialized ``nav_msgs/Odometry`` (a raw subscription's bytes).
+
+        The same checks as :meth:`add_odometry_msg`, without building a message
+        object (what lets the node ingest thousands of messages per second).
+        """
+        return self._add_decoded(ODOMETRY, validation.decode_odometry_cdr(data, self._config))
+
     def add_loop_closure_msg(self, msg: Any) -> Status:
         """Ingest a loop closure in the ``nav_msgs/Odometry`` wire convention (DESIGN.md)."""
         return self._add_decoded(LOOP_CLOSURE, validation.decode_loop_closure(msg, self._config))
@@ -743,7 +756,8 @@ class Backend:
         if decoded.reason:
             with self._lock:
                 self._received[kind] += 1
-                return self._reject(kind, decoded.reason, decoded.detail)
+                status = self._reject(kind, decoded.reason, decoded.detail)
+            return dataclasses.replace(status, decoded=False)
         method = {
             ODOMETRY: self.add_odometry,
             LOOP_CLOSURE: self.add_loop_closure,
@@ -837,11 +851,8 @@ class Backend:
         info = kf.information_from_covariance(cov, z[2])
         gate = self._config.loop_chi2_gate
         if kind == LOOP_CLOSURE and gate > 0.0:
-            e = se2.edge_error(
-                self._map_pose_of(loc_i)[None], self._map_pose_of(loc_j)[None], z[None]
-            )[0]
-            chi2 = float(e @ info @ e)
-            if chi2 > gate:
+            chi2 = self._gate_chi2(loc_i, loc_j, z, info)
+            if not chi2 <= gate:  # NaN fails too
                 return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
         i = self._materialize(loc_i)
         if kind == LOOP_CLOSURE:
@@ -856,6 +867,39 @@ class Backend:
         self._accepted[kind] += 1
         self._events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
         return Status(True, OK)
+
+    def _gate_index(self, loc: _Location) -> int:
+        """Graph pose whose uncertainty stands for a state: itself, or the keyframe before it."""
+        if loc.kind == "pose":
+            return loc.index
+        return int(self._chain.indices[loc.chain_pos - 1])
+
+    def _gate_chi2(
+        self, loc_i: _Location, loc_j: _Location, z: FloatArray, info: FloatArray
+    ) -> float:
+        """Squared Mahalanobis distance of a candidate closure (``gating``), graph untouched.
+
+        The residual is taken at the states' map poses (interpolated ones
+        included); the pose uncertainty is the joint marginal of the graph
+        poses at the states, or of the keyframe before a state not yet in the
+        graph (its odometry since then is left out: a slightly stricter gate).
+        Without a usable marginal (singular information) only the closure's own
+        covariance counts, which is stricter as well.
+        """
+        # Imported here: gating pulls in scipy.stats, which only a gated back end needs.
+        from posegraph_ros import gating
+
+        poses_xyt = self._graph.poses_xyt
+        pair = np.array([[self._gate_index(loc_i)], [self._gate_index(loc_j)]])
+        try:
+            joint = gating.joint_marginals(self._graph, poses_xyt, pair[0], pair[1])
+        except (ArithmeticError, ValueError, RuntimeError):  # singular: see the docstring
+            joint = np.zeros((1, 6, 6))
+        states_xyt = np.stack([self._map_pose_of(loc_i), self._map_pose_of(loc_j)])
+        e, cov = gating.relative_residual_covariance(
+            states_xyt, np.array([0]), np.array([1]), z[None], joint
+        )
+        return float(gating.mahalanobis_chi2(e, info[None], cov)[0])
 
     def _enqueue(self, item: PendingInput) -> Status:
         """Queue an input whose stamps odometry has not reached yet."""
@@ -888,11 +932,29 @@ class Backend:
                 self._apply_stamped(item)
         self._expire_queue()
 
-    def _expire_queue(self) -> None:
+    def expire_queue(self, now_ns: int) -> int:
+        """Drop queued inputs that waited longer than ``loop_queue_timeout_sec``.
+
+        For a timer: without it, the queue only expires when odometry arrives.
+        ``now_ns`` must be in the clock of the stamps (the node converts its
+        clock); it also advances the stamp-time "now" used to queue new inputs.
+        A time <= 0 (sim time before the first /clock) is ignored.
+
+        Returns:
+            How many inputs expired (each rejected with ``queue_timeout``).
+        """
+        if now_ns <= 0:
+            return 0
+        with self._lock:
+            self._last_tick_ns = max(self._last_tick_ns or 0, int(now_ns))
+            return self._expire_queue()
+
+    def _expire_queue(self) -> int:
         if not len(self._queue):
-            return
+            return 0
         timeout_ns = int(self._config.loop_queue_timeout_sec * 1e9)
-        for item in self._queue.pop_expired(self._time_ref_ns(), timeout_ns):
+        expired = self._queue.pop_expired(self._time_ref_ns(), timeout_ns)
+        for item in expired:
             self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
             self._reject(
                 item.kind,
@@ -902,6 +964,7 @@ class Backend:
                 item.z_xyt,
                 item.cov_xyt,
             )
+        return len(expired)
 
     def pop_loop_events(self) -> list[LoopEvent]:
         """Decisions on loop closures and priors since the last call (for the echo topics)."""

@@ -89,7 +89,18 @@ class Config:
         read_only=True,
     )
     odom_qos_depth: int = _param(
-        100, "history depth of the odometry subscription", min=1, max=100000, read_only=True
+        1000,
+        "history depth of the odometry subscription (a burst beyond it is lost)",
+        min=1,
+        max=100000,
+        read_only=True,
+    )
+    loop_closure_qos_depth: int = _param(
+        1000,
+        "history depth of the loop-closure and pose-prior subscriptions",
+        min=1,
+        max=100000,
+        read_only=True,
     )
     odom_qos_reliability: str = _param(
         "reliable",
@@ -227,7 +238,8 @@ class Config:
     )
     loop_chi2_gate: float = _param(
         0.0,
-        "reject a new closure whose chi2 against the current estimate exceeds this; 0 = off",
+        "reject a new closure whose Mahalanobis chi2 against the current estimate, with the "
+        "joint pose uncertainty, exceeds this (3 dof: 16.27 keeps 99.9% of true ones); 0 = off",
         min=0.0,
         max=_BIG,
     )

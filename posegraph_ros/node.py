@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections import Counter, defaultdict
 from typing import Any
 
 import rclpy
@@ -24,7 +23,6 @@ from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.impl.rcutils_logger import RcutilsLogger
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -32,8 +30,6 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_srvs.srv import SetBool, Trigger
 
-import msg_adapters as ma
-from posegraph_ros.association import LOOP_CLOSURE, ODOMETRY, POSE_PRIOR
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import NODE_NAME, Config, ConfigError
 from posegraph_ros.node_outputs import NodeOutputs
@@ -89,8 +85,7 @@ class PoseGraphNode(Node):
 
         self._backend = Backend(self._config, logger=self.get_logger())
         self._paused = False
-        self._input_rejects: dict[str, Counter[str]] = defaultdict(Counter)
-        self._throttled_loggers: dict[str, RcutilsLogger] = {}
+        self._stamp_clock_offset_ns: int | None = None  # odometry stamp - node clock
         self._last_live_publish = -math.inf
         self._published_version = -1
 
@@ -137,7 +132,7 @@ class PoseGraphNode(Node):
             raw=True,  # decoded by msg_adapters.decode_odometry_cdr, 5x cheaper
         )
         stamped_qos = QoSProfile(
-            depth=max(100, cfg.loop_queue_size), reliability=ReliabilityPolicy.RELIABLE
+            depth=cfg.loop_closure_qos_depth, reliability=ReliabilityPolicy.RELIABLE
         )
         self.create_subscription(
             Odometry,
@@ -207,19 +202,6 @@ class PoseGraphNode(Node):
             self._timer = self._create_optimize_timer()
 
     # =============================================================== inputs
-    def _warn_input(self, key: str, message: str) -> None:
-        """Warning throttled per reason (rclpy throttles per logger object and call site)."""
-        logger = self._throttled_loggers.get(key)
-        if logger is None:
-            logger = get_logger(self.get_logger().name)
-            self._throttled_loggers[key] = logger
-        logger.warning(message, throttle_duration_sec=self._config.log_throttle_sec)
-
-    def _drop_input(self, kind: str, topic: str, error: ma.AdapterError) -> None:
-        """Count and log a message the adapters refused; it never reaches the back end."""
-        self._input_rejects[kind][error.code] += 1
-        self._warn_input(f"{kind}:{error.code}", f"dropped message on {topic}: {error.reason}")
-
     def _on_odometry(self, msg: bytes) -> None:
         """Ingest one message, then whatever else already waits on the subscription.
 
@@ -227,56 +209,36 @@ class PoseGraphNode(Node):
         than the ingestion itself; taking the queued messages here, in order, in
         the same callback, is what lets a burst go in at thousands per second.
         """
-        self._ingest_odometry(msg)
+        # Every check (and the count and log of what it drops) is the back end's.
+        self._backend.add_odometry_cdr(msg)
         for _ in range(ODOM_DRAIN_MAX):
             pending = take_pending(self._odom_subscription)
             if pending is None:
                 break
-            self._ingest_odometry(pending)
+            self._backend.add_odometry_cdr(pending)
+        self._note_stamp_clock()
         self._after_input()
 
-    def _ingest_odometry(self, msg: bytes) -> None:
-        """One serialized odometry message into the back end (bad ones counted, dropped)."""
-        try:
-            # Only the message covariance mode reads the covariance.
-            sample = ma.decode_odometry_cdr(
-                msg, with_covariance=self._config.covariance_mode == "message"
-            )
-        except ma.AdapterError as exc:
-            self._drop_input(ODOMETRY, self._config.odom_topic, exc)
-            return
-        cfg = self._config
-        if cfg.covariance_mode == "message" and sample.cov_problem:
-            self._warn_input(
-                "odometry:covariance",
-                f"odometry at {sample.stamp_ns} ns: {sample.cov_problem}; the default applies",
-            )
-        if sample.frame_id and sample.frame_id != cfg.odom_frame:
-            self._warn_input(
-                "odometry:frame",
-                f"odometry frame {sample.frame_id!r} is not odom_frame {cfg.odom_frame!r}",
-            )
-        self._backend.add_odometry(sample.stamp_ns, sample.pose_xyt, sample.cov_xyt)
+    def _note_stamp_clock(self) -> None:
+        """Remember how far the odometry stamps are from the node clock.
+
+        The queue timeout runs in stamp time; the timer converts the node clock
+        into it with this offset, so a waiting closure also expires while no
+        odometry arrives, whatever clock the stamps come from.
+        """
+        latest = self._backend.latest_odometry_stamp_ns
+        now_ns = self.get_clock().now().nanoseconds
+        if latest is not None and now_ns > 0:  # 0: sim time before the first /clock
+            self._stamp_clock_offset_ns = latest - now_ns
 
     def _on_loop_closure(self, msg: Odometry) -> None:
-        try:
-            closure = ma.loop_closure_from_msg(msg)
-        except ma.AdapterError as exc:
-            self._drop_input(LOOP_CLOSURE, self._config.loop_closure_topic, exc)
-            self._outputs.echo_rejected(msg)
-            return
-        self._backend.add_loop_closure(
-            closure.stamp_i_ns, closure.stamp_j_ns, closure.z_xyt, closure.cov_xyt
-        )
+        status = self._backend.add_loop_closure_msg(msg)
+        if not status.decoded:
+            self._outputs.echo_rejected(msg)  # no stamps to rebuild it from: as received
         self._after_input(force_events=True)
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
-        try:
-            prior = ma.pose_prior_from_msg(msg, self._config.map_frame)
-        except ma.AdapterError as exc:
-            self._drop_input(POSE_PRIOR, self._config.pose_prior_topic, exc)
-            return
-        self._backend.add_pose_prior(prior.stamp_ns, prior.pose_xyt, prior.cov_xyt)
+        self._backend.add_pose_prior_msg(msg)
         self._after_input(force_events=True)
 
     def _after_input(self, force_events: bool = False) -> None:
@@ -315,6 +277,9 @@ class PoseGraphNode(Node):
         now_ns = self.get_clock().now().nanoseconds
         if self._backend.handle_clock(now_ns):
             self._outputs.publish_empty_path(now_ns)
+        offset = self._stamp_clock_offset_ns
+        if offset is not None and now_ns > 0 and self._backend.expire_queue(now_ns + offset):
+            self._outputs.publish_loop_events(self._backend.pop_loop_events())
         if not self._paused:
             self._solve_and_publish()
         self._backend.maybe_autosave(now_ns)
@@ -328,6 +293,7 @@ class PoseGraphNode(Node):
         """A backwards jump of the node clock (a looping bag): let the back end reset."""
         now_ns = self.get_clock().now().nanoseconds
         before_ns = now_ns - jump.delta.nanoseconds
+        self._stamp_clock_offset_ns = None  # re-learnt from the next odometry
         self._backend.handle_clock(before_ns)
         if self._backend.handle_clock(now_ns):
             self._outputs.publish_empty_path(now_ns)
@@ -340,14 +306,8 @@ class PoseGraphNode(Node):
         self._publish_diagnostics()
 
     def diagnostics(self) -> dict[str, Any]:
-        """Back-end diagnostics plus the node's adapter-level rejections and state."""
+        """Back-end diagnostics (every input check and its counters are there) plus node state."""
         values = self._backend.diagnostics()
-        rejected = values.setdefault("rejected", {})
-        for kind, counts in self._input_rejects.items():
-            merged = Counter(rejected.get(kind, {}))
-            merged.update(counts)
-            rejected[kind] = dict(merged)
-        values["rejected_total"] = sum(sum(v.values()) for v in rejected.values())
         values["paused"] = self._paused
         return values
 

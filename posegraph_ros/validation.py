@@ -157,6 +157,7 @@ _ADAPTER_REASONS = {
     "malformed_id": MALFORMED_ID,
     "stamp_order": STAMP_ORDER,
     "wrong_frame": WRONG_FRAME,
+    "malformed_cdr": MALFORMED_MESSAGE,
 }
 # What reading a message with missing or mistyped fields can raise.
 _FIELD_ERRORS = (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError)
@@ -168,22 +169,43 @@ def _refused(exc: Exception) -> Decoded:
     return Decoded((), {}, MALFORMED_MESSAGE, f"unreadable message ({type(exc).__name__}: {exc})")
 
 
-def decode_odometry(msg: Any, config: Config) -> Decoded:
-    """``nav_msgs/Odometry`` (rclpy or rosbags) -> ``Backend.add_odometry`` arguments.
+def _odometry_args(sample: ma.OdometrySample, config: Config) -> Decoded:
+    """``Backend.add_odometry`` arguments of a decoded sample, frames and quaternion included.
 
-    In ``message`` covariance mode the raw planar block is passed on, so the
-    back end applies (and counts) its covariance policy.
+    In ``message`` covariance mode the planar block is passed on as received,
+    so the back end applies (and counts) its covariance policy.
     """
+    cov = sample.cov_block_xyt if config.covariance_mode == "message" else None
+    return Decoded(
+        (sample.stamp_ns, sample.pose_xyt, cov),
+        {
+            "frame_id": sample.frame_id,
+            "child_frame_id": sample.child_frame_id,
+            "quaternion_xyzw": sample.quaternion_xyzw,
+        },
+    )
+
+
+def decode_odometry(msg: Any, config: Config) -> Decoded:
+    """``nav_msgs/Odometry`` (rclpy or rosbags) -> ``Backend.add_odometry`` arguments."""
     try:
         sample = ma.odometry_from_msg(msg)
-        quaternion = orientation_xyzw(msg.pose.pose)
-        cov = ma.planar_block(msg.pose.covariance) if config.covariance_mode == "message" else None
-        frames = {"frame_id": str(msg.header.frame_id), "child_frame_id": str(msg.child_frame_id)}
     except _FIELD_ERRORS as exc:  # AdapterError is a ValueError
         return _refused(exc)
-    return Decoded(
-        (sample.stamp_ns, sample.pose_xyt, cov), {**frames, "quaternion_xyzw": quaternion}
-    )
+    return _odometry_args(sample, config)
+
+
+def decode_odometry_cdr(data: bytes, config: Config) -> Decoded:
+    """Serialized ``nav_msgs/Odometry`` (a raw subscription's bytes) -> ``add_odometry`` args.
+
+    The same checks and arguments as :func:`decode_odometry` of the decoded message;
+    the covariance is read only in ``message`` mode (the other modes ignore it).
+    """
+    try:
+        sample = ma.decode_odometry_cdr(data, with_covariance=config.covariance_mode == "message")
+    except _FIELD_ERRORS as exc:
+        return _refused(exc)
+    return _odometry_args(sample, config)
 
 
 def _equal_stamp_ids(msg: Any) -> bool:

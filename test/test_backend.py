@@ -342,6 +342,24 @@ def test_queued_closure_times_out_in_stamp_time():
     assert [e.reason for e in b.pop_loop_events()] == ["queue_timeout"]
 
 
+def test_expire_queue_drops_a_waiting_closure_without_odometry():
+    b = make(loop_queue_timeout_sec=2.0)
+    feed(b, square_odometry(20))
+    assert b.add_loop_closure(stamp(1), stamp(30), np.zeros(3)).queued  # queued at stamp(19)
+    assert b.expire_queue(0) == 0  # sim time before /clock: no time yet
+    assert b.expire_queue(stamp(19 + 20)) == 0  # exactly the timeout: still waiting
+    assert b.diagnostics()["loop_queue"] == 1
+    assert b.expire_queue(stamp(19 + 21)) == 1
+    d = b.diagnostics()
+    assert d["loop_queue"] == 0 and d["loop_factors"] == 0
+    assert d["rejected"]["loop_closure"] == {"queue_timeout": 1}
+    assert [e.reason for e in b.pop_loop_events()] == ["queue_timeout"]
+    # The stamp-time "now" moved on: a later closure waits from there.
+    assert b.add_loop_closure(stamp(2), stamp(50), np.zeros(3)).queued
+    assert b.expire_queue(stamp(19 + 21 + 20)) == 0
+    assert b.expire_queue(stamp(19 + 21 + 21)) == 1
+
+
 def test_future_beyond_timeout_and_queue_full_rejected():
     b = make(loop_queue_timeout_sec=1.0, loop_queue_size=2)
     feed(b, square_odometry(20))
@@ -734,3 +752,33 @@ def test_closure_given_newer_to_older_is_kept_as_given():
     assert g.stamps_ns[g.factor_i[loop]] == stamp(50)
     assert g.stamps_ns[g.factor_j[loop]] == stamp(5)
     np.testing.assert_array_equal(g.factor_z_xyt[loop], z)
+
+
+def test_chi2_gate_rejects_a_false_closure_and_keeps_true_ones():
+    from posegraph_ros.gating import chi2_threshold
+
+    poses = square_odometry(80)
+    cov = np.diag([0.01, 0.01, 0.001])
+    gated = make(loop_chi2_gate=chi2_threshold(0.999))
+    ungated = make()
+    for b in (gated, ungated):
+        feed(b, poses)
+    # True: the odometry itself (the estimate before any closure), at a keyframe
+    # pair and at a stamp between keyframes (an interpolated state), off by ~1 sigma.
+    noise = np.array([0.08, -0.05, 0.02])
+    z_keyframes = se2.between(poses[5], poses[75]) + noise
+    z_between = se2.between(poses[7], poses[72]) - noise
+    # False: 3 m and 1 rad away from what the odometry says.
+    z_false = se2.between(poses[10], poses[70]) + np.array([3.0, -2.0, 1.0])
+    assert gated.add_loop_closure(stamp(5), stamp(75), z_keyframes, cov).accepted
+    assert gated.add_loop_closure(stamp(7), stamp(72), z_between, cov).accepted
+    before = graph_state(gated)
+    gated.pop_loop_events()
+    status = gated.add_loop_closure(stamp(10), stamp(70), z_false, cov)
+    assert not status.accepted and status.reason == "chi2_gate"
+    assert_graph_unchanged(before, gated)
+    assert [(e.accepted, e.reason) for e in gated.pop_loop_events()] == [(False, "chi2_gate")]
+    assert gated.diagnostics()["rejected"]["loop_closure"] == {"chi2_gate": 1}
+    # Off by default: the same false closure goes in.
+    assert ungated.config.loop_chi2_gate == 0.0
+    assert ungated.add_loop_closure(stamp(10), stamp(70), z_false, cov).accepted

@@ -425,40 +425,13 @@ def _handled(d: dict, kind: str) -> int:
     return sum(d["rejected"].get(kind, {}).values()) + d["accepted"].get(kind, 0) + queued
 
 
-# What the node does not do yet: it calls Backend.add_* without the frames and the
-# quaternion (Backend.add_*_msg would give it every check), counts adapter refusals
-# under msg_adapters' codes ("non_finite", "bad_covariance") instead of the back end's
-# reasons, and in message mode replaces a NaN covariance by the default.
-_VALIDATION_REASONS = {"non_unit_quaternion", "not_planar", "wrong_frame", "wrong_child_frame"}
-
-
-def _node_has_it(kind: str, case: Case) -> bool:
-    if case.adapter_code is not None:
-        return case.adapter_code == case.reason
-    if kind == "odometry" and case.reason == "nonfinite_covariance":
-        return False
-    return case.reason not in _VALIDATION_REASONS
-
-
-_NODE_LACKS = pytest.mark.xfail(
-    reason="node lacks this check or names the reason differently (see report)"
-)
-NODE_CASES = sorted(
-    (
-        pytest.param(
-            kind,
-            case,
-            id=f"{kind}-{case.name}",
-            marks=[] if _node_has_it(kind, case) else [_NODE_LACKS],
-        )
-        for kind, (cases, _, _) in KINDS.items()
-        for case in cases
-        # Cases that need their own odometry history run at back-end level only.
-        if not case.gap and not case.config.get("odom_buffer_size") and case.prepare is None
-    ),
-    # Expected-to-pass cases first: an input the node wrongly accepts changes its state.
-    key=lambda p: bool(p.marks),
-)
+NODE_CASES = [
+    pytest.param(kind, case, id=f"{kind}-{case.name}")
+    for kind, (cases, _, _) in KINDS.items()
+    for case in cases
+    # Cases that need their own odometry history run at back-end level only.
+    if not case.gap and not case.config.get("odom_buffer_size") and case.prepare is None
+]
 
 
 @pytest.mark.parametrize(("kind", "case"), NODE_CASES)

@@ -465,12 +465,16 @@ def test_decode_odometry_cdr_matches_message_path(stamp, pose, frame, child, wit
         expected.cov_problem,
     )
     np.testing.assert_array_equal(got.pose_xyt, expected.pose_xyt)
+    q = msg.pose.pose.orientation
+    assert got.quaternion_xyzw == expected.quaternion_xyzw == (q.x, q.y, q.z, q.w)
+    np.testing.assert_array_equal(got.cov_block_xyt, expected.cov_block_xyt)
     if with_cov:
         np.testing.assert_array_equal(got.cov_xyt, expected.cov_xyt)
     else:
         assert got.cov_xyt is None
     lean = ma.decode_odometry_cdr(serialize_message(msg), with_covariance=False)
     assert lean.cov_xyt is None and lean.cov_problem == "" and lean.stamp_ns == stamp
+    assert lean.cov_block_xyt is None and lean.quaternion_xyzw == expected.quaternion_xyzw
     np.testing.assert_array_equal(lean.pose_xyt, expected.pose_xyt)
 
 

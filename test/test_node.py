@@ -272,6 +272,39 @@ def test_loop_closure_ahead_of_odometry_waits_then_applies(env) -> None:
     assert (echo.stamp_i_ns, echo.stamp_j_ns) == (int(stamps[1]), int(stamps[10]))
 
 
+def test_subscription_depths_follow_parameters(env) -> None:
+    defaults = Config()
+    assert defaults.odom_qos_depth >= 1000 and defaults.loop_closure_qos_depth >= 1000
+    node = make_node(env, odom_qos_depth=1234, loop_closure_qos_depth=4321)
+    depths = {
+        sub.topic_name.rsplit("/", 1)[-1]: sub.qos_profile.depth for sub in node.subscriptions
+    }
+    assert depths["odom"] == 1234
+    assert depths["loop_closures"] == depths["pose_priors"] == 4321
+
+
+def test_queued_closure_expires_on_the_timer_without_odometry(env) -> None:
+    # Stamps three years behind the wall clock: the timer converts its clock to stamp time.
+    node = make_node(
+        env,
+        **{**EVERY_MESSAGE_A_KEYFRAME, "optimize_period_sec": 0.1, "loop_queue_timeout_sec": 0.5},
+    )
+    drive = Driver(env)
+    stamps, true, odom = square_run(12)
+    drive.send_odometry(stamps[:6], odom[:6])
+    assert env.spin_until(lambda: node.backend.num_poses == 6)
+    # 0.4 s ahead of the odometry: within the timeout, so it is queued.
+    drive.send_loop(int(stamps[1]), int(stamps[9]), se2.between(true[1], true[9]))
+    assert env.spin_until(lambda: node.backend.diagnostics()["loop_queue"] == 1)
+    assert env.spin_until(lambda: len(drive.rejected) == 1, 5.0)
+    d = node.backend.diagnostics()
+    assert d["loop_queue"] == 0 and d["loop_factors"] == 0
+    assert d["rejected"]["loop_closure"] == {"queue_timeout": 1}
+    assert node.backend.latest_odometry_stamp_ns == int(stamps[5])  # no odometry since
+    echo = ma.loop_closure_from_msg(drive.rejected.last)
+    assert (echo.stamp_i_ns, echo.stamp_j_ns) == (int(stamps[1]), int(stamps[9]))
+
+
 def diagnostic_values(msg: DiagnosticArray) -> dict[str, str]:
     return {kv.key: kv.value for kv in msg.status[0].values}
 
@@ -433,7 +466,7 @@ def test_bad_odometry_dropped_with_count(env) -> None:
     drive.odom.publish(odometry(T0_NS + 2, [0.0, 0.0, 0.0]))
     assert env.spin_until(lambda: node.backend.num_poses == 1)
     rejected = node.diagnostics()["rejected"]["odometry"]
-    assert rejected == {"zero_quaternion": 1, "non_finite": 1}
+    assert rejected == {"zero_quaternion": 1, "nonfinite_pose": 1}
 
 
 def test_sim_time_drives_the_timer_and_a_backwards_jump_resets(env) -> None:

@@ -19,10 +19,12 @@ import msg_adapters as ma
 SCRIPT = Path(sys.executable).parent / "posegraph-node"
 PARAMS = REPO_ROOT / "config" / "posegraph.yaml"
 
-pytestmark = pytest.mark.skipif(
-    not SCRIPT.exists(),
-    reason=f"{SCRIPT} is not installed in this venv (`make test` installs the package first)",
-)
+
+def node_command() -> list[str]:
+    """The console script when installed, else the same ``main()`` run as a module."""
+    if SCRIPT.exists():
+        return [str(SCRIPT)]
+    return [sys.executable, "-m", "posegraph_ros.node"]
 
 
 def start_node(domain_id: int, *ros_args: str) -> subprocess.Popen:
@@ -33,7 +35,7 @@ def start_node(domain_id: int, *ros_args: str) -> subprocess.Popen:
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
     }
     return subprocess.Popen(
-        [str(SCRIPT), "--ros-args", *ros_args],
+        [*node_command(), "--ros-args", *ros_args],
         cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.PIPE,
