@@ -63,7 +63,7 @@ DATASETS = ("m3500", "intel", "csail", "manhattan")
 FRACTIONS = (0.1, 0.3, 0.5)
 # Kernel widths: Huber/Cauchy in sqrt(chi2) units (~ the 95% quantile of a
 # 3-dof chi2, sqrt(7.8)); DCS Phi in chi2 units.
-DEFAULT_SCALES = {"none": 1.0, "huber": 2.8, "cauchy": 2.8, "dcs": 10.0}
+DEFAULT_SCALES = {"none": 1.0, "huber": 2.8, "cauchy": 2.8, "dcs": 5.0}
 DEFAULT_METHODS = (
     "batch:none:odometry",
     "batch:huber:odometry",
