@@ -61,6 +61,49 @@ def fill_pose(pose_cls: type, pose_xyt: ArrayLike) -> Any:
     return make(pose_cls, position=position, orientation=orientation)
 
 
+def build_odometry(
+    odometry_cls: type,
+    stamp_ns: int,
+    frame_id: str,
+    child_frame_id: str,
+    pose_xyt: ArrayLike,
+    cov_xyt: ArrayLike | None = None,
+    twist_xyt: ArrayLike | None = None,
+) -> Any:
+    """``nav_msgs/Odometry`` of a planar pose.
+
+    Args:
+        odometry_cls: ``nav_msgs/Odometry`` class (rclpy or rosbags).
+        stamp_ns: header stamp.
+        frame_id: header frame.
+        child_frame_id: child frame.
+        pose_xyt: ``(3,)`` pose of ``child_frame_id`` in ``frame_id``.
+        cov_xyt: ``(3, 3)`` pose covariance (x, y, yaw); None gives all zeros ("unknown").
+        twist_xyt: ``(3,)`` body velocity ``(vx m/s, vy m/s, wz rad/s)``; None gives 0.
+    """
+    pose_cov_cls = field_class(odometry_cls, "pose")
+    pose = make(
+        pose_cov_cls,
+        pose=fill_pose(field_class(pose_cov_cls, "pose"), pose_xyt),
+        covariance=planar_to_covariance36(cov_xyt),
+    )
+    vx, vy, wz = (0.0, 0.0, 0.0) if twist_xyt is None else (float(v) for v in twist_xyt)
+    twist_cov_cls = field_class(odometry_cls, "twist")
+    twist_cls = field_class(twist_cov_cls, "twist")
+    vector_cls = field_class(twist_cls, "linear")
+    twist = make(
+        twist_cov_cls,
+        twist=make(
+            twist_cls,
+            linear=make(vector_cls, x=vx, y=vy, z=0.0),
+            angular=make(vector_cls, x=0.0, y=0.0, z=wz),
+        ),
+        covariance=np.zeros(36),
+    )
+    header = make_header(field_class(odometry_cls, "header"), stamp_ns, frame_id)
+    return make(odometry_cls, header=header, child_frame_id=child_frame_id, pose=pose, twist=twist)
+
+
 def loop_closure_to_msg(
     odometry_cls: type,
     stamp_i_ns: int,
@@ -81,16 +124,8 @@ def loop_closure_to_msg(
         An ``Odometry`` message with ``frame_id = str(t_i)``, ``child_frame_id =
         str(t_j)``; twist zero.
     """
-    pose_cov_cls = field_class(odometry_cls, "pose")
-    pose = make(
-        pose_cov_cls,
-        pose=fill_pose(field_class(pose_cov_cls, "pose"), z_xyt),
-        covariance=planar_to_covariance36(cov_xyt),
-    )
-    twist = make(field_class(odometry_cls, "twist"), covariance=np.zeros(36))
-    header = make_header(field_class(odometry_cls, "header"), stamp_j_ns, str(int(stamp_i_ns)))
-    return make(
-        odometry_cls, header=header, child_frame_id=str(int(stamp_j_ns)), pose=pose, twist=twist
+    return build_odometry(
+        odometry_cls, stamp_j_ns, str(int(stamp_i_ns)), str(int(stamp_j_ns)), z_xyt, cov_xyt
     )
 
 
@@ -144,14 +179,21 @@ def build_tf_message(msg_cls: type, transforms: Iterable[Any]) -> Any:
     return make(msg_cls, transforms=list(transforms))
 
 
-def build_path(msg_cls: type, frame_id: str, stamps_ns: ArrayLike, poses_xyt: ArrayLike) -> Any:
+def build_path(
+    msg_cls: type,
+    frame_id: str,
+    stamps_ns: ArrayLike,
+    poses_xyt: ArrayLike,
+    header_stamp_ns: int | None = None,
+) -> Any:
     """``nav_msgs/Path`` of planar poses.
 
     Args:
         msg_cls: ``nav_msgs/Path`` class.
         frame_id: frame of every pose and of the path header.
-        stamps_ns: ``(N,)`` int64 pose stamps; the header takes the last (0 if empty).
+        stamps_ns: ``(N,)`` int64 pose stamps.
         poses_xyt: ``(N, 3)`` poses.
+        header_stamp_ns: header stamp; the last pose stamp (0 if empty) when None.
 
     Returns:
         The Path message.
@@ -188,8 +230,9 @@ def build_path(msg_cls: type, frame_id: str, stamps_ns: ArrayLike, poses_xyt: Ar
         )
         for s, ns, x, y, qz, qw in columns
     ]
-    last_ns = int(stamps[-1]) if stamps.size else 0
-    header = make_header(field_class(msg_cls, "header"), last_ns, frame_id)
+    if header_stamp_ns is None:
+        header_stamp_ns = int(stamps[-1]) if stamps.size else 0
+    header = make_header(field_class(msg_cls, "header"), header_stamp_ns, frame_id)
     return make(msg_cls, header=header, poses=elements)
 
 

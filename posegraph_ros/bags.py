@@ -14,6 +14,9 @@ Conventions written by the helpers (see DESIGN.md):
   ``header.frame_id`` / ``child_frame_id`` = decimal ns of stamps i / j,
   ``pose.pose`` = pose of j in the frame of i, covariance in frame i.
 * Time: integer nanoseconds since the epoch everywhere.
+
+The message builders wrap ``msg_adapters``' (given the rosbags classes), so
+bags and the node's publishers share one implementation of each convention.
 """
 
 from __future__ import annotations
@@ -34,14 +37,14 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from msg_adapters.outputs import loop_closure_to_msg
+import msg_adapters as ma
 from posegraph_ros import se2
 from posegraph_ros.g2o import compose_chain
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-NS_PER_SEC = 1_000_000_000
+NS_PER_SEC = ma.NS_PER_SEC
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -72,58 +75,39 @@ NODE_TOPIC_TYPES: dict[str, str] = {
     "/diagnostics": DIAGNOSTIC_ARRAY,
 }
 
-# Indices of x, y, yaw in a row-major 6x6 ROS covariance.
-_PLANAR_FLAT = np.array([6 * r + c for r in (0, 1, 5) for c in (0, 1, 5)])
-
 _T = TYPESTORE.types
 _Time = _T["builtin_interfaces/msg/Time"]
 _Header = _T["std_msgs/msg/Header"]
-_Point = _T["geometry_msgs/msg/Point"]
-_Quaternion = _T["geometry_msgs/msg/Quaternion"]
-_Vector3 = _T["geometry_msgs/msg/Vector3"]
 _Pose = _T["geometry_msgs/msg/Pose"]
-_PoseStamped = _T["geometry_msgs/msg/PoseStamped"]
-_PoseWithCovariance = _T["geometry_msgs/msg/PoseWithCovariance"]
-_Twist = _T["geometry_msgs/msg/Twist"]
-_TwistWithCovariance = _T["geometry_msgs/msg/TwistWithCovariance"]
-_Transform = _T["geometry_msgs/msg/Transform"]
 
 
 # ------------------------------------------------------------- messages
+# Thin wrappers of the msg_adapters builders with the rosbags classes, so a bag
+# and the node write the wire conventions with one implementation.
 def time_msg(stamp_ns: int) -> Any:
     """``builtin_interfaces/Time`` of integer nanoseconds (nanosec in [0, 1e9))."""
-    sec, nanosec = divmod(int(stamp_ns), NS_PER_SEC)
+    sec, nanosec = ma.ns_to_sec_nanosec(stamp_ns)
     return _Time(sec=sec, nanosec=nanosec)
 
 
 def header_msg(stamp_ns: int, frame_id: str) -> Any:
     """``std_msgs/Header``."""
-    return _Header(stamp=time_msg(stamp_ns), frame_id=frame_id)
+    return ma.make_header(_Header, stamp_ns, frame_id)
 
 
 def pose_msg(pose_xyt: ArrayLike) -> Any:
     """``geometry_msgs/Pose`` of a planar pose ``(3,)`` [m, m, rad]."""
-    x, y, theta = (float(v) for v in np.asarray(pose_xyt, dtype=np.float64))
-    return _Pose(
-        position=_Point(x=x, y=y, z=0.0),
-        orientation=_Quaternion(
-            x=0.0, y=0.0, z=float(np.sin(0.5 * theta)), w=float(np.cos(0.5 * theta))
-        ),
-    )
+    return ma.fill_pose(_Pose, pose_xyt)
 
 
 def covariance36(cov_xyt: ArrayLike | None) -> FloatArray:
     """Row-major 6x6 (``(36,)``) of a 3x3 (x, y, yaw) covariance; None -> zeros ("unknown")."""
-    out = np.zeros(36)
-    if cov_xyt is not None:
-        out[_PLANAR_FLAT] = np.asarray(cov_xyt, dtype=np.float64).reshape(9)
-    return out
+    return ma.planar_to_covariance36(cov_xyt)
 
 
 def planar_covariance(covariance: ArrayLike) -> FloatArray:
     """(x, y, yaw) blocks of 6x6 covariances: ``(..., 36)`` -> ``(..., 3, 3)``."""
-    cov = np.asarray(covariance, dtype=np.float64)
-    return cov[..., _PLANAR_FLAT].reshape((*cov.shape[:-1], 3, 3))
+    return ma.planar_block(covariance)
 
 
 def odometry_msg(
@@ -144,15 +128,8 @@ def odometry_msg(
         child_frame_id: child frame.
         twist_xyt: ``(3,)`` body velocity (vx m/s, vy m/s, wz rad/s); None -> 0.
     """
-    vx, vy, wz = (0.0, 0.0, 0.0) if twist_xyt is None else (float(v) for v in twist_xyt)
-    return _T[ODOMETRY](
-        header=header_msg(stamp_ns, frame_id),
-        child_frame_id=child_frame_id,
-        pose=_PoseWithCovariance(pose=pose_msg(pose_xyt), covariance=covariance36(cov_xyt)),
-        twist=_TwistWithCovariance(
-            twist=_Twist(linear=_Vector3(x=vx, y=vy, z=0.0), angular=_Vector3(x=0.0, y=0.0, z=wz)),
-            covariance=np.zeros(36),
-        ),
+    return ma.build_odometry(
+        _T[ODOMETRY], stamp_ns, frame_id, child_frame_id, pose_xyt, cov_xyt, twist_xyt
     )
 
 
@@ -161,25 +138,21 @@ def loop_closure_msg(
 ) -> Any:
     """Loop closure in the DESIGN.md wire convention (``nav_msgs/Odometry``, rosbags class).
 
-    Encoded by ``msg_adapters.outputs.loop_closure_to_msg``, the node's own
-    encoder, so bags and the node agree by construction.
-
     Args:
         stamp_i_ns: stamp of the older state i, ns.
         stamp_j_ns: stamp of the newer state j, ns (also the header stamp).
         z_xyt: ``(3,)`` pose of j in the frame of i.
         cov_xyt: ``(3, 3)`` covariance of ``z`` in frame i; None = unknown (zeros).
     """
-    return loop_closure_to_msg(_T[ODOMETRY], stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt)
+    return ma.loop_closure_to_msg(_T[ODOMETRY], stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt)
 
 
 def pose_with_covariance_stamped_msg(
     stamp_ns: int, pose_xyt: ArrayLike, cov_xyt: ArrayLike | None = None, frame_id: str = "map"
 ) -> Any:
     """``geometry_msgs/PoseWithCovarianceStamped`` (a prior / AMCL-style pose)."""
-    return _T[POSE_WITH_COVARIANCE_STAMPED](
-        header=header_msg(stamp_ns, frame_id),
-        pose=_PoseWithCovariance(pose=pose_msg(pose_xyt), covariance=covariance36(cov_xyt)),
+    return ma.build_pose_with_covariance(
+        _T[POSE_WITH_COVARIANCE_STAMPED], stamp_ns, frame_id, pose_xyt, cov_xyt
     )
 
 
@@ -187,29 +160,19 @@ def path_msg(
     stamp_ns: int, stamps_ns: ArrayLike, poses_xyt: ArrayLike, frame_id: str = "map"
 ) -> Any:
     """``nav_msgs/Path`` of ``(N,)`` stamps and ``(N, 3)`` poses."""
-    poses = [
-        _PoseStamped(header=header_msg(int(t), frame_id), pose=pose_msg(p))
-        for t, p in zip(np.asarray(stamps_ns).tolist(), np.asarray(poses_xyt), strict=True)
-    ]
-    return _T[PATH](header=header_msg(stamp_ns, frame_id), poses=poses)
+    return ma.build_path(_T[PATH], frame_id, stamps_ns, poses_xyt, header_stamp_ns=stamp_ns)
 
 
 def transform_stamped_msg(
     stamp_ns: int, pose_xyt: ArrayLike, frame_id: str = "map", child_frame_id: str = "odom"
 ) -> Any:
     """``geometry_msgs/TransformStamped`` of ``child_frame_id`` in ``frame_id``."""
-    pose = pose_msg(pose_xyt)
-    p = pose.position
-    return _T[TRANSFORM_STAMPED](
-        header=header_msg(stamp_ns, frame_id),
-        child_frame_id=child_frame_id,
-        transform=_Transform(translation=_Vector3(x=p.x, y=p.y, z=p.z), rotation=pose.orientation),
-    )
+    return ma.build_transform(_T[TRANSFORM_STAMPED], stamp_ns, frame_id, child_frame_id, pose_xyt)
 
 
 def tf_message_msg(transforms: Sequence[Any]) -> Any:
     """``tf2_msgs/TFMessage`` of ``TransformStamped`` messages."""
-    return _T[TF_MESSAGE](transforms=list(transforms))
+    return ma.build_tf_message(_T[TF_MESSAGE], transforms)
 
 
 def clock_msg(stamp_ns: int) -> Any:

@@ -503,3 +503,34 @@ def test_live_bag_inputs_replayed_offline_give_the_recorded_path():
     np.testing.assert_allclose(live[:, :2], offline[:, :2], atol=1e-3)
     np.testing.assert_allclose(se2.wrap_angle(live[:, 2] - offline[:, 2]), 0.0, atol=1e-3)
     assert result["ate_rmse_m"] < 0.25 * result["odometry_ate_rmse_m"]
+
+
+def test_bag_messages_serialize_like_the_nodes_rclpy_messages() -> None:
+    """The bag builders and the node's publishers write the same bytes (one implementation)."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+
+    import msg_adapters as ma
+
+    cov = np.array([[0.02, 0.003, 0.001], [0.003, 0.04, -0.002], [0.001, -0.002, 0.01]])
+    stamp, pose, twist = 1_700_000_000_123_456_789, [1.5, -2.0, 2.9], [0.4, 0.0, -0.2]
+    odom = ma.build_odometry(Odometry, stamp, "odom", "base_link", pose, cov, twist)
+    assert (odom.twist.twist.linear.x, odom.twist.twist.angular.z) == (twist[0], twist[2])
+    assert bags.serialize(bags.odometry_msg(stamp, pose, cov, twist_xyt=twist)) == (
+        serialize_message(odom)
+    )
+    loop = ma.loop_closure_to_msg(Odometry, stamp - 10**9, stamp, pose, cov)
+    assert bags.serialize(bags.loop_closure_msg(stamp - 10**9, stamp, pose, cov)) == (
+        serialize_message(loop)
+    )
+    prior = ma.build_pose_with_covariance(PoseWithCovarianceStamped, stamp, "map", pose, cov)
+    assert bags.serialize(bags.pose_with_covariance_stamped_msg(stamp, pose, cov)) == (
+        serialize_message(prior)
+    )
+    stamps = stamp + 10**8 * np.arange(3)
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.3], [2.0, 1.0, -3.1]])
+    path = bags.path_msg(stamp + 5, stamps, poses)
+    assert (path.header.stamp.sec, path.header.stamp.nanosec) == divmod(stamp + 5, 10**9)
+    raw = ma.encode_path_cdr("map", stamps, poses, header_stamp_ns=stamp + 5)
+    assert bags.serialize(path) == raw
