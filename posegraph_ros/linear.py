@@ -11,10 +11,22 @@ in that pattern. Two back ends:
   computed once per pattern; each iteration permutes the values with a
   precomputed index array and factorizes in that fixed order with diagonal
   pivoting, which for a positive definite matrix is a Cholesky-like LU.
+
+BLAS threads: OpenBLAS worker threads busy-wait after every call, and on a
+loaded machine with few cores they take the CPU from the factorization that
+follows (measured on 2 loaded cores: M3500 from the file's values 245 ms with
+the default thread count, 96 ms with one thread). These matrices are far too
+small for threaded BLAS to pay, so :func:`limit_blas_threads` sets every
+loaded OpenBLAS to one thread when the first back end is created, unless the
+user chose a count with ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS``.
 """
 
 from __future__ import annotations
 
+import ctypes
+import logging
+import os
+import sys
 from typing import Protocol
 
 import numpy as np
@@ -24,6 +36,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+_LOG = logging.getLogger(__name__)
 
 try:  # cvxopt is a pinned dependency, but the fallback must work without it.
     import cvxopt
@@ -53,6 +67,62 @@ class SparseCholesky(Protocol):
         """Solve ``A x = rhs`` for ``(n,)`` ``rhs`` with the last factorization."""
 
 
+# Setter names of OpenBLAS builds: plain, numpy/scipy wheels (64-bit ints), scipy wheels.
+_OPENBLAS_SETTERS = (
+    "openblas_set_num_threads",
+    "scipy_openblas_set_num_threads64_",
+    "scipy_openblas_set_num_threads",
+)
+_THREAD_ENV_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+_blas_threads_limited = False
+
+
+def _loaded_openblas_paths() -> list[str]:
+    """Paths of the OpenBLAS libraries mapped into this process (Linux only)."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as maps:
+            paths = {line.split()[-1] for line in maps if "openblas" in line.lower()}
+    except OSError:  # not Linux: nothing to do
+        return []
+    return sorted(p for p in paths if p.startswith("/") and ".so" in p)
+
+
+def limit_blas_threads(num_threads: int = 1, force: bool = False) -> list[str]:
+    """Set every loaded OpenBLAS to ``num_threads`` threads.
+
+    Without ``force`` it runs once per process and leaves the BLAS alone when
+    ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set (the user's choice).
+
+    Args:
+        num_threads: threads per library.
+        force: apply even if already done or an environment variable is set.
+
+    Returns:
+        The libraries changed.
+    """
+    global _blas_threads_limited
+    if not force and (_blas_threads_limited or any(v in os.environ for v in _THREAD_ENV_VARS)):
+        return []
+    _blas_threads_limited = True
+    if not sys.platform.startswith("linux"):
+        return []
+    changed = []
+    for path in _loaded_openblas_paths():
+        try:  # RTLD_NOLOAD: only a handle to the already loaded copy
+            library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD)
+        except OSError:
+            continue
+        for name in _OPENBLAS_SETTERS:
+            setter = getattr(library, name, None)
+            if setter is not None:
+                setter.argtypes = [ctypes.c_int]
+                setter(int(num_threads))
+                changed.append(path)
+                break
+    _LOG.debug("BLAS threads set to %d in %s", num_threads, changed)
+    return changed
+
+
 def available_backends() -> list[str]:
     """Names of the back ends importable here, preferred first."""
     return ["cholmod", "scipy"] if HAVE_CHOLMOD else ["scipy"]
@@ -74,6 +144,7 @@ def make_cholesky(kind: str, n: int, indptr: IntArray, indices: IntArray) -> Spa
     Raises:
         ValueError: unknown ``kind``, or ``"cholmod"`` requested without cvxopt.
     """
+    limit_blas_threads()
     if kind == "auto":
         kind = available_backends()[0]
     if kind == "cholmod":
