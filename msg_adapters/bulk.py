@@ -21,13 +21,15 @@ class PoseArrays(NamedTuple):
     """Stamped planar poses of N messages.
 
     ``valid`` is False where position or orientation is non-finite or the
-    quaternion is zero; those rows hold NaN.
+    quaternion is zero; those rows hold NaN. ``quaternions_xyzw`` is the
+    ``(N, 4)`` orientation as received, for the back end's planarity checks.
     """
 
     stamps_ns: NDArray[np.int64]
     poses_xyt: FloatArray
     cov_xyt: FloatArray
     valid: NDArray[np.bool_]
+    quaternions_xyzw: FloatArray | None = None
 
 
 def _pose_arrays(headers: Sequence[Any], poses_with_cov: Sequence[Any]) -> PoseArrays:
@@ -59,7 +61,7 @@ def _pose_arrays(headers: Sequence[Any], poses_with_cov: Sequence[Any]) -> PoseA
     poses = np.full((n, 3), np.nan)
     poses[valid, :2] = raw[valid, :2]
     poses[valid, 2] = quaternion_to_yaw(quats[valid])
-    return PoseArrays(stamps, poses, planar_block(cov36), valid)
+    return PoseArrays(stamps, poses, planar_block(cov36), valid, quats.copy())
 
 
 def odometry_arrays(msgs: Sequence[Any]) -> PoseArrays:

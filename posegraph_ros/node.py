@@ -85,7 +85,8 @@ class PoseGraphNode(Node):
 
         self._backend = Backend(self._config, logger=self.get_logger())
         self._paused = False
-        self._stamp_clock_offset_ns: int | None = None  # odometry stamp - node clock
+        # (newest odometry stamp, node clock when it arrived), both ns.
+        self._stamp_clock: tuple[int, int] | None = None
         self._last_live_publish = -math.inf
         self._published_version = -1
 
@@ -220,16 +221,28 @@ class PoseGraphNode(Node):
         self._after_input()
 
     def _note_stamp_clock(self) -> None:
-        """Remember how far the odometry stamps are from the node clock.
+        """Remember the node clock at which the newest odometry stamp arrived.
 
         The queue timeout runs in stamp time; the timer converts the node clock
-        into it with this offset, so a waiting closure also expires while no
-        odometry arrives, whatever clock the stamps come from.
+        into it from this pair, so a waiting closure also expires while no
+        odometry arrives, whatever clock the stamps come from. Only a new
+        stamp moves it: dropped messages must not hold stamp time back.
         """
         latest = self._backend.latest_odometry_stamp_ns
+        if latest is None or (self._stamp_clock and self._stamp_clock[0] == latest):
+            return
         now_ns = self.get_clock().now().nanoseconds
-        if latest is not None and now_ns > 0:  # 0: sim time before the first /clock
-            self._stamp_clock_offset_ns = latest - now_ns
+        if now_ns > 0:  # 0: sim time before the first /clock
+            self._stamp_clock = (latest, now_ns)
+
+    def _stamp_time_ns(self, now_ns: int) -> int | None:
+        """Node clock ``now_ns`` in the clock of the odometry stamps, None when unknown."""
+        if self._stamp_clock is None or now_ns <= 0:
+            return None
+        stamp_ns, clock_ns = self._stamp_clock
+        if self._backend.latest_odometry_stamp_ns != stamp_ns:
+            return None  # reset since, or newer odometry not noted yet: next tick
+        return stamp_ns + (now_ns - clock_ns)
 
     def _on_loop_closure(self, msg: Odometry) -> None:
         status = self._backend.add_loop_closure_msg(msg)
@@ -277,8 +290,8 @@ class PoseGraphNode(Node):
         now_ns = self.get_clock().now().nanoseconds
         if self._backend.handle_clock(now_ns):
             self._outputs.publish_empty_path(now_ns)
-        offset = self._stamp_clock_offset_ns
-        if offset is not None and now_ns > 0 and self._backend.expire_queue(now_ns + offset):
+        stamp_now_ns = self._stamp_time_ns(now_ns)
+        if stamp_now_ns is not None and self._backend.expire_queue(stamp_now_ns):
             self._outputs.publish_loop_events(self._backend.pop_loop_events())
         if not self._paused:
             self._solve_and_publish()
@@ -293,7 +306,7 @@ class PoseGraphNode(Node):
         """A backwards jump of the node clock (a looping bag): let the back end reset."""
         now_ns = self.get_clock().now().nanoseconds
         before_ns = now_ns - jump.delta.nanoseconds
-        self._stamp_clock_offset_ns = None  # re-learnt from the next odometry
+        self._stamp_clock = None  # re-learnt from the next odometry
         self._backend.handle_clock(before_ns)
         if self._backend.handle_clock(now_ns):
             self._outputs.publish_empty_path(now_ns)

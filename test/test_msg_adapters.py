@@ -428,7 +428,9 @@ def test_odometry_arrays_match_single_conversion(types) -> None:
         single = ma.odometry_from_msg(msgs[k])
         np.testing.assert_allclose(arrays.poses_xyt[k], single.pose_xyt, atol=1e-12)
         np.testing.assert_array_equal(arrays.cov_xyt[k], single.cov_xyt)
+        np.testing.assert_array_equal(arrays.quaternions_xyzw[k], single.quaternion_xyzw)
     assert np.all(np.isnan(arrays.poses_xyt[3]))
+    assert arrays.quaternions_xyzw[3].tolist() == [0.0, 0.0, 0.0, 0.0]  # as received
 
 
 def test_adapters_do_not_import_rclpy() -> None:
