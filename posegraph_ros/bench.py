@@ -14,6 +14,12 @@ against the floor. Definitions:
 * per iteration: (solve time - setup) / iterations; per factorization: the
   same divided by the number of numeric factorizations instead (the
   conservative figure: chord steps reuse a factorization).
+* ratio: ratio of the two medians; "paired": the median over repeats of
+  ours / GTSAM of the two runs made back to back (robust to load changes
+  that last longer than one pair).
+
+The load average is printed at the start and the end: on a shared machine
+the numbers are only comparable between runs made under similar load.
 
 A second table gives the cost and outcome of every initialization; a third
 the simulated large-scale run (time and peak RSS, measured in a fresh
@@ -24,6 +30,7 @@ subprocess). GTSAM columns are left out when gtsam is not importable
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import resource
@@ -37,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_ros import g2o
+from posegraph_ros import g2o, linear
 from posegraph_ros.graph import PoseGraph
 from posegraph_ros.initialization import DEFAULT_INIT, INIT_METHODS, initialize
 from posegraph_ros.solver import Solver, SolveResult, SolverOptions, anchor_mask, chi2
@@ -97,6 +104,35 @@ def _median_time(func: Callable[[], object], repeat: int) -> tuple[float, object
         value = func()
         times.append(time.perf_counter() - start)
     return statistics.median(times), value
+
+
+def gtsam_version() -> str:
+    """Installed GTSAM version (the module has no ``__version__``), ``?`` if unknown."""
+    try:
+        return importlib.metadata.version("gtsam")
+    except importlib.metadata.PackageNotFoundError:
+        return str(getattr(gtsam, "__version__", "?"))
+
+
+def load_average() -> str:
+    """1, 5 and 15 minute load averages and the core count, for the report."""
+    try:
+        one, five, fifteen = os.getloadavg()
+    except OSError:  # not available on this platform
+        return "load average unavailable"
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
+
+
+def blas_threads_note() -> str:
+    """How BLAS threads are set for this run (see :mod:`posegraph_ros.linear`)."""
+    chosen = {
+        k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ
+    }
+    if chosen:
+        return "BLAS threads from the environment: " + ", ".join(
+            f"{k}={v}" for k, v in chosen.items()
+        )
+    return "BLAS threads: 1 (set by posegraph_ros.linear; override with OPENBLAS_NUM_THREADS)"
 
 
 @dataclass
@@ -177,6 +213,7 @@ class GtsamRun:
     time_s: float
     iterations: int
     chi2_gtsam: float  # 2 * error, GTSAM's own residual (prior term included)
+    paired_ratio: float  # median over repeats of ours / GTSAM, run back to back
     chi2_g2o: float  # our objective at GTSAM's result
 
 
@@ -217,8 +254,8 @@ class GtsamSolve:
         )
         self.result = self.optimizer.optimize()
 
-    def summary(self, times: list[float]) -> GtsamRun:
-        """Median time and the outcome of the last run."""
+    def summary(self, times: list[float], ours_times: list[float]) -> GtsamRun:
+        """Median time, paired ratio and the outcome of the last run."""
         assert self.result is not None and self.optimizer is not None
         result = self.result
         poses = np.array(
@@ -232,6 +269,7 @@ class GtsamSolve:
             iterations=int(self.optimizer.iterations()),
             chi2_gtsam=2.0 * self.factors.error(result),
             chi2_g2o=chi2(self.graph, poses),
+            paired_ratio=statistics.median(o / t for o, t in zip(ours_times, times, strict=True)),
         )
 
 
@@ -255,7 +293,9 @@ def run_side_by_side(
             theirs()
             gtsam_times.append(time.perf_counter() - start)
     ours = summarize_ours(graph, ours_results, repeat)
-    return ours, None if theirs is None else theirs.summary(gtsam_times)
+    if theirs is None:
+        return ours, None
+    return ours, theirs.summary(gtsam_times, [r.time_s for r in ours_results])
 
 
 # ------------------------------------------------------------------ tables
@@ -284,7 +324,9 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
                 "gtsam": None if theirs is None else theirs.__dict__,
             }
             records.append(record)
-            ratio = "-" if theirs is None else f"{ours.time_s / theirs.time_s:.2f}"
+            ratio = "-"
+            if theirs is not None:
+                ratio = f"{ours.time_s / theirs.time_s:.2f} ({theirs.paired_ratio:.2f})"
             rows.append(
                 [
                     name,
@@ -308,7 +350,7 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
         "start",
         "ours ms",
         "GTSAM ms",
-        "ratio",
+        "ratio (paired)",
         "iters ours (factorizations) / GTSAM",
         "chi2 ours",
         "chi2 GTSAM (g2o residual)",
@@ -454,29 +496,47 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(scale_child(args.scale_child)))
         return 0
     graphs_dir = args.graphs_dir or find_graphs_dir()
-    names = [n for n in args.datasets.split(",") if n]
+    # "none" (or an empty list) skips the dataset tables, e.g. for the scale run alone.
+    names = [n for n in args.datasets.split(",") if n and n != "none"]
     methods = [m for m in args.inits.split(",") if m]
     if args.quick:
         methods = [m for m in methods if m != "incremental"]
+    # Our back end sets the BLAS threads when it is first used; do it now so
+    # that GTSAM's warm-up runs under the same conditions.
+    linear.limit_blas_threads()
     gtsam_note = (
-        f"GTSAM {getattr(gtsam, '__version__', '?')} LM (default parameters, prior "
+        f"GTSAM {gtsam_version()} LM (default parameters, prior "
         f"{GTSAM_PRIOR_INFORMATION:g} I on pose 0)"
         if gtsam is not None
         else "GTSAM not importable: its columns are empty (pip install .[bench])"
     )
-    print(f"graphs: {graphs_dir}\n{gtsam_note}; medians of {args.repeat} runs\n")
-    table, solve_records = bench_datasets(graphs_dir, names, args.repeat)
-    print("Solve from the same initial values (ours: setup + symbolic included)\n" + table)
-    table, init_records = bench_inits(graphs_dir, names, methods, args.repeat)
-    print("\nInitializations (then our solver)\n" + table)
+    load_start = load_average()
+    print(f"graphs: {graphs_dir}\n{gtsam_note}; medians of {args.repeat} runs")
+    print(f"{blas_threads_note()}\nstart: {load_start}\n")
+    solve_records: list[dict] = []
+    init_records: list[dict] = []
+    if names:
+        table, solve_records = bench_datasets(graphs_dir, names, args.repeat)
+        print("Solve from the same initial values (ours: setup + symbolic included)\n" + table)
+        table, init_records = bench_inits(graphs_dir, names, methods, args.repeat)
+        print("\nInitializations (then our solver)\n" + table)
     scale_record: dict = {}
     if not args.quick:
         text, scale_record = bench_scale(args.scale)
         print("\nScale\n" + text)
+    load_end = load_average()
+    print(f"\nend: {load_end}")
     if args.json:
         args.json.write_text(
             json.dumps(
-                {"solve": solve_records, "inits": init_records, "scale": scale_record}, indent=1
+                {
+                    "solve": solve_records,
+                    "inits": init_records,
+                    "scale": scale_record,
+                    "load_start": load_start,
+                    "load_end": load_end,
+                },
+                indent=1,
             )
         )
     return 0
