@@ -192,6 +192,7 @@ class Backend:
         self._events: deque[LoopEvent] = deque(maxlen=_EVENTS_KEPT)
         self._solve_time_s = 0.0
         self._init_graph_state()
+        _load_gating_if_on(config)
 
     # ================================================================ state
     def _init_graph_state(self) -> None:
@@ -226,6 +227,7 @@ class Backend:
 
     def update_config(self, config: Config) -> None:
         """Use new parameters from now on (read-only ones should not change)."""
+        _load_gating_if_on(config)
         with self._lock:
             self._config = config
             self._buffer.max_age_ns = round(config.odom_buffer_sec * 1e9)
@@ -1403,6 +1405,15 @@ class Backend:
             return False
         self._log.info(f"resumed {self.num_poses} poses from {path}")
         return True
+
+
+def _load_gating_if_on(config: Config) -> None:
+    """Import ``gating`` (and scipy.stats, ~0.5 s) up front when the gate is on.
+
+    Otherwise the first gated closure would pay for the import under the lock.
+    """
+    if config.loop_chi2_gate > 0.0:
+        from posegraph_ros import gating  # noqa: F401
 
 
 def _result_problem(result: Any, num_poses: int) -> str:
