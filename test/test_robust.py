@@ -117,6 +117,20 @@ def test_dcs_rejects_false_keeps_true_and_reaches_clean_optimum(corrupted_sim) -
     assert bench_robust.pose_rmse(result.poses_xyt, clean_xyt) < 0.05 * odometry_rmse
 
 
+def test_online_gating_meets_the_target_on_a_calibrated_simulation(corrupted_sim) -> None:
+    """Closures gated window by window against the estimate, as the node meets them."""
+    sim, clean_xyt = corrupted_sim
+    graph = sim.to_graph()
+    problem = bench_robust.Problem(
+        "sim", 0.3, graph, sim.is_false, clean_xyt, sim.poses_init_xyt.copy()
+    )
+    gate = gating.chi2_threshold(bench_robust.GATE_PROBABILITY)
+    outcome = bench_robust.run_online(problem, "none", 1.0, 100, gate, WEIGHT_THRESHOLD)
+    score = bench_robust.score(problem, outcome)
+    assert score.false_rejected >= 0.95 and score.true_kept >= 0.95
+    assert score.rmse_ratio < 0.05
+
+
 # ------------------------------------------------------------------- gating
 def _chain_graph(steps_xyt: np.ndarray, sigma_xyt: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
     poses = compose_chain(np.zeros(3), steps_xyt)
