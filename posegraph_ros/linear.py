@@ -6,7 +6,9 @@ in that pattern. Two back ends:
 
 * ``"cholmod"``: CHOLMOD shipped inside the cvxopt wheel. ``cholmod.symbolic``
   runs once per pattern; each iteration refills the values of the kept
-  ``spmatrix`` and reruns ``cholmod.numeric`` only.
+  ``spmatrix`` and reruns ``cholmod.numeric`` only. Simplicial or supernodal
+  factor: CHOLMOD's own choice (by flops per nonzero of L) below
+  ``SUPERNODAL_ALWAYS_FROM`` unknowns, supernodal above (see there).
 * ``"scipy"``: pure-scipy fallback (SuperLU). A fill-reducing ordering is
   computed once per pattern; each iteration permutes the values with a
   precomputed index array and factorizes in that fixed order with diagonal
@@ -161,6 +163,16 @@ def _column_of_entries(n: int, indptr: IntArray) -> IntArray:
     return np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
 
 
+# CHOLMOD's automatic choice picks the simplicial factor for all four shared
+# datasets, which is right for INTEL (5181 unknowns: numeric 1.07 vs 1.25 ms),
+# MIT and CSAIL (0.21 vs 0.38, 0.31 vs 0.55 ms) but not for M3500 (10497
+# unknowns: 4.6 vs 3.6 ms supernodal); simulated graphs with long loops get the
+# supernodal factor either way. Above this size the supernodal one is forced.
+SUPERNODAL_ALWAYS_FROM = 8000
+# cvxopt's cholmod.options["supernodal"] values (CHOLMOD's Common.supernodal).
+_CHOLMOD_AUTO, _CHOLMOD_SUPERNODAL = 1, 2
+
+
 class CholmodCholesky:
     """CHOLMOD (via cvxopt) with one symbolic analysis per pattern."""
 
@@ -178,7 +190,19 @@ class CholmodCholesky:
         )
         if self._matrix.V.size[0] != indices.shape[0]:
             raise ValueError("pattern has duplicate entries")
-        self._factor = cholmod.symbolic(self._matrix, uplo="L")
+        mode = _CHOLMOD_SUPERNODAL if n >= SUPERNODAL_ALWAYS_FROM else _CHOLMOD_AUTO
+        # cvxopt reads its global options at each call: set the mode for the
+        # analysis only (the factor keeps its kind), then restore.
+        options = cholmod.options
+        previous = options.get("supernodal")
+        options["supernodal"] = mode
+        try:
+            self._factor = cholmod.symbolic(self._matrix, uplo="L")
+        finally:
+            if previous is None:
+                options.pop("supernodal", None)
+            else:
+                options["supernodal"] = previous
         self.n = n
 
     def set_values(self, lower_data: FloatArray) -> None:
