@@ -197,14 +197,14 @@ class Recorder:
             self.backend.optimize,
         )
 
-        def recorded_odometry(*args: Any) -> Any:
-            status = add_odometry(*args)
+        def recorded_odometry(*args: Any, **kwargs: Any) -> Any:
+            status = add_odometry(*args, **kwargs)
             self.ingested.append(time.monotonic())
             return status
 
-        def recorded_loop(*args: Any) -> Any:
+        def recorded_loop(*args: Any, **kwargs: Any) -> Any:
             arrived = time.monotonic()
-            status = add_loop(*args)
+            status = add_loop(*args, **kwargs)
             self.closures.append((arrived, bool(status.accepted or status.queued)))
             return status
 
