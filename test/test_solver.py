@@ -326,6 +326,50 @@ def test_scipy_fallback_matches_cholmod(intel):
     np.testing.assert_allclose(b.poses_xyt, a.poses_xyt, atol=1e-8)
 
 
+@pytest.mark.skipif(not linear.HAVE_CHOLMOD, reason="cvxopt not importable")
+def test_supernodal_and_automatic_cholmod_factors_agree(intel, monkeypatch):
+    from cvxopt import cholmod
+
+    before = dict(cholmod.options)
+    auto = Solver(SolverOptions(linear_solver="cholmod")).solve(intel)
+    assert dict(cholmod.options) == before  # the mode is set for the analysis only
+    monkeypatch.setattr(linear, "SUPERNODAL_ALWAYS_FROM", 0)
+    supernodal = Solver(SolverOptions(linear_solver="cholmod")).solve(intel)
+    assert supernodal.iterations == auto.iterations
+    assert supernodal.final_chi2 == pytest.approx(auto.final_chi2, rel=1e-10)
+    np.testing.assert_allclose(supernodal.poses_xyt, auto.poses_xyt, atol=1e-8)
+
+
+def _openblas_thread_counts() -> dict[str, int]:
+    """Threads each loaded OpenBLAS reports, by path."""
+    import ctypes
+    import os
+
+    counts = {}
+    for path in linear._loaded_openblas_paths():
+        library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD)
+        for name in ("openblas_get_num_threads", "scipy_openblas_get_num_threads64_"):
+            getter = getattr(library, name, None)
+            if getter is not None:
+                counts[path] = int(getter())
+                break
+    return counts
+
+
+@pytest.mark.skipif(not linear._loaded_openblas_paths(), reason="no OpenBLAS mapped here")
+def test_limit_blas_threads_sets_every_loaded_openblas():
+    changed = linear.limit_blas_threads(1, force=True)
+    counts = _openblas_thread_counts()
+    assert changed and set(counts) <= set(changed)
+    assert counts and all(count == 1 for count in counts.values())
+
+
+def test_limit_blas_threads_respects_the_environment(monkeypatch):
+    monkeypatch.setattr(linear, "_blas_threads_limited", False)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    assert linear.limit_blas_threads() == []
+
+
 def test_scipy_backend_solves_spd_system():
     rng = np.random.default_rng(4)
     a = rng.normal(size=(30, 30))
