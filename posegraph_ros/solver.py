@@ -426,52 +426,88 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
 
 
 # ------------------------------------------------------------ linearization
+@dataclass(frozen=True)
+class _Measurements:
+    """Per-solve constants of the factors as contiguous ``(M,)`` columns.
+
+    Computed once per solve so that every evaluation skips the strided
+    ``(M, 3)`` / ``(M, 3, 3)`` reads and the cos/sin of the measured angles.
+    """
+
+    z0: FloatArray
+    z1: FloatArray
+    z2: FloatArray
+    cz: FloatArray  # cos of the measured angle
+    sz: FloatArray
+    o00: FloatArray  # the 6 distinct entries of the symmetric information
+    o01: FloatArray
+    o02: FloatArray
+    o11: FloatArray
+    o12: FloatArray
+    o22: FloatArray
+
+
+def _measurements(graph: PoseGraph) -> _Measurements:
+    """Contiguous copies of the measurements and information of ``graph``."""
+    z = np.ascontiguousarray(graph.factor_z_xyt.T)
+    info = graph.factor_info
+    entries = (info[:, r, c].copy() for r, c in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    return _Measurements(z[0], z[1], z[2], np.cos(z[2]), np.sin(z[2]), *entries)
+
+
 @dataclass
 class _Linearization:
-    """Cost, per-factor chi2 and robust weights, block values and gradient values."""
+    """Cost, per-factor chi2 and robust weights; blocks and gradient on demand.
+
+    Evaluating a candidate needs only the cost, so the block products
+    (``J^T Omega J``, ``J^T Omega e``) are computed from the kept partial
+    results only when the system is assembled (a rejected or final step
+    never pays for them).
+    """
 
     cost: float
     factor_chi2: FloatArray
     weights: FloatArray | None
+    partials: dict[str, FloatArray] | None = None
     h_values: FloatArray | None = None  # (21, M)
     g_values: FloatArray | None = None  # (6, M)
 
+    def ensure_blocks(self) -> None:
+        """Compute ``h_values`` and ``g_values`` if not done yet."""
+        if self.h_values is None:
+            assert self.partials is not None
+            self.h_values, self.g_values = _blocks(**self.partials)
+            self.partials = None
 
-def _linearize(
+
+def _evaluate(
     st: _Structure,
-    graph: PoseGraph,
+    meas: _Measurements,
     poses_ext: FloatArray,
     options: SolverOptions,
 ) -> _Linearization:
-    """Residuals, robust weights and closed-form ``J^T Omega J`` / ``J^T Omega e`` blocks.
-
-    With ``phi = theta_i + theta_z``, ``R = R(phi)``: ``Jj = blockdiag(R^T, 1)``
-    and ``Ji = -Jj + E`` where ``E`` has only ``(0,2) = a`` and ``(1,2) = b``.
-    Then ``Hjj = W = Jj^T Omega Jj``, ``Hij = -W + e3 r^T`` and
-    ``Hii = W - r e3^T - e3 r^T + (a q0 + b q1) e3 e3^T`` with
-    ``q = a Omega[0] + b Omega[1]`` and ``r = Jj^T q``.
+    """Residuals, chi2 and robust weights; keeps what :func:`_blocks` needs.
 
     Args:
         st: the structure.
-        graph: the graph (measurements and information).
+        meas: the factors' measurements (:func:`_measurements`).
         poses_ext: ``(N + 1, 3)`` poses with the world origin as the last row.
         options: kernel settings.
 
     Returns:
-        The linearization.
+        The linearization with its blocks still to compute.
     """
-    z = graph.factor_z_xyt
-    info = graph.factor_info
-    xi, xj = poses_ext[st.fi], poses_ext[st.fj]
-    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
-    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
-    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    x, y, theta = poses_ext[:, 0], poses_ext[:, 1], poses_ext[:, 2]
+    theta_i = theta[st.fi]
+    ci, si = np.cos(theta_i), np.sin(theta_i)
+    cz, sz = meas.cz, meas.sz
+    dx, dy = x[st.fj] - x[st.fi], y[st.fj] - y[st.fi]
     tx, ty = ci * dx + si * dy, ci * dy - si * dx
-    ux, uy = tx - z[:, 0], ty - z[:, 1]
+    ux, uy = tx - meas.z0, ty - meas.z1
     e0, e1 = cz * ux + sz * uy, cz * uy - sz * ux
-    e2 = se2.wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
-    o00, o01, o02 = info[:, 0, 0], info[:, 0, 1], info[:, 0, 2]
-    o11, o12, o22 = info[:, 1, 1], info[:, 1, 2], info[:, 2, 2]
+    e2 = se2.wrap_angle(theta[st.fj] - theta_i - meas.z2)
+    o00, o01, o02 = meas.o00, meas.o01, meas.o02
+    o11, o12, o22 = meas.o11, meas.o12, meas.o22
     v0 = o00 * e0 + o01 * e1 + o02 * e2
     v1 = o01 * e0 + o11 * e1 + o12 * e2
     v2 = o02 * e0 + o12 * e1 + o22 * e2
@@ -487,11 +523,46 @@ def _linearize(
         weights[st.loop_mask] = loop_w
         cost_k = chi2_k.copy()
         cost_k[st.loop_mask] = loop_cost
+    partials = {
+        "ci": ci,
+        "si": si,
+        "cz": cz,
+        "sz": sz,
+        "tx": tx,
+        "ty": ty,
+        "v": (v0, v1, v2),
+        "omega": (o00, o01, o02, o11, o12, o22),
+        "weights": weights,
+    }
+    return _Linearization(float(cost_k.sum()), chi2_k, weights, partials)
+
+
+def _blocks(
+    ci: FloatArray,
+    si: FloatArray,
+    cz: FloatArray,
+    sz: FloatArray,
+    tx: FloatArray,
+    ty: FloatArray,
+    v: tuple[FloatArray, FloatArray, FloatArray],
+    omega: tuple[FloatArray, ...],
+    weights: FloatArray | None,
+) -> tuple[FloatArray, FloatArray]:
+    """Closed-form ``J^T Omega J`` / ``J^T Omega e`` blocks, ``(21, M)`` and ``(6, M)``.
+
+    With ``phi = theta_i + theta_z``, ``R = R(phi)``: ``Jj = blockdiag(R^T, 1)``
+    and ``Ji = -Jj + E`` where ``E`` has only ``(0,2) = a`` and ``(1,2) = b``.
+    Then ``Hjj = W = Jj^T Omega Jj``, ``Hij = -W + e3 r^T`` and
+    ``Hii = W - r e3^T - e3 r^T + (a q0 + b q1) e3 e3^T`` with
+    ``q = a Omega[0] + b Omega[1]`` and ``r = Jj^T q``. ``Omega`` and
+    ``v = Omega e`` are scaled by the robust weights when given.
+    """
+    v0, v1, v2 = v
+    o00, o01, o02, o11, o12, o22 = omega
+    if weights is not None:
         v0, v1, v2 = weights * v0, weights * v1, weights * v2
         o00, o01, o02 = weights * o00, weights * o01, weights * o02
         o11, o12, o22 = weights * o11, weights * o12, weights * o22
-    cost = float(cost_k.sum())
-
     c, s = ci * cz - si * sz, si * cz + ci * sz  # cos, sin of phi
     a, b = cz * ty - sz * tx, -sz * ty - cz * tx
     cc, ss, cs = c * c, s * s, c * s
@@ -503,7 +574,7 @@ def _linearize(
     q0, q1, q2 = a * o00 + b * o01, a * o01 + b * o11, a * o02 + b * o12
     r0, r1 = c * q0 - s * q1, s * q0 + c * q1
 
-    h = np.empty((_N_BLOCK_VALUES, z.shape[0]))
+    h = np.empty((_N_BLOCK_VALUES, ci.shape[0]))
     # Hii lower: 00, 10, 11, 20, 21, 22.
     h[0], h[1], h[2] = w00, w10, w11
     h[3], h[4] = w20 - r0, w21 - r1
@@ -515,10 +586,34 @@ def _linearize(
     h[15], h[16], h[17] = -w10, -w11, -w21
     h[18], h[19], h[20] = r0 - w20, r1 - w21, q2 - o22
 
-    g = np.empty((6, z.shape[0]))
+    g = np.empty((6, ci.shape[0]))
     g[3], g[4], g[5] = c * v0 - s * v1, s * v0 + c * v1, v2
     g[0], g[1], g[2] = -g[3], -g[4], a * v0 + b * v1 - v2
-    return _Linearization(cost, chi2_k, weights, h, g)
+    return h, g
+
+
+def _linearize(
+    st: _Structure,
+    graph: PoseGraph,
+    poses_ext: FloatArray,
+    options: SolverOptions,
+    meas: _Measurements | None = None,
+) -> _Linearization:
+    """Full linearization: :func:`_evaluate` then :func:`_blocks`.
+
+    Args:
+        st: the structure.
+        graph: the graph (measurements and information).
+        poses_ext: ``(N + 1, 3)`` poses with the world origin as the last row.
+        options: kernel settings.
+        meas: precomputed :func:`_measurements` of ``graph``, if at hand.
+
+    Returns:
+        The linearization with its blocks.
+    """
+    lin = _evaluate(st, _measurements(graph) if meas is None else meas, poses_ext, options)
+    lin.ensure_blocks()
+    return lin
 
 
 # -------------------------------------------------------------------- solver
@@ -560,6 +655,7 @@ class Solver:
 
     def _assemble(self, st: _Structure, lin: _Linearization) -> tuple[FloatArray, FloatArray]:
         """CSC data of H (lower) and the gradient from per-factor values."""
+        lin.ensure_blocks()
         assert lin.h_values is not None and lin.g_values is not None
         data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
         grad = np.bincount(st.g_scatter, weights=lin.g_values.ravel(), minlength=st.n + 1)
@@ -617,7 +713,10 @@ class Solver:
             )
         st = self._structure_for(graph, timers)
         poses_ext = np.vstack([initial, np.zeros((1, 3))])
-        result = self._iterate(st, graph, poses_ext, timers)
+        start = time.perf_counter()
+        meas = _measurements(graph)
+        timers.linearize += time.perf_counter() - start
+        result = self._iterate(st, meas, poses_ext, timers)
         result.time_s = time.perf_counter() - t_start
         return result
 
@@ -625,21 +724,29 @@ class Solver:
     def _finite_factors(graph: PoseGraph) -> bool:
         return bool(np.isfinite(graph.factor_z_xyt).all() and np.isfinite(graph.factor_info).all())
 
-    def _linearize_timed(
-        self, st: _Structure, graph: PoseGraph, poses_ext: FloatArray, timers: _Timers
+    def _evaluate_timed(
+        self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
     ) -> _Linearization:
+        """Cost of ``poses_ext``; the blocks follow in :meth:`_blocks_timed` if needed."""
         start = time.perf_counter()
-        lin = _linearize(st, graph, poses_ext, self.options)
+        lin = _evaluate(st, meas, poses_ext, self.options)
         timers.linearize += time.perf_counter() - start
         timers.n_linearize += 1
         return lin
 
+    @staticmethod
+    def _blocks_timed(lin: _Linearization, timers: _Timers) -> None:
+        """Block products of an accepted linearization (counted as linearization)."""
+        start = time.perf_counter()
+        lin.ensure_blocks()
+        timers.linearize += time.perf_counter() - start
+
     def _iterate(
-        self, st: _Structure, graph: PoseGraph, poses_ext: FloatArray, timers: _Timers
+        self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
     ) -> SolveResult:
         """The GN/LM loop from ``poses_ext`` (modified in place to the result)."""
         opts = self.options
-        lin = self._linearize_timed(st, graph, poses_ext, timers)
+        lin = self._evaluate_timed(st, meas, poses_ext, timers)
         initial_cost = lin.cost
         reason, success, iterations, rejected, retries = "max_iterations", True, 0, 0, 0
         damping = _Damping(opts)
@@ -652,12 +759,13 @@ class Solver:
         chord_ready, last_rel_decrease, chord_steps = False, np.inf, 0
         while reason == "max_iterations" and iterations < opts.max_iterations:
             iterations += 1
+            self._blocks_timed(lin, timers)
             start = time.perf_counter()
             data, grad = self._assemble(st, lin)
             timers.assemble += time.perf_counter() - start
             if chord_ready and last_rel_decrease < opts.chord_rel_decrease:
                 chord_ready = False  # at most one chord step per factorization
-                outcome = self._try_chord_step(st, graph, poses_ext, lin, grad, timers)
+                outcome = self._try_chord_step(st, meas, poses_ext, lin, grad, timers)
                 if outcome is not None:
                     lin, last_rel_decrease, reason = outcome
                     chord_steps += 1
@@ -679,7 +787,7 @@ class Solver:
                     break
                 candidate = poses_ext.copy()
                 candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
-                new = self._linearize_timed(st, graph, candidate, timers)
+                new = self._evaluate_timed(st, meas, candidate, timers)
                 if np.isfinite(new.cost) and new.cost < lin.cost:
                     last_rel_decrease = (lin.cost - new.cost) / lin.cost
                     damping.accept()
@@ -723,7 +831,7 @@ class Solver:
     def _try_chord_step(
         self,
         st: _Structure,
-        graph: PoseGraph,
+        meas: _Measurements,
         poses_ext: FloatArray,
         lin: _Linearization,
         grad: FloatArray,
@@ -748,7 +856,7 @@ class Solver:
             return None
         candidate = poses_ext.copy()
         candidate[st.free_rows] = se2.retract(poses_ext[st.free_rows], step.reshape(-1, 3))
-        new = self._linearize_timed(st, graph, candidate, timers)
+        new = self._evaluate_timed(st, meas, candidate, timers)
         if not (np.isfinite(new.cost) and new.cost < lin.cost):
             return None
         rel_decrease = (lin.cost - new.cost) / lin.cost
