@@ -252,6 +252,29 @@ def _subgraph(graph: PoseGraph, poses_xyt: FloatArray, factors: IntArray) -> Pos
     return sub
 
 
+def _gate(
+    graph: PoseGraph,
+    poses_xyt: FloatArray,
+    accepted: BoolArray,
+    weights: FloatArray,
+    candidates: IntArray,
+    gate_chi2: float,
+) -> BoolArray:
+    """``(K,)`` gate verdicts of the candidate factors against the accepted graph so far."""
+    current = np.flatnonzero(accepted)
+    verdict = gating.gate_loop_closures(
+        _subgraph(graph, poses_xyt, current),
+        poses_xyt,
+        graph.factor_i[candidates],
+        graph.factor_j[candidates],
+        graph.factor_z_xyt[candidates],
+        graph.factor_info[candidates],
+        gate_chi2,
+        weights[current],
+    )
+    return verdict.accepted
+
+
 def run_online(
     problem: Problem,
     kernel: str,
@@ -277,20 +300,9 @@ def run_online(
         accepted |= arriving & ~is_loop
         candidates = np.flatnonzero(arriving & is_loop)
         if gate_chi2 is not None and candidates.size:
-            current = np.flatnonzero(accepted)
-            sub = _subgraph(graph, poses[:end], current)
-            verdict = gating.gate_loop_closures(
-                sub,
-                poses[:end],
-                graph.factor_i[candidates],
-                graph.factor_j[candidates],
-                graph.factor_z_xyt[candidates],
-                graph.factor_info[candidates],
-                gate_chi2,
-                weights[current],
-            )
-            gated_out[candidates[~verdict.accepted]] = True
-            candidates = candidates[verdict.accepted]
+            passed = _gate(graph, poses[:end], accepted, weights, candidates, gate_chi2)
+            gated_out[candidates[~passed]] = True
+            candidates = candidates[passed]
         accepted[candidates] = True
         current = np.flatnonzero(accepted)
         result = solver.solve(_subgraph(graph, poses[:end], current), poses[:end])
