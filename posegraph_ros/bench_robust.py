@@ -62,7 +62,11 @@ DATA_DIR = Path(__file__).resolve().parents[1] / "test" / "data" / "graphs"
 DATASETS = ("m3500", "intel", "csail", "manhattan")
 FRACTIONS = (0.1, 0.3, 0.5)
 # Kernel widths: Huber/Cauchy in sqrt(chi2) units (~ the 95% quantile of a
-# 3-dof chi2, sqrt(7.8)); DCS Phi in chi2 units.
+# 3-dof chi2, sqrt(7.8)); DCS Phi in chi2 units. Phi = 5: a calibrated true
+# closure keeps weight 1 up to chi2 = 5 (the 3-dof median is 2.4) and drops
+# below WEIGHT_THRESHOLD only beyond chi2 = 5.3 Phi = 27 (p = 7e-6), while a
+# down-weighted outlier's leftover pull (~ Phi^2) stays small: Phi = 10
+# leaves INTEL at ~10% of its odometry RMSE, Phi = 1 drops true closures.
 DEFAULT_SCALES = {"none": 1.0, "huber": 2.8, "cauchy": 2.8, "dcs": 5.0}
 DEFAULT_METHODS = (
     "batch:none:odometry",
