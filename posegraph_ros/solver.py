@@ -226,7 +226,11 @@ def robust_weights(
         # Dynamic covariance scaling: the information is scaled by s^2 with
         # s = min(1, 2 Phi / (Phi + chi2)).
         weights = np.minimum(1.0, 2.0 * scale / (scale + s)) ** 2
-        return weights, weights * s
+        # The cost must be the integral of the weight, or LM's acceptance test
+        # (which compares costs) rejects the steps IRLS proposes: w * chi2 falls
+        # back to 0 for large chi2. rho = chi2 up to Phi, 3 Phi - 4 Phi^2/(Phi + chi2) beyond.
+        costs = np.where(s <= scale, s, 3.0 * scale - 4.0 * scale**2 / (scale + s))
+        return weights, costs
     raise ValueError(f"unknown robust kernel {kernel!r}")
 
 

@@ -14,11 +14,6 @@ from posegraph_ros.solver import Solver, SolverOptions, robust_weights
 # The robust scale the benchmark recommends for each kernel.
 SCALES = bench_robust.DEFAULT_SCALES
 WEIGHT_THRESHOLD = bench_robust.WEIGHT_THRESHOLD
-DCS_COST_BUG = (
-    "solver.robust_weights('dcs') returns the cost w * chi2, which falls for chi2 > Phi, instead "
-    "of rho = 3 Phi - 4 Phi^2 / (Phi + chi2) (rho' = w); LM then rejects steps that pull true "
-    "closures in. Remove this marker when solver.py is fixed."
-)
 
 
 # ------------------------------------------------------------------ kernels
@@ -60,7 +55,7 @@ def test_huber_weight_decays_as_inverse_residual_norm() -> None:
     [
         "huber",
         "cauchy",
-        pytest.param("dcs", marks=pytest.mark.xfail(strict=True, reason=DCS_COST_BUG)),
+        "dcs",
     ],
 )
 def test_kernel_weight_is_the_derivative_of_its_cost(kernel: str) -> None:
@@ -105,7 +100,6 @@ def test_without_kernel_false_closures_wreck_the_estimate(corrupted_sim) -> None
     assert bench_robust.pose_rmse(result.poses_xyt, clean_xyt) > 0.5 * odometry_rmse
 
 
-@pytest.mark.xfail(strict=True, reason=DCS_COST_BUG)
 def test_dcs_rejects_false_keeps_true_and_reaches_clean_optimum(corrupted_sim) -> None:
     sim, clean_xyt = corrupted_sim
     result = _solve_corrupted(sim, "dcs")
