@@ -11,7 +11,8 @@ against the floor. Definitions:
 * floor: one numeric factorization plus one linearization (residuals,
   Jacobians, block products). "isolated": medians timed alone at the
   solution; "in-run": the mean of each inside the same solve (same load).
-* per iteration: (solve time - setup) / iterations; per factorization: the
+* per iteration: (solve time - setup) / iterations (GTSAM: its solve time /
+  its iterations, setup included); per factorization: the
   same divided by the number of numeric factorizations instead (the
   conservative figure: chord steps reuse a factorization).
 * ratio: ratio of the two medians; "paired": the median over repeats of
@@ -338,7 +339,12 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
                     + ("-" if theirs is None else f"{theirs.iterations}"),
                     f"{ours.final_chi2:.4f}",
                     "-" if theirs is None else f"{theirs.chi2_gtsam:.4f} ({theirs.chi2_g2o:.4f})",
-                    f"{ours.per_iteration_s * 1e3:.2f}",
+                    f"{ours.per_iteration_s * 1e3:.2f} / "
+                    + (
+                        "-"
+                        if theirs is None
+                        else f"{theirs.time_s / max(theirs.iterations, 1) * 1e3:.2f}"
+                    ),
                     f"{ours.floor_s * 1e3:.2f} ({ours.factorize_s * 1e3:.2f}+"
                     f"{ours.linearize_s * 1e3:.2f})",
                     f"{ours.per_iteration_s / ours.floor_in_run_s:.2f} / "
@@ -354,7 +360,7 @@ def bench_datasets(graphs_dir: Path, names: list[str], repeat: int) -> tuple[str
         "iters ours (factorizations) / GTSAM",
         "chi2 ours",
         "chi2 GTSAM (g2o residual)",
-        "ours ms/iter",
+        "ms/iter ours / GTSAM",
         "floor ms (fact+lin, isolated)",
         "per iter / per fact. vs in-run floor",
     ]
