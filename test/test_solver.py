@@ -133,6 +133,19 @@ def test_prior_jacobian_matches_central_differences():
         np.testing.assert_allclose(diff / (2 * h), jac[:, :, axis], atol=1e-7)
 
 
+def test_fast_wrap_matches_se2_wrap_angle():
+    rng = np.random.default_rng(3)
+    edges = np.pi * np.array([1.0, -1.0, 3.0, -3.0, 0.0, 2.0, -2.0, 1.0 - 1e-15, -1.0 + 1e-15])
+    theta = np.concatenate([rng.uniform(-20.0, 20.0, 2000), edges])
+    wrapped = solver._wrap(theta.copy())
+    assert np.all(wrapped > -np.pi) and np.all(wrapped <= np.pi)
+    reference = se2.wrap_angle(theta)
+    # Same angle (2 pi apart at most at the seam), same value elsewhere.
+    np.testing.assert_allclose(se2.wrap_angle(wrapped - reference), 0.0, atol=1e-12)
+    np.testing.assert_allclose(wrapped[:2000], reference[:2000], atol=1e-12)
+    np.testing.assert_array_equal(solver._wrap(edges[:2].copy()), [np.pi, np.pi])
+
+
 def test_assembled_normal_equations_match_numeric_jacobian():
     graph = _mixed_graph()
     h_solver, g_solver, st = _assembled(graph)
