@@ -434,7 +434,7 @@ _TWO_PI = 2.0 * np.pi
 
 
 def _wrap(theta: FloatArray) -> FloatArray:
-    """Angles wrapped to (-pi, pi] like ``se2.wrap_angle``, for the hot loop.
+    """Angles wrapped to (-pi, pi] like ``se2.wrap_angle``, for residuals.
 
     ``rint`` instead of ``mod``: 3-4x faster on ``(M,)`` arrays (16.7 vs
     3.8 us for 1172 angles), the same values on the shared datasets.
@@ -449,7 +449,11 @@ def _wrap(theta: FloatArray) -> FloatArray:
 
 
 def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
-    """``se2.retract`` (additive update, angle wrapped) with :func:`_wrap`.
+    """``se2.retract`` on a flat step.
+
+    The returned poses keep ``se2.wrap_angle``'s exact values (not
+    :func:`_wrap`'s, which can differ in the last bit): results saved and
+    re-wrapped on loading must stay bit-identical.
 
     Args:
         poses_xyt: ``(F, 3)`` poses.
@@ -458,9 +462,7 @@ def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
     Returns:
         ``(F, 3)`` updated poses.
     """
-    out = poses_xyt + step.reshape(-1, 3)
-    out[:, 2] = _wrap(out[:, 2])
-    return out
+    return se2.retract(poses_xyt, step.reshape(-1, 3))
 
 
 @dataclass(frozen=True)
