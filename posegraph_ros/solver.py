@@ -294,6 +294,7 @@ class _Structure:
     h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
     g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped
     diag_pos: IntArray  # (n,) slots of the diagonal entries
+    free_index: slice | IntArray  # free_rows, as a slice when contiguous (views, no gathers)
     backend: linear.SparseCholesky | None
     loop_mask: BoolArray
     anchored_pose0: bool
@@ -381,6 +382,13 @@ def _block_pattern(n_blocks: int, bi: IntArray, bj: IntArray) -> _Pattern:
     return _Pattern(indptr, indices, h_scatter)
 
 
+def _as_slice(rows: IntArray) -> slice | IntArray:
+    """``rows`` as a slice when they are consecutive (the usual case: all but pose 0)."""
+    if rows.shape[0] and int(rows[-1]) - int(rows[0]) == rows.shape[0] - 1:
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return rows
+
+
 def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
     """Pattern, scatter maps and symbolic factorization for ``graph``."""
     n_poses = graph.num_poses
@@ -418,6 +426,7 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         fi=fi,
         fj=fj,
         free_rows=free_rows,
+        free_index=_as_slice(free_rows),
         n=n,
         nnz=nnz,
         h_scatter=pattern.h_scatter.ravel(),
@@ -859,7 +868,7 @@ class Solver:
                     reason = "step"
                     break
                 candidate = poses_ext.copy()
-                candidate[st.free_rows] = _retract(poses_ext[st.free_rows], step)
+                candidate[st.free_index] = _retract(poses_ext[st.free_index], step)
                 new = self._evaluate_timed(st, meas, candidate, timers)
                 if np.isfinite(new.cost) and new.cost < lin.cost:
                     last_rel_decrease = (lin.cost - new.cost) / lin.cost
@@ -928,7 +937,7 @@ class Solver:
         if not np.isfinite(step).all():
             return None
         candidate = poses_ext.copy()
-        candidate[st.free_rows] = _retract(poses_ext[st.free_rows], step)
+        candidate[st.free_index] = _retract(poses_ext[st.free_index], step)
         new = self._evaluate_timed(st, meas, candidate, timers)
         if not (np.isfinite(new.cost) and new.cost < lin.cost):
             return None

@@ -181,6 +181,22 @@ def test_mixed_graph_converges_to_stationary_point():
     assert np.abs(grad).max() < 1e-6 * np.abs(grad0).max()
 
 
+@pytest.mark.parametrize("fixed", [[5], [2], [0, 3]])
+def test_stationary_point_with_fixed_poses_anywhere(fixed):
+    # Consecutive free poses are indexed by a slice, others by an index array.
+    graph = _mixed_graph()
+    graph.set_fixed(fixed)
+    start = graph.poses_xyt.copy()
+    result = Solver(SolverOptions(rel_chi2_tol=1e-12)).solve(graph)
+    assert result.success and result.final_chi2 < result.initial_chi2
+    np.testing.assert_array_equal(result.poses_xyt[fixed], start[fixed])
+    polished = graph.copy()
+    polished.set_poses(result.poses_xyt)
+    _, grad, _ = _assembled(polished)
+    _, grad0, _ = _assembled(graph)
+    assert np.abs(grad).max() < 1e-6 * np.abs(grad0).max()
+
+
 def test_solve_does_not_mutate_graph_and_keeps_fixed_poses():
     graph = _mixed_graph()
     before = graph.poses_xyt.copy()
