@@ -428,12 +428,15 @@ class _Replayer:
         try:
             if role == ODOMETRY:
                 self._feed_odometry(msg)
+            # The message-level entry points run exactly the checks the live node runs
+            # (frames, quaternion, tilt, covariance), so live and offline agree on bad data.
             elif role == LOOP_CLOSURE:
-                lc = ma.loop_closure_from_msg(msg)
-                self.backend.add_loop_closure(lc.stamp_i_ns, lc.stamp_j_ns, lc.z_xyt, lc.cov_xyt)
+                status = self.backend.add_loop_closure_msg(msg)
+                # As the node does: a closure the back end could not decode is echoed as received.
+                if not status.decoded and self._out is not None:
+                    self._out.echo_rejected(msg, t)
             elif role == POSE_PRIOR:
-                prior = ma.pose_prior_from_msg(msg, self._cfg.map_frame)
-                self.backend.add_pose_prior(prior.stamp_ns, prior.pose_xyt, prior.cov_xyt)
+                self.backend.add_pose_prior_msg(msg)
             else:
                 self._gt_msgs.append(msg)
         except ma.AdapterError as exc:
@@ -443,8 +446,7 @@ class _Replayer:
 
     def _feed_odometry(self, msg: Any) -> None:
         self._check_velocity_only(msg)
-        sample = ma.odometry_from_msg(msg)
-        self.backend.add_odometry(sample.stamp_ns, sample.pose_xyt, sample.cov_xyt)
+        self.backend.add_odometry_msg(msg)
 
     def _check_velocity_only(self, msg: Any) -> None:
         """Count messages whose planar pose is zero (x = y = 0, no heading), and those moving.
