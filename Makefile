@@ -19,8 +19,11 @@ $(DEPS_STAMP): requirements.txt constraints.txt
 install: $(DEPS_STAMP)
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
 
+# Replays the bundled TurtleBot bag (real Nav2 run, loop closures from AMCL revisits) through
+# the back end and prints the report summary and where the picture is.
 demo: install
-	$(VENV)/bin/posegraph-optimize $(VENV)/share/posegraph_ros/graphs/intel.g2o
+	$(VENV)/bin/posegraph-replay $(VENV)/share/posegraph_ros/bags/turtlebot \
+		--gt-topic /ground_truth --out replay_out/turtlebot
 
 test: install
 	$(VENV)/bin/ruff check .
