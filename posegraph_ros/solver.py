@@ -429,7 +429,7 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         free_index=_as_slice(free_rows),
         n=n,
         nnz=nnz,
-        h_scatter=pattern.h_scatter.ravel(),
+        h_scatter=pattern.h_scatter[list(_VALUE_ROW_ORDER)].ravel(),
         g_scatter=g_scatter.ravel(),
         diag_pos=diag_pos,
         backend=backend,
@@ -474,33 +474,36 @@ def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
     return se2.retract(poses_xyt, step.reshape(-1, 3))
 
 
+# Value rows of the per-factor blocks, in the order :func:`_hessian_values`
+# fills them (grouped so that copies and negations are one call each), as
+# indices into the (Hii lower, Hjj lower, Hij row-major) rows of the pattern.
+_VALUE_ROW_ORDER = (6, 7, 8, 9, 10, 11, 12, 13, 16, 14, 17, 15, 18, 19, 20, 0, 1, 2, 3, 4, 5)
+
+
 @dataclass(frozen=True)
 class _Measurements:
-    """Per-solve constants of the factors as contiguous ``(M,)`` columns.
+    """Per-solve constants of the factors as contiguous ``(M,)`` rows.
 
     Computed once per solve so that every evaluation skips the strided
-    ``(M, 3)`` / ``(M, 3, 3)`` reads and the cos/sin of the measured angles.
+    ``(M, 3)`` / ``(M, 3, 3)`` reads and the trigonometry of the measurements.
     """
 
-    z0: FloatArray
-    z1: FloatArray
-    z2: FloatArray
-    cz: FloatArray  # cos of the measured angle
-    sz: FloatArray
-    o00: FloatArray  # the 6 distinct entries of the symmetric information
-    o01: FloatArray
-    o02: FloatArray
-    o11: FloatArray
-    o12: FloatArray
-    o22: FloatArray
+    z2: FloatArray  # measured angle, rad
+    zr0: FloatArray  # Rz^T z_xy: the measured translation in the measurement frame
+    zr1: FloatArray
+    neg_zr0: FloatArray  # -zr0 (Ji's column-2 term b = -zr0 - e0 in one call)
+    omega6: FloatArray  # (6, M) distinct information entries 00, 01, 02, 11, 12, 22
+    omega33: FloatArray  # (3, 3, M) the full information, for Omega e in one product
 
 
 def _measurements(graph: PoseGraph) -> _Measurements:
     """Contiguous copies of the measurements and information of ``graph``."""
     z = np.ascontiguousarray(graph.factor_z_xyt.T)
-    info = graph.factor_info
-    entries = (info[:, r, c].copy() for r, c in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
-    return _Measurements(z[0], z[1], z[2], np.cos(z[2]), np.sin(z[2]), *entries)
+    cz, sz = np.cos(z[2]), np.sin(z[2])
+    zr0, zr1 = cz * z[0] + sz * z[1], cz * z[1] - sz * z[0]
+    omega33 = np.ascontiguousarray(graph.factor_info.transpose(1, 2, 0))
+    omega6 = omega33[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    return _Measurements(z[2].copy(), zr0, zr1, -zr0, omega6, omega33)
 
 
 @dataclass
@@ -517,7 +520,7 @@ class _Linearization:
     factor_chi2: FloatArray
     weights: FloatArray | None
     partials: dict | None = None
-    h_values: FloatArray | None = None  # (21, M)
+    h_values: FloatArray | None = None  # (21, M), rows in _VALUE_ROW_ORDER
     g_values: FloatArray | None = None  # (6, M)
 
     def ensure_gradient(self) -> None:
@@ -543,6 +546,11 @@ def _evaluate(
 ) -> _Linearization:
     """Residuals, chi2 and robust weights; keeps what :func:`_blocks` needs.
 
+    With ``phi = theta_i + theta_z`` the translation residual is
+    ``R(phi)^T (t_j - t_i) - Rz^T z_xy``: one rotation per factor instead of
+    two. Work is done on ``(3, M)`` rows so that one numpy call covers all
+    three components where it can (small-array call overhead dominates).
+
     Args:
         st: the structure.
         meas: the factors' measurements (:func:`_measurements`).
@@ -552,21 +560,27 @@ def _evaluate(
     Returns:
         The linearization with its blocks still to compute.
     """
-    x, y, theta = poses_ext[:, 0], poses_ext[:, 1], poses_ext[:, 2]
-    theta_i = theta[st.fi]
-    ci, si = np.cos(theta_i), np.sin(theta_i)
-    cz, sz = meas.cz, meas.sz
-    dx, dy = x[st.fj] - x[st.fi], y[st.fj] - y[st.fi]
-    tx, ty = ci * dx + si * dy, ci * dy - si * dx
-    ux, uy = tx - meas.z0, ty - meas.z1
-    e0, e1 = cz * ux + sz * uy, cz * uy - sz * ux
-    e2 = _wrap(theta[st.fj] - theta_i - meas.z2)
-    o00, o01, o02 = meas.o00, meas.o01, meas.o02
-    o11, o12, o22 = meas.o11, meas.o12, meas.o22
-    v0 = o00 * e0 + o01 * e1 + o02 * e2
-    v1 = o01 * e0 + o11 * e1 + o12 * e2
-    v2 = o02 * e0 + o12 * e1 + o22 * e2
-    chi2_k = e0 * v0 + e1 * v1 + e2 * v2
+    poses_t = np.ascontiguousarray(poses_ext.T)
+    # take along axis 1 gathers each contiguous row (3x faster than [:, idx]).
+    pose_i = np.take(poses_t, st.fi, axis=1)
+    delta = np.take(poses_t, st.fj, axis=1)
+    delta -= pose_i
+    phi = pose_i[2]
+    phi += meas.z2
+    c, s = np.cos(phi), np.sin(phi)
+    e = np.empty_like(delta)
+    np.multiply(c, delta[0], out=e[0])
+    e[0] += s * delta[1]
+    e[0] -= meas.zr0
+    np.multiply(c, delta[1], out=e[1])
+    e[1] -= s * delta[0]
+    e[1] -= meas.zr1
+    delta[2] -= meas.z2
+    e[2] = _wrap(delta[2])
+    v = np.einsum("ijm,jm->im", meas.omega33, e)  # Omega e, (3, M)
+    chi2_k = e[0] * v[0]
+    chi2_k += e[1] * v[1]
+    chi2_k += e[2] * v[2]
 
     weights = None
     cost_k = chi2_k
@@ -578,34 +592,20 @@ def _evaluate(
         weights[st.loop_mask] = loop_w
         cost_k = chi2_k.copy()
         cost_k[st.loop_mask] = loop_cost
-    partials = {
-        "trig": (ci, si, cz, sz),
-        "t": (tx, ty),
-        "v": (v0, v1, v2),
-        "omega": (o00, o01, o02, o11, o12, o22),
-        "weights": weights,
-    }
+    partials = {"c": c, "s": s, "e": e, "v": v, "meas": meas, "weights": weights}
     return _Linearization(float(cost_k.sum()), chi2_k, weights, partials)
 
 
-def _rotation_terms(partials: dict) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """``c, s`` = cos, sin of ``phi = theta_i + theta_z`` and ``a, b`` of ``Ji``'s column 2."""
-    if "rot" not in partials:
-        ci, si, cz, sz = partials["trig"]
-        tx, ty = partials["t"]
-        partials["rot"] = (
-            ci * cz - si * sz,
-            si * cz + ci * sz,
-            cz * ty - sz * tx,
-            -sz * ty - cz * tx,
-        )
-    return partials["rot"]
+def _column2_terms(partials: dict) -> tuple[FloatArray, FloatArray]:
+    """``a, b``: the entries (0, 2), (1, 2) of ``Ji``'s added term ``E``.
 
-
-def _weighted(partials: dict, key: str) -> tuple[FloatArray, ...]:
-    """``partials[key]`` scaled by the robust weights when there are any."""
-    values, weights = partials[key], partials["weights"]
-    return values if weights is None else tuple(weights * value for value in values)
+    ``a = (Rz^T t)_1 = e1 + zr1`` and ``b = -(Rz^T t)_0 = -zr0 - e0``, where
+    ``t = Ri^T (t_j - t_i)``.
+    """
+    if "ab" not in partials:
+        e, meas = partials["e"], partials["meas"]
+        partials["ab"] = (e[1] + meas.zr1, meas.neg_zr0 - e[0])
+    return partials["ab"]
 
 
 def _gradient_values(partials: dict) -> FloatArray:
@@ -615,44 +615,85 @@ def _gradient_values(partials: dict) -> FloatArray:
     and ``Ji = -Jj + E`` where ``E`` has only ``(0,2) = a`` and ``(1,2) = b``;
     ``v = Omega e`` (times the robust weight).
     """
-    c, s, a, b = _rotation_terms(partials)
-    v0, v1, v2 = _weighted(partials, "v")
+    c, s = partials["c"], partials["s"]
+    a, b = _column2_terms(partials)
+    v, weights = partials["v"], partials["weights"]
+    if weights is not None:
+        v = v * weights
+    v0, v1, v2 = v
     g = np.empty((6, c.shape[0]))
-    g[3], g[4], g[5] = c * v0 - s * v1, s * v0 + c * v1, v2
-    g[0], g[1], g[2] = -g[3], -g[4], a * v0 + b * v1 - v2
+    np.multiply(c, v0, out=g[3])
+    g[3] -= s * v1
+    np.multiply(s, v0, out=g[4])
+    g[4] += c * v1
+    g[5] = v2
+    np.negative(g[3:5], out=g[0:2])
+    np.multiply(a, v0, out=g[2])
+    g[2] += b * v1
+    g[2] -= v2
     return g
 
 
 def _hessian_values(partials: dict) -> FloatArray:
-    """``(21, M)`` per-factor ``J^T Omega J`` values (Hii lower, Hjj lower, Hij).
+    """``(21, M)`` per-factor ``J^T Omega J`` values, rows in ``_VALUE_ROW_ORDER``.
 
     With the Jacobians of :func:`_gradient_values`: ``Hjj = W = Jj^T Omega Jj``,
     ``Hij = -W + e3 r^T`` and ``Hii = W - r e3^T - e3 r^T + (a q0 + b q1) e3 e3^T``
     with ``q = a Omega[0] + b Omega[1]`` and ``r = Jj^T q`` (``Omega`` times
     the robust weight).
-    """
-    c, s, a, b = _rotation_terms(partials)
-    o00, o01, o02, o11, o12, o22 = _weighted(partials, "omega")
-    cc, ss, cs = c * c, s * s, c * s
-    w00 = cc * o00 - 2.0 * cs * o01 + ss * o11
-    w11 = ss * o00 + 2.0 * cs * o01 + cc * o11
-    w10 = cs * (o00 - o11) + (cc - ss) * o01
-    w20 = c * o02 - s * o12
-    w21 = s * o02 + c * o12
-    q0, q1, q2 = a * o00 + b * o01, a * o01 + b * o11, a * o02 + b * o12
-    r0, r1 = c * q0 - s * q1, s * q0 + c * q1
 
+    Rows: 0-5 Hjj lower (00, 10, 11, 20, 21, 22); 6-10 Hij 00, 01, 11, 02, 12
+    (= -Hjj rows 0-4); 11 Hij 10; 12-14 Hij 20, 21, 22; 15-20 Hii lower.
+    """
+    c, s = partials["c"], partials["s"]
+    a, b = _column2_terms(partials)
+    omega, weights = partials["meas"].omega6, partials["weights"]
+    if weights is not None:
+        omega = omega * weights
+    o00, o01, o02, o11, o12, o22 = omega
+    cc, ss, cs = c * c, s * s, c * s
     h = np.empty((_N_BLOCK_VALUES, c.shape[0]))
-    # Hii lower: 00, 10, 11, 20, 21, 22.
-    h[0], h[1], h[2] = w00, w10, w11
-    h[3], h[4] = w20 - r0, w21 - r1
-    h[5] = o22 - 2.0 * q2 + a * q0 + b * q1
-    # Hjj lower.
-    h[6], h[7], h[8], h[9], h[10], h[11] = w00, w10, w11, w20, w21, o22
-    # Hij row-major: -W, plus r on row 2.
-    h[12], h[13], h[14] = -w00, -w10, -w20
-    h[15], h[16], h[17] = -w10, -w11, -w21
-    h[18], h[19], h[20] = r0 - w20, r1 - w21, q2 - o22
+    cs2_o01 = 2.0 * cs
+    cs2_o01 *= o01
+    # Hjj = W, lower: 00, 10, 11, 20, 21, 22.
+    np.multiply(cc, o00, out=h[0])
+    h[0] -= cs2_o01
+    h[0] += ss * o11
+    diff = o00 - o11
+    diff *= cs
+    np.subtract(cc, ss, out=h[1])
+    h[1] *= o01
+    h[1] += diff
+    np.multiply(ss, o00, out=h[2])
+    h[2] += cs2_o01
+    h[2] += cc * o11
+    np.multiply(c, o02, out=h[3])
+    h[3] -= s * o12
+    np.multiply(s, o02, out=h[4])
+    h[4] += c * o12
+    h[5] = o22
+    # r0, r1 and q2 (q0, q1 kept for Hii 22).
+    q0 = a * o00
+    q0 += b * o01
+    q1 = a * o01
+    q1 += b * o11
+    rq = np.empty((3, c.shape[0]))
+    np.multiply(a, o02, out=rq[2])
+    rq[2] += b * o12
+    np.multiply(c, q0, out=rq[0])
+    rq[0] -= s * q1
+    np.multiply(s, q0, out=rq[1])
+    rq[1] += c * q1
+    # Hij = -W + e3 r^T; Hii = W with r subtracted from row/column 2.
+    np.negative(h[0:5], out=h[6:11])
+    h[11] = h[7]
+    np.subtract(rq, h[3:6], out=h[12:15])
+    h[15:18] = h[0:3]
+    np.subtract(h[3:5], rq[0:2], out=h[18:20])
+    np.multiply(-2.0, rq[2], out=h[20])
+    h[20] += o22
+    h[20] += a * q0
+    h[20] += b * q1
     return h
 
 
