@@ -482,11 +482,14 @@ def _wrap(theta: FloatArray) -> FloatArray:
 
 
 def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
-    """``se2.retract`` on a flat step.
+    """``se2.retract`` on a flat step, bit-identical to it.
 
     The returned poses keep ``se2.wrap_angle``'s exact values (not
     :func:`_wrap`'s, which can differ in the last bit): results saved and
-    re-wrapped on loading must stay bit-identical.
+    re-wrapped on loading must stay bit-identical. ``wrap_angle`` computes
+    ``mod(theta + pi, 2 pi) - pi``; ``mod`` (the costly part, 11 of 15 us for
+    1045 angles) returns a value already in ``[0, 2 pi)`` unchanged (``fmod``
+    is exact), so it runs only when some shifted angle is outside that range.
 
     Args:
         poses_xyt: ``(F, 3)`` poses.
@@ -495,7 +498,13 @@ def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
     Returns:
         ``(F, 3)`` updated poses.
     """
-    return se2.retract(poses_xyt, step.reshape(-1, 3))
+    out = poses_xyt + step.reshape(-1, 3)
+    shifted = out[:, 2] + np.pi
+    if shifted.size and not (shifted.min() >= 0.0 and shifted.max() < _TWO_PI):
+        shifted = np.mod(shifted, _TWO_PI)
+    shifted -= np.pi
+    out[:, 2] = np.where(shifted <= -np.pi, shifted + _TWO_PI, shifted)
+    return out
 
 
 # Value rows of the per-factor blocks, in the order :func:`_hessian_values`

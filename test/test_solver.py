@@ -146,6 +146,20 @@ def test_fast_wrap_matches_se2_wrap_angle():
     np.testing.assert_array_equal(solver._wrap(edges[:2].copy()), [np.pi, np.pi])
 
 
+@pytest.mark.parametrize("angle_range", [1.0, 3.0, 20.0])
+def test_retraction_is_bit_identical_to_se2_retract(angle_range):
+    # In range (no mod needed) and out of range (mod on every angle), plus the seam.
+    rng = np.random.default_rng(11)
+    poses = rng.uniform(-angle_range, angle_range, size=(500, 3))
+    poses[:4, 2] = [np.pi, -np.pi, np.pi - 1e-15, -np.pi + 1e-15]
+    step = rng.normal(scale=1e-3, size=poses.size)
+    step[:12] = 0.0
+    fast = solver._retract(poses, step)
+    reference = se2.retract(poses, step.reshape(-1, 3))
+    assert np.array_equal(fast, reference)
+    assert np.all(fast[:, 2] > -np.pi) and np.all(fast[:, 2] <= np.pi)
+
+
 def test_assembled_normal_equations_match_numeric_jacobian():
     graph = _mixed_graph()
     h_solver, g_solver, st = _assembled(graph)
