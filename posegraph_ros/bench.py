@@ -12,7 +12,9 @@ against the floor. Definitions:
   Jacobians, block products). "isolated": medians timed alone at the
   solution; "in-run": the mean of each inside the same solve (same load).
 * per iteration: (solve time - setup) / iterations (GTSAM: its solve time /
-  its iterations, setup included); per factorization: the
+  its iterations, setup included); "setup" is the pattern, scatter map and
+  symbolic analysis only, so the per-solve one-offs (input checks, the
+  measurement columns, the initial evaluation) stay in it; per factorization: the
   same divided by the number of numeric factorizations instead (the
   conservative figure: chord steps reuse a factorization).
 * ratio: ratio of the two medians; "paired": the median over repeats of
@@ -197,12 +199,16 @@ def measure_floor(graph: PoseGraph, poses: np.ndarray, repeat: int) -> tuple[flo
     st = probe._structure
     assert st is not None and st.backend is not None
     poses_ext = np.vstack([poses, np.zeros((1, 3))])
-    lin = solver_module._linearize(st, graph, poses_ext, probe.options)
+    # The per-solve measurement columns are a one-off cost of a solve, not of
+    # an iteration: the floor's linearization starts from them.
+    meas = solver_module._measurements(graph)
+    lin = solver_module._linearize(st, graph, poses_ext, probe.options, meas)
     data, _ = probe._assemble(st, lin)
     st.backend.set_values(data)
     factorize_s, _ = _median_time(st.backend.factorize, max(repeat, 5))
     linearize_s, _ = _median_time(
-        lambda: solver_module._linearize(st, graph, poses_ext, probe.options), max(repeat, 5)
+        lambda: solver_module._linearize(st, graph, poses_ext, probe.options, meas),
+        max(repeat, 5),
     )
     return factorize_s, linearize_s
 

@@ -10,7 +10,7 @@ the lower-triangular CSC pattern of ``H = J^T Omega J`` over the free poses, a
 scatter map from every per-factor 3x3 block entry to its slot in the CSC data
 array, and the symbolic factorization. Each iteration then only computes the
 per-factor blocks in closed form (vectorized over factors), sums them into the
-data array with one sparse 0/1 summation product, and reruns the numeric factorization.
+data array with one ``np.bincount``, and reruns the numeric factorization.
 """
 
 from __future__ import annotations
@@ -293,8 +293,6 @@ class _Structure:
     nnz: int
     h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
     g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped
-    h_sum: sp.csr_matrix  # (nnz, 21 M) 0/1: CSC data of H = h_sum @ block values
-    g_sum: sp.csr_matrix  # (n, 6 M) 0/1: gradient = g_sum @ gradient values
     diag_pos: IntArray  # (n,) slots of the diagonal entries
     free_index: slice | IntArray  # free_rows, as a slice when contiguous (views, no gathers)
     backend: linear.SparseCholesky | None
@@ -391,25 +389,6 @@ def _as_slice(rows: IntArray) -> slice | IntArray:
     return rows
 
 
-def _summation_matrix(scatter: IntArray, size: int) -> sp.csr_matrix:
-    """0/1 matrix that sums per-factor values into their slots.
-
-    A CSR product is 2x faster than ``np.bincount`` with weights here (csail:
-    22 vs 44 us for 24612 values) and adds each slot's values in the same
-    order (increasing value index), so the sums are bit-identical.
-
-    Args:
-        scatter: ``(K,)`` slot of every value; ``size`` = dropped.
-        size: number of slots.
-
-    Returns:
-        ``(size, K)`` matrix.
-    """
-    kept = np.flatnonzero(scatter < size)
-    ones = np.ones(kept.shape[0])
-    return sp.csr_matrix((ones, (scatter[kept], kept)), shape=(size, scatter.shape[0]))
-
-
 def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
     """Pattern, scatter maps and symbolic factorization for ``graph``."""
     n_poses = graph.num_poses
@@ -453,8 +432,6 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         nnz=nnz,
         h_scatter=h_scatter,
         g_scatter=g_scatter.ravel(),
-        h_sum=_summation_matrix(h_scatter, nnz),
-        g_sum=_summation_matrix(g_scatter.ravel(), n),
         diag_pos=diag_pos,
         backend=backend,
         loop_mask=graph.factor_kind == FactorKind.LOOP,
@@ -800,13 +777,16 @@ class Solver:
     def _assemble_gradient(st: _Structure, lin: _Linearization) -> FloatArray:
         """``(n,)`` gradient ``J^T Omega e`` from the per-factor values."""
         assert lin.g_values is not None
-        return st.g_sum @ lin.g_values.ravel()
+        return np.bincount(st.g_scatter, weights=lin.g_values.ravel(), minlength=st.n + 1)[: st.n]
 
     @staticmethod
     def _assemble_hessian(st: _Structure, lin: _Linearization) -> FloatArray:
         """``(nnz,)`` CSC data of the lower triangle of ``H`` from the block values."""
         assert lin.h_values is not None
-        return st.h_sum @ lin.h_values.ravel()
+        # np.bincount, not a 0/1 CSR product: the product is 2x faster on
+        # warm caches but slower inside a fresh solve, and costs setup time.
+        data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
+        return data[: st.nnz]
 
     def _load(self, st: _Structure, data: FloatArray, lam: float) -> None:
         """Refill the factorization's values with ``H + lam * D``.
