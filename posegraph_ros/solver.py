@@ -503,7 +503,6 @@ class _Measurements:
     zr1: FloatArray
     neg_zr0: FloatArray  # -zr0 (Ji's column-2 term b = -zr0 - e0 in one call)
     omega6: FloatArray  # (6, M) distinct information entries 00, 01, 02, 11, 12, 22
-    omega33: FloatArray  # (3, 3, M) the full information, for Omega e in one product
 
 
 def _measurements(graph: PoseGraph) -> _Measurements:
@@ -511,9 +510,11 @@ def _measurements(graph: PoseGraph) -> _Measurements:
     z = np.ascontiguousarray(graph.factor_z_xyt.T)
     cz, sz = np.cos(z[2]), np.sin(z[2])
     zr0, zr1 = cz * z[0] + sz * z[1], cz * z[1] - sz * z[0]
-    omega33 = np.ascontiguousarray(graph.factor_info.transpose(1, 2, 0))
-    omega6 = omega33[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
-    return _Measurements(z[2].copy(), zr0, zr1, -zr0, omega6, omega33)
+    info = graph.factor_info
+    omega6 = np.empty((6, info.shape[0]))
+    for k, (r, c) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        omega6[k] = info[:, r, c]
+    return _Measurements(z[2].copy(), zr0, zr1, -zr0, omega6)
 
 
 @dataclass
@@ -558,8 +559,10 @@ def _evaluate(
 
     With ``phi = theta_i + theta_z`` the translation residual is
     ``R(phi)^T (t_j - t_i) - Rz^T z_xy``: one rotation per factor instead of
-    two. Work is done on ``(3, M)`` rows so that one numpy call covers all
-    three components where it can (small-array call overhead dominates).
+    two. Results go into ``(3, M)`` rows with ``out=``/in-place ufuncs (no
+    temporaries to copy). 1-D gathers of the pose columns are kept: a
+    transposed copy plus ``np.take`` was faster in a tight loop but not
+    inside loaded, fresh solves.
 
     Args:
         st: the structure.
@@ -570,24 +573,31 @@ def _evaluate(
     Returns:
         The linearization with its blocks still to compute.
     """
-    poses_t = np.ascontiguousarray(poses_ext.T)
-    # take along axis 1 gathers each contiguous row (3x faster than [:, idx]).
-    pose_i = np.take(poses_t, st.fi, axis=1)
-    delta = np.take(poses_t, st.fj, axis=1)
-    delta -= pose_i
-    phi = pose_i[2]
-    phi += meas.z2
+    x, y, theta = poses_ext[:, 0], poses_ext[:, 1], poses_ext[:, 2]
+    theta_i = theta[st.fi]
+    phi = theta_i + meas.z2
     c, s = np.cos(phi), np.sin(phi)
-    e = np.empty_like(delta)
-    np.multiply(c, delta[0], out=e[0])
-    e[0] += s * delta[1]
+    dx, dy = x[st.fj] - x[st.fi], y[st.fj] - y[st.fi]
+    e = np.empty((3, phi.shape[0]))
+    np.multiply(c, dx, out=e[0])
+    e[0] += s * dy
     e[0] -= meas.zr0
-    np.multiply(c, delta[1], out=e[1])
-    e[1] -= s * delta[0]
+    np.multiply(c, dy, out=e[1])
+    e[1] -= s * dx
     e[1] -= meas.zr1
-    delta[2] -= meas.z2
-    e[2] = _wrap(delta[2])
-    v = np.einsum("ijm,jm->im", meas.omega33, e)  # Omega e, (3, M)
+    e[2] = _wrap(theta[st.fj] - phi)
+    o00, o01, o02, o11, o12, o22 = meas.omega6
+    e0, e1, e2 = e
+    v = np.empty_like(e)  # Omega e
+    np.multiply(o00, e0, out=v[0])
+    v[0] += o01 * e1
+    v[0] += o02 * e2
+    np.multiply(o01, e0, out=v[1])
+    v[1] += o11 * e1
+    v[1] += o12 * e2
+    np.multiply(o02, e0, out=v[2])
+    v[2] += o12 * e1
+    v[2] += o22 * e2
     chi2_k = e[0] * v[0]
     chi2_k += e[1] * v[1]
     chi2_k += e[2] * v[2]
