@@ -43,16 +43,9 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
-from posegraph_ros import marginals, solver
 from posegraph_ros.bench_node import odometry_cdr_batch
 from posegraph_ros.node import EXECUTOR_THREADS, PoseGraphNode, wait_for_callbacks
 
-# The back end imports its solver at the first solve: in a 10x sim-time run that
-# import (scipy.sparse, CHOLMOD) holds the interpreter for over a second, more
-# than a DDS history of 1,000 messages at 1,000 msg/s covers. A robot at real
-# time loses nothing to it; the soak is about the steady state, so the modules
-# are loaded before the stream starts.
-PRELOADED_MODULES = (solver, marginals)
 FloatArray = NDArray[np.float64]
 NS_PER_SEC = 1_000_000_000
 # Sim epoch of the first odometry stamp: stamp zero is rejected as invalid.
