@@ -488,7 +488,10 @@ def run_rate_step(
         if not harness.wait_for(lambda: pub.get_subscription_count() > 0, 15.0):
             raise RuntimeError("the node did not subscribe to odom")
         payloads = odometry_cdr_batch(stream.stamps_ns, stream.odom_xyt)
-        received = lambda: backend.diagnostics()["received"].get("odometry", 0)  # noqa: E731
+
+        def received() -> int:
+            return backend.diagnostics()["received"].get("odometry", 0)
+
         per_chunk = max(1, round(rate_hz / 100))  # one chunk per 10 ms
         started = time.monotonic()
         for c, first in enumerate(range(0, len(payloads), per_chunk)):
@@ -498,15 +501,34 @@ def run_rate_step(
             if c % 10 == 0:
                 step.max_backlog = max(step.max_backlog, first + per_chunk - received())
         published = time.monotonic()
-        harness.wait_for(lambda: received() >= step.messages, 30.0)
-        done = time.monotonic()
-        step.received = received()
+        step.received, done = _wait_until_settled(received, step.messages)
         step.publish_rate = step.messages / (published - started)
         step.ingest_rate = step.received / (done - started)
         step.drain_sec = done - published
         return step
     finally:
         harness.close()
+
+
+def _wait_until_settled(
+    count: Callable[[], int], expected: int, quiet_sec: float = 2.0, timeout_sec: float = 30.0
+) -> tuple[int, float]:
+    """Poll ``count`` until it reaches ``expected`` or stops changing for ``quiet_sec``.
+
+    Returns:
+        The final count and the monotonic time it last changed (what an ingest
+        rate must be measured to when messages were lost).
+    """
+    last_value, last_change = count(), time.monotonic()
+    deadline = last_change + timeout_sec
+    while last_value < expected and time.monotonic() < deadline:
+        time.sleep(0.005)
+        value = count()
+        if value != last_value:
+            last_value, last_change = value, time.monotonic()
+        elif time.monotonic() - last_change > quiet_sec:
+            break
+    return last_value, last_change
 
 
 # --------------------------------------------------------------------- CLI
