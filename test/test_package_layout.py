@@ -21,7 +21,7 @@ EXECUTABLES = [
     "posegraph-play",
 ]
 # Modules allowed to import rclpy: the node and the tools that talk DDS.
-DDS_MODULES = {"node", "record", "play", "bench_node"}
+DDS_MODULES = {"node", "record", "play", "bench_node", "bench_soak"}
 
 
 def _colcon() -> Path:
