@@ -29,7 +29,9 @@ test: install
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q test
 
+# The side-by-side solver benchmark; gtsam (the optional [bench] extra) is only needed here.
 bench: install
+	$(PY) -m pip install --quiet "gtsam==4.3.0"
 	$(VENV)/bin/posegraph-bench
 
 clean:
