@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.keyframes import wrap_scalar
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -63,6 +65,42 @@ ODOM_GAP = "odom_gap"
 CLOCK_JUMP_RESET = "clock_jump_reset"
 CLOCK_JUMP_IGNORED = "clock_jump_ignored"
 ODOM_STAMP_RESET = "odom_stamp_jump_reset"
+
+
+# A coordinate beyond this (a million km) is a sensor fault; accepted, it would overflow
+# compositions to inf and leave a factor that no solve can ever use.
+MAX_COORDINATE_M = 1e9
+
+
+def as_stamp(value: Any) -> int | None:
+    """Positive integer nanoseconds, else None."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        return None
+    stamp = int(value)
+    return stamp if stamp > 0 else None
+
+
+def stamp_reason(value: Any) -> str:
+    """Why a stamp was refused by :func:`as_stamp`: zero (unset clock) or otherwise invalid."""
+    is_int = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    return ZERO_STAMP if is_int and int(value) == 0 else INVALID_STAMP
+
+
+def as_pose(value: Any) -> tuple[FloatArray | None, str]:
+    """``(3,)`` finite float pose with wrapped yaw, else ``(None, reason)``."""
+    try:
+        pose = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None, MALFORMED_POSE
+    if pose.shape != (3,):
+        return None, MALFORMED_POSE
+    if not np.all(np.isfinite(pose)):
+        return None, NONFINITE_POSE
+    if abs(pose[0]) > MAX_COORDINATE_M or abs(pose[1]) > MAX_COORDINATE_M:
+        return None, OUT_OF_RANGE_POSE
+    pose = pose.copy()
+    pose[2] = wrap_scalar(float(pose[2]))
+    return pose, ""
 
 
 @dataclass(frozen=True)

@@ -23,47 +23,50 @@ import math
 import threading
 import time
 from collections import Counter, defaultdict, deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros import backend_outputs as outputs
+from posegraph_ros import backend_stamps, marginals, persistence, se2, validation
 from posegraph_ros import keyframes as kf
-from posegraph_ros import marginals, persistence, se2, validation
 from posegraph_ros.association import (
-    BEFORE_FIRST_POSE,
     CHI2_GATE,
     CLOCK_JUMP_IGNORED,
     CLOCK_JUMP_RESET,
     DUPLICATE,
     DUPLICATE_STAMP,
     FUTURE_STAMP,
-    IN_ODOM_GAP,
-    INVALID_STAMP,
     LOOP_CLOSURE,
-    MALFORMED_POSE,
-    NONFINITE_POSE,
     ODOM_GAP,
     ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
-    OUT_OF_RANGE_POSE,
-    OUTSIDE_ODOM_BUFFER,
     POSE_PRIOR,
     QUEUE_FULL,
     QUEUE_TIMEOUT,
     QUEUED,
     SELF_LOOP,
     STAMP_NOT_INCREASING,
-    ZERO_STAMP,
     LoopEdges,
     LoopEvent,
     PendingInput,
     PendingQueue,
     RejectedLog,
     Status,
+    as_pose,
+    as_stamp,
+    stamp_reason,
+)
+from posegraph_ros.backend_solve import (
+    SolveRecord,
+    build_solver,
+    load_gating_if_on,
+    place_new_poses,
+    result_problem,
+    solve_record,
 )
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
@@ -80,81 +83,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-_NAN3 = np.full(3, np.nan)
 _EVENTS_KEPT = 10000  # undrained decision events kept for the node's echoes
-# A coordinate beyond this (a million km) is a sensor fault; accepted, it would overflow
-# compositions to inf and leave a factor that no solve can ever use.
-MAX_COORDINATE_M = 1e9
-
-
-@dataclass(frozen=True)
-class SolveRecord:
-    """Summary of the last solve attempt, for diagnostics and reports.
-
-    Attributes:
-        applied: True when the result replaced the estimate.
-        reason: solver stop reason, or why the result was not applied.
-        iterations: solver iterations.
-        initial_chi2: chi2 at the warm start.
-        final_chi2: chi2 of the result.
-        time_s: wall time of the solve (s).
-        num_poses: poses in the solved snapshot.
-        num_factors: factors in the solved snapshot.
-    """
-
-    applied: bool
-    reason: str
-    iterations: int
-    initial_chi2: float
-    final_chi2: float
-    time_s: float
-    num_poses: int
-    num_factors: int
-
-
-@dataclass
-class _Location:
-    """Where a stamp lands: an existing pose, a new interpolated one, pending, or rejected."""
-
-    kind: str  # "pose" | "new" | "pending" | "reject"
-    stamp_ns: int
-    index: int = -1
-    reason: str = ""
-    chain_pos: int = -1  # insertion position for "new"
-    odom_xyt: FloatArray | None = None
-    travel: FloatArray | None = None
-    map_xyt: FloatArray | None = None
-
-
-def _as_stamp(value: Any) -> int | None:
-    """Positive integer nanoseconds, else None."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        return None
-    stamp = int(value)
-    return stamp if stamp > 0 else None
-
-
-def _stamp_reason(value: Any) -> str:
-    """Why a stamp was refused by :func:`_as_stamp`: zero (unset clock) or otherwise invalid."""
-    is_int = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-    return ZERO_STAMP if is_int and int(value) == 0 else INVALID_STAMP
-
-
-def _as_pose(value: Any) -> tuple[FloatArray | None, str]:
-    """``(3,)`` finite float pose, else ``(None, reason)``."""
-    try:
-        pose = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, MALFORMED_POSE
-    if pose.shape != (3,):
-        return None, MALFORMED_POSE
-    if not np.all(np.isfinite(pose)):
-        return None, NONFINITE_POSE
-    if abs(pose[0]) > MAX_COORDINATE_M or abs(pose[1]) > MAX_COORDINATE_M:
-        return None, OUT_OF_RANGE_POSE
-    pose = pose.copy()
-    pose[2] = kf.wrap_scalar(float(pose[2]))
-    return pose, ""
 
 
 class Backend:
@@ -192,7 +121,7 @@ class Backend:
         self._events: deque[LoopEvent] = deque(maxlen=_EVENTS_KEPT)
         self._solve_time_s = 0.0
         self._init_graph_state()
-        _load_gating_if_on(config)
+        load_gating_if_on(config)
 
     # ================================================================ state
     def _init_graph_state(self) -> None:
@@ -227,7 +156,7 @@ class Backend:
 
     def update_config(self, config: Config) -> None:
         """Use new parameters from now on (read-only ones should not change)."""
-        _load_gating_if_on(config)
+        load_gating_if_on(config)
         with self._lock:
             self._config = config
             self._buffer.max_age_ns = round(config.odom_buffer_sec * 1e9)
@@ -358,8 +287,8 @@ class Backend:
             Status; ``keyframe`` tells whether the message became a keyframe.
         """
         cfg = self._config
-        stamp = _as_stamp(stamp_ns)
-        pose, why_pose = _as_pose(pose_xyt)
+        stamp = as_stamp(stamp_ns)
+        pose, why_pose = as_pose(pose_xyt)
         why, detail = "", ""
         if quaternion_xyzw is not None:
             why, detail = validation.quaternion_problem(quaternion_xyzw, cfg)
@@ -372,7 +301,7 @@ class Backend:
             self._received[ODOMETRY] += 1
             if stamp is None:
                 return self._reject(
-                    ODOMETRY, _stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
+                    ODOMETRY, stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
                 )
             if pose is None:
                 return self._reject(ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}")
@@ -574,103 +503,34 @@ class Backend:
     # ====================================================== stamp lookup
     def _odom_at(self, stamp: int) -> FloatArray:
         """Odom pose at a stamp from the buffer or a keyframe within tolerance, else NaN."""
-        found = self._buffer.lookup(stamp)
-        if found is not None:
-            return found[0]
-        loc = self._nearest_keyframe(stamp)
-        return self._odom_xyt[loc].copy() if loc is not None else _NAN3.copy()
-
-    def _nearest_keyframe(self, stamp: int) -> int | None:
-        """Graph index of the keyframe nearest to ``stamp`` within the tolerance."""
-        n = len(self._chain)
-        if not n:
-            return None
-        stamps = self._chain.stamps_ns
-        k = int(np.searchsorted(stamps, stamp))
         tol_ns = self._config.stamp_tolerance_sec * 1e9
-        best, best_gap = None, math.inf
-        for pos in (k - 1, k):
-            if 0 <= pos < n:
-                gap = abs(int(stamps[pos]) - stamp)
-                if gap <= tol_ns and gap < best_gap:
-                    best, best_gap = pos, gap
-        return None if best is None else int(self._chain.indices[best])
+        return backend_stamps.odom_at(self._buffer, self._chain, self._odom_xyt, stamp, tol_ns)
 
-    def _locate(self, stamp: int) -> _Location:
+    def _locate(self, stamp: int) -> backend_stamps.Location:
         """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected."""
-        if not len(self._chain):
-            return _Location("pending", stamp)
-        index = self._nearest_keyframe(stamp)
-        if index is not None:
-            return _Location("pose", stamp, index=index)
-        stamps = self._chain.stamps_ns
-        if stamp < stamps[0]:
-            return _Location("reject", stamp, reason=BEFORE_FIRST_POSE)
-        if stamp > self._latest_stamp_ns:
-            return _Location("pending", stamp)
-        found = self._buffer.lookup(stamp)
-        if found is None:
-            return _Location("reject", stamp, reason=OUTSIDE_ODOM_BUFFER)
-        max_gap_ns = self._config.max_odom_gap_sec * 1e9
-        if max_gap_ns > 0.0 and self._buffer.spacing_around_ns(stamp) > max_gap_ns:
-            # Interpolating across a silence of the odometry would invent the pose.
-            return _Location("reject", stamp, reason=IN_ODOM_GAP)
-        odom_p, travel_p = found
-        pos = int(np.searchsorted(stamps, stamp))
-        anchor = int(self._chain.indices[pos - 1])
-        map_p = se2.compose(
-            self._graph.poses_xyt[anchor], se2.between(self._odom_xyt[anchor], odom_p)
-        )
-        return _Location(
-            "new", stamp, chain_pos=pos, odom_xyt=odom_p, travel=travel_p, map_xyt=map_p
+        return backend_stamps.locate(
+            stamp,
+            chain=self._chain,
+            buffer=self._buffer,
+            poses_xyt=self._graph.poses_xyt,
+            odom_xyt=self._odom_xyt,
+            latest_stamp_ns=self._latest_stamp_ns,
+            tol_ns=self._config.stamp_tolerance_sec * 1e9,
+            max_gap_ns=self._config.max_odom_gap_sec * 1e9,
         )
 
-    def _map_pose_of(self, loc: _Location) -> FloatArray:
-        return self._graph.poses_xyt[loc.index].copy() if loc.kind == "pose" else loc.map_xyt
-
-    def _materialize(self, loc: _Location) -> int:
+    def _materialize(self, loc: backend_stamps.Location) -> int:
         """Graph index of a located stamp, inserting the interpolated pose if needed."""
         if loc.kind == "pose":
             return loc.index
         if loc.chain_pos >= len(self._chain):
             # After the newest keyframe but covered by odometry: an early keyframe.
             return self._add_keyframe(loc.stamp_ns, loc.odom_xyt, loc.travel)
-        return self._split_odometry(loc)
-
-    def _split_odometry(self, loc: _Location) -> int:
-        """Insert an interpolated pose p between keyframes a and b, splitting factor a->b.
-
-        Factor a->b becomes a->p and a new factor p->b is added; each gets its
-        fraction of a->b's covariance by motion (see ``keyframes.split_covariance``),
-        so the chain keeps the information it had.
-        """
-        pos = loc.chain_pos
-        a = int(self._chain.indices[pos - 1])
-        b = int(self._chain.indices[pos])
-        factor = int(self._chain.next_factor[pos - 1])
-        graph = self._graph
-        z_ab = graph.factor_z_xyt[factor].copy()
-        cov_ab = kf.covariance_from_information(graph.factor_info[factor], z_ab[2])
+        # Between two keyframes: a new pose that splits the odometry factor between them.
         p = self._new_pose(loc.map_xyt, loc.stamp_ns, loc.odom_xyt, loc.travel)
-        z_ap = se2.between(self._odom_xyt[a], loc.odom_xyt)
-        z_pb = se2.between(loc.odom_xyt, self._odom_xyt[b])
-        fraction = kf.split_fraction(
-            self._travel[a],
-            loc.travel,
-            self._travel[b],
-            int(graph.stamps_ns[a]),
-            loc.stamp_ns,
-            int(graph.stamps_ns[b]),
+        backend_stamps.split_odometry_factor(
+            self._graph, self._chain, self._odom_xyt, self._travel, loc, p
         )
-        cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, fraction)
-        # Rewrite a->b in place as a->p (the views are the graph's storage).
-        graph.factor_j[factor] = p
-        graph.factor_z_xyt[factor] = z_ap
-        graph.factor_info[factor] = kf.information_from_covariance(cov_ap, z_ap[2])
-        factor_pb = graph.add_factor(
-            p, b, z_pb, kf.information_from_covariance(cov_pb, z_pb[2]), FactorKind.ODOMETRY
-        )
-        self._chain.insert(pos, loc.stamp_ns, p, factor_pb)
         self._touch_structure()
         return p
 
@@ -791,7 +651,7 @@ class Backend:
         ``problem`` is ``(reason, detail)`` of a check the caller already ran
         on the message (quaternion, frame); a non-empty reason rejects it.
         """
-        si, sj = _as_stamp(stamp_i_ns), _as_stamp(stamp_j_ns)
+        si, sj = as_stamp(stamp_i_ns), as_stamp(stamp_j_ns)
         raw_stamps = (
             si if si is not None else 0,
             sj if sj is not None else 0,
@@ -802,11 +662,11 @@ class Backend:
                 bad = stamp_i_ns if si is None else stamp_j_ns
                 return self._reject(
                     kind,
-                    _stamp_reason(bad),
+                    stamp_reason(bad),
                     f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}",
                     raw_stamps,
                 )
-            z, why = _as_pose(z_xyt)
+            z, why = as_pose(z_xyt)
             if z is None:
                 return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
             if problem[0]:
@@ -853,7 +713,7 @@ class Backend:
         info = kf.information_from_covariance(cov, z[2])
         gate = self._config.loop_chi2_gate
         if kind == LOOP_CLOSURE and gate > 0.0:
-            chi2 = self._gate_chi2(loc_i, loc_j, z, info)
+            chi2 = backend_stamps.gate_chi2(self._graph, self._chain, loc_i, loc_j, z, info)
             if not chi2 <= gate:  # NaN fails too
                 return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
         i = self._materialize(loc_i)
@@ -869,39 +729,6 @@ class Backend:
         self._accepted[kind] += 1
         self._events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
         return Status(True, OK)
-
-    def _gate_index(self, loc: _Location) -> int:
-        """Graph pose whose uncertainty stands for a state: itself, or the keyframe before it."""
-        if loc.kind == "pose":
-            return loc.index
-        return int(self._chain.indices[loc.chain_pos - 1])
-
-    def _gate_chi2(
-        self, loc_i: _Location, loc_j: _Location, z: FloatArray, info: FloatArray
-    ) -> float:
-        """Squared Mahalanobis distance of a candidate closure (``gating``), graph untouched.
-
-        The residual is taken at the states' map poses (interpolated ones
-        included); the pose uncertainty is the joint marginal of the graph
-        poses at the states, or of the keyframe before a state not yet in the
-        graph (its odometry since then is left out: a slightly stricter gate).
-        Without a usable marginal (singular information) only the closure's own
-        covariance counts, which is stricter as well.
-        """
-        # Imported here: gating pulls in scipy.stats, which only a gated back end needs.
-        from posegraph_ros import gating
-
-        poses_xyt = self._graph.poses_xyt
-        pair = np.array([[self._gate_index(loc_i)], [self._gate_index(loc_j)]])
-        try:
-            joint = gating.joint_marginals(self._graph, poses_xyt, pair[0], pair[1])
-        except (ArithmeticError, ValueError, RuntimeError):  # singular: see the docstring
-            joint = np.zeros((1, 6, 6))
-        states_xyt = np.stack([self._map_pose_of(loc_i), self._map_pose_of(loc_j)])
-        e, cov = gating.relative_residual_covariance(
-            states_xyt, np.array([0]), np.array([1]), z[None], joint
-        )
-        return float(gating.mahalanobis_chi2(e, info[None], cov)[0])
 
     def _enqueue(self, item: PendingInput) -> Status:
         """Queue an input whose stamps odometry has not reached yet."""
@@ -978,18 +805,7 @@ class Backend:
     # ========================================================== optimization
     def _get_solver(self) -> Any:
         if self._solver is None:
-            from posegraph_ros.solver import Solver, SolverOptions
-
-            cfg = self._config
-            self._solver = Solver(
-                SolverOptions(
-                    max_iterations=cfg.max_iterations,
-                    rel_chi2_tol=cfg.solver_rel_chi2_tol,
-                    step_tol=cfg.solver_step_tol,
-                    robust_kernel=cfg.robust_kernel,
-                    robust_scale=cfg.robust_scale,
-                )
-            )
+            self._solver = build_solver(self._config)
         return self._solver
 
     def optimize(self) -> Any | None:
@@ -1042,7 +858,7 @@ class Backend:
             self._solve_time_s = time.perf_counter() - started
             return None, f"solver raised {type(exc).__name__}: {exc}"
         self._solve_time_s = time.perf_counter() - started
-        return result, _result_problem(result, snapshot.num_poses)
+        return result, result_problem(result, snapshot.num_poses)
 
     def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str) -> None:
         """Install a sound result and place the poses added during the solve."""
@@ -1055,31 +871,11 @@ class Backend:
             poses = self._graph.poses_xyt
             poses[:n] = np.asarray(result.poses_xyt, dtype=np.float64)
             if self._graph.num_poses > n:
-                self._place_new_poses(n)
+                place_new_poses(self._chain.indices, poses, self._odom_xyt, n)
             self._version += 1
-        self._last_solve = SolveRecord(
-            applied=not problem,
-            reason=problem or str(getattr(result, "reason", "")),
-            iterations=int(getattr(result, "iterations", 0) or 0),
-            initial_chi2=float(getattr(result, "initial_chi2", math.nan)),
-            final_chi2=float(getattr(result, "final_chi2", math.nan)),
-            time_s=float(getattr(result, "time_s", self._solve_time_s) or self._solve_time_s),
-            num_poses=n,
-            num_factors=snapshot.num_factors,
+        self._last_solve = solve_record(
+            result, problem, n, snapshot.num_factors, self._solve_time_s
         )
-
-    def _place_new_poses(self, n_solved: int) -> None:
-        """Place poses with index >= n_solved by odometry from their nearest older solved pose."""
-        idx = self._chain.indices
-        is_new = idx >= n_solved
-        positions = np.arange(len(idx))
-        anchor_pos = np.maximum.accumulate(np.where(is_new, -1, positions))
-        sel = is_new & (anchor_pos >= 0)
-        anchors = idx[anchor_pos[sel]]
-        targets = idx[sel]
-        poses = self._graph.poses_xyt
-        rel = se2.between(self._odom_xyt[anchors], self._odom_xyt[targets])
-        poses[targets] = se2.compose(poses[anchors], rel)
 
     # ================================================================ tick
     def tick(self, now_ns: int) -> Any | None:
@@ -1177,13 +973,7 @@ class Backend:
             ``(stamps_ns (K,), poses_xyt (K, 3))`` in the map frame.
         """
         with self._lock:
-            stamps = self._chain.stamps_ns.copy()
-            poses = self._graph.poses_xyt[self._chain.indices]
-            latest = self.latest_pose()
-            if latest is not None and latest[0] > (stamps[-1] if len(stamps) else 0):
-                stamps = np.append(stamps, latest[0])
-                poses = np.vstack([poses, latest[1]])
-            return stamps, poses
+            return outputs.path(self._chain, self._graph.poses_xyt, self.latest_pose())
 
     def latest_pose(self) -> tuple[int, FloatArray, FloatArray] | None:
         """Newest odometry stamp, its map pose and an approximate covariance.
@@ -1202,65 +992,29 @@ class Backend:
         with self._lock:
             if not len(self._chain):
                 return None
-            tail = self._chain.tail_index
-            tail_map = self._graph.poses_xyt[tail].copy()
-            rel = se2.between(self._odom_xyt[tail], self._latest_odom_xyt)
-            stamp = int(self._latest_stamp_ns)
-            if stamp <= self._chain.tail_stamp_ns:
-                return stamp, tail_map, self._tail_cov.copy()
-            open_cov = self._open_covariance(tail)
-            cov = kf.compound_covariance(tail_map, self._tail_cov, rel, open_cov)
-            return stamp, se2.compose(tail_map, rel), cov
-
-    def _open_covariance(self, tail: int) -> FloatArray:
-        cfg = self._config
-        if cfg.covariance_mode == "message":
-            return self._open_cov.copy()
-        if cfg.covariance_mode == "fixed":
-            return kf.fixed_covariance(cfg)
-        d_travel = self._latest_travel - self._travel[tail]
-        return kf.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
+            tail_travel = self._travel[self._chain.tail_index]
+            open_cov = outputs.open_covariance(
+                self._config, self._open_cov, self._latest_travel, tail_travel
+            )
+            return outputs.latest_pose(
+                self._chain,
+                self._graph.poses_xyt,
+                self._odom_xyt,
+                self._latest_stamp_ns,
+                self._latest_odom_xyt,
+                self._tail_cov,
+                open_cov,
+            )
 
     def map_to_odom(self) -> FloatArray:
         """``(3,)`` T_map_odom = X_map(newest keyframe) * X_odom(newest keyframe)^-1."""
         with self._lock:
-            if not len(self._chain):
-                return np.zeros(3)
-            tail = self._chain.tail_index
-            return se2.compose(self._graph.poses_xyt[tail], se2.inverse(self._odom_xyt[tail]))
+            return outputs.map_to_odom(self._chain, self._graph.poses_xyt, self._odom_xyt)
 
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""
         with self._lock:
-            graph = self._graph
-            mask = graph.factor_kind == FactorKind.LOOP
-            fi, fj = graph.factor_i[mask], graph.factor_j[mask]
-            poses, stamps = graph.poses_xyt, graph.stamps_ns
-            entries = [e for e in self._rejected_log.entries if e[0].kind == LOOP_CLOSURE]
-            rej_stamps = np.array(
-                [(e[0].stamp_i_ns, e[0].stamp_j_ns) for e in entries], dtype=np.int64
-            ).reshape(-1, 2)
-            odom_i = np.array([e[1] for e in entries]).reshape(-1, 3)
-            odom_j = np.array([e[2] for e in entries]).reshape(-1, 3)
-            return LoopEdges(
-                accepted_ij=np.column_stack([fi, fj]).astype(np.int64),
-                accepted_stamps_ns=np.column_stack([stamps[fi], stamps[fj]]).astype(np.int64),
-                accepted_xyt_i=poses[fi].copy(),
-                accepted_xyt_j=poses[fj].copy(),
-                rejected_stamps_ns=rej_stamps,
-                rejected_xyt_i=self._odom_to_map(rej_stamps[:, 0], odom_i),
-                rejected_xyt_j=self._odom_to_map(rej_stamps[:, 1], odom_j),
-                rejected_reasons=[e[0].reason for e in entries],
-            )
-
-    def _odom_to_map(self, stamps: NDArray[np.int64], odom_xyt: FloatArray) -> FloatArray:
-        """Map poses of odom poses at stamps, by the correction of the keyframe before each."""
-        if not len(stamps) or not len(self._chain):
-            return np.full((len(stamps), 3), np.nan)
-        pos = np.clip(np.searchsorted(self._chain.stamps_ns, stamps, side="right") - 1, 0, None)
-        anchors = self._chain.indices[pos]
-        rel = se2.between(self._odom_xyt[anchors], odom_xyt)
-        return se2.compose(self._graph.poses_xyt[anchors], rel)
+            return outputs.loop_edges(self._graph, self._chain, self._odom_xyt, self._rejected_log)
 
     def diagnostics(self) -> dict[str, Any]:
         """Counts and the last solve, JSON-ready (the node flattens it to key/values)."""
@@ -1268,6 +1022,7 @@ class Backend:
             graph = self._graph
             kinds = np.bincount(graph.factor_kind, minlength=3) if graph.num_factors else [0, 0, 0]
             last = self._last_solve
+            counters = self._counters()
             return {
                 "poses": graph.num_poses,
                 "factors": graph.num_factors,
@@ -1283,13 +1038,19 @@ class Backend:
                 "resets": self._resets,
                 "changed": self.changed,
                 "last_solve": None if last is None else dataclasses.asdict(last),
-                "received": dict(self._received),
-                "accepted": dict(self._accepted),
-                "rejected": {k: dict(v) for k, v in self._rejected.items()},
+                "received": counters["received"],
+                "accepted": counters["accepted"],
+                "rejected": counters["rejected"],
                 "rejected_total": sum(sum(v.values()) for v in self._rejected.values()),
-                "adjusted": {k: dict(v) for k, v in self._adjusted.items()},
-                "time_events": dict(self._time_events),
+                "adjusted": counters["adjusted"],
+                "time_events": counters["time_events"],
             }
+
+    def _counters(self) -> dict[str, Any]:
+        """JSON-ready copies of the lifetime counters."""
+        return persistence.counters_to_dict(
+            self._received, self._accepted, self._rejected, self._adjusted, self._time_events
+        )
 
     # =========================================================== persistence
     def save(self, path: str | Path) -> None:
@@ -1301,32 +1062,22 @@ class Backend:
 
     def _state_dict(self) -> dict[str, Any]:
         n = self._graph.num_poses
-        return {
-            "odom_xyt": self._odom_xyt[:n].tolist(),
-            "travel": self._travel[:n].tolist(),
-            "chain_indices": self._chain.indices.tolist(),
-            "chain_next_factor": self._chain.next_factor.tolist(),
-            "latest": None
-            if self._latest_stamp_ns is None
-            else {
-                "stamp_ns": self._latest_stamp_ns,
-                "odom_xyt": self._latest_odom_xyt.tolist(),
-                "travel": self._latest_travel.tolist(),
-            },
-            "odom_buffer": self._buffer.to_dict(),
-            "open_cov": self._open_cov.tolist(),
-            "tail_cov": self._tail_cov.tolist(),
-            "pending": [item.to_dict() for item in self._queue.items()],
-            "seen": [[k[0], k[1], k[2], v.tolist()] for k, v in self._seen.items()],
-            "counters": {
-                "received": dict(self._received),
-                "accepted": dict(self._accepted),
-                "rejected": {k: dict(v) for k, v in self._rejected.items()},
-                "adjusted": {k: dict(v) for k, v in self._adjusted.items()},
-                "time_events": dict(self._time_events),
-            },
-            "parameters": self._config.to_dict(),
-        }
+        latest = None
+        if self._latest_stamp_ns is not None:
+            latest = (self._latest_stamp_ns, self._latest_odom_xyt, self._latest_travel)
+        return persistence.state_to_dict(
+            odom_xyt=self._odom_xyt[:n],
+            travel=self._travel[:n],
+            chain=self._chain,
+            latest=latest,
+            odom_buffer=self._buffer,
+            open_cov=self._open_cov,
+            tail_cov=self._tail_cov,
+            pending=self._queue.items(),
+            seen=self._seen,
+            counters=self._counters(),
+            config=self._config,
+        )
 
     def load(self, path: str | Path) -> None:
         """Replace the state by a save; later odometry continues the chain.
@@ -1337,8 +1088,8 @@ class Backend:
         """
         graph, state = persistence.read_save(path)
         try:
-            restored = _restore_state(graph, state, self._config)
-        except _RESTORE_ERRORS as exc:
+            restored = persistence.restore_state(graph, state, self._config)
+        except persistence.RESTORE_ERRORS as exc:
             raise PersistenceError(
                 f"save {path} is inconsistent: {type(exc).__name__}: {exc}"
             ) from exc
@@ -1405,130 +1156,3 @@ class Backend:
             return False
         self._log.info(f"resumed {self.num_poses} poses from {path}")
         return True
-
-
-def _load_gating_if_on(config: Config) -> None:
-    """Import ``gating`` (and scipy.stats, ~0.5 s) up front when the gate is on.
-
-    Otherwise the first gated closure would pay for the import under the lock.
-    """
-    if config.loop_chi2_gate > 0.0:
-        from posegraph_ros import gating  # noqa: F401
-
-
-def _result_problem(result: Any, num_poses: int) -> str:
-    """Why a SolveResult must not replace the estimate ("" when it is sound)."""
-    if result is None:
-        return "solver returned nothing"
-    if not getattr(result, "success", False):
-        return f"solver failed ({getattr(result, 'reason', 'no reason')})"
-    poses = np.asarray(getattr(result, "poses_xyt", None), dtype=np.float64)
-    if poses.shape != (num_poses, 3):
-        return f"solver returned poses of shape {poses.shape}, expected ({num_poses}, 3)"
-    if not np.all(np.isfinite(poses)):
-        return "solver returned non-finite poses"
-    initial = float(getattr(result, "initial_chi2", math.nan))
-    final = float(getattr(result, "final_chi2", math.nan))
-    if not math.isfinite(final):
-        return "solver returned a non-finite chi2"
-    if math.isfinite(initial) and final > initial + 1e-9 * max(1.0, abs(initial)):
-        return f"chi2 rose from {initial:.6g} to {final:.6g}"
-    return ""
-
-
-# What a well-formed JSON document of the wrong shape raises while it is restored.
-_RESTORE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError)
-
-
-def _finite(name: str, values: Any, shape: tuple[int, ...]) -> FloatArray:
-    """A float array of a save, reshaped; ValueError when it holds NaN or inf."""
-    arr = np.asarray(values, dtype=np.float64).reshape(shape)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"'{name}' holds non-finite values")
-    return arr
-
-
-def _counters(d: Any) -> dict[str, Any]:
-    """Saved counters (``received``, ``accepted``, ``rejected``, ...) of str -> int."""
-    if d is None:
-        d = {}
-
-    def flat(m: Any) -> dict[str, int]:
-        return {str(k): int(v) for k, v in dict(m).items()}
-
-    return {
-        "received": flat(d.get("received", {})),
-        "accepted": flat(d.get("accepted", {})),
-        "rejected": {str(k): flat(v) for k, v in dict(d.get("rejected", {})).items()},
-        "adjusted": {str(k): flat(v) for k, v in dict(d.get("adjusted", {})).items()},
-        "time_events": flat(d.get("time_events", {})),
-    }
-
-
-def _check_chain_links(graph: PoseGraph, indices: NDArray[np.int64], next_factor: Any) -> None:
-    """Each chain entry's factor must be the odometry factor to the next entry."""
-    n = len(indices)
-    if not n:
-        return
-    if next_factor[-1] != -1:
-        raise ValueError("the last chain entry has a next factor")
-    links = next_factor[:-1]
-    if np.any(links < 0) or np.any(links >= graph.num_factors):
-        raise ValueError("chain refers to unknown factors")
-    ok = (
-        (graph.factor_kind[links] == FactorKind.ODOMETRY)
-        & (graph.factor_i[links] == indices[:-1])
-        & (graph.factor_j[links] == indices[1:])
-    )
-    if not np.all(ok):
-        raise ValueError("chain factors do not link consecutive keyframes")
-
-
-def _restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> dict[str, Any]:
-    """Arrays of a saved state, checked against the graph (ValueError & co. when broken)."""
-    n = graph.num_poses
-    odom = _finite("odom_xyt", state["odom_xyt"], (n, 3))
-    travel = _finite("travel", state["travel"], (n, 2))
-    indices = np.asarray(state["chain_indices"], dtype=np.int64).reshape(-1)
-    next_factor = np.asarray(state["chain_next_factor"], dtype=np.int64).reshape(-1)
-    if len(indices) != n or len(next_factor) != n:
-        raise ValueError("chain length differs from the number of poses")
-    if n and (indices.min() < 0 or indices.max() >= n or len(np.unique(indices)) != n):
-        raise ValueError("chain refers to unknown or repeated poses")
-    _check_chain_links(graph, indices, next_factor)
-    stamps = graph.stamps_ns[indices]
-    if np.any(np.diff(stamps) <= 0) or (n and stamps[0] <= 0):
-        raise ValueError("chain stamps are not positive and increasing")
-    buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
-    buffer.restore(state["odom_buffer"])
-    if not (math.isfinite(buffer.total_distance_m) and math.isfinite(buffer.total_rotation_rad)):
-        raise ValueError("odometry buffer totals are not finite")
-    latest = state.get("latest")
-    if latest is not None:
-        latest = (
-            int(latest["stamp_ns"]),
-            _finite("latest.odom_xyt", latest["odom_xyt"], (3,)),
-            _finite("latest.travel", latest["travel"], (2,)),
-        )
-        if n and latest[0] < stamps[-1]:
-            raise ValueError("latest odometry stamp is older than the newest keyframe")
-    pending = [PendingInput.from_dict(d) for d in state.get("pending", [])]
-    for item in pending:
-        _finite("pending.z_xyt", item.z_xyt, (3,))
-        if item.cov_xyt is not None:
-            _finite("pending.cov_xyt", item.cov_xyt, (3, 3))
-    return {
-        "odom_xyt": odom,
-        "travel": travel,
-        "chain": kf.KeyframeChain.from_arrays(stamps, indices, next_factor),
-        "open_cov": _finite("open_cov", state["open_cov"], (3, 3)),
-        "tail_cov": _finite("tail_cov", state["tail_cov"], (3, 3)),
-        "latest": latest,
-        "odom_buffer": buffer,
-        "counters": _counters(state.get("counters")),
-        "pending": pending,
-        "seen": {
-            (str(k), int(si), int(sj)): _finite("seen", z, (3,))
-            for k, si, sj, z in state.get("seen", [])
-        },
-    }

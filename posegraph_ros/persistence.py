@@ -12,14 +12,20 @@ atomically); it is not needed to resume.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from posegraph_ros.association import PendingInput
+from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
+from posegraph_ros.keyframes import KeyframeChain
+from posegraph_ros.odom_buffer import OdomBuffer
 
 SIDECAR_FORMAT = "posegraph_ros.backend.save"
 SIDECAR_VERSION = 1
@@ -177,3 +183,165 @@ def read_save(path: str | Path) -> tuple[PoseGraph, dict[str, Any]]:
     except PersistenceError as exc:
         raise PersistenceError(f"{side}: {exc}") from exc
     return graph, record
+
+
+# What a well-formed JSON document of the wrong shape raises while it is restored.
+RESTORE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError)
+
+
+def _finite(name: str, values: Any, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """A float array of a save, reshaped; ValueError when it holds NaN or inf."""
+    arr = np.asarray(values, dtype=np.float64).reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"'{name}' holds non-finite values")
+    return arr
+
+
+def _counters(d: Any) -> dict[str, Any]:
+    """Saved counters (``received``, ``accepted``, ``rejected``, ...) of str -> int."""
+    if d is None:
+        d = {}
+
+    def flat(m: Any) -> dict[str, int]:
+        return {str(k): int(v) for k, v in dict(m).items()}
+
+    return {
+        "received": flat(d.get("received", {})),
+        "accepted": flat(d.get("accepted", {})),
+        "rejected": {str(k): flat(v) for k, v in dict(d.get("rejected", {})).items()},
+        "adjusted": {str(k): flat(v) for k, v in dict(d.get("adjusted", {})).items()},
+        "time_events": flat(d.get("time_events", {})),
+    }
+
+
+def _check_chain_links(graph: PoseGraph, indices: NDArray[np.int64], next_factor: Any) -> None:
+    """Each chain entry's factor must be the odometry factor to the next entry."""
+    n = len(indices)
+    if not n:
+        return
+    if next_factor[-1] != -1:
+        raise ValueError("the last chain entry has a next factor")
+    links = next_factor[:-1]
+    if np.any(links < 0) or np.any(links >= graph.num_factors):
+        raise ValueError("chain refers to unknown factors")
+    ok = (
+        (graph.factor_kind[links] == FactorKind.ODOMETRY)
+        & (graph.factor_i[links] == indices[:-1])
+        & (graph.factor_j[links] == indices[1:])
+    )
+    if not np.all(ok):
+        raise ValueError("chain factors do not link consecutive keyframes")
+
+
+def restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> dict[str, Any]:
+    """Arrays of a saved state, checked against the graph (ValueError & co. when broken)."""
+    n = graph.num_poses
+    odom = _finite("odom_xyt", state["odom_xyt"], (n, 3))
+    travel = _finite("travel", state["travel"], (n, 2))
+    indices = np.asarray(state["chain_indices"], dtype=np.int64).reshape(-1)
+    next_factor = np.asarray(state["chain_next_factor"], dtype=np.int64).reshape(-1)
+    if len(indices) != n or len(next_factor) != n:
+        raise ValueError("chain length differs from the number of poses")
+    if n and (indices.min() < 0 or indices.max() >= n or len(np.unique(indices)) != n):
+        raise ValueError("chain refers to unknown or repeated poses")
+    _check_chain_links(graph, indices, next_factor)
+    stamps = graph.stamps_ns[indices]
+    if np.any(np.diff(stamps) <= 0) or (n and stamps[0] <= 0):
+        raise ValueError("chain stamps are not positive and increasing")
+    buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
+    buffer.restore(state["odom_buffer"])
+    if not (math.isfinite(buffer.total_distance_m) and math.isfinite(buffer.total_rotation_rad)):
+        raise ValueError("odometry buffer totals are not finite")
+    latest = state.get("latest")
+    if latest is not None:
+        latest = (
+            int(latest["stamp_ns"]),
+            _finite("latest.odom_xyt", latest["odom_xyt"], (3,)),
+            _finite("latest.travel", latest["travel"], (2,)),
+        )
+        if n and latest[0] < stamps[-1]:
+            raise ValueError("latest odometry stamp is older than the newest keyframe")
+    pending = [PendingInput.from_dict(d) for d in state.get("pending", [])]
+    for item in pending:
+        _finite("pending.z_xyt", item.z_xyt, (3,))
+        if item.cov_xyt is not None:
+            _finite("pending.cov_xyt", item.cov_xyt, (3, 3))
+    return {
+        "odom_xyt": odom,
+        "travel": travel,
+        "chain": KeyframeChain.from_arrays(stamps, indices, next_factor),
+        "open_cov": _finite("open_cov", state["open_cov"], (3, 3)),
+        "tail_cov": _finite("tail_cov", state["tail_cov"], (3, 3)),
+        "latest": latest,
+        "odom_buffer": buffer,
+        "counters": _counters(state.get("counters")),
+        "pending": pending,
+        "seen": {
+            (str(k), int(si), int(sj)): _finite("seen", z, (3,))
+            for k, si, sj, z in state.get("seen", [])
+        },
+    }
+
+
+def counters_to_dict(
+    received: dict[str, int],
+    accepted: dict[str, int],
+    rejected: dict[str, dict[str, int]],
+    adjusted: dict[str, dict[str, int]],
+    time_events: dict[str, int],
+) -> dict[str, Any]:
+    """JSON-ready copies of the back end's lifetime counters (inverse of the restore)."""
+    return {
+        "received": dict(received),
+        "accepted": dict(accepted),
+        "rejected": {k: dict(v) for k, v in rejected.items()},
+        "adjusted": {k: dict(v) for k, v in adjusted.items()},
+        "time_events": dict(time_events),
+    }
+
+
+def state_to_dict(
+    *,
+    odom_xyt: NDArray[np.float64],
+    travel: NDArray[np.float64],
+    chain: KeyframeChain,
+    latest: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None,
+    odom_buffer: OdomBuffer,
+    open_cov: NDArray[np.float64],
+    tail_cov: NDArray[np.float64],
+    pending: list[PendingInput],
+    seen: dict[tuple[str, int, int], NDArray[np.float64]],
+    counters: dict[str, Any],
+    config: Config,
+) -> dict[str, Any]:
+    """The back end's JSON-ready state besides the graph (read back by :func:`restore_state`).
+
+    Args:
+        odom_xyt: ``(N, 3)`` odom pose of each graph pose.
+        travel: ``(N, 2)`` running (distance_m, rotation_rad) at each pose.
+        chain: the keyframe chain.
+        latest: ``(stamp_ns, odom_xyt (3,), travel (2,))`` of the newest odometry, or None.
+        odom_buffer: the odometry buffer.
+        open_cov: ``(3, 3)`` covariance of the open odometry segment.
+        tail_cov: ``(3, 3)`` map covariance of the newest keyframe.
+        pending: queued inputs.
+        seen: ``(kind, stamp_i_ns, stamp_j_ns) -> z_xyt`` of inputs already taken.
+        counters: :func:`counters_to_dict` output.
+        config: parameters in use.
+    """
+    return {
+        "odom_xyt": odom_xyt.tolist(),
+        "travel": travel.tolist(),
+        "chain_indices": chain.indices.tolist(),
+        "chain_next_factor": chain.next_factor.tolist(),
+        "latest": None
+        if latest is None
+        else {"stamp_ns": latest[0], "odom_xyt": latest[1].tolist(), "travel": latest[2].tolist()},
+        "odom_buffer": odom_buffer.to_dict(),
+        "open_cov": open_cov.tolist(),
+        "tail_cov": tail_cov.tolist(),
+        "pending": [item.to_dict() for item in pending],
+        "seen": [[k[0], k[1], k[2], v.tolist()] for k, v in seen.items()],
+        "counters": counters,
+        "parameters": config.to_dict(),
+    }
