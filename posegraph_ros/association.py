@@ -8,7 +8,7 @@ decision (accepted or rejected, with the reason) is reported as a
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -305,3 +305,48 @@ class LoopEdges:
     rejected_xyt_i: FloatArray
     rejected_xyt_j: FloatArray
     rejected_reasons: list[str]
+
+
+@dataclass
+class Counters:
+    """Lifetime counts of the back end's inputs (they survive ``reset()``).
+
+    Attributes:
+        received: inputs seen, by kind.
+        accepted: inputs taken, by kind.
+        rejected: kind -> reason -> inputs dropped.
+        adjusted: kind -> repair -> inputs whose covariance was repaired.
+        time_events: clock and odometry-gap events.
+    """
+
+    received: Counter[str] = field(default_factory=Counter)
+    accepted: Counter[str] = field(default_factory=Counter)
+    rejected: defaultdict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+    adjusted: defaultdict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+    time_events: Counter[str] = field(default_factory=Counter)
+
+    @property
+    def rejected_total(self) -> int:
+        """Inputs dropped, all kinds and reasons."""
+        return sum(sum(v.values()) for v in self.rejected.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready copies of the counts, keyed by the attribute names."""
+        return {
+            "received": dict(self.received),
+            "accepted": dict(self.accepted),
+            "rejected": {k: dict(v) for k, v in self.rejected.items()},
+            "adjusted": {k: dict(v) for k, v in self.adjusted.items()},
+            "time_events": dict(self.time_events),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Counters:
+        """Inverse of :meth:`to_dict` (values already checked to be str -> int)."""
+        return cls(
+            Counter(d["received"]),
+            Counter(d["accepted"]),
+            defaultdict(Counter, {k: Counter(v) for k, v in d["rejected"].items()}),
+            defaultdict(Counter, {k: Counter(v) for k, v in d["adjusted"].items()}),
+            Counter(d["time_events"]),
+        )

@@ -22,15 +22,16 @@ import logging
 import math
 import threading
 import time
-from collections import Counter, defaultdict, deque
+from collections import deque
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import backend_outputs as outputs
-from posegraph_ros import backend_stamps, marginals, persistence, se2, validation
+from posegraph_ros import backend_stamps, marginals, persistence, validation
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import (
     CHI2_GATE,
@@ -50,6 +51,7 @@ from posegraph_ros.association import (
     QUEUED,
     SELF_LOOP,
     STAMP_NOT_INCREASING,
+    Counters,
     LoopEdges,
     LoopEvent,
     PendingInput,
@@ -109,11 +111,7 @@ class Backend:
         self._throttle: dict[str, tuple[float, int]] = {}
         self._generation = 0
         # Lifetime counters survive reset(): they describe the process, not the graph.
-        self._received: Counter[str] = Counter()
-        self._accepted: Counter[str] = Counter()
-        self._rejected: dict[str, Counter[str]] = defaultdict(Counter)
-        self._adjusted: dict[str, Counter[str]] = defaultdict(Counter)
-        self._time_events: Counter[str] = Counter()
+        self._counts = Counters()
         self._solve_count = 0
         self._solve_failures = 0
         self._resets = 0
@@ -226,7 +224,7 @@ class Backend:
     ) -> Status:
         """Count, log (throttled) and record a rejected input."""
         with self._lock:
-            self._rejected[kind][reason] += 1
+            self._counts.rejected[kind][reason] += 1
             self._warn(f"{kind}:{reason}", f"dropped {kind} ({reason}): {detail}")
             if stamps is not None:
                 z = np.full(3, np.nan) if z_xyt is None else z_xyt
@@ -298,7 +296,7 @@ class Backend:
         if cfg.covariance_mode == "message":
             cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
         with self._lock:
-            self._received[ODOMETRY] += 1
+            self._counts.received[ODOMETRY] += 1
             if stamp is None:
                 return self._reject(
                     ODOMETRY, stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
@@ -319,18 +317,13 @@ class Backend:
             keyframe = self._ingest_odometry(stamp, pose, cov)
             self._process_queue()
             self._version += 1
-            self._accepted[ODOMETRY] += 1
+            self._counts.accepted[ODOMETRY] += 1
         return Status(True, OK, keyframe)
 
     def _note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
         """Count and log (throttled) an input covariance the back end repaired."""
-        self._adjusted[kind][adjustment] += 1
-        what = {
-            "covariance_default": "unknown (all zero or a diagonal entry <= 0): default used",
-            "covariance_asymmetric": "not symmetric: its symmetric part used",
-            "covariance_floored": "not positive definite: eigenvalues raised to "
-            "min_covariance_eigenvalue",
-        }.get(adjustment, adjustment)
+        self._counts.adjusted[kind][adjustment] += 1
+        what = odometry.ADJUSTMENT_TEXT.get(adjustment, adjustment)
         self._warn(f"adjusted:{kind}:{adjustment}", f"{kind} at {stamp}: covariance {what}")
 
     def _odometry_backwards(self, stamp: int, latest: int) -> Status | None:
@@ -341,7 +334,7 @@ class Backend:
                 f"odometry stamp jumped back {(latest - stamp) / 1e9:.3f} s "
                 f"(> clock_jump_threshold_sec): resetting the graph"
             )
-            self._time_events[ODOM_STAMP_RESET] += 1
+            self._counts.time_events[ODOM_STAMP_RESET] += 1
             self._reset_locked()
             return None
         if stamp == latest:
@@ -365,7 +358,7 @@ class Backend:
         connected for the solver). Making the last message before the gap a
         keyframe keeps the measured motion up to it at its full weight.
         """
-        self._time_events[ODOM_GAP] += 1
+        self._counts.time_events[ODOM_GAP] += 1
         self._warn(
             ODOM_GAP,
             f"odometry silent for {(stamp - prev_stamp) / 1e9:.3f} s (> max_odom_gap_sec) "
@@ -390,7 +383,16 @@ class Backend:
             self._add_first_keyframe(stamp, pose, travel)
             return True
         if self._config.covariance_mode == "message" and not first_message:
-            self._accumulate_message_covariance(prev_odom, prev_travel, pose, travel, cov)
+            self._open_cov = odometry.accumulate_step(
+                self._config,
+                self._open_cov,
+                self._odom_xyt[self._chain.tail_index],
+                prev_odom,
+                prev_travel,
+                pose,
+                travel,
+                cov,
+            )
         tail = self._chain.tail_index
         rel = kf.between_scalar(self._odom_xyt[tail], pose)
         if not gap and not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
@@ -398,72 +400,15 @@ class Backend:
         self._add_keyframe(stamp, pose, travel, across_gap=gap)
         return True
 
-    def _accumulate_message_covariance(
-        self,
-        prev_odom: FloatArray,
-        prev_travel: FloatArray,
-        pose: FloatArray,
-        travel: FloatArray,
-        cov: FloatArray | None,
-    ) -> None:
-        """Propagate the open segment's covariance by one message (first order).
-
-        The step covariance is in the previous message's frame; composing the
-        segment so far (tail keyframe -> previous message) with the step gives
-        the covariance of tail -> this message in the tail keyframe's frame.
-        A message without a usable covariance contributes the motion-scaled one.
-        """
-        step = kf.between_scalar(prev_odom, pose)
-        if cov is None:
-            d_travel = travel - prev_travel
-            cov = kf.motion_scaled_covariance(self._config, d_travel[0], d_travel[1])
-        so_far = kf.between_scalar(self._odom_xyt[self._chain.tail_index], prev_odom)
-        self._open_cov = kf.compound_covariance(so_far, self._open_cov, step, cov)
-
     def _add_first_keyframe(self, stamp: int, pose: FloatArray, travel: FloatArray) -> None:
         """First keyframe at its odom pose, with the prior that fixes the gauge."""
-        cfg = self._config
         index = self._new_pose(pose, stamp, pose, travel)
-        cov = kf.sigmas_covariance(
-            cfg.first_pose_prior_sigma_xy_m,
-            cfg.first_pose_prior_sigma_xy_m,
-            cfg.first_pose_prior_sigma_yaw_rad,
-        )
+        cov = odometry.first_prior_covariance(self._config)
         self._graph.add_prior(index, pose, kf.information_from_covariance(cov, pose[2]))
         self._chain.append(stamp, index, -1)
         self._tail_cov = cov
         self._open_cov = np.zeros((3, 3))
         self._touch_structure()
-
-    def _segment_covariance(
-        self, tail: int, stamp: int, odom_xyt: FloatArray, travel: FloatArray
-    ) -> FloatArray:
-        """Covariance (frame of ``tail``) of the odometry from the tail keyframe to a new one.
-
-        In ``message`` mode the open segment's accumulated covariance is used;
-        a new keyframe before the latest message takes its motion fraction of
-        it and the rest stays open, re-expressed in the new keyframe's frame.
-        """
-        cfg = self._config
-        if cfg.covariance_mode == "fixed":
-            return kf.fixed_covariance(cfg)
-        if cfg.covariance_mode == "motion_scaled":
-            d_travel = travel - self._travel[tail]
-            return kf.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
-        if stamp >= self._latest_stamp_ns:
-            cov, self._open_cov = self._open_cov, np.zeros((3, 3))
-            return cov
-        fraction = kf.split_fraction(
-            self._travel[tail],
-            travel,
-            self._latest_travel,
-            self._chain.tail_stamp_ns,
-            stamp,
-            self._latest_stamp_ns,
-        )
-        z = se2.between(self._odom_xyt[tail], odom_xyt)
-        cov, self._open_cov = kf.split_covariance(self._open_cov, z, fraction)
-        return cov
 
     def _add_keyframe(
         self, stamp: int, odom_xyt: FloatArray, travel: FloatArray, across_gap: bool = False
@@ -472,17 +417,21 @@ class Backend:
 
         ``across_gap`` weakens the factor by the ``odom_gap_sigma_*`` covariance.
         """
-        cfg = self._config
         tail = self._chain.tail_index
         z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
-        cov = self._segment_covariance(tail, stamp, odom_xyt, travel)
-        if cfg.covariance_mode == "message":
-            # Accumulated message covariances can be singular (e.g. all-zero yaw).
-            cov = self._floor_covariance(cov)
-        if across_gap:
-            cov = cov + kf.sigmas_covariance(
-                cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_yaw_rad
-            )
+        segment_cov, self._open_cov = odometry.segment_covariance(
+            self._config,
+            tail_odom_xyt=self._odom_xyt[tail],
+            tail_travel=self._travel[tail],
+            tail_stamp_ns=self._chain.tail_stamp_ns,
+            odom_xyt=odom_xyt,
+            travel=travel,
+            stamp_ns=stamp,
+            open_cov=self._open_cov,
+            latest_travel=self._latest_travel,
+            latest_stamp_ns=self._latest_stamp_ns,
+        )
+        cov = odometry.factor_covariance(self._config, segment_cov, across_gap)
         tail_map = self._graph.poses_xyt[tail].copy()
         index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
         factor = self._graph.add_factor(
@@ -492,13 +441,6 @@ class Backend:
         self._tail_cov = kf.compound_covariance(tail_map, self._tail_cov, z, cov)
         self._touch_structure()
         return index
-
-    def _floor_covariance(self, cov: FloatArray) -> FloatArray:
-        floor = self._config.min_covariance_eigenvalue
-        values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
-        if values.min() >= floor:
-            return cov
-        return (vectors * np.maximum(values, floor)) @ vectors.T
 
     # ====================================================== stamp lookup
     def _odom_at(self, stamp: int) -> FloatArray:
@@ -617,7 +559,7 @@ class Backend:
     def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
         if decoded.reason:
             with self._lock:
-                self._received[kind] += 1
+                self._counts.received[kind] += 1
                 status = self._reject(kind, decoded.reason, decoded.detail)
             return dataclasses.replace(status, decoded=False)
         method = {
@@ -657,7 +599,7 @@ class Backend:
             sj if sj is not None else 0,
         )
         with self._lock:
-            self._received[kind] += 1
+            self._counts.received[kind] += 1
             if si is None or sj is None:
                 bad = stamp_i_ns if si is None else stamp_j_ns
                 return self._reject(
@@ -726,7 +668,7 @@ class Backend:
             self._graph.add_prior(i, z, info)
         self._touch_structure()
         self._seen[(kind, si, sj)] = z
-        self._accepted[kind] += 1
+        self._counts.accepted[kind] += 1
         self._events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
         return Status(True, OK)
 
@@ -892,16 +834,9 @@ class Backend:
         """
         if now_ns <= 0:
             return None
-        due = False
         with self._lock:
             period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
-            if self._next_due_ns is None or now_ns < self._next_due_ns - period_ns:
-                # First tick, or the clock went back by more than a period: restart the phase.
-                self._next_due_ns = now_ns + period_ns
-            elif now_ns >= self._next_due_ns:
-                due = True
-                missed = (now_ns - self._next_due_ns) // period_ns
-                self._next_due_ns += (missed + 1) * period_ns
+            due, self._next_due_ns = odometry.advance_schedule(self._next_due_ns, now_ns, period_ns)
             self._last_tick_ns = now_ns
             self._expire_queue()
         self.maybe_autosave(now_ns)
@@ -944,10 +879,10 @@ class Backend:
                 return False
             jump = (last - now_ns) / 1e9
             if self._config.clock_jump_action != "reset":
-                self._time_events[CLOCK_JUMP_IGNORED] += 1
+                self._counts.time_events[CLOCK_JUMP_IGNORED] += 1
                 self._warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
                 return False
-            self._time_events[CLOCK_JUMP_RESET] += 1
+            self._counts.time_events[CLOCK_JUMP_RESET] += 1
             self._log.warning(f"clock jumped back {jump:.3f} s: resetting the graph")
             self._reset_locked()
             self._last_clock_ns = now_ns
@@ -1022,7 +957,7 @@ class Backend:
             graph = self._graph
             kinds = np.bincount(graph.factor_kind, minlength=3) if graph.num_factors else [0, 0, 0]
             last = self._last_solve
-            counters = self._counters()
+            counters = self._counts.to_dict()
             return {
                 "poses": graph.num_poses,
                 "factors": graph.num_factors,
@@ -1041,16 +976,10 @@ class Backend:
                 "received": counters["received"],
                 "accepted": counters["accepted"],
                 "rejected": counters["rejected"],
-                "rejected_total": sum(sum(v.values()) for v in self._rejected.values()),
+                "rejected_total": self._counts.rejected_total,
                 "adjusted": counters["adjusted"],
                 "time_events": counters["time_events"],
             }
-
-    def _counters(self) -> dict[str, Any]:
-        """JSON-ready copies of the lifetime counters."""
-        return persistence.counters_to_dict(
-            self._received, self._accepted, self._rejected, self._adjusted, self._time_events
-        )
 
     # =========================================================== persistence
     def save(self, path: str | Path) -> None:
@@ -1075,7 +1004,7 @@ class Backend:
             tail_cov=self._tail_cov,
             pending=self._queue.items(),
             seen=self._seen,
-            counters=self._counters(),
+            counters=self._counts.to_dict(),
             config=self._config,
         )
 
@@ -1114,16 +1043,7 @@ class Backend:
             for item in restored["pending"]:
                 self._queue.push(item)
             self._seen = restored["seen"]
-            counters = restored["counters"]
-            self._received = Counter(counters["received"])
-            self._accepted = Counter(counters["accepted"])
-            self._rejected = defaultdict(
-                Counter, {k: Counter(v) for k, v in counters["rejected"].items()}
-            )
-            self._adjusted = defaultdict(
-                Counter, {k: Counter(v) for k, v in counters["adjusted"].items()}
-            )
-            self._time_events = Counter(counters["time_events"])
+            self._counts = Counters.from_dict(restored["counters"])
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
 

@@ -283,23 +283,6 @@ def restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> di
     }
 
 
-def counters_to_dict(
-    received: dict[str, int],
-    accepted: dict[str, int],
-    rejected: dict[str, dict[str, int]],
-    adjusted: dict[str, dict[str, int]],
-    time_events: dict[str, int],
-) -> dict[str, Any]:
-    """JSON-ready copies of the back end's lifetime counters (inverse of the restore)."""
-    return {
-        "received": dict(received),
-        "accepted": dict(accepted),
-        "rejected": {k: dict(v) for k, v in rejected.items()},
-        "adjusted": {k: dict(v) for k, v in adjusted.items()},
-        "time_events": dict(time_events),
-    }
-
-
 def state_to_dict(
     *,
     odom_xyt: NDArray[np.float64],
@@ -326,7 +309,7 @@ def state_to_dict(
         tail_cov: ``(3, 3)`` map covariance of the newest keyframe.
         pending: queued inputs.
         seen: ``(kind, stamp_i_ns, stamp_j_ns) -> z_xyt`` of inputs already taken.
-        counters: :func:`counters_to_dict` output.
+        counters: ``association.Counters.to_dict()`` output.
         config: parameters in use.
     """
     return {
