@@ -34,6 +34,11 @@ from msg_adapters.inputs import (
     parse_stamp_id,
     pose_prior_from_msg,
 )
+from msg_adapters.marker_cdr import (
+    encode_graph_markers_cdr,
+    encode_pose_graph_markers_cdr,
+    segments_xy,
+)
 from msg_adapters.outputs import (
     MARKER_ACCEPTED,
     MARKER_ODOMETRY,
@@ -71,7 +76,9 @@ __all__ = [
     "build_tf_message",
     "build_transform",
     "decode_odometry_cdr",
+    "encode_graph_markers_cdr",
     "encode_path_cdr",
+    "encode_pose_graph_markers_cdr",
     "field_class",
     "fill_pose",
     "flatten_values",
@@ -94,6 +101,7 @@ __all__ = [
     "pose_with_covariance_arrays",
     "quaternion_to_rpy",
     "quaternion_to_yaw",
+    "segments_xy",
     "set_rosbags_typestore",
     "stamp_to_ns",
     "stamps_to_ns",

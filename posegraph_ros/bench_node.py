@@ -56,6 +56,16 @@ EVERY_MESSAGE_A_KEYFRAME = {"min_translation_m": 0.0, "min_rotation_rad": 0.0}
 
 
 # ------------------------------------------------------------------ streams
+def poll_until(predicate: Callable[[], bool], timeout_sec: float) -> bool:
+    """Poll ``predicate`` every 5 ms until true or ``timeout_sec`` passed; its last value."""
+    deadline = time.monotonic() + timeout_sec
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
 @dataclass
 class Stream:
     """A simulated run as the node sees it: odometry poses and loop closures by stamp."""
@@ -164,12 +174,7 @@ class LiveNode:
 
     def wait_for(self, predicate: Callable[[], bool], timeout_sec: float) -> bool:
         """Poll ``predicate`` until true or timeout (the spinner thread does the work)."""
-        deadline = time.monotonic() + timeout_sec
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(0.005)
-        return predicate()
+        return poll_until(predicate, timeout_sec)
 
     def close(self) -> None:
         """Stop spinning, wait for running callbacks, destroy everything."""

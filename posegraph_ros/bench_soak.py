@@ -43,7 +43,7 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
-from posegraph_ros.bench_node import odometry_cdr_batch
+from posegraph_ros.bench_node import odometry_cdr_batch, poll_until
 from posegraph_ros.node import EXECUTOR_THREADS, PoseGraphNode, wait_for_callbacks
 
 FloatArray = NDArray[np.float64]
@@ -208,12 +208,7 @@ class SoakHarness:
 
     def wait_for(self, predicate: Callable[[], bool], timeout_sec: float) -> bool:
         """Poll ``predicate`` until true or timeout (the spinner thread does the work)."""
-        deadline = time.monotonic() + timeout_sec
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(0.005)
-        return predicate()
+        return poll_until(predicate, timeout_sec)
 
     def close(self) -> None:
         """Stop spinning, wait for running callbacks, destroy everything."""

@@ -48,12 +48,6 @@ def tf2_msgs_available() -> bool:
     return TFMessage is not None
 
 
-def segments_xy(a_xyt: FloatArray, b_xyt: FloatArray) -> FloatArray:
-    """``(K, 2, 2)`` segments between matching rows of two pose arrays, NaN rows dropped."""
-    seg = np.stack([np.asarray(a_xyt)[:, :2], np.asarray(b_xyt)[:, :2]], axis=1).reshape(-1, 2, 2)
-    return seg[np.all(np.isfinite(seg), axis=(1, 2))]
-
-
 class NodeOutputs:
     """Every publisher of the node, and what it publishes from a Backend."""
 
@@ -123,19 +117,9 @@ class NodeOutputs:
         if self.markers.get_subscription_count() == 0:
             return
         _, poses_xyt = backend.path()
-        edges = backend.loop_edges()
-        odometry = segments_xy(poses_xyt[:-1], poses_xyt[1:])
-        accepted = segments_xy(edges.accepted_xyt_i, edges.accepted_xyt_j)
-        rejected = segments_xy(edges.rejected_xyt_i, edges.rejected_xyt_j)
         self.markers.publish(
-            ma.build_graph_markers(
-                MarkerArray,
-                stamp_ns,
-                self._config.map_frame,
-                poses_xyt,
-                odometry,
-                accepted,
-                rejected,
+            ma.encode_pose_graph_markers_cdr(
+                stamp_ns, self._config.map_frame, poses_xyt, backend.loop_edges()
             )
         )
 

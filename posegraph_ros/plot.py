@@ -21,8 +21,8 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from numpy.typing import NDArray
 
+from msg_adapters import segments_xy
 from posegraph_ros import metrics
-from posegraph_ros.replay_outputs import segments_xy
 
 if TYPE_CHECKING:
     from posegraph_ros.replay import ReplayResult

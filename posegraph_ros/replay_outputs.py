@@ -21,7 +21,6 @@ from posegraph_ros import bags
 from posegraph_ros.association import LOOP_CLOSURE, LoopEvent
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
-from posegraph_ros.marker_cdr import encode_graph_markers_cdr
 
 FloatArray = NDArray[np.float64]
 
@@ -49,12 +48,6 @@ OUTPUT_TOPIC_TYPES: dict[str, str] = {
 }
 
 _TYPES = bags.TYPESTORE.types
-
-
-def segments_xy(a_xyt: FloatArray, b_xyt: FloatArray) -> FloatArray:
-    """``(K, 2, 2)`` segments between matching rows of two pose arrays, NaN rows dropped."""
-    seg = np.stack([np.asarray(a_xyt)[:, :2], np.asarray(b_xyt)[:, :2]], axis=1).reshape(-1, 2, 2)
-    return seg[np.all(np.isfinite(seg), axis=(1, 2))]
 
 
 class OutputBag:
@@ -142,21 +135,14 @@ class OutputBag:
     def write_markers(self, backend: Backend, log_time_ns: int) -> None:
         """Graph markers: poses, odometry edges, accepted and rejected loop edges.
 
-        Encoded straight to CDR (``marker_cdr``): the same bytes as the node's
-        ``build_graph_markers`` message, at a fraction of the cost. Nothing
+        Encoded straight to CDR (``msg_adapters.marker_cdr``), as the node publishes them. Nothing
         when the bag was opened with ``markers=False``.
         """
         if not self._markers:
             return
         _, poses_xyt = backend.path()
-        edges = backend.loop_edges()
-        markers = encode_graph_markers_cdr(
-            log_time_ns,
-            self._config.map_frame,
-            poses_xyt,
-            segments_xy(poses_xyt[:-1], poses_xyt[1:]),
-            segments_xy(edges.accepted_xyt_i, edges.accepted_xyt_j),
-            segments_xy(edges.rejected_xyt_i, edges.rejected_xyt_j),
+        markers = ma.encode_pose_graph_markers_cdr(
+            log_time_ns, self._config.map_frame, poses_xyt, backend.loop_edges()
         )
         self._write_raw(MARKERS_TOPIC, log_time_ns, markers)
 

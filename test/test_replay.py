@@ -23,9 +23,9 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 import msg_adapters as ma
+from msg_adapters import encode_graph_markers_cdr
 from posegraph_ros import bags, g2o, metrics, replay, se2, solver, trajectory_io
 from posegraph_ros.graph import FactorKind
-from posegraph_ros.marker_cdr import encode_graph_markers_cdr
 from posegraph_ros.progress import ProgressBar
 from posegraph_ros.replay_outputs import (
     ACCEPTED_TOPIC,

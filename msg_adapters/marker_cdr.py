@@ -1,8 +1,8 @@
-"""Vectorized CDR encoding of the graph ``visualization_msgs/MarkerArray`` (offline replay).
+"""Vectorized CDR encoding of the graph ``visualization_msgs/MarkerArray``.
 
 ``msg_adapters.build_graph_markers`` builds one Point object per pose and per
-edge end, about 9 ms per 500 poses; replaying a bag writes the markers after
-every solve, so that would dominate the replay. This writes the same bytes
+edge end, about 9 ms per 500 poses; the node and offline replay publish the
+markers after every solve, so both use these bytes instead. This writes the same bytes
 (little-endian CDR as rosbags and Fast DDS produce them; a test checks byte
 equality with rosbags' serialization of ``build_graph_markers``) with the
 point lists as one numpy buffer each. No rclpy here.
@@ -11,6 +11,7 @@ point lists as one numpy buffer each. No rclpy here.
 from __future__ import annotations
 
 import struct
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -136,3 +137,35 @@ def encode_graph_markers_cdr(
         points = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         _marker(w, stamp_ns, frame_id, namespace, marker_type, points, scale)
     return _CDR_LE_HEADER + bytes(w.buf)
+
+
+def segments_xy(a_xyt: ArrayLike, b_xyt: ArrayLike) -> np.ndarray:
+    """``(K, 2, 2)`` segments between matching rows of two ``(K, 3)`` pose arrays, NaN dropped."""
+    seg = np.stack([np.asarray(a_xyt)[:, :2], np.asarray(b_xyt)[:, :2]], axis=1).reshape(-1, 2, 2)
+    return seg[np.all(np.isfinite(seg), axis=(1, 2))]
+
+
+def encode_pose_graph_markers_cdr(
+    stamp_ns: int, frame_id: str, path_xyt: ArrayLike, loop_edges: Any
+) -> bytes:
+    """Markers of a path and its loop edges, as the node and replay publish them.
+
+    Args:
+        stamp_ns: header stamp.
+        frame_id: frame of all markers (the map frame).
+        path_xyt: ``(N, 3)`` path poses in order; consecutive ones are the odometry edges.
+        loop_edges: any object with ``accepted_xyt_i/_j`` and ``rejected_xyt_i/_j``
+            ``(K, 3)`` arrays (the back end's ``LoopEdges``).
+
+    Returns:
+        The serialized MarkerArray.
+    """
+    path = np.asarray(path_xyt, dtype=np.float64).reshape(-1, 3)
+    return encode_graph_markers_cdr(
+        stamp_ns,
+        frame_id,
+        path,
+        segments_xy(path[:-1], path[1:]),
+        segments_xy(loop_edges.accepted_xyt_i, loop_edges.accepted_xyt_j),
+        segments_xy(loop_edges.rejected_xyt_i, loop_edges.rejected_xyt_j),
+    )
