@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import itertools
 import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +33,42 @@ from posegraph_ros.node import wait_for_callbacks
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FASTDDS_PROFILE = REPO_ROOT / "tools" / "fastdds_profile.xml"
+NODE_SCRIPT = Path(sys.executable).parent / "posegraph-node"
+
+
+def node_command() -> list[str]:
+    """The console script when installed, else the same ``main()`` run as a module."""
+    if NODE_SCRIPT.exists():
+        return [str(NODE_SCRIPT)]
+    return [sys.executable, "-m", "posegraph_ros.node"]
+
+
+def start_node_process(
+    domain_id: int, ros_args: list[str], source_on_path: bool = False
+) -> subprocess.Popen:
+    """``posegraph-node --ros-args ...`` in its own domain, output captured.
+
+    ``source_on_path`` puts the repository first on PYTHONPATH (needed when the
+    module fallback of ``node_command`` runs outside an installed venv).
+    """
+    env = {
+        **os.environ,
+        "ROS_DOMAIN_ID": str(domain_id),
+        "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+    }
+    if source_on_path:
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    return subprocess.Popen(
+        [*node_command(), "--ros-args", *ros_args],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
 # Faster discovery for subprocess tests; Fast DDS 2.14 reads this name only.
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

@@ -2,46 +2,22 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from nav_msgs.msg import Path as PathMsg
-from rclpy_helpers import FASTDDS_PROFILE, LATCHED, REPO_ROOT, Inbox, RosEnv, next_domain_id
+from rclpy_helpers import LATCHED, REPO_ROOT, Inbox, RosEnv, next_domain_id, start_node_process
 from rclpy_helpers import odometry as odometry_msg
 
 import msg_adapters as ma
 
-SCRIPT = Path(sys.executable).parent / "posegraph-node"
 PARAMS = REPO_ROOT / "config" / "posegraph.yaml"
 
 
-def node_command() -> list[str]:
-    """The console script when installed, else the same ``main()`` run as a module."""
-    if SCRIPT.exists():
-        return [str(SCRIPT)]
-    return [sys.executable, "-m", "posegraph_ros.node"]
-
-
 def start_node(domain_id: int, *ros_args: str) -> subprocess.Popen:
-    env = {
-        **os.environ,
-        "ROS_DOMAIN_ID": str(domain_id),
-        "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-    }
-    return subprocess.Popen(
-        [*node_command(), "--ros-args", *ros_args],
-        cwd=REPO_ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    return start_node_process(domain_id, list(ros_args))
 
 
 def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:

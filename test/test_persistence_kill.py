@@ -13,7 +13,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -395,7 +394,6 @@ def test_kill_after_autosave_loses_nothing_saved_and_resume_matches_uninterrupte
 
 
 # ====================================================== kill at process level
-NODE_SCRIPT = Path(sys.executable).parent / "posegraph-node"
 PROCESS_PARAMS = {
     "min_translation_m": 0.0,  # every message a keyframe: the graph is fixed by the data
     "min_rotation_rad": 0.0,
@@ -409,32 +407,11 @@ KILL_AFTER = 150
 SEND_PERIOD_SEC = 0.01
 
 
-def _node_command() -> list[str]:
-    """The console script when installed, else the same ``main()`` run as a module."""
-    if NODE_SCRIPT.exists():
-        return [str(NODE_SCRIPT)]
-    return [sys.executable, "-m", "posegraph_ros.node"]
-
-
 def _start_node(domain_id: int, params: dict) -> subprocess.Popen:
-    from rclpy_helpers import FASTDDS_PROFILE, REPO_ROOT
+    from rclpy_helpers import start_node_process
 
-    env = {
-        **os.environ,
-        "ROS_DOMAIN_ID": str(domain_id),
-        "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
-    }
     args = [arg for name, value in params.items() for arg in ("-p", f"{name}:={value}")]
-    return subprocess.Popen(
-        [*_node_command(), "--ros-args", *args],
-        cwd=REPO_ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    return start_node_process(domain_id, args, source_on_path=True)
 
 
 def _process_stream() -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray]]]:
