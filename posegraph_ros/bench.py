@@ -10,7 +10,12 @@ against the floor. Definitions:
 
 * floor: one numeric factorization plus one linearization (residuals,
   Jacobians, block products). "isolated": medians timed alone at the
-  solution; "in-run": the mean of each inside the same solve (same load).
+  solution; "in-run": the mean of each inside the same solve (same load):
+  factorization time per factorization plus, for the linearization, the
+  mean evaluation (residuals, cost), the mean gradient product and the mean
+  block product (rejected candidates are evaluated but get no products, so
+  dividing all linearization time by the evaluation count would understate
+  a full linearization).
 * per iteration: (solve time - setup) / iterations (GTSAM: its solve time /
   its iterations, setup included); "setup" is the pattern, scatter map and
   symbolic analysis only, so the per-solve one-offs (input checks, the
@@ -20,6 +25,13 @@ against the floor. Definitions:
 * ratio: ratio of the two medians; "paired": the median over repeats of
   ours / GTSAM of the two runs made back to back (robust to load changes
   that last longer than one pair).
+
+Allocator: both solvers run in one process, and whatever one frees is
+handed back to the C heap lazily: glibc consolidates the freed chunks at the
+next large allocation, so without care each solver pays for the other's
+garbage (measured: the first array allocated after a GTSAM MIT solve took
+0.30 ms instead of 3 us). Before every timed run of either solver the heap
+is settled with ``malloc_trim(0)``, untimed (glibc only; a no-op elsewhere).
 
 The load average is printed at the start and the end: on a shared machine
 the numbers are only comparable between runs made under similar load.
@@ -33,6 +45,7 @@ subprocess). GTSAM columns are left out when gtsam is not importable
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib.metadata
 import json
 import os
@@ -99,6 +112,26 @@ def load_dataset(path: Path) -> PoseGraph:
 
 
 # ------------------------------------------------------------------ timing helpers
+def _load_malloc_trim() -> Callable[[], object] | None:
+    """Return ``malloc_trim(0)`` of glibc as a callable, or None without glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    return lambda: trim(0)
+
+
+_MALLOC_TRIM = _load_malloc_trim()
+
+
+def settle_heap() -> None:
+    """Consolidate the C heap so the next timed run does not pay for earlier frees."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM()
+
+
 def _median_time(func: Callable[[], object], repeat: int) -> tuple[float, object]:
     """Median wall time of ``func`` over ``repeat`` calls and the last return value."""
     times, value = [], None
@@ -162,8 +195,8 @@ def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) ->
     per_iteration = loop_s / max(median.iterations, 1)
     factorize_s, linearize_s = measure_floor(graph, median.poses_xyt, repeat)
     # The same two costs as measured inside the median run (same machine load).
-    floor_in_run = median.time_factorize_s / max(median.factorizations, 1) + (
-        median.time_linearize_s / max(median.linearizations, 1)
+    floor_in_run = (
+        median.time_factorize_s / max(median.factorizations, 1) + median.full_linearization_s()
     )
     split = {
         key: getattr(median, key)
@@ -285,7 +318,8 @@ def run_side_by_side(
 ) -> tuple[OursRun, GtsamRun | None]:
     """Ours (fresh solver each run, setup included) and GTSAM LM, interleaved.
 
-    One untimed warm-up each, then ``repeat`` alternating timed runs, so both
+    One untimed warm-up each, then ``repeat`` alternating timed runs (each after
+    :func:`settle_heap`), so both
     see the same machine load (the machine is shared and noisy).
     """
     theirs = GtsamSolve(graph, initial) if gtsam is not None else None
@@ -294,8 +328,10 @@ def run_side_by_side(
         theirs()
     ours_results, gtsam_times = [], []
     for _ in range(repeat):
+        settle_heap()
         ours_results.append(Solver().solve(graph, initial))
         if theirs is not None:
+            settle_heap()
             start = time.perf_counter()
             theirs()
             gtsam_times.append(time.perf_counter() - start)

@@ -535,8 +535,19 @@ def _settings_from_args(argv: list[str] | None) -> tuple[BenchSettings, str | No
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m posegraph_ros.bench_robust``."""
-    # Pose 0 holds the gauge on purpose here; the solver's notice about it is noise.
-    logging.getLogger("posegraph_ros.solver").setLevel(logging.ERROR)
+    # Pose 0 holds the gauge on purpose here; the solver's notice about it is
+    # noise. The level is restored on return: callers in the same process
+    # (tests) rely on that notice.
+    solver_log = logging.getLogger("posegraph_ros.solver")
+    previous_level = solver_log.level
+    solver_log.setLevel(logging.ERROR)
+    try:
+        return _main(argv)
+    finally:
+        solver_log.setLevel(previous_level)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         settings, json_path = _settings_from_args(argv)
     except ValueError as err:

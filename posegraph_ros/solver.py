@@ -16,6 +16,7 @@ data array with one ``np.bincount``, and reruns the numeric factorization.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -134,6 +135,13 @@ class SolveResult:
         factorizations: numeric factorizations run (failed ones included).
         linearizations: residual + Jacobian evaluations run.
         chord_steps: iterations that reused the previous factorization.
+        time_evaluate_s: the part of ``time_linearize_s`` spent on residuals
+            and costs (every evaluation, rejected candidates included).
+        time_gradient_s: the part spent on per-factor ``J^T Omega e``.
+        time_blocks_s: the part spent on per-factor ``J^T Omega J``.
+        gradient_products: per-factor gradient computations run.
+        block_products: per-factor block computations run (one per linear
+            system built).
     """
 
     poses_xyt: FloatArray
@@ -155,6 +163,26 @@ class SolveResult:
     factorizations: int = 0
     linearizations: int = 0
     chord_steps: int = 0
+    time_evaluate_s: float = 0.0
+    time_gradient_s: float = 0.0
+    time_blocks_s: float = 0.0
+    gradient_products: int = 0
+    block_products: int = 0
+
+    def full_linearization_s(self) -> float:
+        """Mean cost of one full linearization inside this solve, seconds.
+
+        One evaluation (residuals, cost) plus one gradient and one block
+        product, each averaged over the times it ran; 0 if none ran. The
+        per-solve measurement columns are left out (a one-off, not an
+        iteration cost).
+        """
+        parts = (
+            (self.time_evaluate_s, self.linearizations),
+            (self.time_gradient_s, self.gradient_products),
+            (self.time_blocks_s, self.block_products),
+        )
+        return sum(t / n for t, n in parts if n)
 
     def to_dict(self, include_arrays: bool = False) -> dict:
         """JSON-ready dict; poses and weights only when ``include_arrays``."""
@@ -439,6 +467,19 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
     )
 
 
+def _all_finite(values: FloatArray) -> bool:
+    """True when every entry of ``values`` is finite.
+
+    A sum is finite only if every term is (NaN and inf propagate), and it
+    costs one pass without a boolean temporary; only when it is not finite
+    (a non-finite entry, or an overflowing sum of huge ones) is the exact
+    elementwise test run.
+    """
+    if math.isfinite(float(values.sum())):
+        return True
+    return bool(np.isfinite(values).all())
+
+
 # ------------------------------------------------------------ linearization
 _TWO_PI = 2.0 * np.pi
 
@@ -453,20 +494,16 @@ def _wrap(theta: FloatArray) -> FloatArray:
         theta: ``(K,)`` angles, radians; a new array is returned.
     """
     wrapped = theta - _TWO_PI * np.rint(theta * (1.0 / _TWO_PI))
-    wrapped[wrapped <= -np.pi] += _TWO_PI
-    wrapped[wrapped > np.pi] -= _TWO_PI
+    # Rounding can leave a value a hair outside (-pi, pi]; two reductions
+    # check that without the boolean temporaries of the masked fixes.
+    if wrapped.size and not (wrapped.min() > -np.pi and wrapped.max() <= np.pi):
+        wrapped[wrapped <= -np.pi] += _TWO_PI
+        wrapped[wrapped > np.pi] -= _TWO_PI
     return wrapped
 
 
 def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
-    """``se2.retract`` on a flat step, bit-identical to it.
-
-    The returned poses keep ``se2.wrap_angle``'s exact values (not
-    :func:`_wrap`'s, which can differ in the last bit): results saved and
-    re-wrapped on loading must stay bit-identical. ``wrap_angle`` computes
-    ``mod(theta + pi, 2 pi) - pi``; ``mod`` (the costly part, 11 of 15 us for
-    1045 angles) returns a value already in ``[0, 2 pi)`` unchanged (``fmod``
-    is exact), so it runs only when some shifted angle is outside that range.
+    """``se2.retract`` on a flat step, bit-identical to it (a new array).
 
     Args:
         poses_xyt: ``(F, 3)`` poses.
@@ -475,13 +512,43 @@ def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
     Returns:
         ``(F, 3)`` updated poses.
     """
-    out = poses_xyt + step.reshape(-1, 3)
-    shifted = out[:, 2] + np.pi
+    out = np.array(poses_xyt, dtype=np.float64, copy=True)
+    _retract_in_place(out, step)
+    return out
+
+
+def _retract_in_place(poses_xyt: FloatArray, step: FloatArray) -> None:
+    """Apply :func:`_retract` to ``poses_xyt`` itself (a view works too).
+
+    The poses keep ``se2.wrap_angle``'s exact values (not :func:`_wrap`'s,
+    which can differ in the last bit): results saved and re-wrapped on
+    loading must stay bit-identical. ``wrap_angle`` computes
+    ``mod(theta + pi, 2 pi) - pi``; ``mod`` (the costly part, 11 of 15 us for
+    1045 angles) returns a value already in ``[0, 2 pi)`` unchanged (``fmod``
+    is exact), so it runs only when some shifted angle is outside that range.
+
+    Args:
+        poses_xyt: ``(F, 3)`` poses, updated.
+        step: ``(3F,)`` increments in the same order.
+    """
+    poses_xyt += step.reshape(-1, 3)
+    shifted = poses_xyt[:, 2] + np.pi
     if shifted.size and not (shifted.min() >= 0.0 and shifted.max() < _TWO_PI):
         shifted = np.mod(shifted, _TWO_PI)
     shifted -= np.pi
-    out[:, 2] = np.where(shifted <= -np.pi, shifted + _TWO_PI, shifted)
-    return out
+    # As wrap_angle: -pi maps to +pi, the range is (-pi, pi].
+    shifted[shifted <= -np.pi] += _TWO_PI
+    poses_xyt[:, 2] = shifted
+
+
+def _candidate(poses_ext: FloatArray, free_index: slice | IntArray, step: FloatArray) -> FloatArray:
+    """A copy of ``poses_ext`` with the free rows retracted by ``step``."""
+    candidate = poses_ext.copy()
+    if isinstance(free_index, slice):  # a view: retract in place, no gather
+        _retract_in_place(candidate[free_index], step)
+    else:
+        candidate[free_index] = _retract(poses_ext[free_index], step)
+    return candidate
 
 
 # Value rows of the per-factor blocks, in the order :func:`_hessian_values`
@@ -747,7 +814,8 @@ class _Timers:
 
     def __init__(self) -> None:
         self.linearize = self.assemble = self.factorize = self.solve = self.setup = 0.0
-        self.n_linearize = self.n_factorize = 0
+        self.evaluate = self.gradient = self.blocks = 0.0
+        self.n_linearize = self.n_factorize = self.n_gradient = self.n_blocks = 0
 
 
 class Solver:
@@ -794,7 +862,8 @@ class Solver:
         """``(nnz,)`` CSC data of the lower triangle of ``H`` from the block values."""
         assert lin.h_values is not None
         # np.bincount, not a 0/1 CSR product: the product is 2x faster on
-        # warm caches but slower inside a fresh solve, and costs setup time.
+        # warm caches but not inside a fresh solve (measured again: MIT per
+        # iteration 0.60-0.65 vs 0.58-0.61 ms), and its setup costs 0.6 ms.
         data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
         return data[: st.nnz]
 
@@ -838,7 +907,7 @@ class Solver:
             raise ValueError(f"initial_xyt must have shape ({n_poses}, 3), got {initial.shape}")
         if graph.num_factors == 0:
             return SolveResult(initial, 0, 0.0, 0.0, "no_factors", True, time_s=0.0)
-        if not (np.isfinite(initial).all() and self._finite_factors(graph)):
+        if not (_all_finite(initial) and self._finite_factors(graph)):
             return SolveResult(
                 initial,
                 0,
@@ -859,32 +928,42 @@ class Solver:
 
     @staticmethod
     def _finite_factors(graph: PoseGraph) -> bool:
-        return bool(np.isfinite(graph.factor_z_xyt).all() and np.isfinite(graph.factor_info).all())
+        return _all_finite(graph.factor_z_xyt) and _all_finite(graph.factor_info)
 
     def _evaluate_timed(
         self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
     ) -> _Linearization:
-        """Cost of ``poses_ext``; the blocks follow in :meth:`_blocks_timed` if needed."""
+        """Cost of ``poses_ext``; products follow in :meth:`_products_timed` if needed."""
         start = time.perf_counter()
         lin = _evaluate(st, meas, poses_ext, self.options)
-        timers.linearize += time.perf_counter() - start
+        elapsed = time.perf_counter() - start
+        timers.linearize += elapsed
+        timers.evaluate += elapsed
         timers.n_linearize += 1
         return lin
 
     @staticmethod
     def _products_timed(lin: _Linearization, timers: _Timers, blocks: bool) -> None:
         """Gradient (and block) values of a linearization, counted as linearization."""
-        start = time.perf_counter()
-        if blocks:
-            lin.ensure_blocks()
-        else:
+        if lin.g_values is None:
+            start = time.perf_counter()
             lin.ensure_gradient()
-        timers.linearize += time.perf_counter() - start
+            elapsed = time.perf_counter() - start
+            timers.linearize += elapsed
+            timers.gradient += elapsed
+            timers.n_gradient += 1
+        if blocks and lin.h_values is None:
+            start = time.perf_counter()
+            lin.ensure_blocks()
+            elapsed = time.perf_counter() - start
+            timers.linearize += elapsed
+            timers.blocks += elapsed
+            timers.n_blocks += 1
 
     def _iterate(
         self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
     ) -> SolveResult:
-        """The GN/LM loop from ``poses_ext`` (modified in place to the result)."""
+        """The GN/LM loop from ``poses_ext`` (``(N + 1, 3)``, left unchanged)."""
         opts = self.options
         lin = self._evaluate_timed(st, meas, poses_ext, timers)
         initial_cost = lin.cost
@@ -908,7 +987,7 @@ class Solver:
                 # A chord step needs the gradient only; H follows if it fails.
                 outcome = self._try_chord_step(st, meas, poses_ext, lin, grad, timers)
                 if outcome is not None:
-                    lin, last_rel_decrease, reason = outcome
+                    poses_ext, lin, last_rel_decrease, reason = outcome
                     chord_steps += 1
                     continue
             self._products_timed(lin, timers, blocks=True)
@@ -927,21 +1006,20 @@ class Solver:
                         success = False
                         break
                     continue
-                if float(np.linalg.norm(step)) < opts.step_tol:
+                if math.sqrt(float(step @ step)) < opts.step_tol:
                     reason = "step"
                     break
-                candidate = poses_ext.copy()
-                candidate[st.free_index] = _retract(poses_ext[st.free_index], step)
+                candidate = _candidate(poses_ext, st.free_index, step)
                 new = self._evaluate_timed(st, meas, candidate, timers)
-                if np.isfinite(new.cost) and new.cost < lin.cost:
+                if math.isfinite(new.cost) and new.cost < lin.cost:
                     last_rel_decrease = (lin.cost - new.cost) / lin.cost
                     damping.accept()
-                    poses_ext[:], lin = candidate, new
+                    poses_ext, lin = candidate, new
                     chord_ready = lam_used == 0.0 and opts.reuse_factorization
                     if last_rel_decrease < opts.rel_chi2_tol:
                         reason = "rel_chi2"
                     break
-                if np.isfinite(new.cost) and new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost:
+                if math.isfinite(new.cost) and new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost:
                     # No measurable change either way: converged to round-off.
                     reason = "rel_chi2"
                     break
@@ -971,6 +1049,11 @@ class Solver:
             factorizations=timers.n_factorize,
             linearizations=timers.n_linearize,
             chord_steps=chord_steps,
+            time_evaluate_s=timers.evaluate,
+            time_gradient_s=timers.gradient,
+            time_blocks_s=timers.blocks,
+            gradient_products=timers.n_gradient,
+            block_products=timers.n_blocks,
         )
 
     def _try_chord_step(
@@ -981,33 +1064,31 @@ class Solver:
         lin: _Linearization,
         grad: FloatArray,
         timers: _Timers,
-    ) -> tuple[_Linearization, float, str] | None:
+    ) -> tuple[FloatArray, _Linearization, float, str] | None:
         """A step with the previous iteration's factorization (simplified Newton).
 
         Near the minimum the Hessian barely changes between iterations, so
         the last factorization gives almost the Gauss-Newton step for the
         new gradient at the cost of one triangular solve. Accepted only if
-        it lowers the cost; then ``poses_ext`` is updated in place.
+        it lowers the cost.
 
         Returns:
-            ``(new linearization, relative decrease, reason)``, or None when
-            the step is not usable (a fresh factorization follows).
+            ``(new poses, new linearization, relative decrease, reason)``, or
+            None when the step is not usable (a fresh factorization follows).
         """
         assert st.backend is not None
         start = time.perf_counter()
         step = st.backend.solve(-grad)
         timers.solve += time.perf_counter() - start
-        if not np.isfinite(step).all():
+        if not _all_finite(step):
             return None
-        candidate = poses_ext.copy()
-        candidate[st.free_index] = _retract(poses_ext[st.free_index], step)
+        candidate = _candidate(poses_ext, st.free_index, step)
         new = self._evaluate_timed(st, meas, candidate, timers)
-        if not (np.isfinite(new.cost) and new.cost < lin.cost):
+        if not (math.isfinite(new.cost) and new.cost < lin.cost):
             return None
         rel_decrease = (lin.cost - new.cost) / lin.cost
-        poses_ext[:] = candidate
         reason = "rel_chi2" if rel_decrease < self.options.rel_chi2_tol else "max_iterations"
-        return new, rel_decrease, reason
+        return candidate, new, rel_decrease, reason
 
     def _damped_step(
         self,
@@ -1034,7 +1115,7 @@ class Solver:
         start = time.perf_counter()
         step = st.backend.solve(-grad)
         timers.solve += time.perf_counter() - start
-        if not np.isfinite(step).all():
+        if not _all_finite(step):
             return None
         return step
 
