@@ -502,53 +502,39 @@ def _wrap(theta: FloatArray) -> FloatArray:
     return wrapped
 
 
-def _retract(poses_xyt: FloatArray, step: FloatArray) -> FloatArray:
-    """``se2.retract`` on a flat step, bit-identical to it (a new array).
+def _candidate(poses_ext: FloatArray, free_index: slice | IntArray, step: FloatArray) -> FloatArray:
+    """A copy of ``poses_ext`` with ``step`` added to the free rows.
+
+    The angles are not wrapped here: every use inside the solve goes through
+    ``cos``/``sin`` or the wrapped residual, so a multiple of 2 pi changes
+    nothing, and one :func:`_wrap_free_angles` at the end replaces a wrap per
+    candidate (15-30 us each on MIT/CSAIL).
 
     Args:
-        poses_xyt: ``(F, 3)`` poses.
-        step: ``(3F,)`` increments in the same order.
+        poses_ext: ``(N + 1, 3)`` poses with the world row.
+        free_index: the free rows (a slice in the usual case).
+        step: ``(3F,)`` increments of the free poses.
 
     Returns:
-        ``(F, 3)`` updated poses.
+        The ``(N + 1, 3)`` candidate.
     """
-    out = np.array(poses_xyt, dtype=np.float64, copy=True)
-    _retract_in_place(out, step)
-    return out
-
-
-def _retract_in_place(poses_xyt: FloatArray, step: FloatArray) -> None:
-    """Apply :func:`_retract` to ``poses_xyt`` itself (a view works too).
-
-    The poses keep ``se2.wrap_angle``'s exact values (not :func:`_wrap`'s,
-    which can differ in the last bit): results saved and re-wrapped on
-    loading must stay bit-identical. ``wrap_angle`` computes
-    ``mod(theta + pi, 2 pi) - pi``; ``mod`` (the costly part, 11 of 15 us for
-    1045 angles) returns a value already in ``[0, 2 pi)`` unchanged (``fmod``
-    is exact), so it runs only when some shifted angle is outside that range.
-
-    Args:
-        poses_xyt: ``(F, 3)`` poses, updated.
-        step: ``(3F,)`` increments in the same order.
-    """
-    poses_xyt += step.reshape(-1, 3)
-    shifted = poses_xyt[:, 2] + np.pi
-    if shifted.size and not (shifted.min() >= 0.0 and shifted.max() < _TWO_PI):
-        shifted = np.mod(shifted, _TWO_PI)
-    shifted -= np.pi
-    # As wrap_angle: -pi maps to +pi, the range is (-pi, pi].
-    shifted[shifted <= -np.pi] += _TWO_PI
-    poses_xyt[:, 2] = shifted
-
-
-def _candidate(poses_ext: FloatArray, free_index: slice | IntArray, step: FloatArray) -> FloatArray:
-    """A copy of ``poses_ext`` with the free rows retracted by ``step``."""
     candidate = poses_ext.copy()
-    if isinstance(free_index, slice):  # a view: retract in place, no gather
-        _retract_in_place(candidate[free_index], step)
+    if isinstance(free_index, slice):  # a view: add in place, no gather
+        candidate[free_index] += step.reshape(-1, 3)
     else:
-        candidate[free_index] = _retract(poses_ext[free_index], step)
+        candidate[free_index] = poses_ext[free_index] + step.reshape(-1, 3)
     return candidate
+
+
+def _wrap_free_angles(poses_xyt: FloatArray, free_index: slice | IntArray) -> None:
+    """Wrap the free poses' angles to (-pi, pi] in place, as ``se2.wrap_angle``.
+
+    ``se2.wrap_angle``'s exact values (not :func:`_wrap`'s, which can differ
+    in the last bit): results saved and re-wrapped on loading must stay
+    bit-identical, and ``wrap_angle`` is idempotent. Fixed poses keep their
+    given values.
+    """
+    poses_xyt[free_index, 2] = se2.wrap_angle(poses_xyt[free_index, 2])
 
 
 # Value rows of the per-factor blocks, in the order :func:`_hessian_values`
@@ -902,14 +888,14 @@ class Solver:
         timers = _Timers()
         n_poses = graph.num_poses
         initial = graph.poses_xyt if initial_xyt is None else initial_xyt
-        initial = np.array(initial, dtype=np.float64, copy=True)
+        initial = np.asarray(initial, dtype=np.float64)
         if initial.shape != (n_poses, 3):
             raise ValueError(f"initial_xyt must have shape ({n_poses}, 3), got {initial.shape}")
         if graph.num_factors == 0:
-            return SolveResult(initial, 0, 0.0, 0.0, "no_factors", True, time_s=0.0)
+            return SolveResult(initial.copy(), 0, 0.0, 0.0, "no_factors", True, time_s=0.0)
         if not (_all_finite(initial) and self._finite_factors(graph)):
             return SolveResult(
-                initial,
+                initial.copy(),
                 0,
                 float("nan"),
                 float("nan"),
@@ -918,7 +904,9 @@ class Solver:
                 time_s=time.perf_counter() - t_start,
             )
         st = self._structure_for(graph, timers)
-        poses_ext = np.vstack([initial, np.zeros((1, 3))])
+        poses_ext = np.empty((n_poses + 1, 3))  # the poses, then the world row
+        poses_ext[:n_poses] = initial
+        poses_ext[n_poses] = 0.0
         start = time.perf_counter()
         meas = _measurements(graph)
         timers.linearize += time.perf_counter() - start
@@ -965,6 +953,7 @@ class Solver:
     ) -> SolveResult:
         """The GN/LM loop from ``poses_ext`` (``(N + 1, 3)``, left unchanged)."""
         opts = self.options
+        start_poses = poses_ext
         lin = self._evaluate_timed(st, meas, poses_ext, timers)
         initial_cost = lin.cost
         reason, success, iterations, rejected, retries = "max_iterations", True, 0, 0, 0
@@ -1030,8 +1019,11 @@ class Solver:
         weights = None
         if opts.robust_kernel != "none":
             weights = lin.weights
+        poses_xyt = poses_ext[:-1].copy()
+        if poses_ext is not start_poses:  # a step was accepted
+            _wrap_free_angles(poses_xyt, st.free_index)
         return SolveResult(
-            poses_xyt=poses_ext[:-1].copy(),
+            poses_xyt=poses_xyt,
             iterations=iterations,
             initial_chi2=initial_cost,
             final_chi2=lin.cost,

@@ -146,18 +146,50 @@ def test_fast_wrap_matches_se2_wrap_angle():
     np.testing.assert_array_equal(solver._wrap(edges[:2].copy()), [np.pi, np.pi])
 
 
-@pytest.mark.parametrize("angle_range", [1.0, 3.0, 20.0])
-def test_retraction_is_bit_identical_to_se2_retract(angle_range):
-    # In range (no mod needed) and out of range (mod on every angle), plus the seam.
-    rng = np.random.default_rng(11)
-    poses = rng.uniform(-angle_range, angle_range, size=(500, 3))
-    poses[:4, 2] = [np.pi, -np.pi, np.pi - 1e-15, -np.pi + 1e-15]
-    step = rng.normal(scale=1e-3, size=poses.size)
-    step[:12] = 0.0
-    fast = solver._retract(poses, step)
-    reference = se2.retract(poses, step.reshape(-1, 3))
-    assert np.array_equal(fast, reference)
-    assert np.all(fast[:, 2] > -np.pi) and np.all(fast[:, 2] <= np.pi)
+def _spinning_graph() -> tuple[PoseGraph, np.ndarray]:
+    """A robot turning on the spot many times: true headings cross +-pi often.
+
+    Pose 0 is fixed with an unwrapped heading (7.0 rad), which must come back
+    unchanged; the start of the free poses is perturbed across the seam.
+    """
+    rng = np.random.default_rng(RNG_SEED)
+    n = 40
+    truth = np.column_stack([np.cos(np.arange(n)), np.sin(np.arange(n)), 0.9 * np.arange(n)])
+    truth[:, 2] = se2.wrap_angle(truth[:, 2])
+    graph = PoseGraph()
+    start = truth + rng.normal(scale=0.2, size=truth.shape)
+    start[0] = [truth[0, 0], truth[0, 1], 7.0]
+    graph.add_poses(start)
+    i = np.concatenate([np.arange(n - 1), np.arange(0, n - 5, 5)])
+    j = np.concatenate([np.arange(1, n), np.arange(5, n, 5)])
+    truth_for_z = truth.copy()
+    truth_for_z[0, 2] = 7.0
+    z = se2.between(truth_for_z[i], truth_for_z[j]) + rng.normal(scale=0.01, size=(i.size, 3))
+    graph.add_factors(i, j, z, np.tile(np.eye(3) * 100.0, (i.size, 1, 1)))
+    graph.set_fixed([0])
+    return graph, start
+
+
+def test_returned_angles_are_wrapped_like_se2_and_fixed_poses_untouched():
+    graph, start = _spinning_graph()
+    # The graph stores wrapped headings; an explicit start keeps pose 0 at 7.0.
+    result = Solver().solve(graph, start)
+    assert result.success and result.iterations > 0
+    free = result.poses_xyt[1:, 2]
+    assert np.all(free > -np.pi) and np.all(free <= np.pi)
+    # Exactly se2.wrap_angle's values (idempotent), so a save/load re-wrap is a no-op.
+    assert np.array_equal(free, se2.wrap_angle(free))
+    assert result.poses_xyt[0].tolist() == start[0].tolist()
+    # The reported cost belongs to the returned (wrapped) poses.
+    assert result.final_chi2 == pytest.approx(solver.chi2(graph, result.poses_xyt), rel=1e-12)
+    assert result.final_chi2 < 1e-2 * result.initial_chi2
+
+
+def test_zero_iterations_return_the_initial_values_unchanged():
+    graph, start = _spinning_graph()
+    start[5, 2] = 9.0  # unwrapped on purpose: no step, no rewrap
+    result = Solver(SolverOptions(max_iterations=0)).solve(graph, start)
+    assert np.array_equal(result.poses_xyt, start)
 
 
 def test_assembled_normal_equations_match_numeric_jacobian():
