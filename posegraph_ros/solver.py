@@ -80,6 +80,14 @@ class SolverOptions:
             triangular solve instead of a factorization; with quadratic
             convergence it is usually the final, confirming step).
         chord_rel_decrease: threshold for the chord step.
+        backtrack_factor: a rejected undamped (Gauss-Newton) step is tried
+            once more at this fraction of its length, in the same direction,
+            before the damping is raised: one cost evaluation instead of a
+            damped factorization. 0 disables. Marquardt damping shortens the
+            step most along the soft, long-chain directions a poor start has
+            to move along, the shortened Gauss-Newton step keeps them (MIT
+            from the file's values: chi2 878 after 100 iterations without
+            it, the minimum 770.66 after 18 with 0.5).
     """
 
     max_iterations: int = 100
@@ -94,6 +102,7 @@ class SolverOptions:
     max_factorization_retries: int = 20
     reuse_factorization: bool = True
     chord_rel_decrease: float = 1e-2
+    backtrack_factor: float = 0.5
 
     def __post_init__(self) -> None:
         if self.robust_kernel not in ROBUST_KERNELS:
@@ -104,6 +113,8 @@ class SolverOptions:
             raise ValueError("max_iterations must be >= 0 and robust_scale > 0")
         if not (self.initial_lambda > 0.0 and self.lambda_factor > 1.0):
             raise ValueError("initial_lambda must be > 0 and lambda_factor > 1")
+        if not 0.0 <= self.backtrack_factor < 1.0:
+            raise ValueError("backtrack_factor must be in [0, 1)")
 
 
 @dataclass
@@ -557,6 +568,21 @@ class _Measurements:
     neg_zr0: FloatArray  # -zr0 (Ji's column-2 term b = -zr0 - e0 in one call)
     omega6: FloatArray  # (6, M) distinct information entries 00, 01, 02, 11, 12, 22
 
+    def all_finite(self) -> bool:
+        """True when every measurement and used information entry is finite.
+
+        A non-finite ``z`` always shows here: ``cos``/``sin`` of a non-finite
+        angle are NaN, and a non-finite translation makes ``zr0`` or ``zr1``
+        non-finite (``cos`` is never exactly 0, ``0 * inf`` is NaN). The
+        information's lower triangle is not used by the solver, so not checked.
+        """
+        return (
+            _all_finite(self.z2)
+            and _all_finite(self.zr0)
+            and _all_finite(self.zr1)
+            and _all_finite(self.omega6)
+        )
+
 
 def _measurements(graph: PoseGraph) -> _Measurements:
     """Contiguous copies of the measurements and information of ``graph``."""
@@ -893,7 +919,15 @@ class Solver:
             raise ValueError(f"initial_xyt must have shape ({n_poses}, 3), got {initial.shape}")
         if graph.num_factors == 0:
             return SolveResult(initial.copy(), 0, 0.0, 0.0, "no_factors", True, time_s=0.0)
-        if not (_all_finite(initial) and self._finite_factors(graph)):
+        start = time.perf_counter()
+        # The measurement columns first: they read every measurement and the
+        # six information entries the solver uses (a cold pass over the
+        # graph's arrays); the finiteness test then runs on them, contiguous
+        # and warm, instead of on the graph's arrays a second time.
+        with np.errstate(invalid="ignore"):  # cos/sin of inf: caught just below
+            meas = _measurements(graph)
+        timers.linearize += time.perf_counter() - start
+        if not (_all_finite(initial) and meas.all_finite()):
             return SolveResult(
                 initial.copy(),
                 0,
@@ -907,16 +941,9 @@ class Solver:
         poses_ext = np.empty((n_poses + 1, 3))  # the poses, then the world row
         poses_ext[:n_poses] = initial
         poses_ext[n_poses] = 0.0
-        start = time.perf_counter()
-        meas = _measurements(graph)
-        timers.linearize += time.perf_counter() - start
         result = self._iterate(st, meas, poses_ext, timers)
         result.time_s = time.perf_counter() - t_start
         return result
-
-    @staticmethod
-    def _finite_factors(graph: PoseGraph) -> bool:
-        return _all_finite(graph.factor_z_xyt) and _all_finite(graph.factor_info)
 
     def _evaluate_timed(
         self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
@@ -1000,6 +1027,16 @@ class Solver:
                     break
                 candidate = _candidate(poses_ext, st.free_index, step)
                 new = self._evaluate_timed(st, meas, candidate, timers)
+                if (
+                    lam_used == 0.0
+                    and opts.backtrack_factor > 0.0
+                    and not (new.cost - lin.cost <= opts.rel_chi2_tol * lin.cost)
+                ):
+                    # The Gauss-Newton step overshot (or is not finite): try
+                    # it shorter before damping.
+                    rejected += 1
+                    candidate = _candidate(poses_ext, st.free_index, opts.backtrack_factor * step)
+                    new = self._evaluate_timed(st, meas, candidate, timers)
                 if math.isfinite(new.cost) and new.cost < lin.cost:
                     last_rel_decrease = (lin.cost - new.cost) / lin.cost
                     damping.accept()
@@ -1117,9 +1154,14 @@ class _Damping:
 
     A rejected step (or a failed factorization) raises lambda to
     ``initial_lambda``, then by ``lambda_factor``; an accepted step lowers it
-    by the same factor, back to 0 once it reaches ``initial_lambda``. (Tried
-    on the shared datasets: Nielsen's gain-ratio update needed 2x the
-    iterations on MIT from the chordal start and did no better elsewhere.)
+    by the same factor, back to 0 once it reaches ``initial_lambda``. An
+    undamped step that raises the cost is first retried shorter
+    (``SolverOptions.backtrack_factor``); lambda goes up only if that fails
+    too. (Tried on the shared datasets: Nielsen's gain-ratio update needed 2x
+    the iterations on MIT from the chordal start and did no better elsewhere;
+    from MIT's file values neither it nor keeping lambda for k accepts, other
+    factors, a floor on diag(H) or the relative tolerance 1e-5 reached the
+    minimum within 100 iterations or 0.5x GTSAM's time.)
     """
 
     def __init__(self, options: SolverOptions) -> None:

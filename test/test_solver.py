@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -304,6 +305,57 @@ def test_disconnected_graph_raises_quickly():
     assert Solver().solve(graph).success
 
 
+def _overshooting_graph() -> PoseGraph:
+    """Pose 1 between two fixed poses, heading -2.5 rad off (see below)."""
+    truth = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    graph = PoseGraph()
+    graph.add_poses([[0.0, 0.0, 0.0], [5.0, 0.0, -2.5], [10.0, 0.0, 0.0]])
+    info = np.array([np.diag([1.0, 1.0, 100.0]), np.diag([100.0, 100.0, 100.0])])
+    graph.add_factors([0, 1], [1, 2], se2.between(truth[:2], truth[1:]), info)
+    graph.set_fixed([0, 2])
+    return graph
+
+
+def test_overshooting_gauss_newton_step_is_halved_before_damping():
+    graph = _overshooting_graph()
+    # Precondition, without the solver: the GN step raises chi2, half of it lowers it.
+    h, g = _numeric_normal_equations(graph, np.array([1]))
+    step = np.linalg.solve(h, -g).reshape(1, 3)
+    chi2_at = {}
+    for fraction in (1.0, 0.5):
+        poses = graph.poses_xyt.copy()
+        poses[1] = se2.retract(poses[1:2], fraction * step)[0]
+        chi2_at[fraction] = solver.chi2(graph, poses)
+    assert chi2_at[1.0] > solver.chi2(graph) > chi2_at[0.5]
+
+    result = Solver(SolverOptions(max_iterations=1)).solve(graph)
+    # One factorization; the start, the full and the half step evaluated.
+    assert (result.factorizations, result.linearizations, result.rejected_steps) == (1, 3, 1)
+    assert result.final_chi2 == pytest.approx(chi2_at[0.5], rel=1e-6)
+    # Without backtracking the same iteration needs damped refactorizations.
+    damped = Solver(SolverOptions(max_iterations=1, backtrack_factor=0.0)).solve(graph)
+    assert damped.factorizations > 1
+
+
+def test_backtracking_lets_lm_converge_from_mit_file_values():
+    # MIT's file values are far off (chi2 4.4e9). Marquardt-damped steps
+    # creep along the long chain; the halved GN step keeps its direction.
+    graph = g2o.read_graph(GRAPHS_DIR / "mit.g2o").graph
+    graph.set_fixed([0])
+    halved = Solver().solve(graph)
+    damped_only = Solver(SolverOptions(backtrack_factor=0.0)).solve(graph)
+    assert damped_only.reason == "max_iterations"
+    assert halved.reason == "rel_chi2"
+    assert halved.factorizations < damped_only.factorizations / 4
+    assert halved.final_chi2 < damped_only.final_chi2
+
+
+@pytest.mark.parametrize("factor", [-0.5, 1.0, 2.0])
+def test_backtrack_factor_out_of_range_is_refused(factor):
+    with pytest.raises(ValueError, match="backtrack_factor"):
+        SolverOptions(backtrack_factor=factor)
+
+
 def test_lm_rejects_a_chi2_raising_step():
     # Pose 1 lies between two fixed poses on a straight line but starts
     # heading -2.5 rad off; its heading rotates a 5 m lever arm in the strong
@@ -328,13 +380,45 @@ def test_lm_rejects_a_chi2_raising_step():
     np.testing.assert_allclose(full.poses_xyt, truth, atol=1e-6)
 
 
-def test_nan_input_fails_cleanly():
+_NON_FINITE_CASES = [
+    ("z", (0,), np.nan),
+    ("z", (1,), np.inf),
+    ("z", (0,), -np.inf),
+    ("z", (2,), np.inf),
+    ("z", (2,), np.nan),
+    ("info", (0, 0), np.nan),
+    ("info", (0, 1), np.inf),
+    ("info", (1, 2), -np.inf),
+    ("info", (2, 2), np.inf),
+]
+
+
+@pytest.mark.parametrize(("field", "index", "value"), _NON_FINITE_CASES)
+def test_non_finite_factor_fails_cleanly(field, index, value):
+    graph = PoseGraph()
+    graph.add_poses(np.zeros((3, 3)))
+    graph.add_factor(0, 1, [1.0, 0.0, 0.0], np.eye(3))
+    z, info = np.array([1.0, 0.5, 0.1]), np.eye(3)
+    if field == "z":
+        z[index] = value
+    else:  # both triangles, as a symmetric matrix is stored
+        info[index] = info[index[::-1]] = value
+    graph.add_factor(1, 2, z, info)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning from cos(inf) either
+        result = Solver().solve(graph)
+    assert not result.success and result.reason == "error: non-finite poses or factors"
+    np.testing.assert_array_equal(result.poses_xyt, graph.poses_xyt)
+
+
+def test_non_finite_start_fails_cleanly():
     graph = PoseGraph()
     graph.add_poses(np.zeros((2, 3)))
-    graph.add_factor(0, 1, [np.nan, 0.0, 0.0], np.eye(3))
-    result = Solver().solve(graph)
+    graph.add_factor(0, 1, [1.0, 0.0, 0.0], np.eye(3))
+    start = np.zeros((2, 3))
+    start[1, 2] = np.inf
+    result = Solver().solve(graph, start)
     assert not result.success and result.reason.startswith("error")
-    np.testing.assert_array_equal(result.poses_xyt, graph.poses_xyt)
 
 
 def test_singular_system_is_damped_not_nan():
