@@ -775,12 +775,7 @@ class Backend:
             result, problem = self._run_solver(solver, snapshot)
             tail_cov = None
             if not problem and self._config.compute_pose_covariance:
-                tail_cov = marginals.pose_marginal(
-                    snapshot,
-                    np.asarray(result.poses_xyt),
-                    tail,
-                    getattr(result, "loop_weights", None),
-                )
+                tail_cov = self._tail_marginal(solver, snapshot, result, tail)
             with self._lock:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem)
@@ -790,6 +785,22 @@ class Backend:
             return result
         finally:
             self._solve_lock.release()
+
+    @staticmethod
+    def _tail_marginal(
+        solver: Any, snapshot: PoseGraph, result: Any, tail: int
+    ) -> FloatArray | None:
+        """``(3, 3)`` marginal of the newest keyframe at the solve's result, or None.
+
+        The solver's own (its pattern, symbolic analysis and final evaluation:
+        2.5x cheaper at 10,000 poses); :mod:`marginals` for a solver without it.
+        """
+        from_solver = getattr(solver, "pose_marginal", None)
+        if from_solver is not None:
+            return from_solver(tail)
+        return marginals.pose_marginal(
+            snapshot, np.asarray(result.poses_xyt), tail, getattr(result, "loop_weights", None)
+        )
 
     def _run_solver(self, solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str]:
         """Solve a snapshot; returns ``(result, problem)`` with problem "" when usable."""

@@ -328,6 +328,7 @@ class _Structure:
     fi: IntArray  # (M,) older pose; priors point at the world row N
     fj: IntArray  # (M,)
     free_rows: IntArray  # (F,) pose indices that are optimized
+    block_of_pose: IntArray  # (N + 1,) block column of each pose, -1 if held (and the world row)
     n: int  # 3F unknowns
     nnz: int
     h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
@@ -466,6 +467,7 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         fi=fi,
         fj=fj,
         free_rows=free_rows,
+        block_of_pose=col,
         free_index=_as_slice(free_rows),
         n=n,
         nnz=nnz,
@@ -841,6 +843,9 @@ class Solver:
         self.options = options if options is not None else SolverOptions()
         self._structure: _Structure | None = None
         self._warned_anchor = False
+        # The linearization at the returned poses of the last solve (for
+        # pose_marginal); None before a solve or after one that returned early.
+        self._final_linearization: _Linearization | None = None
 
     # ------------------------------------------------------------- helpers
     def _structure_for(self, graph: PoseGraph, timers: _Timers) -> _Structure:
@@ -895,6 +900,48 @@ class Solver:
         st.backend.set_values(data)
 
     # --------------------------------------------------------------- solve
+    def pose_marginal(self, index: int) -> FloatArray | None:
+        """``(3, 3)`` marginal covariance of pose ``index`` at the last solve's result.
+
+        The Laplace approximation: the pose's block of ``H^-1``, ``H`` the
+        undamped Gauss-Newton information at the returned poses (robust
+        weights included), conditioned on the held poses. It reuses the
+        solve's pattern and symbolic analysis and its final evaluation: one
+        block product, one numeric factorization and three triangular
+        solves, instead of building and analysing ``H`` anew (10,000 poses:
+        see the README). Equal to :func:`posegraph_ros.marginals.pose_marginal`
+        at the same poses and weights.
+
+        Args:
+            index: pose index in the solved graph.
+
+        Returns:
+            The covariance (symmetric positive definite), or None when the
+            pose is held, out of range, the last solve returned early or
+            ``H`` is not positive definite there.
+        """
+        st, lin = self._structure, self._final_linearization
+        if st is None or lin is None or st.backend is None:
+            return None
+        if not 0 <= index < st.block_of_pose.shape[0] - 1 or st.block_of_pose[index] < 0:
+            return None
+        lin.ensure_blocks()
+        st.backend.set_values(self._assemble_hessian(st, lin))
+        try:
+            st.backend.factorize()
+        except linear.NotPositiveDefiniteError:
+            return None
+        first = 3 * int(st.block_of_pose[index])
+        columns = np.empty((3, 3))
+        for k in range(3):
+            unit = np.zeros(st.n)
+            unit[first + k] = 1.0
+            columns[:, k] = st.backend.solve(unit)[first : first + 3]
+        block = 0.5 * (columns + columns.T)
+        if not _all_finite(block) or np.linalg.eigvalsh(block).min() <= 0.0:
+            return None
+        return block
+
     def solve(self, graph: PoseGraph, initial_xyt: FloatArray | None = None) -> SolveResult:
         """Optimize the graph's poses; the graph is not modified.
 
@@ -912,6 +959,7 @@ class Solver:
         """
         t_start = time.perf_counter()
         timers = _Timers()
+        self._final_linearization = None
         n_poses = graph.num_poses
         initial = graph.poses_xyt if initial_xyt is None else initial_xyt
         initial = np.asarray(initial, dtype=np.float64)
@@ -1056,6 +1104,7 @@ class Solver:
         weights = None
         if opts.robust_kernel != "none":
             weights = lin.weights
+        self._final_linearization = lin
         poses_xyt = poses_ext[:-1].copy()
         if poses_ext is not start_poses:  # a step was accepted
             _wrap_free_angles(poses_xyt, st.free_index)

@@ -619,3 +619,31 @@ def test_chord_step_saves_a_factorization_without_changing_the_answer(intel):
     # only determined to about sqrt(chi2 gap / smallest eigenvalue), here
     # well below a millimetre.
     np.testing.assert_allclose(reused.poses_xyt, polished.poses_xyt, atol=1e-3)
+
+
+# ------------------------------------------------------------ marginals
+@pytest.mark.parametrize("kernel", ["none", "cauchy"])
+def test_pose_marginal_equals_the_reference_built_from_se2_jacobians(kernel):
+    from posegraph_ros import marginals
+
+    graph = _mixed_graph()
+    solver_ = Solver(SolverOptions(robust_kernel=kernel, robust_scale=2.0))
+    result = solver_.solve(graph)
+    assert result.success
+    for index in range(graph.num_poses):
+        reference = marginals.pose_marginal(graph, result.poses_xyt, index, result.loop_weights)
+        ours = solver_.pose_marginal(index)
+        if reference is None:  # the held pose 5
+            assert ours is None and graph.fixed[index]
+            continue
+        np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-12 * np.abs(reference).max())
+
+
+def test_pose_marginal_is_none_before_a_solve_and_out_of_range():
+    graph = _mixed_graph()
+    fresh = Solver()
+    assert fresh.pose_marginal(1) is None
+    fresh.solve(graph)
+    assert fresh.pose_marginal(graph.num_poses) is None
+    assert fresh.pose_marginal(-1) is None
+    assert fresh.pose_marginal(1) is not None
