@@ -782,3 +782,12 @@ def test_chi2_gate_rejects_a_false_closure_and_keeps_true_ones():
     # Off by default: the same false closure goes in.
     assert ungated.config.loop_chi2_gate == 0.0
     assert ungated.add_loop_closure(stamp(10), stamp(70), z_false, cov).accepted
+
+
+def test_diagnostics_report_buffer_and_queue_caps_beside_their_lengths():
+    b = make(odom_buffer_size=37, loop_queue_size=11)
+    feed(b, square_odometry(5))
+    d = b.diagnostics()
+    assert (d["odom_buffer_capacity"], d["loop_queue_capacity"]) == (37, 11)
+    assert 0 < d["odom_buffer"] <= d["odom_buffer_capacity"]
+    assert d["loop_queue"] <= d["loop_queue_capacity"]
