@@ -93,7 +93,7 @@ posegraph_node:
     solver_rel_chi2_tol: 1.0e-10
     # solver stops when the step norm is below this
     solver_step_tol: 1.0e-9
-    # after each solve, ~/pose covariance from the marginal of the newest keyframe (one more sparse factorization); false: odometry-propagated covariance only
+    # after each solve, ~/pose covariance from the marginal of the newest keyframe (three triangular solves with the solve's factorization); false: odometry-propagated covariance only
     compute_pose_covariance: true
     # robust kernel on loop closures [none, huber, cauchy, dcs]
     robust_kernel: "none"

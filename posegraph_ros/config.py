@@ -265,7 +265,8 @@ class Config:
     compute_pose_covariance: bool = _param(
         True,
         "after each solve, ~/pose covariance from the marginal of the newest keyframe "
-        "(one more sparse factorization); false: odometry-propagated covariance only",
+        "(three triangular solves with the solve's factorization); "
+        "false: odometry-propagated covariance only",
     )
     robust_kernel: str = _param(
         "none",

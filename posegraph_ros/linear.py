@@ -68,6 +68,9 @@ class SparseCholesky(Protocol):
     def solve(self, rhs: FloatArray) -> FloatArray:
         """Solve ``A x = rhs`` for ``(n,)`` ``rhs`` with the last factorization."""
 
+    def solve_columns(self, rhs: FloatArray) -> FloatArray:
+        """Solve ``A X = rhs`` for ``(n, k)`` ``rhs`` in one pass over the factor."""
+
 
 # Setter names of OpenBLAS builds: plain, numpy/scipy wheels (64-bit ints), scipy wheels.
 _OPENBLAS_SETTERS = (
@@ -230,6 +233,18 @@ class CholmodCholesky:
         cholmod.solve(self._factor, self._rhs)  # in place, in the kept buffer
         return self._rhs_view.copy()
 
+    def solve_columns(self, rhs: FloatArray) -> FloatArray:
+        """All columns of ``(n, k)`` ``rhs`` in one CHOLMOD call.
+
+        Not faster than ``k`` single solves (3 columns at 10,000 poses: 7.1 vs
+        6.7 ms), just one call.
+        """
+        rhs = np.asarray(rhs, dtype=np.float64)
+        # cvxopt matrices are column-major: hand over the transpose's rows.
+        columns = cvxopt.matrix(np.ascontiguousarray(rhs.T).ravel(), (self.n, rhs.shape[1]))
+        cholmod.solve(self._factor, columns)
+        return np.array(columns, dtype=np.float64)  # (n, k), through its strides
+
 
 class ScipyCholesky:
     """SuperLU in a fixed symmetric fill-reducing order, diagonal pivots only."""
@@ -306,6 +321,15 @@ class ScipyCholesky:
         out[self._order] = self._lu.solve(rhs[self._order])
         return out
 
+    def solve_columns(self, rhs: FloatArray) -> FloatArray:
+        """All columns of ``(n, k)`` ``rhs`` in one call."""
+        if self._lu is None:
+            raise RuntimeError("factorize before solve")
+        rhs = np.asarray(rhs, dtype=np.float64)
+        out = np.empty_like(rhs)
+        out[self._order] = self._lu.solve(np.ascontiguousarray(rhs[self._order]))
+        return out
+
 
 def solve_spd(matrix: sp.spmatrix, rhs: FloatArray, kind: str = "auto") -> FloatArray:
     """One-shot solve of a sparse SPD system (used by the initializations).
@@ -331,4 +355,4 @@ def solve_spd(matrix: sp.spmatrix, rhs: FloatArray, kind: str = "auto") -> Float
     rhs = np.asarray(rhs, dtype=np.float64)
     if rhs.ndim == 1:
         return backend.solve(rhs)
-    return np.column_stack([backend.solve(rhs[:, k]) for k in range(rhs.shape[1])])
+    return backend.solve_columns(rhs)

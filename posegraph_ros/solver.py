@@ -846,6 +846,10 @@ class Solver:
         # The linearization at the returned poses of the last solve (for
         # pose_marginal); None before a solve or after one that returned early.
         self._final_linearization: _Linearization | None = None
+        # True while the back end holds an undamped factorization from a
+        # converged solve (reusable by pose_marginal).
+        self._converged_undamped_factor = False
+        self._last_factor_undamped = False
 
     # ------------------------------------------------------------- helpers
     def _structure_for(self, graph: PoseGraph, timers: _Timers) -> _Structure:
@@ -900,20 +904,23 @@ class Solver:
         st.backend.set_values(data)
 
     # --------------------------------------------------------------- solve
-    def pose_marginal(self, index: int) -> FloatArray | None:
+    def pose_marginal(self, index: int, relinearize: bool = False) -> FloatArray | None:
         """``(3, 3)`` marginal covariance of pose ``index`` at the last solve's result.
 
         The Laplace approximation: the pose's block of ``H^-1``, ``H`` the
-        undamped Gauss-Newton information at the returned poses (robust
-        weights included), conditioned on the held poses. It reuses the
-        solve's pattern and symbolic analysis and its final evaluation: one
-        block product, one numeric factorization and three triangular
-        solves, instead of building and analysing ``H`` anew (10,000 poses:
-        see the README). Equal to :func:`posegraph_ros.marginals.pose_marginal`
-        at the same poses and weights.
+        undamped Gauss-Newton information (robust weights included),
+        conditioned on the held poses, from the solve's own pattern and
+        symbolic analysis. After a converged solve whose last factorization
+        was undamped, that factorization is used as it is: ``H`` at the
+        iterate before the final, converged step (as iSAM2's marginals use
+        its linearization point), three triangular solves in all. Otherwise,
+        or with ``relinearize``, ``H`` is rebuilt at the returned poses from
+        the final evaluation and factorized: then it equals
+        :func:`posegraph_ros.marginals.pose_marginal` there.
 
         Args:
             index: pose index in the solved graph.
+            relinearize: always factorize ``H`` at the returned poses.
 
         Returns:
             The covariance (symmetric positive definite), or None when the
@@ -925,18 +932,19 @@ class Solver:
             return None
         if not 0 <= index < st.block_of_pose.shape[0] - 1 or st.block_of_pose[index] < 0:
             return None
-        lin.ensure_blocks()
-        st.backend.set_values(self._assemble_hessian(st, lin))
-        try:
-            st.backend.factorize()
-        except linear.NotPositiveDefiniteError:
-            return None
+        if relinearize or not self._converged_undamped_factor:
+            lin.ensure_blocks()
+            st.backend.set_values(self._assemble_hessian(st, lin))
+            self._converged_undamped_factor = False
+            try:
+                st.backend.factorize()
+            except linear.NotPositiveDefiniteError:
+                return None
+            self._converged_undamped_factor = True  # at the result itself now
         first = 3 * int(st.block_of_pose[index])
-        columns = np.empty((3, 3))
-        for k in range(3):
-            unit = np.zeros(st.n)
-            unit[first + k] = 1.0
-            columns[:, k] = st.backend.solve(unit)[first : first + 3]
+        units = np.zeros((st.n, 3))
+        units[first : first + 3] = np.eye(3)
+        columns = st.backend.solve_columns(units)[first : first + 3]
         block = 0.5 * (columns + columns.T)
         if not _all_finite(block) or np.linalg.eigvalsh(block).min() <= 0.0:
             return None
@@ -960,6 +968,7 @@ class Solver:
         t_start = time.perf_counter()
         timers = _Timers()
         self._final_linearization = None
+        self._converged_undamped_factor = self._last_factor_undamped = False
         n_poses = graph.num_poses
         initial = graph.poses_xyt if initial_xyt is None else initial_xyt
         initial = np.asarray(initial, dtype=np.float64)
@@ -1105,6 +1114,10 @@ class Solver:
         if opts.robust_kernel != "none":
             weights = lin.weights
         self._final_linearization = lin
+        self._converged_undamped_factor = self._last_factor_undamped and reason in (
+            "rel_chi2",
+            "step",
+        )
         poses_xyt = poses_ext[:-1].copy()
         if poses_ext is not start_poses:  # a step was accepted
             _wrap_free_angles(poses_xyt, st.free_index)
@@ -1183,6 +1196,7 @@ class Solver:
         timers.assemble += time.perf_counter() - start
         start = time.perf_counter()
         timers.n_factorize += 1
+        self._last_factor_undamped = False
         try:
             st.backend.factorize()
         except linear.NotPositiveDefiniteError as err:
@@ -1190,6 +1204,7 @@ class Solver:
             _LOG.debug("factorization failed at lambda=%g: %s", lam, err)
             return None
         timers.factorize += time.perf_counter() - start
+        self._last_factor_undamped = lam == 0.0
         start = time.perf_counter()
         step = st.backend.solve(-grad)
         timers.solve += time.perf_counter() - start

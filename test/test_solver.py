@@ -536,10 +536,17 @@ def test_scipy_backend_solves_spd_system():
     a[np.abs(a) < 5.0] = 0.0  # sparse-ish, still SPD (diagonally dominant)
     a = a + np.diag(np.abs(a).sum(1))
     b = rng.normal(size=30)
+    columns = rng.normal(size=(30, 4))
     for kind in linear.available_backends():
         np.testing.assert_allclose(
             linear.solve_spd(sp.csc_matrix(a), b, kind),
             np.linalg.solve(a, b),
+            rtol=1e-10,
+        )
+        # Several right-hand sides in one call (solve_columns).
+        np.testing.assert_allclose(
+            linear.solve_spd(sp.csc_matrix(a), columns, kind),
+            np.linalg.solve(a, columns),
             rtol=1e-10,
         )
 
@@ -623,20 +630,36 @@ def test_chord_step_saves_a_factorization_without_changing_the_answer(intel):
 
 # ------------------------------------------------------------ marginals
 @pytest.mark.parametrize("kernel", ["none", "cauchy"])
-def test_pose_marginal_equals_the_reference_built_from_se2_jacobians(kernel):
+# Reusing the last factorization: H of the iterate one converged step back,
+# 2e-5 relative off here; rebuilding it at the result: equal to round-off.
+@pytest.mark.parametrize(("relinearize", "rtol"), [(True, 1e-9), (False, 1e-4)])
+def test_pose_marginal_equals_the_reference_built_from_se2_jacobians(kernel, relinearize, rtol):
     from posegraph_ros import marginals
 
     graph = _mixed_graph()
-    solver_ = Solver(SolverOptions(robust_kernel=kernel, robust_scale=2.0))
+    # The back end's stopping tolerance.
+    options = SolverOptions(robust_kernel=kernel, robust_scale=2.0, rel_chi2_tol=1e-10)
+    solver_ = Solver(options)
     result = solver_.solve(graph)
-    assert result.success
+    assert result.success and result.reason in ("rel_chi2", "step")
     for index in range(graph.num_poses):
         reference = marginals.pose_marginal(graph, result.poses_xyt, index, result.loop_weights)
-        ours = solver_.pose_marginal(index)
+        ours = solver_.pose_marginal(index, relinearize=relinearize)
         if reference is None:  # the held pose 5
             assert ours is None and graph.fixed[index]
             continue
-        np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-12 * np.abs(reference).max())
+        np.testing.assert_allclose(ours, reference, rtol=rtol, atol=rtol * np.abs(reference).max())
+
+
+def test_pose_marginal_without_convergence_is_taken_at_the_result():
+    from posegraph_ros import marginals
+
+    graph = _mixed_graph()
+    solver_ = Solver(SolverOptions(max_iterations=1))
+    result = solver_.solve(graph)
+    assert result.reason == "max_iterations"
+    reference = marginals.pose_marginal(graph, result.poses_xyt, 1, None)
+    np.testing.assert_allclose(solver_.pose_marginal(1), reference, rtol=1e-9)
 
 
 def test_pose_marginal_is_none_before_a_solve_and_out_of_range():
