@@ -2,8 +2,9 @@
 
 Residual of a relative factor (DESIGN.md): ``e = t2v(Z^-1 Xi^-1 Xj)``; a prior
 is the same residual from a fixed "world" pose at the origin, ``t2v(Z^-1 X)``.
-Poses are updated additively (``x + dx``, angle wrapped), as g2o's VertexSE2,
-and the Jacobians below are exact for that retraction.
+Poses are updated additively (``x + dx``), as g2o's VertexSE2, and the
+Jacobians below are exact for that retraction; the free headings are wrapped
+to (-pi, pi] once, on the returned poses.
 
 Per structure change (new poses/factors, changed fixed set) the solver builds
 the lower-triangular CSC pattern of ``H = J^T Omega J`` over the free poses, a
@@ -11,6 +12,9 @@ scatter map from every per-factor 3x3 block entry to its slot in the CSC data
 array, and the symbolic factorization. Each iteration then only computes the
 per-factor blocks in closed form (vectorized over factors), sums them into the
 data array with one ``np.bincount``, and reruns the numeric factorization.
+
+Step control: the undamped (Gauss-Newton) step first; if it raises the cost,
+the same step at half length; only then Levenberg-Marquardt damping.
 """
 
 from __future__ import annotations
