@@ -84,8 +84,11 @@ def test_no_odometry_lost_while_a_long_solve_runs() -> None:
         stamps = T0_NS + STEP_NS * np.arange(N_GRAPH + N_DURING, dtype=np.int64)
         for k in range(N_GRAPH):
             backend.add_odometry(int(stamps[k]), poses[k], None)
-        for k in range(400, N_GRAPH, 400):  # loops that disagree with the drift
-            z = se2.compose(se2.between(poses[k - 300], poses[k]), [0.3, -0.2, 0.02])
+        # Loops that disagree strongly with the drift: the solve then runs to
+        # the 50-iteration cap (~0.9 s alone on this machine), long whatever
+        # the solver's speed (mild ones converge in 4 iterations, 0.08 s).
+        for k in range(400, N_GRAPH, 400):
+            z = se2.compose(se2.between(poses[k - 300], poses[k]), [2.0, -1.5, 0.4])
             backend.add_loop_closure(int(stamps[k - 300]), int(stamps[k]), z, None)
         timeline = Timeline(backend)
 
