@@ -30,7 +30,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
-from posegraph_ros import backend_outputs as outputs
 from posegraph_ros import backend_stamps, marginals, persistence, validation
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import (
@@ -66,13 +65,12 @@ from posegraph_ros.backend_solve import (
     SolveRecord,
     build_solver,
     load_gating_if_on,
-    place_new_poses,
     result_problem,
     solve_record,
 )
+from posegraph_ros.backend_trajectory import Trajectory
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.odom_buffer import OdomBuffer
 from posegraph_ros.persistence import PersistenceError
 
 __all__ = [
@@ -125,16 +123,7 @@ class Backend:
     def _init_graph_state(self) -> None:
         """Empty graph, buffer, queue and schedule (under the lock or in __init__)."""
         cfg = self._config
-        self._graph = PoseGraph()
-        self._odom_xyt = np.zeros((64, 3))  # odom pose of each graph pose
-        self._travel = np.zeros((64, 2))  # running (distance_m, rotation_rad) at each pose
-        self._chain = kf.KeyframeChain()
-        self._buffer = OdomBuffer(cfg.odom_buffer_size, round(cfg.odom_buffer_sec * 1e9))
-        self._latest_stamp_ns: int | None = None
-        self._latest_odom_xyt = np.zeros(3)
-        self._latest_travel = np.zeros(2)
-        self._open_cov = np.zeros((3, 3))  # message mode: covariance since the last keyframe
-        self._tail_cov = np.zeros((3, 3))  # map covariance of the newest keyframe
+        self._trajectory = Trajectory(cfg, self._touch_structure)
         self._queue = PendingQueue(cfg.loop_queue_size)
         self._rejected_log = RejectedLog(cfg.rejected_history_size)
         self._seen: dict[tuple[str, int, int], FloatArray] = {}
@@ -157,7 +146,7 @@ class Backend:
         load_gating_if_on(config)
         with self._lock:
             self._config = config
-            self._buffer.max_age_ns = round(config.odom_buffer_sec * 1e9)
+            self._trajectory.set_config(config)
             if self._own_solver:
                 self._solver = None  # rebuilt with the new options at the next solve
 
@@ -179,7 +168,7 @@ class Backend:
     @property
     def latest_odometry_stamp_ns(self) -> int | None:
         """Stamp of the newest accepted odometry message (ns), None before any."""
-        return self._latest_stamp_ns
+        return self._trajectory.latest_stamp_ns
 
     @property
     def num_poses(self) -> int:
@@ -199,7 +188,12 @@ class Backend:
     def odom_poses(self) -> FloatArray:
         """``(N, 3)`` odom-frame pose of every graph pose (copy, graph index order)."""
         with self._lock:
-            return self._odom_xyt[: self._graph.num_poses].copy()
+            return self._trajectory.odom_poses()
+
+    @property
+    def _graph(self) -> PoseGraph:
+        """The trajectory's graph (tests reach in through this name, under the lock)."""
+        return self._trajectory.graph
 
     # ============================================================ logging
     def _warn(self, key: str, message: str) -> None:
@@ -230,29 +224,13 @@ class Backend:
                 z = np.full(3, np.nan) if z_xyt is None else z_xyt
                 event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason)
                 self._events.append(event)
-                self._rejected_log.add(event, self._odom_at(stamps[0]), self._odom_at(stamps[1]))
+                trajectory = self._trajectory
+                self._rejected_log.add(
+                    event, trajectory.odom_at(stamps[0]), trajectory.odom_at(stamps[1])
+                )
         return Status(False, reason)
 
-    # ====================================================== growable arrays
-    def _reserve_poses(self, needed: int) -> None:
-        if needed <= self._odom_xyt.shape[0]:
-            return
-        capacity = max(needed, 2 * self._odom_xyt.shape[0])
-        for name in ("_odom_xyt", "_travel"):
-            old = getattr(self, name)
-            new = np.zeros((capacity, old.shape[1]))
-            new[: old.shape[0]] = old
-            setattr(self, name, new)
-
-    def _new_pose(
-        self, map_xyt: FloatArray, stamp_ns: int, odom_xyt: FloatArray, travel: FloatArray
-    ) -> int:
-        index = self._graph.add_pose(map_xyt, stamp_ns)
-        self._reserve_poses(index + 1)
-        self._odom_xyt[index] = odom_xyt
-        self._travel[index] = travel
-        return index
-
+    # ============================================================ revisions
     def _touch_structure(self) -> None:
         self._structure_rev += 1
         self._version += 1
@@ -307,7 +285,7 @@ class Backend:
                 return self._reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
             if why_cov:
                 return self._reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
-            latest = self._latest_stamp_ns
+            latest = self._trajectory.latest_stamp_ns
             if latest is not None and stamp <= latest:
                 status = self._odometry_backwards(stamp, latest)
                 if status is not None:
@@ -343,138 +321,22 @@ class Backend:
             ODOMETRY, STAMP_NOT_INCREASING, f"stamp {stamp} is before the latest {latest}"
         )
 
-    def _is_gap(self, prev_stamp: int | None, stamp: int) -> bool:
-        """True when the odometry was silent for longer than ``max_odom_gap_sec``."""
-        max_gap_ns = self._config.max_odom_gap_sec * 1e9
-        return prev_stamp is not None and max_gap_ns > 0.0 and stamp - prev_stamp > max_gap_ns
+    def _ingest_odometry(self, stamp: int, pose: FloatArray, cov: FloatArray | None) -> bool:
+        """Buffer a valid message and make it a keyframe when due; True if it became one."""
+        trajectory = self._trajectory
+        gap = trajectory.is_gap(stamp)
+        if gap:
+            self._report_gap(int(trajectory.latest_stamp_ns), stamp)
+        return trajectory.ingest(stamp, pose, cov, across_gap=gap)
 
-    def _start_gap(self, prev_stamp: int, stamp: int) -> None:
-        """Report a gap and end the keyframe segment at the last message before it.
-
-        The motion across the gap is not measured (the robot may have been
-        carried, the driver restarted), so it must not become an ordinary
-        odometry factor: the message after the gap becomes a keyframe whose
-        factor gets ``odom_gap_sigma_*`` added (a weak link keeps the graph
-        connected for the solver). Making the last message before the gap a
-        keyframe keeps the measured motion up to it at its full weight.
-        """
+    def _report_gap(self, prev_stamp: int, stamp: int) -> None:
+        """Count and log (throttled) an odometry silence (weak factor: ``Trajectory.ingest``)."""
         self._counts.time_events[ODOM_GAP] += 1
         self._warn(
             ODOM_GAP,
             f"odometry silent for {(stamp - prev_stamp) / 1e9:.3f} s (> max_odom_gap_sec) "
             f"between {prev_stamp} and {stamp}: weak odometry factor across the gap",
         )
-        if len(self._chain) and prev_stamp > self._chain.tail_stamp_ns:
-            self._add_keyframe(prev_stamp, self._latest_odom_xyt, self._latest_travel)
-
-    def _ingest_odometry(self, stamp: int, pose: FloatArray, cov: FloatArray | None) -> bool:
-        """Buffer a valid message and make it a keyframe when due; True if it became one."""
-        gap = self._is_gap(self._latest_stamp_ns, stamp)
-        if gap:
-            self._start_gap(int(self._latest_stamp_ns), stamp)
-        prev_odom = self._latest_odom_xyt
-        prev_travel = self._latest_travel
-        travel = np.asarray(self._buffer.append(stamp, pose))
-        first_message = self._latest_stamp_ns is None
-        self._latest_stamp_ns = stamp
-        self._latest_odom_xyt = pose
-        self._latest_travel = travel
-        if not len(self._chain):
-            self._add_first_keyframe(stamp, pose, travel)
-            return True
-        if self._config.covariance_mode == "message" and not first_message:
-            self._open_cov = odometry.accumulate_step(
-                self._config,
-                self._open_cov,
-                self._odom_xyt[self._chain.tail_index],
-                prev_odom,
-                prev_travel,
-                pose,
-                travel,
-                cov,
-            )
-        tail = self._chain.tail_index
-        rel = kf.between_scalar(self._odom_xyt[tail], pose)
-        if not gap and not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
-            return False
-        self._add_keyframe(stamp, pose, travel, across_gap=gap)
-        return True
-
-    def _add_first_keyframe(self, stamp: int, pose: FloatArray, travel: FloatArray) -> None:
-        """First keyframe at its odom pose, with the prior that fixes the gauge."""
-        index = self._new_pose(pose, stamp, pose, travel)
-        cov = odometry.first_prior_covariance(self._config)
-        self._graph.add_prior(index, pose, kf.information_from_covariance(cov, pose[2]))
-        self._chain.append(stamp, index, -1)
-        self._tail_cov = cov
-        self._open_cov = np.zeros((3, 3))
-        self._touch_structure()
-
-    def _add_keyframe(
-        self, stamp: int, odom_xyt: FloatArray, travel: FloatArray, across_gap: bool = False
-    ) -> int:
-        """Append a keyframe after the tail, linked by an odometry factor; returns its index.
-
-        ``across_gap`` weakens the factor by the ``odom_gap_sigma_*`` covariance.
-        """
-        tail = self._chain.tail_index
-        z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
-        segment_cov, self._open_cov = odometry.segment_covariance(
-            self._config,
-            tail_odom_xyt=self._odom_xyt[tail],
-            tail_travel=self._travel[tail],
-            tail_stamp_ns=self._chain.tail_stamp_ns,
-            odom_xyt=odom_xyt,
-            travel=travel,
-            stamp_ns=stamp,
-            open_cov=self._open_cov,
-            latest_travel=self._latest_travel,
-            latest_stamp_ns=self._latest_stamp_ns,
-        )
-        cov = odometry.factor_covariance(self._config, segment_cov, across_gap)
-        tail_map = self._graph.poses_xyt[tail].copy()
-        index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
-        factor = self._graph.add_factor(
-            tail, index, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY
-        )
-        self._chain.append(stamp, index, factor)
-        self._tail_cov = kf.compound_covariance(tail_map, self._tail_cov, z, cov)
-        self._touch_structure()
-        return index
-
-    # ====================================================== stamp lookup
-    def _odom_at(self, stamp: int) -> FloatArray:
-        """Odom pose at a stamp from the buffer or a keyframe within tolerance, else NaN."""
-        tol_ns = self._config.stamp_tolerance_sec * 1e9
-        return backend_stamps.odom_at(self._buffer, self._chain, self._odom_xyt, stamp, tol_ns)
-
-    def _locate(self, stamp: int) -> backend_stamps.Location:
-        """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected."""
-        return backend_stamps.locate(
-            stamp,
-            chain=self._chain,
-            buffer=self._buffer,
-            poses_xyt=self._graph.poses_xyt,
-            odom_xyt=self._odom_xyt,
-            latest_stamp_ns=self._latest_stamp_ns,
-            tol_ns=self._config.stamp_tolerance_sec * 1e9,
-            max_gap_ns=self._config.max_odom_gap_sec * 1e9,
-        )
-
-    def _materialize(self, loc: backend_stamps.Location) -> int:
-        """Graph index of a located stamp, inserting the interpolated pose if needed."""
-        if loc.kind == "pose":
-            return loc.index
-        if loc.chain_pos >= len(self._chain):
-            # After the newest keyframe but covered by odometry: an early keyframe.
-            return self._add_keyframe(loc.stamp_ns, loc.odom_xyt, loc.travel)
-        # Between two keyframes: a new pose that splits the odometry factor between them.
-        p = self._new_pose(loc.map_xyt, loc.stamp_ns, loc.odom_xyt, loc.travel)
-        backend_stamps.split_odometry_factor(
-            self._graph, self._chain, self._odom_xyt, self._travel, loc, p
-        )
-        self._touch_structure()
-        return p
 
     # ================================================ loop closures, priors
     def add_loop_closure(
@@ -633,14 +495,15 @@ class Backend:
 
     def _time_ref_ns(self) -> int:
         """Stamp-time "now": the latest odometry stamp or tick time, 0 before either."""
-        return max(self._latest_stamp_ns or 0, self._last_tick_ns or 0)
+        return max(self._trajectory.latest_stamp_ns or 0, self._last_tick_ns or 0)
 
     def _apply_stamped(self, item: PendingInput) -> Status:
         """Resolve the stamps of a valid input; add its factor, queue it, or reject it."""
         kind, si, sj, z, cov = item.kind, item.stamp_i_ns, item.stamp_j_ns, item.z_xyt, item.cov_xyt
         stamps = (si, sj)
-        loc_i = self._locate(si)
-        loc_j = self._locate(sj) if kind == LOOP_CLOSURE else loc_i
+        trajectory = self._trajectory
+        loc_i = trajectory.locate(si)
+        loc_j = trajectory.locate(sj) if kind == LOOP_CLOSURE else loc_i
         for loc in (loc_i, loc_j):
             if loc.kind == "reject":
                 return self._reject(kind, loc.reason, f"stamp {loc.stamp_ns}", stamps, z, cov)
@@ -655,17 +518,19 @@ class Backend:
         info = kf.information_from_covariance(cov, z[2])
         gate = self._config.loop_chi2_gate
         if kind == LOOP_CLOSURE and gate > 0.0:
-            chi2 = backend_stamps.gate_chi2(self._graph, self._chain, loc_i, loc_j, z, info)
+            chi2 = backend_stamps.gate_chi2(
+                trajectory.graph, trajectory.chain, loc_i, loc_j, z, info
+            )
             if not chi2 <= gate:  # NaN fails too
                 return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
-        i = self._materialize(loc_i)
+        i = trajectory.materialize(loc_i)
         if kind == LOOP_CLOSURE:
             # The chain may have changed when i was inserted: resolve j again.
-            j = self._materialize(self._locate(sj))
-            self._graph.add_factor(i, j, z, info, FactorKind.LOOP)
+            j = trajectory.materialize(trajectory.locate(sj))
+            trajectory.graph.add_factor(i, j, z, info, FactorKind.LOOP)
             self._loop_since_solve = True
         else:
-            self._graph.add_prior(i, z, info)
+            trajectory.graph.add_prior(i, z, info)
         self._touch_structure()
         self._seen[(kind, si, sj)] = z
         self._counts.accepted[kind] += 1
@@ -696,7 +561,7 @@ class Backend:
 
     def _process_queue(self) -> None:
         """Apply queued inputs odometry now covers; expire the ones waiting too long."""
-        latest = self._latest_stamp_ns
+        latest = self._trajectory.latest_stamp_ns
         if latest is not None and self._queue.might_have_ready(latest):
             for item in self._queue.pop_ready(latest):
                 self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
@@ -768,7 +633,7 @@ class Backend:
                     return None
                 snapshot = self._graph.copy()
                 generation, revision = self._generation, self._structure_rev
-                tail = self._chain.tail_index
+                tail = self._trajectory.chain.tail_index
                 self._solved_rev = revision
                 self._loop_since_solve = False
                 solver = self._get_solver()
@@ -780,8 +645,8 @@ class Backend:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem)
                     # Keyframes added during the solve keep their propagated covariance.
-                    if tail_cov is not None and self._chain.tail_index == tail:
-                        self._tail_cov = tail_cov
+                    if tail_cov is not None:
+                        self._trajectory.adopt_tail_marginal(tail, tail_cov)
             return result
         finally:
             self._solve_lock.release()
@@ -821,10 +686,7 @@ class Backend:
             self._solve_failures += 1
             self._warn("solve", f"solve not applied, keeping the previous estimate: {problem}")
         else:
-            poses = self._graph.poses_xyt
-            poses[:n] = np.asarray(result.poses_xyt, dtype=np.float64)
-            if self._graph.num_poses > n:
-                place_new_poses(self._chain.indices, poses, self._odom_xyt, n)
+            self._trajectory.install_estimate(n, result.poses_xyt)
             self._version += 1
         self._last_solve = solve_record(
             result, problem, n, snapshot.num_factors, self._solve_time_s
@@ -919,7 +781,7 @@ class Backend:
             ``(stamps_ns (K,), poses_xyt (K, 3))`` in the map frame.
         """
         with self._lock:
-            return outputs.path(self._chain, self._graph.poses_xyt, self.latest_pose())
+            return self._trajectory.path()
 
     def latest_pose(self) -> tuple[int, FloatArray, FloatArray] | None:
         """Newest odometry stamp, its map pose and an approximate covariance.
@@ -936,36 +798,23 @@ class Backend:
             ``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` or None when empty.
         """
         with self._lock:
-            if not len(self._chain):
-                return None
-            tail_travel = self._travel[self._chain.tail_index]
-            open_cov = outputs.open_covariance(
-                self._config, self._open_cov, self._latest_travel, tail_travel
-            )
-            return outputs.latest_pose(
-                self._chain,
-                self._graph.poses_xyt,
-                self._odom_xyt,
-                self._latest_stamp_ns,
-                self._latest_odom_xyt,
-                self._tail_cov,
-                open_cov,
-            )
+            return self._trajectory.latest_pose()
 
     def map_to_odom(self) -> FloatArray:
         """``(3,)`` T_map_odom = X_map(newest keyframe) * X_odom(newest keyframe)^-1."""
         with self._lock:
-            return outputs.map_to_odom(self._chain, self._graph.poses_xyt, self._odom_xyt)
+            return self._trajectory.map_to_odom()
 
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""
         with self._lock:
-            return outputs.loop_edges(self._graph, self._chain, self._odom_xyt, self._rejected_log)
+            return self._trajectory.loop_edges(self._rejected_log)
 
     def diagnostics(self) -> dict[str, Any]:
         """Counts and the last solve, JSON-ready (the node flattens it to key/values)."""
         with self._lock:
-            graph = self._graph
+            trajectory = self._trajectory
+            graph = trajectory.graph
             kinds = np.bincount(graph.factor_kind, minlength=3) if graph.num_factors else [0, 0, 0]
             last = self._last_solve
             counters = self._counts.to_dict()
@@ -975,12 +824,12 @@ class Backend:
                 "odometry_factors": int(kinds[FactorKind.ODOMETRY]),
                 "loop_factors": int(kinds[FactorKind.LOOP]),
                 "prior_factors": int(kinds[FactorKind.PRIOR]),
-                "keyframes": len(self._chain),
-                "odom_buffer": len(self._buffer),
-                "odom_buffer_capacity": self._buffer.max_count,
+                "keyframes": len(trajectory.chain),
+                "odom_buffer": len(trajectory.buffer),
+                "odom_buffer_capacity": trajectory.buffer.max_count,
                 "loop_queue": len(self._queue),
                 "loop_queue_capacity": self._config.loop_queue_size,
-                "latest_stamp_ns": self._latest_stamp_ns or 0,
+                "latest_stamp_ns": trajectory.latest_stamp_ns or 0,
                 "solves": self._solve_count,
                 "solve_failures": self._solve_failures,
                 "resets": self._resets,
@@ -1003,18 +852,8 @@ class Backend:
         persistence.write_save(path, graph, state)
 
     def _state_dict(self) -> dict[str, Any]:
-        n = self._graph.num_poses
-        latest = None
-        if self._latest_stamp_ns is not None:
-            latest = (self._latest_stamp_ns, self._latest_odom_xyt, self._latest_travel)
         return persistence.state_to_dict(
-            odom_xyt=self._odom_xyt[:n],
-            travel=self._travel[:n],
-            chain=self._chain,
-            latest=latest,
-            odom_buffer=self._buffer,
-            open_cov=self._open_cov,
-            tail_cov=self._tail_cov,
+            **self._trajectory.state_fields(),
             pending=self._queue.items(),
             seen=self._seen,
             counters=self._counts.to_dict(),
@@ -1038,21 +877,7 @@ class Backend:
         with self._lock:
             self._reset_locked()
             self._resets -= 1  # a load is not a reset
-            self._graph = graph
-            n = graph.num_poses
-            self._reserve_poses(n)
-            self._odom_xyt[:n] = restored["odom_xyt"]
-            self._travel[:n] = restored["travel"]
-            self._chain = restored["chain"]
-            self._open_cov = restored["open_cov"]
-            self._tail_cov = restored["tail_cov"]
-            latest = restored["latest"]
-            if latest is not None:
-                stamp, odom, travel = latest
-                self._latest_stamp_ns = stamp
-                self._latest_odom_xyt = odom
-                self._latest_travel = travel
-            self._buffer = restored["odom_buffer"]
+            self._trajectory.restore(graph, restored)
             for item in restored["pending"]:
                 self._queue.push(item)
             self._seen = restored["seen"]
