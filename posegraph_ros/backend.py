@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -30,37 +28,28 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
-from posegraph_ros import backend_stamps, marginals, persistence, validation
 from posegraph_ros import keyframes as kf
+from posegraph_ros import marginals, persistence, validation
 from posegraph_ros.association import (
-    CHI2_GATE,
     CLOCK_JUMP_IGNORED,
     CLOCK_JUMP_RESET,
-    DUPLICATE,
     DUPLICATE_STAMP,
-    FUTURE_STAMP,
     LOOP_CLOSURE,
     ODOM_GAP,
     ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
     POSE_PRIOR,
-    QUEUE_FULL,
-    QUEUE_TIMEOUT,
-    QUEUED,
-    SELF_LOOP,
     STAMP_NOT_INCREASING,
     Counters,
     LoopEdges,
     LoopEvent,
-    PendingInput,
-    PendingQueue,
-    RejectedLog,
     Status,
     as_pose,
     as_stamp,
     stamp_reason,
 )
+from posegraph_ros.backend_inputs import Ledger, StampedInputs
 from posegraph_ros.backend_solve import (
     SolveRecord,
     build_solver,
@@ -83,7 +72,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-_EVENTS_KEPT = 10000  # undrained decision events kept for the node's echoes
 
 
 class Backend:
@@ -106,15 +94,13 @@ class Backend:
         self._solver = solver
         self._lock = threading.RLock()
         self._solve_lock = threading.Lock()
-        self._throttle: dict[str, tuple[float, int]] = {}
         self._generation = 0
         # Lifetime counters survive reset(): they describe the process, not the graph.
-        self._counts = Counters()
+        self._ledger = Ledger(self._log, config.log_throttle_sec)
         self._solve_count = 0
         self._solve_failures = 0
         self._resets = 0
         self._last_clock_ns: int | None = None
-        self._events: deque[LoopEvent] = deque(maxlen=_EVENTS_KEPT)
         self._solve_time_s = 0.0
         self._init_graph_state()
         load_gating_if_on(config)
@@ -124,15 +110,11 @@ class Backend:
         """Empty graph, buffer, queue and schedule (under the lock or in __init__)."""
         cfg = self._config
         self._trajectory = Trajectory(cfg, self._touch_structure)
-        self._queue = PendingQueue(cfg.loop_queue_size)
-        self._rejected_log = RejectedLog(cfg.rejected_history_size)
-        self._seen: dict[tuple[str, int, int], FloatArray] = {}
+        self._inputs = StampedInputs(cfg, self._trajectory, self._ledger, self._touch_structure)
         self._structure_rev = 0
         self._solved_rev = 0
         self._version = 0
-        self._loop_since_solve = False
         self._last_solve: SolveRecord | None = None
-        self._last_tick_ns: int | None = None
         self._next_due_ns: int | None = None
         self._last_autosave_ns: int | None = None
 
@@ -146,7 +128,9 @@ class Backend:
         load_gating_if_on(config)
         with self._lock:
             self._config = config
+            self._ledger.throttle_sec = config.log_throttle_sec
             self._trajectory.set_config(config)
+            self._inputs.config = config
             if self._own_solver:
                 self._solver = None  # rebuilt with the new options at the next solve
 
@@ -163,7 +147,7 @@ class Backend:
     @property
     def wants_immediate_solve(self) -> bool:
         """True when a loop closure arrived since the last solve and the config asks to solve."""
-        return self._config.optimize_on_loop_closure and self._loop_since_solve
+        return self._config.optimize_on_loop_closure and self._inputs.loop_since_solve
 
     @property
     def latest_odometry_stamp_ns(self) -> int | None:
@@ -194,41 +178,6 @@ class Backend:
     def _graph(self) -> PoseGraph:
         """The trajectory's graph (tests reach in through this name, under the lock)."""
         return self._trajectory.graph
-
-    # ============================================================ logging
-    def _warn(self, key: str, message: str) -> None:
-        """Warning at most once per ``log_throttle_sec`` per key, counting the suppressed ones."""
-        now = time.monotonic()
-        last, suppressed = self._throttle.get(key, (-math.inf, 0))
-        if now - last >= self._config.log_throttle_sec:
-            extra = f" ({suppressed} similar suppressed)" if suppressed else ""
-            self._log.warning(message + extra)
-            self._throttle[key] = (now, 0)
-        else:
-            self._throttle[key] = (last, suppressed + 1)
-
-    def _reject(
-        self,
-        kind: str,
-        reason: str,
-        detail: str,
-        stamps: tuple[int, int] | None = None,
-        z_xyt: FloatArray | None = None,
-        cov_xyt: FloatArray | None = None,
-    ) -> Status:
-        """Count, log (throttled) and record a rejected input."""
-        with self._lock:
-            self._counts.rejected[kind][reason] += 1
-            self._warn(f"{kind}:{reason}", f"dropped {kind} ({reason}): {detail}")
-            if stamps is not None:
-                z = np.full(3, np.nan) if z_xyt is None else z_xyt
-                event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason)
-                self._events.append(event)
-                trajectory = self._trajectory
-                self._rejected_log.add(
-                    event, trajectory.odom_at(stamps[0]), trajectory.odom_at(stamps[1])
-                )
-        return Status(False, reason)
 
     # ============================================================ revisions
     def _touch_structure(self) -> None:
@@ -274,35 +223,31 @@ class Backend:
         if cfg.covariance_mode == "message":
             cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
         with self._lock:
-            self._counts.received[ODOMETRY] += 1
+            self._ledger.counts.received[ODOMETRY] += 1
             if stamp is None:
-                return self._reject(
+                return self._ledger.reject(
                     ODOMETRY, stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
                 )
             if pose is None:
-                return self._reject(ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}")
+                return self._ledger.reject(
+                    ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}"
+                )
             if why:
-                return self._reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
+                return self._ledger.reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
             if why_cov:
-                return self._reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
+                return self._ledger.reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
             latest = self._trajectory.latest_stamp_ns
             if latest is not None and stamp <= latest:
                 status = self._odometry_backwards(stamp, latest)
                 if status is not None:
                     return status
             if adjusted:
-                self._note_adjusted(ODOMETRY, adjusted, stamp)
+                self._ledger.note_adjusted(ODOMETRY, adjusted, stamp)
             keyframe = self._ingest_odometry(stamp, pose, cov)
-            self._process_queue()
+            self._inputs.process_queue()
             self._version += 1
-            self._counts.accepted[ODOMETRY] += 1
+            self._ledger.counts.accepted[ODOMETRY] += 1
         return Status(True, OK, keyframe)
-
-    def _note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
-        """Count and log (throttled) an input covariance the back end repaired."""
-        self._counts.adjusted[kind][adjustment] += 1
-        what = odometry.ADJUSTMENT_TEXT.get(adjustment, adjustment)
-        self._warn(f"adjusted:{kind}:{adjustment}", f"{kind} at {stamp}: covariance {what}")
 
     def _odometry_backwards(self, stamp: int, latest: int) -> Status | None:
         """Reject a non-increasing stamp, or reset on a large backwards jump (looping bag)."""
@@ -312,12 +257,12 @@ class Backend:
                 f"odometry stamp jumped back {(latest - stamp) / 1e9:.3f} s "
                 f"(> clock_jump_threshold_sec): resetting the graph"
             )
-            self._counts.time_events[ODOM_STAMP_RESET] += 1
+            self._ledger.counts.time_events[ODOM_STAMP_RESET] += 1
             self._reset_locked()
             return None
         if stamp == latest:
-            return self._reject(ODOMETRY, DUPLICATE_STAMP, f"stamp {stamp} seen already")
-        return self._reject(
+            return self._ledger.reject(ODOMETRY, DUPLICATE_STAMP, f"stamp {stamp} seen already")
+        return self._ledger.reject(
             ODOMETRY, STAMP_NOT_INCREASING, f"stamp {stamp} is before the latest {latest}"
         )
 
@@ -331,8 +276,8 @@ class Backend:
 
     def _report_gap(self, prev_stamp: int, stamp: int) -> None:
         """Count and log (throttled) an odometry silence (weak factor: ``Trajectory.ingest``)."""
-        self._counts.time_events[ODOM_GAP] += 1
-        self._warn(
+        self._ledger.counts.time_events[ODOM_GAP] += 1
+        self._ledger.warn(
             ODOM_GAP,
             f"odometry silent for {(stamp - prev_stamp) / 1e9:.3f} s (> max_odom_gap_sec) "
             f"between {prev_stamp} and {stamp}: weak odometry factor across the gap",
@@ -421,8 +366,8 @@ class Backend:
     def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
         if decoded.reason:
             with self._lock:
-                self._counts.received[kind] += 1
-                status = self._reject(kind, decoded.reason, decoded.detail)
+                self._ledger.counts.received[kind] += 1
+                status = self._ledger.reject(kind, decoded.reason, decoded.detail)
             return dataclasses.replace(status, decoded=False)
         method = {
             ODOMETRY: self.add_odometry,
@@ -430,16 +375,6 @@ class Backend:
             POSE_PRIOR: self.add_pose_prior,
         }[kind]
         return method(*decoded.args, **decoded.kwargs)
-
-    def _default_covariance(self, kind: str) -> FloatArray:
-        cfg = self._config
-        if kind == LOOP_CLOSURE:
-            return kf.sigmas_covariance(
-                cfg.loop_sigma_x_m, cfg.loop_sigma_y_m, cfg.loop_sigma_yaw_rad
-            )
-        return kf.sigmas_covariance(
-            cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
-        )
 
     def _add_stamped(
         self,
@@ -450,123 +385,9 @@ class Backend:
         cov_xyt: Any,
         problem: tuple[str, str] = ("", ""),
     ) -> Status:
-        """Validate a loop closure or prior, then apply, queue or reject it.
-
-        ``problem`` is ``(reason, detail)`` of a check the caller already ran
-        on the message (quaternion, frame); a non-empty reason rejects it.
-        """
-        si, sj = as_stamp(stamp_i_ns), as_stamp(stamp_j_ns)
-        raw_stamps = (
-            si if si is not None else 0,
-            sj if sj is not None else 0,
-        )
+        """Validate a loop closure or prior, then apply, queue or reject it (``StampedInputs``)."""
         with self._lock:
-            self._counts.received[kind] += 1
-            if si is None or sj is None:
-                bad = stamp_i_ns if si is None else stamp_j_ns
-                return self._reject(
-                    kind,
-                    stamp_reason(bad),
-                    f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}",
-                    raw_stamps,
-                )
-            z, why = as_pose(z_xyt)
-            if z is None:
-                return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
-            if problem[0]:
-                return self._reject(kind, problem[0], f"{problem[1]} ({si}->{sj})", raw_stamps, z)
-            floor = self._config.min_covariance_eigenvalue
-            cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
-            if why:
-                return self._reject(kind, why, f"covariance of {kind} {si}->{sj}", raw_stamps, z)
-            if adjusted:
-                self._note_adjusted(kind, adjusted, sj)
-            if cov is None:
-                cov = self._default_covariance(kind)
-            if kind == LOOP_CLOSURE and abs(si - sj) <= self._config.stamp_tolerance_sec * 1e9:
-                return self._reject(kind, SELF_LOOP, f"stamps {si} and {sj}", raw_stamps, z, cov)
-            key = (kind, si, sj)
-            seen = self._seen.get(key)
-            if seen is not None and np.array_equal(seen, z):
-                return self._reject(kind, DUPLICATE, f"{si}->{sj} seen already", raw_stamps, z, cov)
-            # Before any odometry there is no stamp-time "now": wait from the stamp itself.
-            queued_at = self._time_ref_ns() or max(si, sj)
-            return self._apply_stamped(PendingInput(kind, si, sj, z, cov, queued_at))
-
-    def _time_ref_ns(self) -> int:
-        """Stamp-time "now": the latest odometry stamp or tick time, 0 before either."""
-        return max(self._trajectory.latest_stamp_ns or 0, self._last_tick_ns or 0)
-
-    def _apply_stamped(self, item: PendingInput) -> Status:
-        """Resolve the stamps of a valid input; add its factor, queue it, or reject it."""
-        kind, si, sj, z, cov = item.kind, item.stamp_i_ns, item.stamp_j_ns, item.z_xyt, item.cov_xyt
-        stamps = (si, sj)
-        trajectory = self._trajectory
-        loc_i = trajectory.locate(si)
-        loc_j = trajectory.locate(sj) if kind == LOOP_CLOSURE else loc_i
-        for loc in (loc_i, loc_j):
-            if loc.kind == "reject":
-                return self._reject(kind, loc.reason, f"stamp {loc.stamp_ns}", stamps, z, cov)
-        if "pending" in (loc_i.kind, loc_j.kind):
-            return self._enqueue(item)
-        if (
-            kind == LOOP_CLOSURE
-            and loc_i.kind == loc_j.kind == "pose"
-            and loc_i.index == loc_j.index
-        ):
-            return self._reject(kind, SELF_LOOP, f"{si} and {sj} are one keyframe", stamps, z, cov)
-        info = kf.information_from_covariance(cov, z[2])
-        gate = self._config.loop_chi2_gate
-        if kind == LOOP_CLOSURE and gate > 0.0:
-            chi2 = backend_stamps.gate_chi2(
-                trajectory.graph, trajectory.chain, loc_i, loc_j, z, info
-            )
-            if not chi2 <= gate:  # NaN fails too
-                return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
-        i = trajectory.materialize(loc_i)
-        if kind == LOOP_CLOSURE:
-            # The chain may have changed when i was inserted: resolve j again.
-            j = trajectory.materialize(trajectory.locate(sj))
-            trajectory.graph.add_factor(i, j, z, info, FactorKind.LOOP)
-            self._loop_since_solve = True
-        else:
-            trajectory.graph.add_prior(i, z, info)
-        self._touch_structure()
-        self._seen[(kind, si, sj)] = z
-        self._counts.accepted[kind] += 1
-        self._events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
-        return Status(True, OK)
-
-    def _enqueue(self, item: PendingInput) -> Status:
-        """Queue an input whose stamps odometry has not reached yet."""
-        kind, stamps = item.kind, (item.stamp_i_ns, item.stamp_j_ns)
-        now = self._time_ref_ns()
-        timeout_ns = self._config.loop_queue_timeout_sec * 1e9
-        if now > 0 and item.needed_stamp_ns - now > timeout_ns:
-            ahead = (item.needed_stamp_ns - now) / 1e9
-            return self._reject(
-                kind,
-                FUTURE_STAMP,
-                f"{ahead:.3f} s ahead of odometry",
-                stamps,
-                item.z_xyt,
-                item.cov_xyt,
-            )
-        if not self._queue.push(item):
-            return self._reject(
-                kind, QUEUE_FULL, "waiting queue is full", stamps, item.z_xyt, item.cov_xyt
-            )
-        self._seen[(kind, *stamps)] = item.z_xyt
-        return Status(False, QUEUED)
-
-    def _process_queue(self) -> None:
-        """Apply queued inputs odometry now covers; expire the ones waiting too long."""
-        latest = self._trajectory.latest_stamp_ns
-        if latest is not None and self._queue.might_have_ready(latest):
-            for item in self._queue.pop_ready(latest):
-                self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
-                self._apply_stamped(item)
-        self._expire_queue()
+            return self._inputs.add(kind, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, problem)
 
     def expire_queue(self, now_ns: int) -> int:
         """Drop queued inputs that waited longer than ``loop_queue_timeout_sec``.
@@ -582,32 +403,13 @@ class Backend:
         if now_ns <= 0:
             return 0
         with self._lock:
-            self._last_tick_ns = max(self._last_tick_ns or 0, int(now_ns))
-            return self._expire_queue()
-
-    def _expire_queue(self) -> int:
-        if not len(self._queue):
-            return 0
-        timeout_ns = int(self._config.loop_queue_timeout_sec * 1e9)
-        expired = self._queue.pop_expired(self._time_ref_ns(), timeout_ns)
-        for item in expired:
-            self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
-            self._reject(
-                item.kind,
-                QUEUE_TIMEOUT,
-                f"odometry did not reach stamp {item.needed_stamp_ns} in time",
-                (item.stamp_i_ns, item.stamp_j_ns),
-                item.z_xyt,
-                item.cov_xyt,
-            )
-        return len(expired)
+            self._inputs.advance_time(now_ns)
+            return self._inputs.expire()
 
     def pop_loop_events(self) -> list[LoopEvent]:
         """Decisions on loop closures and priors since the last call (for the echo topics)."""
         with self._lock:
-            events = list(self._events)
-            self._events.clear()
-            return events
+            return self._ledger.pop_events()
 
     # ========================================================== optimization
     def _get_solver(self) -> Any:
@@ -635,7 +437,7 @@ class Backend:
                 generation, revision = self._generation, self._structure_rev
                 tail = self._trajectory.chain.tail_index
                 self._solved_rev = revision
-                self._loop_since_solve = False
+                self._inputs.loop_since_solve = False
                 solver = self._get_solver()
             result, problem = self._run_solver(solver, snapshot)
             tail_cov = None
@@ -684,7 +486,9 @@ class Backend:
         n = snapshot.num_poses
         if problem:
             self._solve_failures += 1
-            self._warn("solve", f"solve not applied, keeping the previous estimate: {problem}")
+            self._ledger.warn(
+                "solve", f"solve not applied, keeping the previous estimate: {problem}"
+            )
         else:
             self._trajectory.install_estimate(n, result.poses_xyt)
             self._version += 1
@@ -710,8 +514,8 @@ class Backend:
         with self._lock:
             period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
             due, self._next_due_ns = odometry.advance_schedule(self._next_due_ns, now_ns, period_ns)
-            self._last_tick_ns = now_ns
-            self._expire_queue()
+            self._inputs.last_tick_ns = now_ns
+            self._inputs.expire()
         self.maybe_autosave(now_ns)
         return self.optimize() if due else None
 
@@ -734,7 +538,7 @@ class Backend:
         try:
             self.save(cfg.save_path)
         except OSError as exc:
-            self._warn("autosave", f"autosave to {cfg.save_path} failed: {exc}")
+            self._ledger.warn("autosave", f"autosave to {cfg.save_path} failed: {exc}")
             return False
         return True
 
@@ -752,10 +556,10 @@ class Backend:
                 return False
             jump = (last - now_ns) / 1e9
             if self._config.clock_jump_action != "reset":
-                self._counts.time_events[CLOCK_JUMP_IGNORED] += 1
-                self._warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
+                self._ledger.counts.time_events[CLOCK_JUMP_IGNORED] += 1
+                self._ledger.warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
                 return False
-            self._counts.time_events[CLOCK_JUMP_RESET] += 1
+            self._ledger.counts.time_events[CLOCK_JUMP_RESET] += 1
             self._log.warning(f"clock jumped back {jump:.3f} s: resetting the graph")
             self._reset_locked()
             self._last_clock_ns = now_ns
@@ -808,7 +612,7 @@ class Backend:
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""
         with self._lock:
-            return self._trajectory.loop_edges(self._rejected_log)
+            return self._trajectory.loop_edges(self._inputs.rejected_log)
 
     def diagnostics(self) -> dict[str, Any]:
         """Counts and the last solve, JSON-ready (the node flattens it to key/values)."""
@@ -817,7 +621,7 @@ class Backend:
             graph = trajectory.graph
             kinds = np.bincount(graph.factor_kind, minlength=3) if graph.num_factors else [0, 0, 0]
             last = self._last_solve
-            counters = self._counts.to_dict()
+            counters = self._ledger.counts.to_dict()
             return {
                 "poses": graph.num_poses,
                 "factors": graph.num_factors,
@@ -827,7 +631,7 @@ class Backend:
                 "keyframes": len(trajectory.chain),
                 "odom_buffer": len(trajectory.buffer),
                 "odom_buffer_capacity": trajectory.buffer.max_count,
-                "loop_queue": len(self._queue),
+                "loop_queue": len(self._inputs.queue),
                 "loop_queue_capacity": self._config.loop_queue_size,
                 "latest_stamp_ns": trajectory.latest_stamp_ns or 0,
                 "solves": self._solve_count,
@@ -838,7 +642,7 @@ class Backend:
                 "received": counters["received"],
                 "accepted": counters["accepted"],
                 "rejected": counters["rejected"],
-                "rejected_total": self._counts.rejected_total,
+                "rejected_total": self._ledger.counts.rejected_total,
                 "adjusted": counters["adjusted"],
                 "time_events": counters["time_events"],
             }
@@ -854,9 +658,9 @@ class Backend:
     def _state_dict(self) -> dict[str, Any]:
         return persistence.state_to_dict(
             **self._trajectory.state_fields(),
-            pending=self._queue.items(),
-            seen=self._seen,
-            counters=self._counts.to_dict(),
+            pending=self._inputs.queue.items(),
+            seen=self._inputs.seen,
+            counters=self._ledger.counts.to_dict(),
             config=self._config,
         )
 
@@ -878,10 +682,8 @@ class Backend:
             self._reset_locked()
             self._resets -= 1  # a load is not a reset
             self._trajectory.restore(graph, restored)
-            for item in restored["pending"]:
-                self._queue.push(item)
-            self._seen = restored["seen"]
-            self._counts = Counters.from_dict(restored["counters"])
+            self._inputs.restore(restored["pending"], restored["seen"])
+            self._ledger.counts = Counters.from_dict(restored["counters"])
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
 
