@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +28,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import keyframes as kf
-from posegraph_ros import marginals, persistence, validation
+from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
     CLOCK_JUMP_IGNORED,
     CLOCK_JUMP_RESET,
@@ -54,8 +53,9 @@ from posegraph_ros.backend_solve import (
     SolveRecord,
     build_solver,
     load_gating_if_on,
-    result_problem,
+    run_solver,
     solve_record,
+    tail_marginal,
 )
 from posegraph_ros.backend_trajectory import Trajectory
 from posegraph_ros.config import Config
@@ -101,7 +101,6 @@ class Backend:
         self._solve_failures = 0
         self._resets = 0
         self._last_clock_ns: int | None = None
-        self._solve_time_s = 0.0
         self._init_graph_state()
         load_gating_if_on(config)
 
@@ -439,13 +438,13 @@ class Backend:
                 self._solved_rev = revision
                 self._inputs.loop_since_solve = False
                 solver = self._get_solver()
-            result, problem = self._run_solver(solver, snapshot)
+            result, problem, time_s = run_solver(solver, snapshot)
             tail_cov = None
             if not problem and self._config.compute_pose_covariance:
-                tail_cov = self._tail_marginal(solver, snapshot, result, tail)
+                tail_cov = tail_marginal(solver, snapshot, result, tail)
             with self._lock:
                 if generation == self._generation:
-                    self._apply_result(snapshot, result, problem)
+                    self._apply_result(snapshot, result, problem, time_s)
                     # Keyframes added during the solve keep their propagated covariance.
                     if tail_cov is not None:
                         self._trajectory.adopt_tail_marginal(tail, tail_cov)
@@ -453,35 +452,8 @@ class Backend:
         finally:
             self._solve_lock.release()
 
-    @staticmethod
-    def _tail_marginal(
-        solver: Any, snapshot: PoseGraph, result: Any, tail: int
-    ) -> FloatArray | None:
-        """``(3, 3)`` marginal of the newest keyframe at the solve's result, or None.
-
-        The solver's own (its pattern, symbolic analysis and final evaluation:
-        2.5x cheaper at 10,000 poses); :mod:`marginals` for a solver without it.
-        """
-        from_solver = getattr(solver, "pose_marginal", None)
-        if from_solver is not None:
-            return from_solver(tail)
-        return marginals.pose_marginal(
-            snapshot, np.asarray(result.poses_xyt), tail, getattr(result, "loop_weights", None)
-        )
-
-    def _run_solver(self, solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str]:
-        """Solve a snapshot; returns ``(result, problem)`` with problem "" when usable."""
-        started = time.perf_counter()
-        try:
-            result = solver.solve(snapshot, initial_xyt=snapshot.poses_xyt.copy())
-        except Exception as exc:  # a solver fault must not stop ingestion
-            self._solve_time_s = time.perf_counter() - started
-            return None, f"solver raised {type(exc).__name__}: {exc}"
-        self._solve_time_s = time.perf_counter() - started
-        return result, result_problem(result, snapshot.num_poses)
-
-    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str) -> None:
-        """Install a sound result and place the poses added during the solve."""
+    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str, time_s: float) -> None:
+        """Install a sound result and place the poses added during the solve (``time_s``: wall)."""
         self._solve_count += 1
         n = snapshot.num_poses
         if problem:
@@ -492,9 +464,7 @@ class Backend:
         else:
             self._trajectory.install_estimate(n, result.poses_xyt)
             self._version += 1
-        self._last_solve = solve_record(
-            result, problem, n, snapshot.num_factors, self._solve_time_s
-        )
+        self._last_solve = solve_record(result, problem, n, snapshot.num_factors, time_s)
 
     # ================================================================ tick
     def tick(self, now_ns: int) -> Any | None:

@@ -7,14 +7,16 @@ keeps the locking and decides when to solve.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros import se2
+from posegraph_ros import marginals, se2
 from posegraph_ros.config import Config
+from posegraph_ros.graph import PoseGraph
 
 FloatArray = NDArray[np.float64]
 
@@ -87,6 +89,37 @@ def result_problem(result: Any, num_poses: int) -> str:
     if math.isfinite(initial) and final > initial + 1e-9 * max(1.0, abs(initial)):
         return f"chi2 rose from {initial:.6g} to {final:.6g}"
     return ""
+
+
+def run_solver(solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str, float]:
+    """Solve a snapshot from its own estimate.
+
+    Returns:
+        ``(result, problem, time_s)``: problem is "" when the result is usable
+        (:func:`result_problem`); time_s is the wall time of the call (s).
+    """
+    started = time.perf_counter()
+    try:
+        result = solver.solve(snapshot, initial_xyt=snapshot.poses_xyt.copy())
+    except Exception as exc:  # a solver fault must not stop ingestion
+        time_s = time.perf_counter() - started
+        return None, f"solver raised {type(exc).__name__}: {exc}", time_s
+    time_s = time.perf_counter() - started
+    return result, result_problem(result, snapshot.num_poses), time_s
+
+
+def tail_marginal(solver: Any, snapshot: PoseGraph, result: Any, tail: int) -> FloatArray | None:
+    """``(3, 3)`` marginal of the newest keyframe at the solve's result, or None.
+
+    The solver's own (its pattern, symbolic analysis and final evaluation:
+    2.5x cheaper at 10,000 poses); :mod:`marginals` for a solver without it.
+    """
+    from_solver = getattr(solver, "pose_marginal", None)
+    if from_solver is not None:
+        return from_solver(tail)
+    return marginals.pose_marginal(
+        snapshot, np.asarray(result.poses_xyt), tail, getattr(result, "loop_weights", None)
+    )
 
 
 def solve_record(
