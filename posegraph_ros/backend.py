@@ -13,6 +13,13 @@ Frames (REP-105): odometry poses are in ``odom``; the graph's estimates, the
 path and priors are in ``map``. The first keyframe gets a prior at its odom
 pose, so ``map`` and ``odom`` coincide until loop closures or priors pull the
 estimate away; :meth:`Backend.map_to_odom` is the correction.
+
+The state lives in collaborators without locks of their own: a
+:class:`~posegraph_ros.backend_trajectory.Trajectory` (keyframes, odometry,
+stamp location), :class:`~posegraph_ros.backend_inputs.StampedInputs` (loop
+closures and priors, their queue) and a :class:`~posegraph_ros.backend_inputs.Ledger`
+(counters, events, throttled warnings). ``Backend`` holds the lock, the order
+of operations, the solve schedule, resets and persistence.
 """
 
 from __future__ import annotations

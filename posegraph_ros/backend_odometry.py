@@ -1,8 +1,9 @@
 """Covariances of the back end's odometry factors, and the solve schedule.
 
-Plain functions on the values they are given; :class:`~posegraph_ros.backend.Backend`
-owns the state they update. Covariances are ``(3, 3)`` in the frame of the
-older state (DESIGN.md); stamps are integer nanoseconds.
+Plain functions on the values they are given; the state they update is owned
+by :class:`~posegraph_ros.backend_trajectory.Trajectory` (covariances) and
+:class:`~posegraph_ros.backend.Backend` (schedule). Covariances are ``(3, 3)``
+in the frame of the older state (DESIGN.md); stamps are integer nanoseconds.
 """
 
 from __future__ import annotations
