@@ -63,6 +63,7 @@ class Ledger:
     """
 
     def __init__(self, logger: logging.Logger, throttle_sec: float) -> None:
+        """Empty counters and events; warnings go to ``logger``."""
         self.counts = Counters()
         self.events: deque[LoopEvent] = deque(maxlen=_EVENTS_KEPT)
         self.throttle_sec = throttle_sec
