@@ -13,16 +13,20 @@ Frames (REP-105): odometry poses are in ``odom``; the graph's estimates, the
 path and priors are in ``map``. The first keyframe gets a prior at its odom
 pose, so ``map`` and ``odom`` coincide until loop closures or priors pull the
 estimate away; :meth:`Backend.map_to_odom` is the correction.
+
+The state lives in collaborators without locks of their own: a
+:class:`~posegraph_ros.backend_trajectory.Trajectory` (keyframes, odometry,
+stamp location), :class:`~posegraph_ros.backend_inputs.StampedInputs` (loop
+closures and priors, their queue) and a :class:`~posegraph_ros.backend_inputs.Ledger`
+(counters, events, throttled warnings). ``Backend`` holds the lock, the order
+of operations, the solve schedule, resets and persistence.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
-import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -30,49 +34,39 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
-from posegraph_ros import backend_outputs as outputs
-from posegraph_ros import backend_stamps, marginals, persistence, validation
 from posegraph_ros import keyframes as kf
+from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
-    CHI2_GATE,
     CLOCK_JUMP_IGNORED,
     CLOCK_JUMP_RESET,
-    DUPLICATE,
     DUPLICATE_STAMP,
-    FUTURE_STAMP,
     LOOP_CLOSURE,
     ODOM_GAP,
     ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
     POSE_PRIOR,
-    QUEUE_FULL,
-    QUEUE_TIMEOUT,
-    QUEUED,
-    SELF_LOOP,
     STAMP_NOT_INCREASING,
     Counters,
     LoopEdges,
     LoopEvent,
-    PendingInput,
-    PendingQueue,
-    RejectedLog,
     Status,
     as_pose,
     as_stamp,
     stamp_reason,
 )
+from posegraph_ros.backend_inputs import Ledger, StampedInputs
 from posegraph_ros.backend_solve import (
     SolveRecord,
     build_solver,
     load_gating_if_on,
-    place_new_poses,
-    result_problem,
+    run_solver,
     solve_record,
+    tail_marginal,
 )
+from posegraph_ros.backend_trajectory import Trajectory
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.odom_buffer import OdomBuffer
 from posegraph_ros.persistence import PersistenceError
 
 __all__ = [
@@ -85,7 +79,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-_EVENTS_KEPT = 10000  # undrained decision events kept for the node's echoes
 
 
 class Backend:
@@ -108,16 +101,13 @@ class Backend:
         self._solver = solver
         self._lock = threading.RLock()
         self._solve_lock = threading.Lock()
-        self._throttle: dict[str, tuple[float, int]] = {}
         self._generation = 0
         # Lifetime counters survive reset(): they describe the process, not the graph.
-        self._counts = Counters()
+        self._ledger = Ledger(self._log, config.log_throttle_sec)
         self._solve_count = 0
         self._solve_failures = 0
         self._resets = 0
         self._last_clock_ns: int | None = None
-        self._events: deque[LoopEvent] = deque(maxlen=_EVENTS_KEPT)
-        self._solve_time_s = 0.0
         self._init_graph_state()
         load_gating_if_on(config)
 
@@ -125,25 +115,12 @@ class Backend:
     def _init_graph_state(self) -> None:
         """Empty graph, buffer, queue and schedule (under the lock or in __init__)."""
         cfg = self._config
-        self._graph = PoseGraph()
-        self._odom_xyt = np.zeros((64, 3))  # odom pose of each graph pose
-        self._travel = np.zeros((64, 2))  # running (distance_m, rotation_rad) at each pose
-        self._chain = kf.KeyframeChain()
-        self._buffer = OdomBuffer(cfg.odom_buffer_size, round(cfg.odom_buffer_sec * 1e9))
-        self._latest_stamp_ns: int | None = None
-        self._latest_odom_xyt = np.zeros(3)
-        self._latest_travel = np.zeros(2)
-        self._open_cov = np.zeros((3, 3))  # message mode: covariance since the last keyframe
-        self._tail_cov = np.zeros((3, 3))  # map covariance of the newest keyframe
-        self._queue = PendingQueue(cfg.loop_queue_size)
-        self._rejected_log = RejectedLog(cfg.rejected_history_size)
-        self._seen: dict[tuple[str, int, int], FloatArray] = {}
+        self._trajectory = Trajectory(cfg, self._touch_structure)
+        self._inputs = StampedInputs(cfg, self._trajectory, self._ledger, self._touch_structure)
         self._structure_rev = 0
         self._solved_rev = 0
         self._version = 0
-        self._loop_since_solve = False
         self._last_solve: SolveRecord | None = None
-        self._last_tick_ns: int | None = None
         self._next_due_ns: int | None = None
         self._last_autosave_ns: int | None = None
 
@@ -157,7 +134,9 @@ class Backend:
         load_gating_if_on(config)
         with self._lock:
             self._config = config
-            self._buffer.max_age_ns = round(config.odom_buffer_sec * 1e9)
+            self._ledger.throttle_sec = config.log_throttle_sec
+            self._trajectory.set_config(config)
+            self._inputs.config = config
             if self._own_solver:
                 self._solver = None  # rebuilt with the new options at the next solve
 
@@ -174,12 +153,12 @@ class Backend:
     @property
     def wants_immediate_solve(self) -> bool:
         """True when a loop closure arrived since the last solve and the config asks to solve."""
-        return self._config.optimize_on_loop_closure and self._loop_since_solve
+        return self._config.optimize_on_loop_closure and self._inputs.loop_since_solve
 
     @property
     def latest_odometry_stamp_ns(self) -> int | None:
         """Stamp of the newest accepted odometry message (ns), None before any."""
-        return self._latest_stamp_ns
+        return self._trajectory.latest_stamp_ns
 
     @property
     def num_poses(self) -> int:
@@ -199,60 +178,14 @@ class Backend:
     def odom_poses(self) -> FloatArray:
         """``(N, 3)`` odom-frame pose of every graph pose (copy, graph index order)."""
         with self._lock:
-            return self._odom_xyt[: self._graph.num_poses].copy()
+            return self._trajectory.odom_poses()
 
-    # ============================================================ logging
-    def _warn(self, key: str, message: str) -> None:
-        """Warning at most once per ``log_throttle_sec`` per key, counting the suppressed ones."""
-        now = time.monotonic()
-        last, suppressed = self._throttle.get(key, (-math.inf, 0))
-        if now - last >= self._config.log_throttle_sec:
-            extra = f" ({suppressed} similar suppressed)" if suppressed else ""
-            self._log.warning(message + extra)
-            self._throttle[key] = (now, 0)
-        else:
-            self._throttle[key] = (last, suppressed + 1)
+    @property
+    def _graph(self) -> PoseGraph:
+        """The trajectory's graph (tests reach in through this name, under the lock)."""
+        return self._trajectory.graph
 
-    def _reject(
-        self,
-        kind: str,
-        reason: str,
-        detail: str,
-        stamps: tuple[int, int] | None = None,
-        z_xyt: FloatArray | None = None,
-        cov_xyt: FloatArray | None = None,
-    ) -> Status:
-        """Count, log (throttled) and record a rejected input."""
-        with self._lock:
-            self._counts.rejected[kind][reason] += 1
-            self._warn(f"{kind}:{reason}", f"dropped {kind} ({reason}): {detail}")
-            if stamps is not None:
-                z = np.full(3, np.nan) if z_xyt is None else z_xyt
-                event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason)
-                self._events.append(event)
-                self._rejected_log.add(event, self._odom_at(stamps[0]), self._odom_at(stamps[1]))
-        return Status(False, reason)
-
-    # ====================================================== growable arrays
-    def _reserve_poses(self, needed: int) -> None:
-        if needed <= self._odom_xyt.shape[0]:
-            return
-        capacity = max(needed, 2 * self._odom_xyt.shape[0])
-        for name in ("_odom_xyt", "_travel"):
-            old = getattr(self, name)
-            new = np.zeros((capacity, old.shape[1]))
-            new[: old.shape[0]] = old
-            setattr(self, name, new)
-
-    def _new_pose(
-        self, map_xyt: FloatArray, stamp_ns: int, odom_xyt: FloatArray, travel: FloatArray
-    ) -> int:
-        index = self._graph.add_pose(map_xyt, stamp_ns)
-        self._reserve_poses(index + 1)
-        self._odom_xyt[index] = odom_xyt
-        self._travel[index] = travel
-        return index
-
+    # ============================================================ revisions
     def _touch_structure(self) -> None:
         self._structure_rev += 1
         self._version += 1
@@ -296,35 +229,31 @@ class Backend:
         if cfg.covariance_mode == "message":
             cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
         with self._lock:
-            self._counts.received[ODOMETRY] += 1
+            self._ledger.counts.received[ODOMETRY] += 1
             if stamp is None:
-                return self._reject(
+                return self._ledger.reject(
                     ODOMETRY, stamp_reason(stamp_ns), f"stamp {stamp_ns!r} is not a positive int"
                 )
             if pose is None:
-                return self._reject(ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}")
+                return self._ledger.reject(
+                    ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}"
+                )
             if why:
-                return self._reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
+                return self._ledger.reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
             if why_cov:
-                return self._reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
-            latest = self._latest_stamp_ns
+                return self._ledger.reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
+            latest = self._trajectory.latest_stamp_ns
             if latest is not None and stamp <= latest:
                 status = self._odometry_backwards(stamp, latest)
                 if status is not None:
                     return status
             if adjusted:
-                self._note_adjusted(ODOMETRY, adjusted, stamp)
+                self._ledger.note_adjusted(ODOMETRY, adjusted, stamp)
             keyframe = self._ingest_odometry(stamp, pose, cov)
-            self._process_queue()
+            self._inputs.process_queue()
             self._version += 1
-            self._counts.accepted[ODOMETRY] += 1
+            self._ledger.counts.accepted[ODOMETRY] += 1
         return Status(True, OK, keyframe)
-
-    def _note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
-        """Count and log (throttled) an input covariance the back end repaired."""
-        self._counts.adjusted[kind][adjustment] += 1
-        what = odometry.ADJUSTMENT_TEXT.get(adjustment, adjustment)
-        self._warn(f"adjusted:{kind}:{adjustment}", f"{kind} at {stamp}: covariance {what}")
 
     def _odometry_backwards(self, stamp: int, latest: int) -> Status | None:
         """Reject a non-increasing stamp, or reset on a large backwards jump (looping bag)."""
@@ -334,147 +263,31 @@ class Backend:
                 f"odometry stamp jumped back {(latest - stamp) / 1e9:.3f} s "
                 f"(> clock_jump_threshold_sec): resetting the graph"
             )
-            self._counts.time_events[ODOM_STAMP_RESET] += 1
+            self._ledger.counts.time_events[ODOM_STAMP_RESET] += 1
             self._reset_locked()
             return None
         if stamp == latest:
-            return self._reject(ODOMETRY, DUPLICATE_STAMP, f"stamp {stamp} seen already")
-        return self._reject(
+            return self._ledger.reject(ODOMETRY, DUPLICATE_STAMP, f"stamp {stamp} seen already")
+        return self._ledger.reject(
             ODOMETRY, STAMP_NOT_INCREASING, f"stamp {stamp} is before the latest {latest}"
         )
 
-    def _is_gap(self, prev_stamp: int | None, stamp: int) -> bool:
-        """True when the odometry was silent for longer than ``max_odom_gap_sec``."""
-        max_gap_ns = self._config.max_odom_gap_sec * 1e9
-        return prev_stamp is not None and max_gap_ns > 0.0 and stamp - prev_stamp > max_gap_ns
+    def _ingest_odometry(self, stamp: int, pose: FloatArray, cov: FloatArray | None) -> bool:
+        """Buffer a valid message and make it a keyframe when due; True if it became one."""
+        trajectory = self._trajectory
+        gap = trajectory.is_gap(stamp)
+        if gap:
+            self._report_gap(int(trajectory.latest_stamp_ns), stamp)
+        return trajectory.ingest(stamp, pose, cov, across_gap=gap)
 
-    def _start_gap(self, prev_stamp: int, stamp: int) -> None:
-        """Report a gap and end the keyframe segment at the last message before it.
-
-        The motion across the gap is not measured (the robot may have been
-        carried, the driver restarted), so it must not become an ordinary
-        odometry factor: the message after the gap becomes a keyframe whose
-        factor gets ``odom_gap_sigma_*`` added (a weak link keeps the graph
-        connected for the solver). Making the last message before the gap a
-        keyframe keeps the measured motion up to it at its full weight.
-        """
-        self._counts.time_events[ODOM_GAP] += 1
-        self._warn(
+    def _report_gap(self, prev_stamp: int, stamp: int) -> None:
+        """Count and log (throttled) an odometry silence (weak factor: ``Trajectory.ingest``)."""
+        self._ledger.counts.time_events[ODOM_GAP] += 1
+        self._ledger.warn(
             ODOM_GAP,
             f"odometry silent for {(stamp - prev_stamp) / 1e9:.3f} s (> max_odom_gap_sec) "
             f"between {prev_stamp} and {stamp}: weak odometry factor across the gap",
         )
-        if len(self._chain) and prev_stamp > self._chain.tail_stamp_ns:
-            self._add_keyframe(prev_stamp, self._latest_odom_xyt, self._latest_travel)
-
-    def _ingest_odometry(self, stamp: int, pose: FloatArray, cov: FloatArray | None) -> bool:
-        """Buffer a valid message and make it a keyframe when due; True if it became one."""
-        gap = self._is_gap(self._latest_stamp_ns, stamp)
-        if gap:
-            self._start_gap(int(self._latest_stamp_ns), stamp)
-        prev_odom = self._latest_odom_xyt
-        prev_travel = self._latest_travel
-        travel = np.asarray(self._buffer.append(stamp, pose))
-        first_message = self._latest_stamp_ns is None
-        self._latest_stamp_ns = stamp
-        self._latest_odom_xyt = pose
-        self._latest_travel = travel
-        if not len(self._chain):
-            self._add_first_keyframe(stamp, pose, travel)
-            return True
-        if self._config.covariance_mode == "message" and not first_message:
-            self._open_cov = odometry.accumulate_step(
-                self._config,
-                self._open_cov,
-                self._odom_xyt[self._chain.tail_index],
-                prev_odom,
-                prev_travel,
-                pose,
-                travel,
-                cov,
-            )
-        tail = self._chain.tail_index
-        rel = kf.between_scalar(self._odom_xyt[tail], pose)
-        if not gap and not kf.is_keyframe_due(self._config, rel, stamp - self._chain.tail_stamp_ns):
-            return False
-        self._add_keyframe(stamp, pose, travel, across_gap=gap)
-        return True
-
-    def _add_first_keyframe(self, stamp: int, pose: FloatArray, travel: FloatArray) -> None:
-        """First keyframe at its odom pose, with the prior that fixes the gauge."""
-        index = self._new_pose(pose, stamp, pose, travel)
-        cov = odometry.first_prior_covariance(self._config)
-        self._graph.add_prior(index, pose, kf.information_from_covariance(cov, pose[2]))
-        self._chain.append(stamp, index, -1)
-        self._tail_cov = cov
-        self._open_cov = np.zeros((3, 3))
-        self._touch_structure()
-
-    def _add_keyframe(
-        self, stamp: int, odom_xyt: FloatArray, travel: FloatArray, across_gap: bool = False
-    ) -> int:
-        """Append a keyframe after the tail, linked by an odometry factor; returns its index.
-
-        ``across_gap`` weakens the factor by the ``odom_gap_sigma_*`` covariance.
-        """
-        tail = self._chain.tail_index
-        z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
-        segment_cov, self._open_cov = odometry.segment_covariance(
-            self._config,
-            tail_odom_xyt=self._odom_xyt[tail],
-            tail_travel=self._travel[tail],
-            tail_stamp_ns=self._chain.tail_stamp_ns,
-            odom_xyt=odom_xyt,
-            travel=travel,
-            stamp_ns=stamp,
-            open_cov=self._open_cov,
-            latest_travel=self._latest_travel,
-            latest_stamp_ns=self._latest_stamp_ns,
-        )
-        cov = odometry.factor_covariance(self._config, segment_cov, across_gap)
-        tail_map = self._graph.poses_xyt[tail].copy()
-        index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
-        factor = self._graph.add_factor(
-            tail, index, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY
-        )
-        self._chain.append(stamp, index, factor)
-        self._tail_cov = kf.compound_covariance(tail_map, self._tail_cov, z, cov)
-        self._touch_structure()
-        return index
-
-    # ====================================================== stamp lookup
-    def _odom_at(self, stamp: int) -> FloatArray:
-        """Odom pose at a stamp from the buffer or a keyframe within tolerance, else NaN."""
-        tol_ns = self._config.stamp_tolerance_sec * 1e9
-        return backend_stamps.odom_at(self._buffer, self._chain, self._odom_xyt, stamp, tol_ns)
-
-    def _locate(self, stamp: int) -> backend_stamps.Location:
-        """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected."""
-        return backend_stamps.locate(
-            stamp,
-            chain=self._chain,
-            buffer=self._buffer,
-            poses_xyt=self._graph.poses_xyt,
-            odom_xyt=self._odom_xyt,
-            latest_stamp_ns=self._latest_stamp_ns,
-            tol_ns=self._config.stamp_tolerance_sec * 1e9,
-            max_gap_ns=self._config.max_odom_gap_sec * 1e9,
-        )
-
-    def _materialize(self, loc: backend_stamps.Location) -> int:
-        """Graph index of a located stamp, inserting the interpolated pose if needed."""
-        if loc.kind == "pose":
-            return loc.index
-        if loc.chain_pos >= len(self._chain):
-            # After the newest keyframe but covered by odometry: an early keyframe.
-            return self._add_keyframe(loc.stamp_ns, loc.odom_xyt, loc.travel)
-        # Between two keyframes: a new pose that splits the odometry factor between them.
-        p = self._new_pose(loc.map_xyt, loc.stamp_ns, loc.odom_xyt, loc.travel)
-        backend_stamps.split_odometry_factor(
-            self._graph, self._chain, self._odom_xyt, self._travel, loc, p
-        )
-        self._touch_structure()
-        return p
 
     # ================================================ loop closures, priors
     def add_loop_closure(
@@ -559,8 +372,8 @@ class Backend:
     def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
         if decoded.reason:
             with self._lock:
-                self._counts.received[kind] += 1
-                status = self._reject(kind, decoded.reason, decoded.detail)
+                self._ledger.counts.received[kind] += 1
+                status = self._ledger.reject(kind, decoded.reason, decoded.detail)
             return dataclasses.replace(status, decoded=False)
         method = {
             ODOMETRY: self.add_odometry,
@@ -568,16 +381,6 @@ class Backend:
             POSE_PRIOR: self.add_pose_prior,
         }[kind]
         return method(*decoded.args, **decoded.kwargs)
-
-    def _default_covariance(self, kind: str) -> FloatArray:
-        cfg = self._config
-        if kind == LOOP_CLOSURE:
-            return kf.sigmas_covariance(
-                cfg.loop_sigma_x_m, cfg.loop_sigma_y_m, cfg.loop_sigma_yaw_rad
-            )
-        return kf.sigmas_covariance(
-            cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
-        )
 
     def _add_stamped(
         self,
@@ -588,120 +391,9 @@ class Backend:
         cov_xyt: Any,
         problem: tuple[str, str] = ("", ""),
     ) -> Status:
-        """Validate a loop closure or prior, then apply, queue or reject it.
-
-        ``problem`` is ``(reason, detail)`` of a check the caller already ran
-        on the message (quaternion, frame); a non-empty reason rejects it.
-        """
-        si, sj = as_stamp(stamp_i_ns), as_stamp(stamp_j_ns)
-        raw_stamps = (
-            si if si is not None else 0,
-            sj if sj is not None else 0,
-        )
+        """Validate a loop closure or prior, then apply, queue or reject it (``StampedInputs``)."""
         with self._lock:
-            self._counts.received[kind] += 1
-            if si is None or sj is None:
-                bad = stamp_i_ns if si is None else stamp_j_ns
-                return self._reject(
-                    kind,
-                    stamp_reason(bad),
-                    f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}",
-                    raw_stamps,
-                )
-            z, why = as_pose(z_xyt)
-            if z is None:
-                return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
-            if problem[0]:
-                return self._reject(kind, problem[0], f"{problem[1]} ({si}->{sj})", raw_stamps, z)
-            floor = self._config.min_covariance_eigenvalue
-            cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
-            if why:
-                return self._reject(kind, why, f"covariance of {kind} {si}->{sj}", raw_stamps, z)
-            if adjusted:
-                self._note_adjusted(kind, adjusted, sj)
-            if cov is None:
-                cov = self._default_covariance(kind)
-            if kind == LOOP_CLOSURE and abs(si - sj) <= self._config.stamp_tolerance_sec * 1e9:
-                return self._reject(kind, SELF_LOOP, f"stamps {si} and {sj}", raw_stamps, z, cov)
-            key = (kind, si, sj)
-            seen = self._seen.get(key)
-            if seen is not None and np.array_equal(seen, z):
-                return self._reject(kind, DUPLICATE, f"{si}->{sj} seen already", raw_stamps, z, cov)
-            # Before any odometry there is no stamp-time "now": wait from the stamp itself.
-            queued_at = self._time_ref_ns() or max(si, sj)
-            return self._apply_stamped(PendingInput(kind, si, sj, z, cov, queued_at))
-
-    def _time_ref_ns(self) -> int:
-        """Stamp-time "now": the latest odometry stamp or tick time, 0 before either."""
-        return max(self._latest_stamp_ns or 0, self._last_tick_ns or 0)
-
-    def _apply_stamped(self, item: PendingInput) -> Status:
-        """Resolve the stamps of a valid input; add its factor, queue it, or reject it."""
-        kind, si, sj, z, cov = item.kind, item.stamp_i_ns, item.stamp_j_ns, item.z_xyt, item.cov_xyt
-        stamps = (si, sj)
-        loc_i = self._locate(si)
-        loc_j = self._locate(sj) if kind == LOOP_CLOSURE else loc_i
-        for loc in (loc_i, loc_j):
-            if loc.kind == "reject":
-                return self._reject(kind, loc.reason, f"stamp {loc.stamp_ns}", stamps, z, cov)
-        if "pending" in (loc_i.kind, loc_j.kind):
-            return self._enqueue(item)
-        if (
-            kind == LOOP_CLOSURE
-            and loc_i.kind == loc_j.kind == "pose"
-            and loc_i.index == loc_j.index
-        ):
-            return self._reject(kind, SELF_LOOP, f"{si} and {sj} are one keyframe", stamps, z, cov)
-        info = kf.information_from_covariance(cov, z[2])
-        gate = self._config.loop_chi2_gate
-        if kind == LOOP_CLOSURE and gate > 0.0:
-            chi2 = backend_stamps.gate_chi2(self._graph, self._chain, loc_i, loc_j, z, info)
-            if not chi2 <= gate:  # NaN fails too
-                return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
-        i = self._materialize(loc_i)
-        if kind == LOOP_CLOSURE:
-            # The chain may have changed when i was inserted: resolve j again.
-            j = self._materialize(self._locate(sj))
-            self._graph.add_factor(i, j, z, info, FactorKind.LOOP)
-            self._loop_since_solve = True
-        else:
-            self._graph.add_prior(i, z, info)
-        self._touch_structure()
-        self._seen[(kind, si, sj)] = z
-        self._counts.accepted[kind] += 1
-        self._events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
-        return Status(True, OK)
-
-    def _enqueue(self, item: PendingInput) -> Status:
-        """Queue an input whose stamps odometry has not reached yet."""
-        kind, stamps = item.kind, (item.stamp_i_ns, item.stamp_j_ns)
-        now = self._time_ref_ns()
-        timeout_ns = self._config.loop_queue_timeout_sec * 1e9
-        if now > 0 and item.needed_stamp_ns - now > timeout_ns:
-            ahead = (item.needed_stamp_ns - now) / 1e9
-            return self._reject(
-                kind,
-                FUTURE_STAMP,
-                f"{ahead:.3f} s ahead of odometry",
-                stamps,
-                item.z_xyt,
-                item.cov_xyt,
-            )
-        if not self._queue.push(item):
-            return self._reject(
-                kind, QUEUE_FULL, "waiting queue is full", stamps, item.z_xyt, item.cov_xyt
-            )
-        self._seen[(kind, *stamps)] = item.z_xyt
-        return Status(False, QUEUED)
-
-    def _process_queue(self) -> None:
-        """Apply queued inputs odometry now covers; expire the ones waiting too long."""
-        latest = self._latest_stamp_ns
-        if latest is not None and self._queue.might_have_ready(latest):
-            for item in self._queue.pop_ready(latest):
-                self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
-                self._apply_stamped(item)
-        self._expire_queue()
+            return self._inputs.add(kind, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, problem)
 
     def expire_queue(self, now_ns: int) -> int:
         """Drop queued inputs that waited longer than ``loop_queue_timeout_sec``.
@@ -717,32 +409,13 @@ class Backend:
         if now_ns <= 0:
             return 0
         with self._lock:
-            self._last_tick_ns = max(self._last_tick_ns or 0, int(now_ns))
-            return self._expire_queue()
-
-    def _expire_queue(self) -> int:
-        if not len(self._queue):
-            return 0
-        timeout_ns = int(self._config.loop_queue_timeout_sec * 1e9)
-        expired = self._queue.pop_expired(self._time_ref_ns(), timeout_ns)
-        for item in expired:
-            self._seen.pop((item.kind, item.stamp_i_ns, item.stamp_j_ns), None)
-            self._reject(
-                item.kind,
-                QUEUE_TIMEOUT,
-                f"odometry did not reach stamp {item.needed_stamp_ns} in time",
-                (item.stamp_i_ns, item.stamp_j_ns),
-                item.z_xyt,
-                item.cov_xyt,
-            )
-        return len(expired)
+            self._inputs.advance_time(now_ns)
+            return self._inputs.expire()
 
     def pop_loop_events(self) -> list[LoopEvent]:
         """Decisions on loop closures and priors since the last call (for the echo topics)."""
         with self._lock:
-            events = list(self._events)
-            self._events.clear()
-            return events
+            return self._ledger.pop_events()
 
     # ========================================================== optimization
     def _get_solver(self) -> Any:
@@ -768,67 +441,37 @@ class Backend:
                     return None
                 snapshot = self._graph.copy()
                 generation, revision = self._generation, self._structure_rev
-                tail = self._chain.tail_index
+                tail = self._trajectory.chain.tail_index
                 self._solved_rev = revision
-                self._loop_since_solve = False
+                self._inputs.loop_since_solve = False
                 solver = self._get_solver()
-            result, problem = self._run_solver(solver, snapshot)
+            result, problem, time_s = run_solver(solver, snapshot)
             tail_cov = None
             if not problem and self._config.compute_pose_covariance:
-                tail_cov = self._tail_marginal(solver, snapshot, result, tail)
+                tail_cov = tail_marginal(solver, snapshot, result, tail)
             with self._lock:
                 if generation == self._generation:
-                    self._apply_result(snapshot, result, problem)
+                    self._apply_result(snapshot, result, problem, time_s)
                     # Keyframes added during the solve keep their propagated covariance.
-                    if tail_cov is not None and self._chain.tail_index == tail:
-                        self._tail_cov = tail_cov
+                    if tail_cov is not None:
+                        self._trajectory.adopt_tail_marginal(tail, tail_cov)
             return result
         finally:
             self._solve_lock.release()
 
-    @staticmethod
-    def _tail_marginal(
-        solver: Any, snapshot: PoseGraph, result: Any, tail: int
-    ) -> FloatArray | None:
-        """``(3, 3)`` marginal of the newest keyframe at the solve's result, or None.
-
-        The solver's own (its pattern, symbolic analysis and final evaluation:
-        2.5x cheaper at 10,000 poses); :mod:`marginals` for a solver without it.
-        """
-        from_solver = getattr(solver, "pose_marginal", None)
-        if from_solver is not None:
-            return from_solver(tail)
-        return marginals.pose_marginal(
-            snapshot, np.asarray(result.poses_xyt), tail, getattr(result, "loop_weights", None)
-        )
-
-    def _run_solver(self, solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str]:
-        """Solve a snapshot; returns ``(result, problem)`` with problem "" when usable."""
-        started = time.perf_counter()
-        try:
-            result = solver.solve(snapshot, initial_xyt=snapshot.poses_xyt.copy())
-        except Exception as exc:  # a solver fault must not stop ingestion
-            self._solve_time_s = time.perf_counter() - started
-            return None, f"solver raised {type(exc).__name__}: {exc}"
-        self._solve_time_s = time.perf_counter() - started
-        return result, result_problem(result, snapshot.num_poses)
-
-    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str) -> None:
-        """Install a sound result and place the poses added during the solve."""
+    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str, time_s: float) -> None:
+        """Install a sound result and place the poses added during the solve (``time_s``: wall)."""
         self._solve_count += 1
         n = snapshot.num_poses
         if problem:
             self._solve_failures += 1
-            self._warn("solve", f"solve not applied, keeping the previous estimate: {problem}")
+            self._ledger.warn(
+                "solve", f"solve not applied, keeping the previous estimate: {problem}"
+            )
         else:
-            poses = self._graph.poses_xyt
-            poses[:n] = np.asarray(result.poses_xyt, dtype=np.float64)
-            if self._graph.num_poses > n:
-                place_new_poses(self._chain.indices, poses, self._odom_xyt, n)
+            self._trajectory.install_estimate(n, result.poses_xyt)
             self._version += 1
-        self._last_solve = solve_record(
-            result, problem, n, snapshot.num_factors, self._solve_time_s
-        )
+        self._last_solve = solve_record(result, problem, n, snapshot.num_factors, time_s)
 
     # ================================================================ tick
     def tick(self, now_ns: int) -> Any | None:
@@ -848,8 +491,8 @@ class Backend:
         with self._lock:
             period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
             due, self._next_due_ns = odometry.advance_schedule(self._next_due_ns, now_ns, period_ns)
-            self._last_tick_ns = now_ns
-            self._expire_queue()
+            self._inputs.last_tick_ns = now_ns
+            self._inputs.expire()
         self.maybe_autosave(now_ns)
         return self.optimize() if due else None
 
@@ -872,7 +515,7 @@ class Backend:
         try:
             self.save(cfg.save_path)
         except OSError as exc:
-            self._warn("autosave", f"autosave to {cfg.save_path} failed: {exc}")
+            self._ledger.warn("autosave", f"autosave to {cfg.save_path} failed: {exc}")
             return False
         return True
 
@@ -890,10 +533,10 @@ class Backend:
                 return False
             jump = (last - now_ns) / 1e9
             if self._config.clock_jump_action != "reset":
-                self._counts.time_events[CLOCK_JUMP_IGNORED] += 1
-                self._warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
+                self._ledger.counts.time_events[CLOCK_JUMP_IGNORED] += 1
+                self._ledger.warn("clock_jump", f"clock jumped back {jump:.3f} s; ignored")
                 return False
-            self._counts.time_events[CLOCK_JUMP_RESET] += 1
+            self._ledger.counts.time_events[CLOCK_JUMP_RESET] += 1
             self._log.warning(f"clock jumped back {jump:.3f} s: resetting the graph")
             self._reset_locked()
             self._last_clock_ns = now_ns
@@ -919,7 +562,7 @@ class Backend:
             ``(stamps_ns (K,), poses_xyt (K, 3))`` in the map frame.
         """
         with self._lock:
-            return outputs.path(self._chain, self._graph.poses_xyt, self.latest_pose())
+            return self._trajectory.path()
 
     def latest_pose(self) -> tuple[int, FloatArray, FloatArray] | None:
         """Newest odometry stamp, its map pose and an approximate covariance.
@@ -936,51 +579,38 @@ class Backend:
             ``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` or None when empty.
         """
         with self._lock:
-            if not len(self._chain):
-                return None
-            tail_travel = self._travel[self._chain.tail_index]
-            open_cov = outputs.open_covariance(
-                self._config, self._open_cov, self._latest_travel, tail_travel
-            )
-            return outputs.latest_pose(
-                self._chain,
-                self._graph.poses_xyt,
-                self._odom_xyt,
-                self._latest_stamp_ns,
-                self._latest_odom_xyt,
-                self._tail_cov,
-                open_cov,
-            )
+            return self._trajectory.latest_pose()
 
     def map_to_odom(self) -> FloatArray:
         """``(3,)`` T_map_odom = X_map(newest keyframe) * X_odom(newest keyframe)^-1."""
         with self._lock:
-            return outputs.map_to_odom(self._chain, self._graph.poses_xyt, self._odom_xyt)
+            return self._trajectory.map_to_odom()
 
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""
         with self._lock:
-            return outputs.loop_edges(self._graph, self._chain, self._odom_xyt, self._rejected_log)
+            return self._trajectory.loop_edges(self._inputs.rejected_log)
 
     def diagnostics(self) -> dict[str, Any]:
         """Counts and the last solve, JSON-ready (the node flattens it to key/values)."""
         with self._lock:
-            graph = self._graph
+            trajectory = self._trajectory
+            graph = trajectory.graph
             kinds = np.bincount(graph.factor_kind, minlength=3) if graph.num_factors else [0, 0, 0]
             last = self._last_solve
-            counters = self._counts.to_dict()
+            counters = self._ledger.counts.to_dict()
             return {
                 "poses": graph.num_poses,
                 "factors": graph.num_factors,
                 "odometry_factors": int(kinds[FactorKind.ODOMETRY]),
                 "loop_factors": int(kinds[FactorKind.LOOP]),
                 "prior_factors": int(kinds[FactorKind.PRIOR]),
-                "keyframes": len(self._chain),
-                "odom_buffer": len(self._buffer),
-                "odom_buffer_capacity": self._buffer.max_count,
-                "loop_queue": len(self._queue),
+                "keyframes": len(trajectory.chain),
+                "odom_buffer": len(trajectory.buffer),
+                "odom_buffer_capacity": trajectory.buffer.max_count,
+                "loop_queue": len(self._inputs.queue),
                 "loop_queue_capacity": self._config.loop_queue_size,
-                "latest_stamp_ns": self._latest_stamp_ns or 0,
+                "latest_stamp_ns": trajectory.latest_stamp_ns or 0,
                 "solves": self._solve_count,
                 "solve_failures": self._solve_failures,
                 "resets": self._resets,
@@ -989,7 +619,7 @@ class Backend:
                 "received": counters["received"],
                 "accepted": counters["accepted"],
                 "rejected": counters["rejected"],
-                "rejected_total": self._counts.rejected_total,
+                "rejected_total": self._ledger.counts.rejected_total,
                 "adjusted": counters["adjusted"],
                 "time_events": counters["time_events"],
             }
@@ -1003,21 +633,11 @@ class Backend:
         persistence.write_save(path, graph, state)
 
     def _state_dict(self) -> dict[str, Any]:
-        n = self._graph.num_poses
-        latest = None
-        if self._latest_stamp_ns is not None:
-            latest = (self._latest_stamp_ns, self._latest_odom_xyt, self._latest_travel)
         return persistence.state_to_dict(
-            odom_xyt=self._odom_xyt[:n],
-            travel=self._travel[:n],
-            chain=self._chain,
-            latest=latest,
-            odom_buffer=self._buffer,
-            open_cov=self._open_cov,
-            tail_cov=self._tail_cov,
-            pending=self._queue.items(),
-            seen=self._seen,
-            counters=self._counts.to_dict(),
+            **self._trajectory.state_fields(),
+            pending=self._inputs.queue.items(),
+            seen=self._inputs.seen,
+            counters=self._ledger.counts.to_dict(),
             config=self._config,
         )
 
@@ -1038,25 +658,9 @@ class Backend:
         with self._lock:
             self._reset_locked()
             self._resets -= 1  # a load is not a reset
-            self._graph = graph
-            n = graph.num_poses
-            self._reserve_poses(n)
-            self._odom_xyt[:n] = restored["odom_xyt"]
-            self._travel[:n] = restored["travel"]
-            self._chain = restored["chain"]
-            self._open_cov = restored["open_cov"]
-            self._tail_cov = restored["tail_cov"]
-            latest = restored["latest"]
-            if latest is not None:
-                stamp, odom, travel = latest
-                self._latest_stamp_ns = stamp
-                self._latest_odom_xyt = odom
-                self._latest_travel = travel
-            self._buffer = restored["odom_buffer"]
-            for item in restored["pending"]:
-                self._queue.push(item)
-            self._seen = restored["seen"]
-            self._counts = Counters.from_dict(restored["counters"])
+            self._trajectory.restore(graph, restored)
+            self._inputs.restore(restored["pending"], restored["seen"])
+            self._ledger.counts = Counters.from_dict(restored["counters"])
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
 
