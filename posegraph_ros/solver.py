@@ -337,6 +337,9 @@ class _Structure:
     nnz: int
     h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
     g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped
+    # (27 * M,) both in one output: CSC data at 0..nnz-1, gradient at nnz..nnz+n-1,
+    # nnz + n = dropped (the layout of _Linearization.values).
+    hg_scatter: IntArray
     diag_pos: IntArray  # (n,) slots of the diagonal entries
     free_index: slice | IntArray  # free_rows, as a slice when contiguous (views, no gathers)
     backend: linear.SparseCholesky | None
@@ -477,6 +480,9 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         nnz=nnz,
         h_scatter=h_scatter,
         g_scatter=g_scatter.ravel(),
+        hg_scatter=np.concatenate(
+            [np.where(h_scatter == nnz, nnz + n, h_scatter), g_scatter.ravel() + nnz]
+        ),
         diag_pos=diag_pos,
         backend=backend,
         loop_mask=graph.factor_kind == FactorKind.LOOP,
@@ -616,21 +622,28 @@ class _Linearization:
     factor_chi2: FloatArray
     weights: FloatArray | None
     partials: dict | None = None
-    h_values: FloatArray | None = None  # (21, M), rows in _VALUE_ROW_ORDER
-    g_values: FloatArray | None = None  # (6, M)
+    # (27, M): rows 0-20 the block values (h_values), rows 21-26 the gradient
+    # values (g_values), one buffer so that both are summed in one bincount.
+    values: FloatArray | None = None
+    h_values: FloatArray | None = None  # (21, M) view, rows in _VALUE_ROW_ORDER
+    g_values: FloatArray | None = None  # (6, M) view
 
     def ensure_gradient(self) -> None:
         """Compute ``g_values`` if not done yet."""
         if self.g_values is None:
             assert self.partials is not None
-            self.g_values = _gradient_values(self.partials)
+            m = self.factor_chi2.shape[0]
+            self.values = np.empty((_N_BLOCK_VALUES + 6, m))
+            self.g_values = self.values[_N_BLOCK_VALUES:]
+            _gradient_values(self.partials, out=self.g_values)
 
     def ensure_blocks(self) -> None:
         """Compute ``g_values`` and ``h_values`` if not done yet."""
         self.ensure_gradient()
         if self.h_values is None:
-            assert self.partials is not None
-            self.h_values = _hessian_values(self.partials)
+            assert self.partials is not None and self.values is not None
+            self.h_values = self.values[:_N_BLOCK_VALUES]
+            _hessian_values(self.partials, out=self.h_values)
             self.partials = None
 
 
@@ -713,7 +726,7 @@ def _column2_terms(partials: dict) -> tuple[FloatArray, FloatArray]:
     return partials["ab"]
 
 
-def _gradient_values(partials: dict) -> FloatArray:
+def _gradient_values(partials: dict, out: FloatArray | None = None) -> FloatArray:
     """``(6, M)`` per-factor ``J^T Omega e``: pose i rows 0-2, pose j rows 3-5.
 
     With ``phi = theta_i + theta_z``, ``R = R(phi)``: ``Jj = blockdiag(R^T, 1)``
@@ -726,7 +739,7 @@ def _gradient_values(partials: dict) -> FloatArray:
     if weights is not None:
         v = v * weights
     v0, v1, v2 = v
-    g = np.empty((6, c.shape[0]))
+    g = np.empty((6, c.shape[0])) if out is None else out
     np.multiply(c, v0, out=g[3])
     g[3] -= s * v1
     np.multiply(s, v0, out=g[4])
@@ -739,7 +752,7 @@ def _gradient_values(partials: dict) -> FloatArray:
     return g
 
 
-def _hessian_values(partials: dict) -> FloatArray:
+def _hessian_values(partials: dict, out: FloatArray | None = None) -> FloatArray:
     """``(21, M)`` per-factor ``J^T Omega J`` values, rows in ``_VALUE_ROW_ORDER``.
 
     With the Jacobians of :func:`_gradient_values`: ``Hjj = W = Jj^T Omega Jj``,
@@ -757,7 +770,7 @@ def _hessian_values(partials: dict) -> FloatArray:
         omega = omega * weights
     o00, o01, o02, o11, o12, o22 = omega
     cc, ss, cs = c * c, s * s, c * s
-    h = np.empty((_N_BLOCK_VALUES, c.shape[0]))
+    h = np.empty((_N_BLOCK_VALUES, c.shape[0])) if out is None else out
     cs2_o01 = 2.0 * cs
     cs2_o01 *= o01
     # Hjj = W, lower: 00, 10, 11, 20, 21, 22.
@@ -891,6 +904,13 @@ class Solver:
         # iteration 0.60-0.65 vs 0.58-0.61 ms), and its setup costs 0.6 ms.
         data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
         return data[: st.nnz]
+
+    @staticmethod
+    def _assemble_both(st: _Structure, lin: _Linearization) -> tuple[FloatArray, FloatArray]:
+        """CSC data of ``H`` and the gradient in one ``np.bincount`` (same bits as two)."""
+        assert lin.values is not None and lin.h_values is not None
+        both = np.bincount(st.hg_scatter, weights=lin.values.ravel(), minlength=st.nnz + st.n + 1)
+        return both[: st.nnz], both[st.nnz : st.nnz + st.n]
 
     def _load(self, st: _Structure, data: FloatArray, lam: float) -> None:
         """Refill the factorization's values with ``H + lam * D``.
@@ -1055,13 +1075,14 @@ class Solver:
         chord_ready, last_rel_decrease, chord_steps = False, np.inf, 0
         while reason == "max_iterations" and iterations < opts.max_iterations:
             iterations += 1
-            self._products_timed(lin, timers, blocks=False)
-            start = time.perf_counter()
-            grad = self._assemble_gradient(st, lin)
-            timers.assemble += time.perf_counter() - start
+            grad = None
             if chord_ready and last_rel_decrease < opts.chord_rel_decrease:
                 chord_ready = False  # at most one chord step per factorization
                 # A chord step needs the gradient only; H follows if it fails.
+                self._products_timed(lin, timers, blocks=False)
+                start = time.perf_counter()
+                grad = self._assemble_gradient(st, lin)
+                timers.assemble += time.perf_counter() - start
                 outcome = self._try_chord_step(st, meas, poses_ext, lin, grad, timers)
                 if outcome is not None:
                     poses_ext, lin, last_rel_decrease, reason = outcome
@@ -1069,7 +1090,10 @@ class Solver:
                     continue
             self._products_timed(lin, timers, blocks=True)
             start = time.perf_counter()
-            data = self._assemble_hessian(st, lin)
+            if grad is None:
+                data, grad = self._assemble_both(st, lin)
+            else:
+                data = self._assemble_hessian(st, lin)
             timers.assemble += time.perf_counter() - start
             while True:  # one outer iteration: retry with more damping until accepted
                 lam_used = damping.lam
