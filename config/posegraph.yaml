@@ -117,3 +117,5 @@ posegraph_node:
     autosave_period_sec: 0.0
     # at most one warning per reason per this many seconds
     log_throttle_sec: 5.0
+    # the node sets Python's thread switch interval to this at start-up, so odometry callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's
+    gil_switch_interval_sec: 0.0005

@@ -313,6 +313,16 @@ class Config:
         5.0, "at most one warning per reason per this many seconds", min=0.0, max=_BIG
     )
 
+    # ------------------------------------------------------------------ process
+    gil_switch_interval_sec: float = _param(
+        0.0005,
+        "the node sets Python's thread switch interval to this at start-up, so odometry "
+        "callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's",
+        min=0.0,
+        max=0.1,
+        read_only=True,
+    )
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             # Direct construction may pass an int for a float field: store the float.

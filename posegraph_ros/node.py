@@ -82,6 +82,7 @@ class PoseGraphNode(Node):
         declare_config_parameters(self)
         self._config = config_from_node(self)
         self.add_post_set_parameters_callback(self._on_parameters_set)
+        self._apply_switch_interval()
 
         self._backend = Backend(self._config, logger=self.get_logger())
         self._paused = False
@@ -317,6 +318,24 @@ class PoseGraphNode(Node):
         self._publish_estimate(time.monotonic())
         self._outputs.publish_markers(self._backend, now_ns)
         self._publish_diagnostics()
+
+    def _apply_switch_interval(self) -> None:
+        """Set Python's thread switch interval (``gil_switch_interval_sec``; 0: leave it).
+
+        The solve runs in one executor thread and the DDS callbacks in others,
+        all in one interpreter. With Python's default 5 ms a callback can wait
+        that long for the interpreter each time the solve thread has it:
+        measured in ``bench_node`` (paced 5,000 msg/s while a 5,000-pose graph
+        is solved every second), 743-1,197 msg/s ingested and 2-3.5 s solves
+        at 5 ms, against 4,961-4,987 msg/s and 56-71 ms solves at 0.5 ms.
+        Interpreter-wide: it also applies to anything else in the process.
+        """
+        interval = self._config.gil_switch_interval_sec
+        if interval > 0.0 and sys.getswitchinterval() != interval:
+            self.get_logger().info(
+                f"thread switch interval {sys.getswitchinterval() * 1e3:g} -> {interval * 1e3:g} ms"
+            )
+            sys.setswitchinterval(interval)
 
     def diagnostics(self) -> dict[str, Any]:
         """Back-end diagnostics (every input check and its counters are there) plus node state."""

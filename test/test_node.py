@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -531,3 +532,14 @@ def test_tf_carries_map_to_odom(env) -> None:
     assert tf.header.frame_id == "map"
     # No loop closure yet: map and odom coincide.
     assert abs(transform.transform.translation.x) < 1e-9 and abs(tf.transform.rotation.z) < 1e-9
+
+
+@pytest.mark.parametrize(("param", "expected"), [(0.002, 0.002), (0.0, 0.007)])
+def test_thread_switch_interval_follows_the_parameter(env, param, expected) -> None:
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(0.007)  # a recognizable "Python's own" value
+    try:
+        make_node(env, gil_switch_interval_sec=param)
+        assert sys.getswitchinterval() == pytest.approx(expected, rel=1e-9)
+    finally:
+        sys.setswitchinterval(previous)
