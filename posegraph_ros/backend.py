@@ -79,6 +79,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+# Solver stop reasons after which the returned estimate is the optimum (to tolerance).
+_CONVERGED_REASONS = ("rel_chi2", "step", "zero_chi2")
 
 
 class Backend:
@@ -105,6 +107,7 @@ class Backend:
         # Lifetime counters survive reset(): they describe the process, not the graph.
         self._ledger = Ledger(self._log, config.log_throttle_sec)
         self._solve_count = 0
+        self._skipped_solves = 0
         self._solve_failures = 0
         self._resets = 0
         self._last_clock_ns: int | None = None
@@ -119,6 +122,10 @@ class Backend:
         self._inputs = StampedInputs(cfg, self._trajectory, self._ledger, self._touch_structure)
         self._structure_rev = 0
         self._solved_rev = 0
+        # Structure changes other than appending a keyframe to the chain; the
+        # estimate is the optimum while _settled_rev equals it (see optimize).
+        self._non_extension_rev = 0
+        self._settled_rev = -1
         self._version = 0
         self._last_solve: SolveRecord | None = None
         self._next_due_ns: int | None = None
@@ -137,6 +144,7 @@ class Backend:
             self._ledger.throttle_sec = config.log_throttle_sec
             self._trajectory.set_config(config)
             self._inputs.config = config
+            self._non_extension_rev += 1  # the optimum may differ under new parameters
             if self._own_solver:
                 self._solver = None  # rebuilt with the new options at the next solve
 
@@ -186,9 +194,29 @@ class Backend:
         return self._trajectory.graph
 
     # ============================================================ revisions
-    def _touch_structure(self) -> None:
+    def _touch_structure(self, extension: bool = False) -> None:
+        """Count a structure change; ``extension``: a keyframe appended to the chain."""
         self._structure_rev += 1
         self._version += 1
+        if not extension:
+            self._non_extension_rev += 1
+
+    @property
+    def skipped_solves(self) -> int:
+        """Timer solves skipped because the estimate was settled (lifetime count)."""
+        return self._skipped_solves
+
+    @property
+    def settled(self) -> bool:
+        """True when the estimate is known to be the optimum of the current graph.
+
+        After a converged, applied solve, appending keyframes to the chain
+        keeps it optimal: each new pose is its predecessor's estimate composed
+        with the odometry of its new factor, so that factor's residual is zero
+        and nothing else changes. Any other change (a closure, a prior, an
+        inserted pose, new parameters, a reset or load) unsettles it.
+        """
+        return self._settled_rev == self._non_extension_rev
 
     # ============================================================ odometry
     def add_odometry(
@@ -423,15 +451,18 @@ class Backend:
             self._solver = build_solver(self._config)
         return self._solver
 
-    def optimize(self) -> Any | None:
+    def optimize(self, skip_if_settled: bool = False) -> Any | None:
         """Solve now if anything changed; apply the result when it is sound.
 
         Takes a snapshot under the lock, solves outside it (ingestion goes on),
         then applies: poses of the snapshot get the optimized values, poses
         added meanwhile are placed by composing their odometry onto their
         optimized predecessor. A failed, non-finite or chi2-raising result
-        keeps the previous estimate. Returns None when nothing changed or a
-        solve is already running, else the solver's SolveResult.
+        keeps the previous estimate. With ``skip_if_settled`` (the timer's
+        solves), a graph that only grew along the chain since a converged solve
+        is not re-solved (:attr:`settled`: its estimate is already the optimum);
+        ``skipped_solves`` counts those. Returns None when nothing changed, the
+        solve was skipped or one is already running, else the SolveResult.
         """
         if not self._solve_lock.acquire(blocking=False):
             return None
@@ -439,8 +470,13 @@ class Backend:
             with self._lock:
                 if not self.changed or not self._graph.num_poses:
                     return None
+                if skip_if_settled and self.settled:
+                    self._solved_rev = self._structure_rev
+                    self._skipped_solves += 1
+                    return None
                 snapshot = self._graph.copy()
                 generation, revision = self._generation, self._structure_rev
+                non_extension_rev = self._non_extension_rev
                 tail = self._trajectory.chain.tail_index
                 self._solved_rev = revision
                 self._inputs.loop_since_solve = False
@@ -452,6 +488,10 @@ class Backend:
             with self._lock:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem, time_s)
+                    converged = getattr(result, "reason", "") in _CONVERGED_REASONS
+                    if not problem and converged:
+                        # Settled unless something other than chain growth came in meanwhile.
+                        self._settled_rev = non_extension_rev
                     # Keyframes added during the solve keep their propagated covariance.
                     if tail_cov is not None:
                         self._trajectory.adopt_tail_marginal(tail, tail_cov)
@@ -494,7 +534,7 @@ class Backend:
             self._inputs.last_tick_ns = now_ns
             self._inputs.expire()
         self.maybe_autosave(now_ns)
-        return self.optimize() if due else None
+        return self.optimize(skip_if_settled=True) if due else None
 
     def maybe_autosave(self, now_ns: int) -> bool:
         """Save to ``save_path`` when ``autosave_period_sec`` passed; True when it saved."""
@@ -612,6 +652,7 @@ class Backend:
                 "loop_queue_capacity": self._config.loop_queue_size,
                 "latest_stamp_ns": trajectory.latest_stamp_ns or 0,
                 "solves": self._solve_count,
+                "skipped_solves": self._skipped_solves,
                 "solve_failures": self._solve_failures,
                 "resets": self._resets,
                 "changed": self.changed,

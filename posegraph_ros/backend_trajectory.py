@@ -43,12 +43,13 @@ class Trajectory:
         latest_stamp_ns: stamp of the newest accepted odometry, None before any.
     """
 
-    def __init__(self, config: Config, on_structure_change: Callable[[], None]) -> None:
+    def __init__(self, config: Config, on_structure_change: Callable[..., None]) -> None:
         """Create an empty trajectory.
 
         Args:
             config: parameters (replace with :meth:`set_config`).
-            on_structure_change: called once per pose or factor change it makes.
+            on_structure_change: called once per pose or factor change it makes,
+                with ``extension=True`` for a keyframe appended to the chain.
         """
         self.config = config
         self._touch = on_structure_change
@@ -193,7 +194,9 @@ class Trajectory:
         )
         self.chain.append(stamp, index, factor)
         self._tail_cov = kf.compound_covariance(tail_map, self._tail_cov, z, cov)
-        self._touch()
+        # Placed at the tail's estimate composed with z: a zero residual, so an
+        # optimal estimate stays optimal (Backend.settled).
+        self._touch(extension=True)
         return index
 
     # ====================================================== stamp lookup

@@ -213,9 +213,9 @@ class Recorder:
             self.closures.append((arrived, bool(status.accepted or status.queued)))
             return status
 
-        def recorded_optimize() -> Any:
+        def recorded_optimize(*args: Any, **kwargs: Any) -> Any:
             start = time.monotonic()
-            result = optimize()
+            result = optimize(*args, **kwargs)
             if result is not None:
                 self.solves.append((start, time.monotonic(), float(result.time_s)))
             return result

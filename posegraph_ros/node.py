@@ -280,10 +280,16 @@ class PoseGraphNode(Node):
             self._publish_estimate(time.monotonic())
 
     # ========================================================= optimization
-    def _solve_and_publish(self) -> Any:
-        """One back-end solve (None when nothing changed), then every output."""
-        result = self._backend.optimize()
-        if result is not None:
+    def _solve_and_publish(self, skip_if_settled: bool = False) -> Any:
+        """One back-end solve (None when nothing changed), then every output.
+
+        ``skip_if_settled`` (the timer): a graph that only grew along the chain
+        since a converged solve is not re-solved, but its outputs (markers
+        included) go out as after a solve.
+        """
+        skipped = self._backend.skipped_solves
+        result = self._backend.optimize(skip_if_settled=skip_if_settled)
+        if result is not None or self._backend.skipped_solves != skipped:
             self._publish_all()
         return result
 
@@ -295,7 +301,7 @@ class PoseGraphNode(Node):
         if stamp_now_ns is not None and self._backend.expire_queue(stamp_now_ns):
             self._outputs.publish_loop_events(self._backend.pop_loop_events())
         if not self._paused:
-            self._solve_and_publish()
+            self._solve_and_publish(skip_if_settled=True)
         self._backend.maybe_autosave(now_ns)
         self._publish_diagnostics()
 

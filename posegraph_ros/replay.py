@@ -346,8 +346,11 @@ class _Replayer:
             if self._out is not None:
                 self._out.write_empty_path(t)
         fires = self._timer.fires(t)
+        skipped = self.backend.skipped_solves
         if self.backend.tick(t) is not None:
             self._after_solve("timer", t)
+        elif self.backend.skipped_solves != skipped:
+            self._publish_outputs(t)  # settled: the node publishes as after a solve
         if fires and self._out is not None:
             self._out.write_diagnostics(self._diagnostics(), t)
 
@@ -375,6 +378,10 @@ class _Replayer:
 
     def _after_solve(self, trigger: str, t: int) -> None:
         self._record_solve(trigger, t)
+        self._publish_outputs(t)
+
+    def _publish_outputs(self, t: int) -> None:
+        """What the node publishes after a solve: events, estimate, markers, diagnostics."""
         if self._out is not None:
             self._write_events(t)
             self._publish_estimate(t)

@@ -111,6 +111,8 @@ def _solve_report(result: ReplayResult) -> dict[str, Any]:
         by_trigger[s.trigger] = by_trigger.get(s.trigger, 0) + 1
     return {
         "count": len(entries),
+        # Timer solves not run because the estimate was settled (Backend.settled).
+        "skipped_settled": result.backend.skipped_solves,
         "last": _solve_dict(entries[-1]) if entries else None,
         "by_trigger": by_trigger,
         "not_applied": sum(1 for s in entries if not s.applied),

@@ -10,7 +10,7 @@ from posegraph_ros import se2
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.solver import Solver, SolverOptions, chi2
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp (ns)
 DT = 100_000_000  # 10 Hz odometry
@@ -791,3 +791,62 @@ def test_diagnostics_report_buffer_and_queue_caps_beside_their_lengths():
     assert (d["odom_buffer_capacity"], d["loop_queue_capacity"]) == (37, 11)
     assert 0 < d["odom_buffer"] <= d["odom_buffer_capacity"]
     assert d["loop_queue"] <= d["loop_queue_capacity"]
+
+
+# ------------------------------------------------------- settled estimate
+def _settled_after_loops(**overrides) -> tuple[Backend, np.ndarray]:
+    """A square with two closures, solved to convergence: the estimate is settled."""
+    b, poses = loop_backend(**overrides)
+    result = b.optimize()
+    assert result.success and result.reason in ("rel_chi2", "step") and b.settled
+    return b, poses
+
+
+def test_timer_skips_the_solve_when_the_graph_only_grew_along_the_chain():
+    b, _ = _settled_after_loops(optimize_period_sec=1.0)
+    solved = b.graph_snapshot()
+    feed(b, square_odometry(120)[80:], first=80)
+    assert b.changed and b.settled
+    b.tick(stamp(200))  # the first tick starts the period
+    assert b.tick(stamp(200) + 2_000_000_000) is None  # due, but settled
+    assert b.skipped_solves == 1 and not b.changed and b.diagnostics()["skipped_solves"] == 1
+    grown = b.graph_snapshot()
+    n = solved.num_poses
+    # The solved poses are untouched and the new factors add nothing to chi2 ...
+    np.testing.assert_array_equal(grown.poses_xyt[:n], solved.poses_xyt)
+    assert chi2(grown) == pytest.approx(chi2(solved), rel=1e-12, abs=1e-12)
+    # ... so a solve from there (the back end's tolerance) has nothing left to do.
+    again = Solver(SolverOptions(rel_chi2_tol=1e-10)).solve(grown)
+    assert again.final_chi2 == pytest.approx(again.initial_chi2, rel=1e-9)
+    np.testing.assert_allclose(again.poses_xyt, grown.poses_xyt, atol=1e-6)
+
+
+@pytest.mark.parametrize("change", ["loop", "prior", "inserted_pose", "config"])
+def test_any_other_change_unsettles_and_the_timer_solves(change):
+    b, _ = _settled_after_loops(optimize_period_sec=1.0)
+    feed(b, square_odometry(100)[80:], first=80)
+    if change == "loop":
+        assert b.add_loop_closure(stamp(40), stamp(99), np.zeros(3)).accepted
+    elif change == "prior":
+        assert b.add_pose_prior(stamp(90), np.array([1.0, 2.0, 0.1]), np.eye(3) * 1e-2).accepted
+    elif change == "inserted_pose":
+        # Between two keyframes: a new pose splits an odometry factor.
+        assert b.add_loop_closure(stamp(3.5), stamp(97.5), np.zeros(3)).accepted
+    else:
+        b.update_config(b.config.replace(robust_kernel="cauchy"))
+    assert not b.settled
+    b.tick(stamp(200))
+    assert b.tick(stamp(200) + 2_000_000_000) is not None
+    assert b.skipped_solves == 0
+
+
+def test_unconverged_solve_does_not_settle():
+    b, _ = loop_backend(max_iterations=1)
+    result = b.optimize()
+    assert result.reason == "max_iterations" and not b.settled
+
+
+def test_explicit_optimize_always_solves():
+    b, _ = _settled_after_loops()
+    feed(b, square_odometry(100)[80:], first=80)
+    assert b.settled and b.optimize() is not None and b.skipped_solves == 0

@@ -50,9 +50,9 @@ class Timeline:
         self.ingest_times.append(time.monotonic())
         return self._add(*args, **kwargs)
 
-    def optimize(self):
+    def optimize(self, *args, **kwargs):
         start = time.monotonic()
-        result = self._optimize()
+        result = self._optimize(*args, **kwargs)
         if result is not None:
             with self._lock:
                 self.solves.append((start, time.monotonic()))

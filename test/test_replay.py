@@ -322,7 +322,9 @@ def test_output_bag_is_readable_by_anyreader_and_mcap_ros2(turtlebot):
         by_topic.setdefault(topic, []).append(msg)
     assert len(by_topic[ACCEPTED_TOPIC]) == 53
     assert REJECTED_TOPIC not in by_topic
-    assert len(by_topic[MARKERS_TOPIC]) == report["solves"]["count"]
+    # Markers after every solve and every skipped (settled) timer solve, as the node.
+    solves = report["solves"]
+    assert len(by_topic[MARKERS_TOPIC]) == solves["count"] + solves["skipped_settled"]
     assert report["output_bag_messages"][PATH_TOPIC] == path_count
 
     # The last Path is the keyframes at their final estimate plus the latest pose.
@@ -363,7 +365,10 @@ def test_live_publish_period_zero_publishes_only_after_solves(tmp_path):
         BAGS / "turtlebot", tmp_path, "--duration", "30", "--live-publish-period", "0", "--no-plot"
     )
     counts = report["output_bag_messages"]
-    assert counts[PATH_TOPIC] == report["solves"]["count"] > 0
+    # After every solve, and after every timer solve skipped as settled (the node does the same).
+    solves = report["solves"]
+    assert counts[PATH_TOPIC] == solves["count"] + solves["skipped_settled"]
+    assert solves["count"] > 0
 
 
 @needs_bag("turtlebot")
