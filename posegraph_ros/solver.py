@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -1042,19 +1043,20 @@ class Solver:
     def _products_timed(lin: _Linearization, timers: _Timers, blocks: bool) -> None:
         """Gradient (and block) values of a linearization, counted as linearization."""
         if lin.g_values is None:
-            start = time.perf_counter()
-            lin.ensure_gradient()
-            elapsed = time.perf_counter() - start
-            timers.linearize += elapsed
-            timers.gradient += elapsed
+            timers.gradient += Solver._timed_linearization(lin.ensure_gradient, timers)
             timers.n_gradient += 1
         if blocks and lin.h_values is None:
-            start = time.perf_counter()
-            lin.ensure_blocks()
-            elapsed = time.perf_counter() - start
-            timers.linearize += elapsed
-            timers.blocks += elapsed
+            timers.blocks += Solver._timed_linearization(lin.ensure_blocks, timers)
             timers.n_blocks += 1
+
+    @staticmethod
+    def _timed_linearization(compute: Callable[[], None], timers: _Timers) -> float:
+        """Run ``compute``, add its wall time to the linearization total and return it."""
+        start = time.perf_counter()
+        compute()
+        elapsed = time.perf_counter() - start
+        timers.linearize += elapsed
+        return elapsed
 
     def _iterate(
         self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers

@@ -306,7 +306,7 @@ def test_disconnected_graph_raises_quickly():
 
 
 def _overshooting_graph() -> PoseGraph:
-    """Pose 1 between two fixed poses, heading -2.5 rad off (see below)."""
+    """Pose 1 between two fixed poses, heading -2.5 rad off (see the LM test below)."""
     truth = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     graph = PoseGraph()
     graph.add_poses([[0.0, 0.0, 0.0], [5.0, 0.0, -2.5], [10.0, 0.0, 0.0]])
@@ -362,11 +362,7 @@ def test_lm_rejects_a_chi2_raising_step():
     # 1 -> 2 factor, so the linearization is poor and the undamped
     # Gauss-Newton step overshoots.
     truth = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    graph = PoseGraph()
-    graph.add_poses([[0.0, 0.0, 0.0], [5.0, 0.0, -2.5], [10.0, 0.0, 0.0]])
-    info = np.array([np.diag([1.0, 1.0, 100.0]), np.diag([100.0, 100.0, 100.0])])
-    graph.add_factors([0, 1], [1, 2], se2.between(truth[:2], truth[1:]), info)
-    graph.set_fixed([0, 2])
+    graph = _overshooting_graph()
     # Precondition, computed without the solver: the pure GN step raises chi2.
     h, g = _numeric_normal_equations(graph, np.array([1]))
     stepped = graph.poses_xyt.copy()
