@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 import sys
 import time
+import traceback
+from collections.abc import Callable
 from typing import Any
 
 import rclpy
@@ -86,6 +88,7 @@ class PoseGraphNode(Node):
 
         self._backend = Backend(self._config, logger=self.get_logger())
         self._paused = False
+        self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
         # (newest odometry stamp, node clock when it arrived), both ns.
         self._stamp_clock: tuple[int, int] | None = None
         self._last_live_publish = -math.inf
@@ -101,12 +104,12 @@ class PoseGraphNode(Node):
         # also runs while a simulated clock stands still.
         self._live_timer = self.create_timer(
             LIVE_PUBLISH_PERIOD_SEC,
-            self._on_live_timer,
+            self._guarded("live_timer", self._on_live_timer),
             callback_group=self._ingest_group,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
         self._solve_request = self.create_guard_condition(
-            self._on_solve_request, callback_group=self._solve_group
+            self._guarded("solve_request", self._on_solve_request), callback_group=self._solve_group
         )
         # Any backwards jump is reported; the back end applies its threshold.
         self._jump_handle = self.get_clock().create_jump_callback(
@@ -127,7 +130,7 @@ class PoseGraphNode(Node):
         self._odom_subscription = self.create_subscription(
             Odometry,
             cfg.odom_topic,
-            self._on_odometry,
+            self._guarded("odometry", self._on_odometry),
             QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
             callback_group=self._ingest_group,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
@@ -139,36 +142,48 @@ class PoseGraphNode(Node):
         self.create_subscription(
             Odometry,
             cfg.loop_closure_topic,
-            self._on_loop_closure,
+            self._guarded("loop_closure", self._on_loop_closure),
             stamped_qos,
             callback_group=self._ingest_group,
         )
         self.create_subscription(
             PoseWithCovarianceStamped,
             cfg.pose_prior_topic,
-            self._on_pose_prior,
+            self._guarded("pose_prior", self._on_pose_prior),
             stamped_qos,
             callback_group=self._ingest_group,
         )
 
     def _create_services(self) -> None:
         self.create_service(
-            Trigger, "~/optimize", self._on_optimize_service, callback_group=self._solve_group
+            Trigger,
+            "~/optimize",
+            self._guarded_service("optimize", self._on_optimize_service),
+            callback_group=self._solve_group,
         )
         self.create_service(
-            Trigger, "~/reset", self._on_reset_service, callback_group=self._ingest_group
+            Trigger,
+            "~/reset",
+            self._guarded_service("reset", self._on_reset_service),
+            callback_group=self._ingest_group,
         )
         self.create_service(
-            SetBool, "~/pause", self._on_pause_service, callback_group=self._ingest_group
+            SetBool,
+            "~/pause",
+            self._guarded_service("pause", self._on_pause_service),
+            callback_group=self._ingest_group,
         )
         self.create_service(
-            Trigger, "~/save_graph", self._on_save_service, callback_group=self._ingest_group
+            Trigger,
+            "~/save_graph",
+            self._guarded_service("save_graph", self._on_save_service),
+            callback_group=self._ingest_group,
         )
 
     def _create_optimize_timer(self) -> Any:
         return self.create_timer(
             self._config.optimize_period_sec,
-            self._on_optimize_timer,
+            self._guarded("optimize_timer", self._on_optimize_timer),
             callback_group=self._solve_group,
         )
 
@@ -181,6 +196,49 @@ class PoseGraphNode(Node):
     def paused(self) -> bool:
         """True while automatic optimization is paused (``~/pause``)."""
         return self._paused
+
+    # ======================================================= callback guard
+    def _guarded(self, name: str, callback: Callable[..., Any]) -> Callable[..., Any]:
+        """``callback`` such that an exception in it is logged and counted, not raised.
+
+        An exception escaping a callback ends the executor's spin, and with it
+        the node. A bug met by one message or one solve must not stop the
+        ingestion of the next: it is logged with its traceback (throttled per
+        callback), counted in ``callback_errors`` on ``/diagnostics``, and the
+        node goes on.
+        """
+
+        def run(*args: Any) -> Any:
+            try:
+                return callback(*args)
+            except Exception:  # see the docstring: nothing may stop the node
+                self._note_callback_error(name)
+                return None
+
+        return run
+
+    def _guarded_service(self, name: str, callback: Callable[..., Any]) -> Callable[..., Any]:
+        """As :meth:`_guarded` for a service: the caller gets ``success=False`` and the error."""
+
+        def run(request: Any, response: Any) -> Any:
+            try:
+                return callback(request, response)
+            except Exception as exc:  # as _guarded
+                self._note_callback_error(name)
+                response.success = False
+                if hasattr(response, "message"):
+                    response.message = f"{name} failed: {exc!r}"
+                return response
+
+        return run
+
+    def _note_callback_error(self, name: str) -> None:
+        self._callback_errors[name] = self._callback_errors.get(name, 0) + 1
+        self.get_logger().error(
+            f"{name} callback failed ({self._callback_errors[name]} so far), node continues:\n"
+            f"{traceback.format_exc()}",
+            throttle_duration_sec=max(self._config.log_throttle_sec, 1e-3),
+        )
 
     # ========================================================== parameters
     def _on_set_parameters(self, params: list[Parameter]) -> Any:
@@ -347,6 +405,7 @@ class PoseGraphNode(Node):
         """Back-end diagnostics (every input check and its counters are there) plus node state."""
         values = self._backend.diagnostics()
         values["paused"] = self._paused
+        values["callback_errors"] = dict(self._callback_errors)
         return values
 
     def _publish_diagnostics(self) -> None:

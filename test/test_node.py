@@ -543,3 +543,40 @@ def test_thread_switch_interval_follows_the_parameter(env, param, expected) -> N
         assert sys.getswitchinterval() == pytest.approx(expected, rel=1e-9)
     finally:
         sys.setswitchinterval(previous)
+
+
+def test_a_failing_callback_is_logged_and_counted_and_the_node_goes_on(env, monkeypatch) -> None:
+    node = make_node(env, min_translation_m=0.0, min_rotation_rad=0.0)
+    driver = Driver(env)
+    stamps, _, odom = square_run(12)
+    real = node.backend.add_odometry_cdr
+    calls = {"n": 0}
+
+    def fail_on_the_third(data):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("injected fault")
+        return real(data)
+
+    monkeypatch.setattr(node.backend, "add_odometry_cdr", fail_on_the_third)
+    for k in range(12):  # one at a time: each message is its own callback
+        driver.send_odometry(stamps[k : k + 1], odom[k : k + 1])
+        assert env.spin_until(lambda k=k: calls["n"] >= k + 1), f"message {k} not delivered"
+    assert node.diagnostics()["callback_errors"] == {"odometry": 1}
+    # Everything but the faulty message went in, and the services still answer.
+    assert node.backend.diagnostics()["received"]["odometry"] == 11
+    assert driver.trigger("optimize").success
+
+
+def test_a_failing_service_answers_with_the_error(env, monkeypatch) -> None:
+    node = make_node(env)
+    driver = Driver(env)
+
+    def broken_reset():
+        raise RuntimeError("injected fault")
+
+    monkeypatch.setattr(node.backend, "reset", broken_reset)
+    response = driver.trigger("reset")
+    assert not response.success and "injected fault" in response.message
+    assert node.diagnostics()["callback_errors"] == {"reset": 1}
+    assert driver.trigger("optimize").success  # still serving
