@@ -89,6 +89,8 @@ posegraph_node:
     optimize_period_sec: 1.0
     # solver iteration cap per solve
     max_iterations: 50
+    # wall-time budget of one solve, checked between iterations; the next solve goes on from where it stopped (s); 0 = none (a budget that triggers makes replays timing-dependent)
+    max_solve_time_sec: 0.0
     # solver stops when a step lowers chi2 by less than this fraction (tight: the online estimate equals the batch optimum)
     solver_rel_chi2_tol: 1.0e-10
     # solver stops when the step norm is below this

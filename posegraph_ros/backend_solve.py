@@ -54,6 +54,7 @@ def build_solver(cfg: Config) -> Any:
     return Solver(
         SolverOptions(
             max_iterations=cfg.max_iterations,
+            max_time_s=cfg.max_solve_time_sec,
             rel_chi2_tol=cfg.solver_rel_chi2_tol,
             step_tol=cfg.solver_step_tol,
             robust_kernel=cfg.robust_kernel,

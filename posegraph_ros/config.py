@@ -252,6 +252,14 @@ class Config:
         1.0, "period of the optimize timer (s)", min=0.001, max=_BIG
     )
     max_iterations: int = _param(50, "solver iteration cap per solve", min=1, max=100000)
+    max_solve_time_sec: float = _param(
+        0.0,
+        "wall-time budget of one solve, checked between iterations; the next solve goes on "
+        "from where it stopped (s); 0 = none (a budget that triggers makes replays "
+        "timing-dependent)",
+        min=0.0,
+        max=_BIG,
+    )
     solver_rel_chi2_tol: float = _param(
         1e-10,
         "solver stops when a step lowers chi2 by less than this fraction "

@@ -102,7 +102,7 @@ def graph_from_dict(d: dict[str, Any]) -> PoseGraph:
         info = np.asarray(d["factor_info"], dtype=np.float64).reshape(-1, 3, 3)
         kind = np.asarray(d["factor_kind"], dtype=np.int8).reshape(-1)
         fixed = np.asarray(d.get("fixed", []), dtype=np.int64).reshape(-1)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:  # e.g. a stamp past int64
         raise PersistenceError(f"graph record is malformed: {exc}") from exc
     if len(stamps) != len(poses) or not (len(fi) == len(fj) == len(z) == len(info) == len(kind)):
         raise PersistenceError("graph record has inconsistent array lengths")

@@ -85,6 +85,9 @@ class SolverOptions:
             triangular solve instead of a factorization; with quadratic
             convergence it is usually the final, confirming step).
         chord_rel_decrease: threshold for the chord step.
+        max_time_s: wall-time budget of one solve, checked after each outer
+            iteration (at least one runs); 0 = none. A solve stopped by it
+            returns reason ``time_limit`` with the last accepted poses.
         backtrack_factor: a rejected undamped (Gauss-Newton) step is tried
             once more at this fraction of its length, in the same direction,
             before the damping is raised: one cost evaluation instead of a
@@ -108,6 +111,7 @@ class SolverOptions:
     reuse_factorization: bool = True
     chord_rel_decrease: float = 1e-2
     backtrack_factor: float = 0.5
+    max_time_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.robust_kernel not in ROBUST_KERNELS:
@@ -120,6 +124,8 @@ class SolverOptions:
             raise ValueError("initial_lambda must be > 0 and lambda_factor > 1")
         if not 0.0 <= self.backtrack_factor < 1.0:
             raise ValueError("backtrack_factor must be in [0, 1)")
+        if not self.max_time_s >= 0.0:
+            raise ValueError("max_time_s must be >= 0")
 
 
 @dataclass
@@ -132,8 +138,8 @@ class SolveResult:
         initial_chi2: cost at the start (robust-weighted if a kernel is set).
         final_chi2: cost at the returned poses.
         reason: why it stopped: ``rel_chi2``, ``step``, ``max_iterations``,
-            ``max_lambda``, ``zero_chi2``, ``no_factors``, ``no_free_poses``
-            or ``error: ...``.
+            ``time_limit``, ``max_lambda``, ``zero_chi2``, ``no_factors``,
+            ``no_free_poses`` or ``error: ...``.
         success: False only for ``error: ...`` (poses are then the last
             accepted ones).
         time_linearize_s: residuals, Jacobians and block products.
@@ -1023,7 +1029,9 @@ class Solver:
         poses_ext = np.empty((n_poses + 1, 3))  # the poses, then the world row
         poses_ext[:n_poses] = initial
         poses_ext[n_poses] = 0.0
-        result = self._iterate(st, meas, poses_ext, timers)
+        budget = self.options.max_time_s
+        deadline = t_start + budget if budget > 0.0 else math.inf
+        result = self._iterate(st, meas, poses_ext, timers, deadline)
         result.time_s = time.perf_counter() - t_start
         return result
 
@@ -1059,9 +1067,18 @@ class Solver:
         return elapsed
 
     def _iterate(
-        self, st: _Structure, meas: _Measurements, poses_ext: FloatArray, timers: _Timers
+        self,
+        st: _Structure,
+        meas: _Measurements,
+        poses_ext: FloatArray,
+        timers: _Timers,
+        deadline: float = math.inf,
     ) -> SolveResult:
-        """The GN/LM loop from ``poses_ext`` (``(N + 1, 3)``, left unchanged)."""
+        """The GN/LM loop from ``poses_ext`` (``(N + 1, 3)``, left unchanged).
+
+        ``deadline``: ``time.perf_counter()`` value after which no new outer
+        iteration starts (``SolverOptions.max_time_s``).
+        """
         opts = self.options
         start_poses = poses_ext
         lin = self._evaluate_timed(st, meas, poses_ext, timers)
@@ -1076,6 +1093,9 @@ class Solver:
         # reusable for one chord step once the iteration has nearly converged.
         chord_ready, last_rel_decrease, chord_steps = False, np.inf, 0
         while reason == "max_iterations" and iterations < opts.max_iterations:
+            if iterations and time.perf_counter() > deadline:
+                reason = "time_limit"
+                break
             iterations += 1
             grad = None
             if chord_ready and last_rel_decrease < opts.chord_rel_decrease:

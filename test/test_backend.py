@@ -850,3 +850,14 @@ def test_explicit_optimize_always_solves():
     b, _ = _settled_after_loops()
     feed(b, square_odometry(100)[80:], first=80)
     assert b.settled and b.optimize() is not None and b.skipped_solves == 0
+
+
+def test_time_limited_solve_is_applied_and_does_not_settle():
+    b, _ = loop_backend(max_solve_time_sec=1e-9)
+    first = b.optimize()
+    assert first.reason == "time_limit" and first.iterations == 1 and not b.settled
+    assert b.diagnostics()["last_solve"]["applied"]
+    # The estimate moved; more odometry then makes the timer solve again (not skipped).
+    feed(b, square_odometry(90)[80:], first=80)
+    b.tick(stamp(100))
+    assert b.tick(stamp(100) + 2_000_000_000) is not None and b.skipped_solves == 0

@@ -80,7 +80,9 @@ def test_load_path_parameter_resumes_and_bad_file_starts_clean(tmp_path):
     assert missing.num_poses == 0
 
 
-@pytest.mark.parametrize("damage", ["truncate", "garbage", "wrong_format", "inconsistent"])
+@pytest.mark.parametrize(
+    "damage", ["truncate", "garbage", "wrong_format", "inconsistent", "stamp_past_int64"]
+)
 def test_corrupted_save_raises_clear_error_and_keeps_state(tmp_path, damage):
     _, path = saved_backend(tmp_path)
     side = tmp_path / "run.g2o.json"
@@ -91,6 +93,10 @@ def test_corrupted_save_raises_clear_error_and_keeps_state(tmp_path, damage):
         side.write_bytes(os.urandom(200))
     elif damage == "wrong_format":
         side.write_text(json.dumps({"format": "something else"}))
+    elif damage == "stamp_past_int64":  # found by the fuzz test: an OverflowError escaped
+        record = json.loads(text)
+        record["graph"]["stamps_ns"][0] = 10 * 2**63
+        side.write_text(json.dumps(record))
     else:
         record = json.loads(text)
         record["chain_indices"] = record["chain_indices"][:-3]

@@ -666,3 +666,23 @@ def test_pose_marginal_is_none_before_a_solve_and_out_of_range():
     assert fresh.pose_marginal(graph.num_poses) is None
     assert fresh.pose_marginal(-1) is None
     assert fresh.pose_marginal(1) is not None
+
+
+def test_time_budget_stops_between_iterations_with_the_last_accepted_poses():
+    graph = g2o.read_graph(GRAPHS_DIR / "mit.g2o").graph
+    graph.set_fixed([0])
+    unlimited = Solver().solve(graph)
+    assert unlimited.iterations > 1
+    limited = Solver(SolverOptions(max_time_s=1e-9)).solve(graph)
+    # One iteration always runs; then the budget is spent.
+    assert limited.reason == "time_limit" and limited.success and limited.iterations == 1
+    assert limited.final_chi2 < limited.initial_chi2
+    assert limited.final_chi2 == pytest.approx(solver.chi2(graph, limited.poses_xyt), rel=1e-12)
+    # Going on from there continues the descent.
+    resumed = Solver().solve(graph, limited.poses_xyt)
+    assert resumed.final_chi2 < limited.final_chi2
+
+
+def test_negative_time_budget_is_refused():
+    with pytest.raises(ValueError, match="max_time_s"):
+        SolverOptions(max_time_s=-1.0)
