@@ -342,9 +342,8 @@ class _Structure:
     block_of_pose: IntArray  # (N + 1,) block column of each pose, -1 if held (and the world row)
     n: int  # 3F unknowns
     nnz: int
-    h_scatter: IntArray  # (21 * M,) slot in the CSC data, nnz = dropped
-    g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped
-    # (27 * M,) both in one output: CSC data at 0..nnz-1, gradient at nnz..nnz+n-1,
+    g_scatter: IntArray  # (6 * M,) slot in the gradient, n = dropped (chord steps)
+    # (27 * M,) H and gradient values in one output: CSC data at 0..nnz-1, gradient at nnz..nnz+n-1,
     # nnz + n = dropped (the layout of _Linearization.values).
     hg_scatter: IntArray
     diag_pos: IntArray  # (n,) slots of the diagonal entries
@@ -485,7 +484,6 @@ def _build_structure(graph: PoseGraph, linear_solver: str) -> _Structure:
         free_index=_as_slice(free_rows),
         n=n,
         nnz=nnz,
-        h_scatter=h_scatter,
         g_scatter=g_scatter.ravel(),
         hg_scatter=np.concatenate(
             [np.where(h_scatter == nnz, nnz + n, h_scatter), g_scatter.ravel() + nnz]
@@ -894,7 +892,7 @@ class Solver:
     def _assemble(self, st: _Structure, lin: _Linearization) -> tuple[FloatArray, FloatArray]:
         """CSC data of H (lower) and the gradient from per-factor values."""
         lin.ensure_blocks()
-        return self._assemble_hessian(st, lin), self._assemble_gradient(st, lin)
+        return self._assemble_both(st, lin)
 
     @staticmethod
     def _assemble_gradient(st: _Structure, lin: _Linearization) -> FloatArray:
@@ -903,18 +901,15 @@ class Solver:
         return np.bincount(st.g_scatter, weights=lin.g_values.ravel(), minlength=st.n + 1)[: st.n]
 
     @staticmethod
-    def _assemble_hessian(st: _Structure, lin: _Linearization) -> FloatArray:
-        """``(nnz,)`` CSC data of the lower triangle of ``H`` from the block values."""
-        assert lin.h_values is not None
-        # np.bincount, not a 0/1 CSR product: the product is 2x faster on
-        # warm caches but not inside a fresh solve (measured again: MIT per
-        # iteration 0.60-0.65 vs 0.58-0.61 ms), and its setup costs 0.6 ms.
-        data = np.bincount(st.h_scatter, weights=lin.h_values.ravel(), minlength=st.nnz + 1)
-        return data[: st.nnz]
-
-    @staticmethod
     def _assemble_both(st: _Structure, lin: _Linearization) -> tuple[FloatArray, FloatArray]:
-        """CSC data of ``H`` and the gradient in one ``np.bincount`` (same bits as two)."""
+        """``(nnz,)`` CSC data of the lower triangle of ``H`` and the ``(n,)`` gradient.
+
+        One ``np.bincount`` over both value sets; each slot sums its values in
+        factor order, so the gradient has the same bits as from
+        :meth:`_assemble_gradient`. A bincount, not a 0/1 CSR product: the
+        product is 2x faster on warm caches but not inside a fresh solve (MIT
+        per iteration 0.60-0.65 vs 0.58-0.61 ms), and its setup costs 0.6 ms.
+        """
         assert lin.values is not None and lin.h_values is not None
         both = np.bincount(st.hg_scatter, weights=lin.values.ravel(), minlength=st.nnz + st.n + 1)
         return both[: st.nnz], both[st.nnz : st.nnz + st.n]
@@ -965,7 +960,7 @@ class Solver:
             return None
         if relinearize or not self._converged_undamped_factor:
             lin.ensure_blocks()
-            st.backend.set_values(self._assemble_hessian(st, lin))
+            st.backend.set_values(self._assemble_both(st, lin)[0])
             self._converged_undamped_factor = False
             try:
                 st.backend.factorize()
@@ -1097,7 +1092,6 @@ class Solver:
                 reason = "time_limit"
                 break
             iterations += 1
-            grad = None
             if chord_ready and last_rel_decrease < opts.chord_rel_decrease:
                 chord_ready = False  # at most one chord step per factorization
                 # A chord step needs the gradient only; H follows if it fails.
@@ -1112,10 +1106,7 @@ class Solver:
                     continue
             self._products_timed(lin, timers, blocks=True)
             start = time.perf_counter()
-            if grad is None:
-                data, grad = self._assemble_both(st, lin)
-            else:
-                data = self._assemble_hessian(st, lin)
+            data, grad = self._assemble_both(st, lin)
             timers.assemble += time.perf_counter() - start
             while True:  # one outer iteration: retry with more damping until accepted
                 lam_used = damping.lam
