@@ -56,6 +56,24 @@ EVERY_MESSAGE_A_KEYFRAME = {"min_translation_m": 0.0, "min_rotation_rad": 0.0}
 
 
 # ------------------------------------------------------------------ streams
+def spin_in_background(executor: MultiThreadedExecutor, name: str) -> threading.Thread:
+    """Spin ``executor`` in a new (started, non-daemon) thread until it is shut down.
+
+    The exception ``spin`` raises when the context is shut down under it ends
+    the thread quietly: the harness is tearing down then.
+    """
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except Exception:
+            pass
+
+    thread = threading.Thread(target=spin, name=name)
+    thread.start()
+    return thread
+
+
 def poll_until(predicate: Callable[[], bool], timeout_sec: float) -> bool:
     """Poll ``predicate`` every 5 ms until true or ``timeout_sec`` passed; its last value."""
     deadline = time.monotonic() + timeout_sec
@@ -163,14 +181,7 @@ class LiveNode:
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.driver)
-        self._thread = threading.Thread(target=self._spin, name="bench-spin")
-        self._thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:
-            pass
+        self._thread = spin_in_background(self.executor, "bench-spin")
 
     def wait_for(self, predicate: Callable[[], bool], timeout_sec: float) -> bool:
         """Poll ``predicate`` until true or timeout (the spinner thread does the work)."""

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,7 +42,7 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
-from posegraph_ros.bench_node import odometry_cdr_batch, poll_until
+from posegraph_ros.bench_node import odometry_cdr_batch, poll_until, spin_in_background
 from posegraph_ros.node import EXECUTOR_THREADS, PoseGraphNode, wait_for_callbacks
 
 FloatArray = NDArray[np.float64]
@@ -179,14 +178,7 @@ class SoakHarness:
         self.executor.add_node(self.driver)
         self._latest_path: bytes | None = None
         self.paths_received = 0
-        self._thread = threading.Thread(target=self._spin, name="soak-spin")
-        self._thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:
-            pass
+        self._thread = spin_in_background(self.executor, "soak-spin")
 
     def subscribe_path(self) -> None:
         """Keep only the newest Path (raw): holding every one would grow this process's RSS."""
