@@ -7,11 +7,14 @@ DEPS_STAMP := $(VENV)/.deps-installed
 
 .PHONY: install demo test lint bench clean
 
-$(DEPS_STAMP): requirements.txt constraints.txt
+# The generated interfaces (tf2_msgs, posegraph_msgs) are rebuilt when their definitions change.
+INTERFACES := $(wildcard posegraph_msgs/msg/*.msg posegraph_msgs/srv/*.srv tools/tf2_msgs/msg/*.msg)
+
+$(DEPS_STAMP): requirements.txt constraints.txt requirements-gen.txt tools/interface_hashes.json $(INTERFACES)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade "pip==26.3" "setuptools==79.0.1" "wheel==0.48.0"
 	$(PY) -m pip install --quiet -r requirements.txt -c constraints.txt
-	bash tools/gen_tf2_msgs.sh $(VENV)
+	bash tools/gen_interfaces.sh $(VENV)
 	touch $@
 
 # The package is installed non-editable (so share/ data lands) every time:
