@@ -23,6 +23,7 @@ from msg_adapters.conversions import (
     stamps_to_ns,
     yaw_to_quaternion,
 )
+from msg_adapters.definitions import LOOP_CLOSURE, register_posegraph_types
 from msg_adapters.inputs import (
     LoopClosure,
     OdometrySample,
@@ -34,6 +35,7 @@ from msg_adapters.inputs import (
     parse_stamp_id,
     pose_prior_from_msg,
 )
+from msg_adapters.loop_closure_msg import loop_closure_from_typed_msg, typed_loop_closure_msg
 from msg_adapters.marker_cdr import (
     encode_graph_markers_cdr,
     encode_pose_graph_markers_cdr,
@@ -58,6 +60,7 @@ from msg_adapters.outputs import (
 )
 
 __all__ = [
+    "LOOP_CLOSURE",
     "MARKER_ACCEPTED",
     "MARKER_ODOMETRY",
     "MARKER_POSES",
@@ -83,6 +86,7 @@ __all__ = [
     "fill_pose",
     "flatten_values",
     "loop_closure_from_msg",
+    "loop_closure_from_typed_msg",
     "loop_closure_to_msg",
     "make",
     "make_header",
@@ -101,9 +105,11 @@ __all__ = [
     "pose_with_covariance_arrays",
     "quaternion_to_rpy",
     "quaternion_to_yaw",
+    "register_posegraph_types",
     "segments_xy",
     "set_rosbags_typestore",
     "stamp_to_ns",
     "stamps_to_ns",
+    "typed_loop_closure_msg",
     "yaw_to_quaternion",
 ]

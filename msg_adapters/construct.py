@@ -8,7 +8,8 @@ outer class alone, so builders need only the top-level class.
 rosbags shares one class between distributions whose definition did not
 change (Jazzy's ``MarkerArray`` is Dashing's class) while the nested types
 differ, so nested rosbags types are resolved by name in one typestore:
-ROS 2 Jazzy's unless ``set_rosbags_typestore`` chose another.
+ROS 2 Jazzy's (with ``posegraph_msgs`` registered) unless
+``set_rosbags_typestore`` chose another.
 """
 
 from __future__ import annotations
@@ -57,7 +58,11 @@ def _store() -> Any:
     if _typestore is None:
         from rosbags.typesys import Stores, get_typestore
 
+        from msg_adapters.definitions import register_posegraph_types
+
         _typestore = get_typestore(Stores.ROS2_JAZZY)
+        # This project's own messages, so their rosbags classes resolve too.
+        register_posegraph_types(_typestore)
     return _typestore
 
 

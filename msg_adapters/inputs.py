@@ -53,12 +53,18 @@ class OdometrySample(NamedTuple):
 
 
 class LoopClosure(NamedTuple):
-    """A relative pose of state j in the frame of state i (stamps in ns)."""
+    """A relative pose of state j in the frame of state i (stamps in ns).
+
+    ``score`` and ``source`` come only with the typed ``posegraph_msgs/LoopClosure``
+    (None and ``""`` for the ``nav_msgs/Odometry`` convention).
+    """
 
     stamp_i_ns: int
     stamp_j_ns: int
     z_xyt: FloatArray
     cov_xyt: FloatArray | None
+    score: float | None = None
+    source: str = ""
 
 
 class PosePrior(NamedTuple):

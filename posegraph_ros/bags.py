@@ -1,16 +1,18 @@
 """Write and read rosbag2 (MCAP storage) bags with ``rosbags``; no rclpy.
 
 A bag is a rosbag2 directory (``metadata.yaml`` + one ``.mcap``) whose schemas
-are embedded as ``ros2msg`` text from the Jazzy typestore, so ``mcap_ros2``,
+are embedded as ``ros2msg`` text from the Jazzy typestore (with this project's
+``posegraph_msgs`` types registered in it), so ``mcap_ros2``,
 Foxglove and ``rosbags.highlevel.AnyReader`` decode it without ROS. Messages
 are built as rosbags objects, which carry the same field names as rclpy
 messages, so ``msg_adapters`` works on what :func:`read_messages` yields.
 
-Conventions written by the helpers (see DESIGN.md):
+Conventions written by the helpers (see the README, "Loop closures on the wire"):
 
 * Odometry: ``nav_msgs/Odometry`` with ``pose.covariance`` holding the 3x3
   (x, y, yaw) block at rows/columns 0, 1, 5 of the 6x6, every other entry 0.
-* Loop closures: ``nav_msgs/Odometry`` with ``header.stamp`` = newer stamp j,
+* Typed loop closures: ``posegraph_msgs/LoopClosure`` (:func:`typed_loop_closure_msg`).
+* Loop closures (compatibility convention): ``nav_msgs/Odometry`` with ``header.stamp`` = newer stamp j,
   ``header.frame_id`` / ``child_frame_id`` = decimal ns of stamps i / j,
   ``pose.pose`` = pose of j in the frame of i, covariance in frame i.
 * Time: integer nanoseconds since the epoch everywhere.
@@ -47,6 +49,8 @@ IntArray = NDArray[np.int64]
 NS_PER_SEC = ma.NS_PER_SEC
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+# posegraph_msgs is not in any upstream store: without it a bag could not hold typed closures.
+ma.register_posegraph_types(TYPESTORE)
 
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
@@ -56,6 +60,7 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK = "rosgraph_msgs/msg/Clock"
+LOOP_CLOSURE = ma.LOOP_CLOSURE
 
 NODE_NAMESPACE = "/posegraph_node"
 
@@ -136,7 +141,7 @@ def odometry_msg(
 def loop_closure_msg(
     stamp_i_ns: int, stamp_j_ns: int, z_xyt: ArrayLike, cov_xyt: ArrayLike | None = None
 ) -> Any:
-    """Loop closure in the DESIGN.md wire convention (``nav_msgs/Odometry``, rosbags class).
+    """Loop closure in the ``nav_msgs/Odometry`` wire convention (rosbags class).
 
     Args:
         stamp_i_ns: stamp of the older state i, ns.
@@ -145,6 +150,25 @@ def loop_closure_msg(
         cov_xyt: ``(3, 3)`` covariance of ``z`` in frame i; None = unknown (zeros).
     """
     return ma.loop_closure_to_msg(_T[ODOMETRY], stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt)
+
+
+def typed_loop_closure_msg(
+    stamp_i_ns: int,
+    stamp_j_ns: int,
+    z_xyt: ArrayLike,
+    cov_xyt: ArrayLike | None = None,
+    score: float | None = None,
+    source: str = "",
+) -> Any:
+    """``posegraph_msgs/LoopClosure`` (rosbags class); arguments as ``loop_closure_msg``.
+
+    Args:
+        score: front-end confidence; None = no score (``has_score`` false).
+        source: what produced the closure.
+    """
+    return ma.typed_loop_closure_msg(
+        _T[LOOP_CLOSURE], stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, score, source
+    )
 
 
 def pose_with_covariance_stamped_msg(
@@ -202,7 +226,7 @@ def _frame_rotation(z_xyt: FloatArray) -> FloatArray:
 def residual_info_to_frame_i_covariance(z_xyt: ArrayLike, info_xyt: ArrayLike) -> FloatArray:
     """Covariance in frame i of measurements whose g2o residual has information ``info``.
 
-    The inverse of DESIGN.md's ``Omega = (T^T Sigma_z T)^-1``:
+    The inverse of the rule ``Omega = (T^T Sigma_z T)^-1``:
     ``Sigma_z = T Omega^-1 T^T``, ``T = blockdiag(R(theta_z), 1)``.
 
     Args:
@@ -219,7 +243,7 @@ def residual_info_to_frame_i_covariance(z_xyt: ArrayLike, info_xyt: ArrayLike) -
 
 
 def frame_i_covariance_to_residual_info(z_xyt: ArrayLike, cov_xyt: ArrayLike) -> FloatArray:
-    """DESIGN.md's ``Omega = (T^T Sigma_z T)^-1``: ``(N, 3)``, ``(N, 3, 3)`` -> ``(N, 3, 3)``."""
+    """The rule ``Omega = (T^T Sigma_z T)^-1``: ``(N, 3)``, ``(N, 3, 3)`` -> ``(N, 3, 3)``."""
     z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
     t = _frame_rotation(z)
     info = np.linalg.inv(t.transpose(0, 2, 1) @ np.asarray(cov_xyt, dtype=np.float64) @ t)
@@ -575,7 +599,7 @@ def graph_streams(
     relative factor becomes a loop closure older -> newer. Information of
     the g2o residual becomes a covariance in the older frame
     (:func:`residual_info_to_frame_i_covariance`), so a back end that applies
-    DESIGN.md's rotation recovers the file's information exactly; edges
+    The README's rotation recovers the file's information exactly; edges
     stored newer -> older are inverted (covariance to first order).
 
     Args:
@@ -695,7 +719,7 @@ def loop_closure_stream(
     *,
     log_times_ns: ArrayLike | None = None,
 ) -> Stream:
-    """A stream of loop closures (DESIGN.md convention); log times default to ``stamps_j_ns``."""
+    """A stream of loop closures (Odometry convention); log times default to ``stamps_j_ns``."""
     stamps_i = np.asarray(stamps_i_ns, dtype=np.int64)
     stamps_j = np.asarray(stamps_j_ns, dtype=np.int64)
     z = np.asarray(z_xyt, dtype=np.float64).reshape(-1, 3)
@@ -785,7 +809,7 @@ def write_simulation_bag(
 
     Topics: ``/odom`` (noisy odometry integrated from (0, 0, 0), frame
     ``odom`` -> ``base_link``, covariance of each step in the previous frame),
-    ``/loop_closures`` (true and false, DESIGN.md convention, logged
+    ``/loop_closures`` (true and false, Odometry convention, logged
     ``loop_delay_ns`` after the newer pose) and ``/ground_truth``
     (``nav_msgs/Odometry``, frame ``map`` -> ``base_link``, covariance zero).
     ``metadata.yaml`` custom_data holds the simulation parameters and the
