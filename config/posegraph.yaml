@@ -5,7 +5,7 @@ posegraph_node:
   ros__parameters:
     # odometry input topic (nav_msgs/Odometry)
     odom_topic: "odom"
-    # loop-closure input topic (nav_msgs/Odometry, README "Loop closures on the wire")
+    # loop-closure input topic (nav_msgs/Odometry, wire convention in the README)
     loop_closure_topic: "loop_closures"
     # absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)
     pose_prior_topic: "pose_priors"

@@ -80,7 +80,7 @@ class Config:
     odom_topic: str = _param("odom", "odometry input topic (nav_msgs/Odometry)", read_only=True)
     loop_closure_topic: str = _param(
         "loop_closures",
-        "loop-closure input topic (nav_msgs/Odometry, README "Loop closures on the wire")",
+        "loop-closure input topic (nav_msgs/Odometry, wire convention in the README)",
         read_only=True,
     )
     pose_prior_topic: str = _param(

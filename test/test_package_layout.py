@@ -1,6 +1,8 @@
 """The package builds with colcon into the layout `ros2 run` uses; the core stays ROS-free."""
 
 import ast
+import json
+import os
 import shutil
 import subprocess
 import sys
@@ -8,6 +10,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parent.parent
 EXECUTABLES = [
@@ -20,6 +23,32 @@ EXECUTABLES = [
     "posegraph-record",
     "posegraph-play",
 ]
+ROSDEP = REPO / "test" / "data" / "rosdep"
+# Third-party modules the installed packages import -> the package.xml key providing them.
+MODULE_KEYS = {
+    "ament_index_python": "ament_index_python",
+    "builtin_interfaces": "builtin_interfaces",
+    "cvxopt": "python3-cvxopt",
+    "diagnostic_msgs": "diagnostic_msgs",
+    "geometry_msgs": "geometry_msgs",
+    "lifecycle_msgs": "lifecycle_msgs",
+    "matplotlib": "python3-matplotlib",
+    "nav_msgs": "nav_msgs",
+    "numpy": "python3-numpy",
+    "posegraph_msgs": "posegraph_msgs",
+    "rcl_interfaces": "rcl_interfaces",
+    "rclpy": "rclpy",
+    "rosbags": "python3-rosbags-pip",
+    "rosgraph_msgs": "rosgraph_msgs",
+    "scipy": "python3-scipy",
+    "std_msgs": "std_msgs",
+    "std_srvs": "std_srvs",
+    "tf2_msgs": "tf2_msgs",
+    "visualization_msgs": "visualization_msgs",
+    "yaml": "python3-yaml",
+}
+# Imported only by `posegraph-bench` behind the optional [bench] extra (pip), not a ROS dependency.
+OPTIONAL_MODULES = {"gtsam"}
 # Modules allowed to import rclpy: the node and the tools that talk DDS.
 DDS_MODULES = {"node", "record", "play", "bench_node", "bench_soak"}
 
@@ -87,9 +116,77 @@ def _imports(path: Path) -> set[str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names |= {alias.name.split(".")[0] for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
     return names
+
+
+def _depends(package_xml: Path, tags: tuple[str, ...]) -> set[str]:
+    root = ET.parse(package_xml).getroot()
+    return {e.text.strip() for e in root if e.tag in tags}
+
+
+def _resolvable_keys() -> set[str]:
+    """rosdep keys of rosdistro, Jazzy's released packages, and this repository's packages."""
+    keys: set[str] = set()
+    for name in ("base.yaml", "python.yaml"):
+        keys |= set(yaml.safe_load((ROSDEP / name).read_text()))
+    keys |= set((ROSDEP / "jazzy-packages.txt").read_text().split())
+    own = [p for p in REPO.glob("*/package.xml") if not (p.parent / "COLCON_IGNORE").exists()]
+    return keys | {ET.parse(p).getroot().findtext("name") for p in own}
+
+
+ALL_DEPENDS = (
+    "depend",
+    "exec_depend",
+    "build_depend",
+    "buildtool_depend",
+    "build_export_depend",
+    "test_depend",
+)
+
+
+@pytest.mark.parametrize("package_xml", ["package.xml", "posegraph_msgs/package.xml"])
+def test_every_dependency_key_resolves_with_rosdep(package_xml):
+    keys = _resolvable_keys()
+    assert "python3-mcap-pip" not in keys  # the data really is rosdistro's
+    unknown = sorted(_depends(REPO / package_xml, ALL_DEPENDS) - keys)
+    assert unknown == [], f"not a rosdep key or Jazzy package: {unknown}"
+
+
+def test_every_imported_module_is_declared():
+    files = [
+        *REPO.glob("posegraph_ros/*.py"),
+        *REPO.glob("msg_adapters/*.py"),
+        *REPO.glob("launch/*.py"),
+    ]
+    third_party = set().union(*(_imports(f) for f in files)) - set(sys.stdlib_module_names)
+    third_party -= {"posegraph_ros", "msg_adapters", "launch", "launch_ros"} | OPTIONAL_MODULES
+    unmapped = sorted(third_party - set(MODULE_KEYS))
+    assert unmapped == [], f"add these imports to MODULE_KEYS and package.xml: {unmapped}"
+    declared = _depends(REPO / "package.xml", ("depend", "exec_depend"))
+    missing = sorted({MODULE_KEYS[m] for m in third_party} - declared)
+    assert missing == [], f"imported but not declared in package.xml: {missing}"
+
+
+def test_launch_dependencies_declared():
+    declared = _depends(REPO / "package.xml", ("depend", "exec_depend"))
+    launch_imports = set().union(*(_imports(f) for f in REPO.glob("launch/*.py")))
+    assert {"launch", "launch_ros"} <= launch_imports
+    assert {"launch", "launch_ros"} <= declared
+
+
+def test_both_python_packages_are_documented():
+    root = ET.parse(REPO / "package.xml").getroot()
+    assert "msg_adapters" in root.findtext("description")
+    readme = (REPO / "README.md").read_text()
+    assert "`msg_adapters`" in readme and "top-level" in readme
+
+
+def test_no_reference_to_a_missing_design_document():
+    for path in ("README.md", "config/posegraph.yaml"):
+        if not (REPO / "DESIGN.md").exists():
+            assert "DESIGN.md" not in (REPO / path).read_text(), path
 
 
 def test_core_and_adapters_import_no_rclpy():
@@ -100,3 +197,70 @@ def test_core_and_adapters_import_no_rclpy():
         if f.stem not in DDS_MODULES and not f.stem.startswith("node_") and "rclpy" in _imports(f)
     ]
     assert offenders == [], f"rclpy imported outside the node and DDS tools: {offenders}"
+
+
+def test_colcon_builds_the_interfaces_with_the_package(tmp_path):
+    """The README's workspace command: posegraph_msgs is found, built first, and works."""
+    src = tmp_path / "src" / "posegraph_ros"
+    shutil.copytree(
+        REPO,
+        src,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv", "build", "install", "log", "__pycache__", "*.egg-info", "bags"
+        ),
+    )
+    venv = Path(sys.prefix)
+    # In a ROS installation the sourced setup provides these; here the venv holds
+    # the ament/rosidl CMake packages (installed by `make install`).
+    env = {
+        **os.environ,
+        "AMENT_PREFIX_PATH": str(venv),
+        "CMAKE_PREFIX_PATH": str(venv),
+        "PATH": f"{venv / 'bin'}{os.pathsep}{os.environ['PATH']}",
+    }
+    paths = ["--paths", "src/posegraph_ros", "src/posegraph_ros/posegraph_msgs"]
+    listed = subprocess.run(
+        [str(_colcon()), "list", "--topological-order", "--names-only", *paths],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert listed.stdout.split() == ["posegraph_msgs", "posegraph_ros"]
+    cmake_args = ["--cmake-args", f"-DPython3_EXECUTABLE={sys.executable}", "-DBUILD_TESTING=OFF"]
+    build = [str(_colcon()), "--log-base", str(tmp_path / "log"), "build", *paths, *cmake_args]
+    proc = subprocess.run(
+        build, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600, check=False
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    prefix = tmp_path / "install" / "posegraph_msgs"
+    record = json.loads((REPO / "tools" / "interface_hashes.json").read_text())
+    doc = json.loads((prefix / "share" / "posegraph_msgs" / "msg" / "LoopClosure.json").read_text())
+    hashes = {h["type_name"]: h["hash_string"] for h in doc["type_hashes"]}
+    assert hashes["posegraph_msgs/msg/LoopClosure"] == record["posegraph_msgs/msg/LoopClosure"]
+    assert (
+        tmp_path / "install" / "posegraph_ros" / "lib" / "posegraph_ros" / "posegraph_node"
+    ).is_file()
+    # The workspace's generated Python types (not the venv's) import and round-trip.
+    (site,) = prefix.glob("lib/python3*/site-packages")
+    probe = (
+        "import posegraph_msgs, sys\n"
+        "from posegraph_msgs.msg import LoopClosure\n"
+        "from rclpy.serialization import deserialize_message, serialize_message\n"
+        "m = LoopClosure(source='ws', has_score=True, score=0.5)\n"
+        "assert deserialize_message(serialize_message(m), LoopClosure) == m\n"
+        "print(posegraph_msgs.__file__)\n"
+    )
+    run_env = {
+        **env,
+        "PYTHONPATH": str(site),
+        "LD_LIBRARY_PATH": f"{prefix / 'lib'}{os.pathsep}{os.environ.get('LD_LIBRARY_PATH', '')}",
+        "AMENT_PREFIX_PATH": f"{prefix}{os.pathsep}{venv}",
+    }
+    run_env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    out = subprocess.run(
+        [sys.executable, "-c", probe], env=run_env, capture_output=True, text=True, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().startswith(str(prefix))
