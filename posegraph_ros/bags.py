@@ -12,7 +12,8 @@ Conventions written by the helpers (see the README, "Loop closures on the wire")
 * Odometry: ``nav_msgs/Odometry`` with ``pose.covariance`` holding the 3x3
   (x, y, yaw) block at rows/columns 0, 1, 5 of the 6x6, every other entry 0.
 * Typed loop closures: ``posegraph_msgs/LoopClosure`` (:func:`typed_loop_closure_msg`).
-* Loop closures (compatibility convention): ``nav_msgs/Odometry`` with ``header.stamp`` = newer stamp j,
+* Loop closures (compatibility convention): ``nav_msgs/Odometry`` with
+  ``header.stamp`` = newer stamp j,
   ``header.frame_id`` / ``child_frame_id`` = decimal ns of stamps i / j,
   ``pose.pose`` = pose of j in the frame of i, covariance in frame i.
 * Time: integer nanoseconds since the epoch everywhere.
@@ -160,9 +161,13 @@ def typed_loop_closure_msg(
     score: float | None = None,
     source: str = "",
 ) -> Any:
-    """``posegraph_msgs/LoopClosure`` (rosbags class); arguments as ``loop_closure_msg``.
+    """``posegraph_msgs/LoopClosure`` (rosbags class).
 
     Args:
+        stamp_i_ns: stamp of the older state i, ns.
+        stamp_j_ns: stamp of the newer state j, ns.
+        z_xyt: ``(3,)`` pose of j in the frame of i.
+        cov_xyt: ``(3, 3)`` covariance of ``z`` in frame i; None = unknown (zeros).
         score: front-end confidence; None = no score (``has_score`` false).
         source: what produced the closure.
     """

@@ -37,7 +37,7 @@ def installed_hashes(venv: Path, package: str) -> dict[str, str]:
 
 
 def _round_trip(cls: type) -> str:
-    """"" when a default instance of ``cls`` survives serialization, else why not."""
+    """Empty when a default instance of ``cls`` survives serialization, else why not."""
     from rclpy.serialization import deserialize_message, serialize_message
 
     msg = cls()
