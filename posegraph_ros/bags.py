@@ -36,6 +36,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike, NDArray
 from rosbags.highlevel import AnyReader
+from rosbags.interfaces import Qos
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
@@ -325,11 +326,19 @@ class BagWriter:
         self.close()
 
     def add_topic(
-        self, topic: str, msgtype: str, *, msgdef: str | None = None, rihs01: str | None = None
+        self,
+        topic: str,
+        msgtype: str,
+        *,
+        msgdef: str | None = None,
+        rihs01: str | None = None,
+        offered_qos: Sequence[Qos] = (),
     ) -> None:
         """Declare a topic; its definition comes from the Jazzy typestore unless given.
 
-        Re-declaring a topic with the same type is a no-op.
+        ``offered_qos`` (the QoS profiles of the topic's publishers) goes into
+        ``metadata.yaml`` as rosbag2's ``offered_qos_profiles``, for a player to
+        re-offer. Re-declaring a topic with the same type is a no-op.
 
         Raises:
             ValueError: the topic exists with another type.
@@ -341,11 +350,11 @@ class BagWriter:
             raise ValueError(f"topic {topic} already has type {known}, not {msgtype}")
         if msgdef is None or rihs01 is None:
             self._connections[topic] = self._writer.add_connection(
-                topic, msgtype, typestore=TYPESTORE
+                topic, msgtype, typestore=TYPESTORE, offered_qos_profiles=offered_qos
             )
         else:
             self._connections[topic] = self._writer.add_connection(
-                topic, msgtype, msgdef=msgdef, rihs01=rihs01
+                topic, msgtype, msgdef=msgdef, rihs01=rihs01, offered_qos_profiles=offered_qos
             )
         self._msgtypes[topic] = msgtype
 
@@ -418,12 +427,13 @@ class BagMessage(NamedTuple):
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """A topic of a bag: type, count and embedded definition."""
+    """A topic of a bag: type, count, embedded definition and recorded publisher QoS."""
 
     msgtype: str
     count: int
     msgdef: str
     rihs01: str
+    offered_qos: tuple[Qos, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -450,7 +460,13 @@ def bag_summary(path: str | Path) -> BagSummary:
     """Topics, counts, time span (``end_ns`` exclusive) and custom data of a bag."""
     with AnyReader([Path(path)], default_typestore=TYPESTORE) as reader:
         topics = {
-            c.topic: TopicInfo(c.msgtype, c.msgcount, c.msgdef.data, c.digest)
+            c.topic: TopicInfo(
+                c.msgtype,
+                c.msgcount,
+                c.msgdef.data,
+                c.digest,
+                tuple(getattr(c.ext, "offered_qos_profiles", ())),
+            )
             for c in reader.connections
         }
         return BagSummary(

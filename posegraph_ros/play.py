@@ -5,6 +5,12 @@ re-serialization). With ``--clock`` a ``rosgraph_msgs/Clock`` on ``/clock``
 carries the bag time, so nodes with ``use_sim_time`` follow the bag. Before
 the first message the player waits (bounded) until subscribers have matched.
 
+QoS: each topic is re-offered as its publishers offered it when recorded
+(``offered_qos_profiles`` in ``metadata.yaml``, see :func:`replay_qos`): a
+latched (transient-local) topic stays latched, so a subscriber that joins after
+the replay still gets its last message. Topics without recorded QoS are played
+reliable and volatile.
+
 Pacing: message k is published at ``wall_start + (t_k - t_0) / rate``; rate 0
 (or ``max``) publishes as fast as DDS takes the messages, waiting after each
 batch until every reliable subscriber has acknowledged it. An acknowledgement
@@ -32,6 +38,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rosbags.interfaces import Qos, QosDurability, QosReliability
 
 from posegraph_ros import bags
 
@@ -51,6 +58,30 @@ def message_class(msgtype: str) -> type:
         return getattr(module, name)
     except AttributeError:
         raise ImportError(f"{package}.msg has no {name}") from None
+
+
+def replay_qos(offered: Sequence[Qos], depth: int) -> QoSProfile:
+    """Publisher QoS that re-offers a topic's recorded publisher QoS.
+
+    Reliable unless every recorded publisher was best effort, transient local
+    if any was (a reliable, transient-local writer also serves best-effort and
+    volatile readers, so every subscriber that matched then matches now).
+    A latched topic keeps the recorded depth, or 1 when discovery reported none
+    (the usual case): late joiners get its last message, as from the original
+    publisher. Other topics use ``depth`` (the history the acknowledgement
+    waits need). No recorded QoS: reliable, volatile.
+    """
+    best_effort = bool(offered) and all(
+        q.reliability == QosReliability.BEST_EFFORT for q in offered
+    )
+    latched = any(q.durability == QosDurability.TRANSIENT_LOCAL for q in offered)
+    recorded_depth = max((q.depth for q in offered), default=0)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=max(recorded_depth, 1) if latched else depth,
+        reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
 
 
 def parse_remaps(remaps: Iterable[str]) -> dict[str, str]:
@@ -84,7 +115,7 @@ class PlayOptions:
         batch: in as-fast-as-possible mode, wait for acknowledgements every this
             many messages.
         ack_timeout_sec: bound of each acknowledgement wait.
-        qos_depth: publisher history depth (reliable, volatile).
+        qos_depth: publisher history depth of the topics that are not latched.
         wait_for: ``{published topic: count}``: instead of the default rule, wait
             until each of these topics has at least that many subscribers.
     """
@@ -130,6 +161,7 @@ class BagPlayer:
         self._stop = False
         self._publishers: dict[str, Any] = {}
         self._out_topic: dict[str, str] = {}
+        self._qos: dict[str, QoSProfile] = {}
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=self.options.qos_depth,
@@ -156,7 +188,8 @@ class BagPlayer:
                 node.get_logger().warning(f"skipping {topic}: {info.msgtype} is not importable")
                 continue
             out = self.options.remaps.get(name, name)
-            self._publishers[topic] = node.create_publisher(cls, out, qos)
+            self._qos[topic] = replay_qos(info.offered_qos, self.options.qos_depth)
+            self._publishers[topic] = node.create_publisher(cls, out, self._qos[topic])
             self._out_topic[topic] = out
         self._clock_pub = None
         if self.options.clock:
@@ -169,6 +202,11 @@ class BagPlayer:
     def output_topics(self) -> dict[str, str]:
         """Bag topic -> published topic of every played topic."""
         return dict(self._out_topic)
+
+    @property
+    def publisher_qos(self) -> dict[str, QoSProfile]:
+        """Bag topic -> QoS it is published with."""
+        return dict(self._qos)
 
     def stop(self) -> None:
         """Ask a running :meth:`play` to return after the current message."""

@@ -7,7 +7,10 @@ discovered, with QoS adapted to the publishers' (reliable unless one of them
 is best effort; transient local when all are, so latched messages arrive),
 as ``ros2 bag record`` does; the node's topics (known types) are subscribed
 right away, reliable, and downgraded to best effort if such a publisher
-appears. The log time of a message is its receive time on
+appears. Each topic's publisher QoS profiles, as discovered, are stored in
+``metadata.yaml`` (rosbag2's ``offered_qos_profiles``) when the topic's first
+message arrives, so ``posegraph-play`` re-offers them (a latched topic stays
+latched). The log time of a message is its receive time on
 the node's clock (system time, or sim time with ``use_sim_time``; messages
 received before the first ``/clock`` are logged at the first clock time).
 
@@ -22,6 +25,7 @@ import signal
 import sys
 import time
 from collections.abc import Iterable
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +34,14 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 
 from posegraph_ros import bags
 from posegraph_ros.play import message_class
@@ -60,6 +72,36 @@ def adapted_qos(publisher_qos: Iterable[QoSProfile], depth: int) -> QoSProfile:
     )
 
 
+def _bag_enum(cls: type[Enum], policy: Enum) -> Any:
+    """The rosbags enum member of an rclpy policy, by name (both follow rmw's names)."""
+    return cls.__members__.get(policy.name, cls.__members__["UNKNOWN"])
+
+
+def _bag_time(duration: Any) -> QosTime:
+    """An rclpy Duration as rosbag2's ``{sec, nsec}`` (infinite stays rmw's infinite)."""
+    sec, nsec = divmod(int(duration.nanoseconds), 1_000_000_000)
+    return QosTime(sec, nsec)
+
+
+def bag_qos(profile: QoSProfile) -> Qos:
+    """A publisher's QoS as rosbag2 stores it in ``offered_qos_profiles``.
+
+    Discovery does not carry a writer's history: it reads back as unknown with
+    depth 0, which is what ``ros2 bag record`` stores too.
+    """
+    return Qos(
+        history=_bag_enum(QosHistory, profile.history),
+        depth=int(profile.depth),
+        reliability=_bag_enum(QosReliability, profile.reliability),
+        durability=_bag_enum(QosDurability, profile.durability),
+        deadline=_bag_time(profile.deadline),
+        lifespan=_bag_time(profile.lifespan),
+        liveliness=_bag_enum(QosLiveliness, profile.liveliness),
+        liveliness_lease_duration=_bag_time(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
+
+
 class BagRecorder:
     """Records topics of a node's graph into an open :class:`bags.BagWriter`.
 
@@ -87,6 +129,9 @@ class BagRecorder:
         self._subscriptions: dict[str, Any] = {}
         self._qos: dict[str, QoSProfile] = {}
         self._msgtypes: dict[str, str] = {}
+        # Distinct offered QoS of each topic's publishers, as discovered so far.
+        self._offered: dict[str, list[Qos]] = {}
+        self._declared: set[str] = set()
         self._before_clock: list[tuple[str, bytes]] = []
         self._closed = False
         self.discover()
@@ -120,6 +165,7 @@ class BagRecorder:
                 continue
             infos = self.node.get_publishers_info_by_topic(topic) if topic in graph else []
             offered = [i.qos_profile for i in infos]
+            self._note_offered(topic, offered)
             if topic in self._subscriptions:
                 self._maybe_downgrade(topic, offered)
                 continue
@@ -131,6 +177,28 @@ class BagRecorder:
                 self._subscribe(topic, types[0], adapted_qos(offered, self.qos_depth))
             elif topic in KNOWN_TOPIC_TYPES:
                 self._subscribe(topic, KNOWN_TOPIC_TYPES[topic], adapted_qos([], self.qos_depth))
+
+    def _note_offered(self, topic: str, offered: list[QoSProfile]) -> None:
+        known = self._offered.setdefault(topic, [])
+        for profile in map(bag_qos, offered):
+            if profile not in known:
+                known.append(profile)
+
+    def _declare(self, topic: str) -> None:
+        """Add the topic to the bag with the publisher QoS known now (once)."""
+        if topic in self._declared:
+            return
+        self._note_offered(
+            topic, [i.qos_profile for i in self.node.get_publishers_info_by_topic(topic)]
+        )
+        self.writer.add_topic(
+            topic, self._msgtypes[topic], offered_qos=self._offered.get(topic, [])
+        )
+        self._declared.add(topic)
+
+    def _write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        self._declare(topic)
+        self.writer.write_raw(topic, log_time_ns, data)
 
     def _maybe_downgrade(self, topic: str, offered: list[QoSProfile]) -> None:
         current = self._qos[topic]
@@ -158,7 +226,6 @@ class BagRecorder:
             return
         try:
             cls = message_class(msgtype)
-            self.writer.add_topic(topic, msgtype)
         except (ImportError, ValueError) as err:
             self._skip(topic, f"{msgtype} cannot be recorded ({err})")
             return
@@ -184,11 +251,11 @@ class BagRecorder:
             self._before_clock.append((topic, data))
             return
         self._flush_before_clock(now_ns)
-        self.writer.write_raw(topic, now_ns, data)
+        self._write(topic, now_ns, data)
 
     def _flush_before_clock(self, now_ns: int) -> None:
         for topic, data in self._before_clock:
-            self.writer.write_raw(topic, now_ns, data)
+            self._write(topic, now_ns, data)
         self._before_clock.clear()
 
     def close(self) -> None:
@@ -200,6 +267,9 @@ class BagRecorder:
             # If time never started, log them at system time rather than lose them.
             now_ns = self.node.get_clock().now().nanoseconds
             self._flush_before_clock(now_ns or time.time_ns())
+        # Topics without messages are listed in the bag too, as before any arrived.
+        for topic in self._msgtypes:
+            self._declare(topic)
         self.node.destroy_timer(self._timer)
         for sub in self._subscriptions.values():
             self.node.destroy_subscription(sub)

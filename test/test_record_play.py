@@ -27,8 +27,8 @@ from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
 from posegraph_ros import bags
-from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_for
-from posegraph_ros.record import BagRecorder, adapted_qos
+from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_for, replay_qos
+from posegraph_ros.record import BagRecorder, adapted_qos, bag_qos
 
 REPO = Path(__file__).resolve().parent.parent
 DOMAIN_ID = os.getpid() % 50 + 50
@@ -301,6 +301,112 @@ def test_adapted_qos_matches_the_publishers():
     transient = rclpy.qos.DurabilityPolicy.TRANSIENT_LOCAL
     assert adapted_qos([latched], 5).durability == transient
     assert adapted_qos([latched, reliable], 5).durability != transient
+
+
+# ------------------------------------------------------------ QoS in bags
+def test_bag_qos_and_replay_qos_rules():
+    from rclpy.duration import Duration
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy
+    from rosbags.interfaces import QosDurability, QosHistory, QosReliability
+
+    latched = QoSProfile(
+        depth=3,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        deadline=Duration(seconds=2, nanoseconds=5),
+    )
+    stored = bag_qos(latched)
+    assert stored.history == QosHistory.KEEP_LAST and stored.depth == 3
+    assert stored.reliability == QosReliability.RELIABLE
+    assert stored.durability == QosDurability.TRANSIENT_LOCAL
+    assert (stored.deadline.sec, stored.deadline.nsec) == (2, 5)
+    # Discovery reports an unset duration as rmw's "infinite" (int64 max ns).
+    discovered = QoSProfile(depth=1, lifespan=Duration(nanoseconds=2**63 - 1))
+    infinite = bag_qos(discovered).lifespan
+    assert (infinite.sec, infinite.nsec) == (9223372036, 854775807)
+    best_effort = bag_qos(QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
+    volatile = bag_qos(QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+    unknown_depth = stored._replace(depth=0)
+
+    replayed = replay_qos([stored], 1000)
+    assert replayed.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert (replayed.depth, replayed.history) == (3, HistoryPolicy.KEEP_LAST)
+    assert replay_qos([unknown_depth], 1000).depth == 1
+    assert replay_qos([best_effort], 1000).reliability == ReliabilityPolicy.BEST_EFFORT
+    mixed = replay_qos([best_effort, volatile, unknown_depth], 1000)
+    assert mixed.reliability == ReliabilityPolicy.RELIABLE
+    assert mixed.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    none = replay_qos([], 1000)
+    assert (none.reliability, none.durability, none.depth) == (
+        ReliabilityPolicy.RELIABLE,
+        DurabilityPolicy.VOLATILE,
+        1000,
+    )
+
+
+def _metadata_qos(path: Path) -> dict[str, list[dict]]:
+    import yaml
+
+    info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return {
+        t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+        for t in info["topics_with_message_count"]
+    }
+
+
+def test_recorded_qos_is_reoffered_and_latched_topics_stay_latched(tmp_path, context):
+    from rclpy.qos import DurabilityPolicy
+    from std_msgs.msg import String
+
+    latched_qos = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
+    talker = Node("talker", context=context)
+    latched_pub = talker.create_publisher(String, "/map_meta", latched_qos)
+    sensor_pub = talker.create_publisher(
+        String, "/sensor", QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    )
+    # Published before the recorder exists: only a transient-local reader gets it.
+    latched_pub.publish(String(data="the map"))
+    rec_node = Node("recorder", context=context)
+    out = tmp_path / "qos"
+    recorder = BagRecorder(rec_node, bags.BagWriter(out).open(), ["/map_meta", "/sensor"])
+    spinner = Spinner(context, rec_node)
+    try:
+        assert _wait_until(lambda: recorder.counts.get("/map_meta") == 1)
+        assert _wait_until(lambda: sensor_pub.get_subscription_count() == 1)
+        for k in range(5):
+            sensor_pub.publish(String(data=f"s{k}"))
+        assert _wait_until(lambda: recorder.counts.get("/sensor", 0) >= 1)
+    finally:
+        spinner.stop()
+        recorder.close()
+        rec_node.destroy_node()
+        talker.destroy_node()
+    (latched,) = _metadata_qos(out)["/map_meta"]
+    (sensor,) = _metadata_qos(out)["/sensor"]
+    assert (latched["reliability"], latched["durability"]) == ("reliable", "transient_local")
+    assert (sensor["reliability"], sensor["durability"]) == ("best_effort", "volatile")
+
+    player_node = Node("player", context=context)
+    player = BagPlayer(player_node, out, PlayOptions(rate=0.0, wait_subscribers_sec=0.0))
+    assert player.publisher_qos["/map_meta"].durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert player.publisher_qos["/sensor"].reliability == ReliabilityPolicy.BEST_EFFORT
+    result = player.play()
+    assert result.published["/map_meta"] == 1
+    # A subscriber that joins after the replay ended still gets the latched message.
+    late = Node("late", context=context)
+    got: list[str] = []
+    late.create_subscription(String, "/map_meta", lambda m: got.append(m.data), latched_qos)
+    spinner = Spinner(context, late)
+    try:
+        assert _wait_until(lambda: got == ["the map"])
+        offered = [i.qos_profile for i in late.get_publishers_info_by_topic("/map_meta")]
+        assert [q.durability for q in offered] == [DurabilityPolicy.TRANSIENT_LOCAL]
+    finally:
+        spinner.stop()
+        late.destroy_node()
+        player_node.destroy_node()
 
 
 # ------------------------------------------------------ command lines
