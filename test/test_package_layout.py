@@ -89,6 +89,8 @@ def test_colcon_build_installs_ros2_run_layout(tmp_path):
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "posegraph_ros"
     assert marker.is_file()
     assert list((prefix / "share" / "posegraph_ros" / "config").glob("*.yaml"))
+    assert (prefix / "share" / "posegraph_ros" / "launch" / "posegraph.launch.py").is_file()
+    assert (prefix / "share" / "posegraph_ros" / "rviz" / "posegraph.rviz").is_file()
 
 
 def test_package_xml_declares_runtime_dependencies():
