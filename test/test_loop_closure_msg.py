@@ -14,6 +14,7 @@ from rosbags.typesys import Stores, get_typestore
 import msg_adapters as ma
 from posegraph_ros import bags
 
+MAX_STAMP_NS = (2**31 - 1) * ma.NS_PER_SEC  # builtin_interfaces/Time has int32 seconds
 COV = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.002], [0.0, 0.002, 0.01]])
 
 
@@ -39,7 +40,7 @@ def cls(request: pytest.FixtureRequest) -> type:
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.integers(0, 2**62),
+    st.integers(0, MAX_STAMP_NS - 10**12),
     st.integers(1, 10**12),
     st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3.14159, 3.14159)),
     st.booleans(),
@@ -92,6 +93,11 @@ def test_rclpy_bytes_decode_in_rosbags_and_back():
     )
     data = bytes(STORE.serialize_cdr(back, ma.LOOP_CLOSURE))
     assert deserialize_message(data, rclpy_cls) == msg
+
+
+def test_stamp_outside_builtin_time_is_refused_when_encoding(cls):
+    with pytest.raises(ValueError, match="int32 seconds"):
+        ma.typed_loop_closure_msg(cls, 1, MAX_STAMP_NS + ma.NS_PER_SEC, [0.0, 0.0, 0.0])
 
 
 @pytest.mark.parametrize(("stamp_i", "stamp_j"), [(500, 500), (600, 500)])

@@ -182,7 +182,7 @@ def test_both_python_packages_are_documented():
     root = ET.parse(REPO / "package.xml").getroot()
     assert "msg_adapters" in root.findtext("description")
     readme = (REPO / "README.md").read_text()
-    assert "`msg_adapters`" in readme and "top-level" in readme
+    assert any("msg_adapters" in line and "top-level" in line for line in readme.splitlines())
 
 
 def test_no_reference_to_a_missing_design_document():
