@@ -409,6 +409,51 @@ def test_recorded_qos_is_reoffered_and_latched_topics_stay_latched(tmp_path, con
         player_node.destroy_node()
 
 
+def test_typed_loop_closures_are_recorded_and_played(tmp_path, context):
+    import msg_adapters as ma
+    from posegraph_msgs.msg import LoopClosure
+
+    talker = Node("talker", context=context)
+    pub = talker.create_publisher(LoopClosure, "/typed_closures", RELIABLE)
+    rec_node = Node("recorder", context=context)
+    out = tmp_path / "typed"
+    recorder = BagRecorder(rec_node, bags.BagWriter(out).open(), ["/typed_closures"])
+    spinner = Spinner(context, rec_node)
+    sent = [
+        ma.typed_loop_closure_msg(
+            LoopClosure, T0_NS + k, T0_NS + 10 + k, [k, 0.0, 0.0], None, k, "t"
+        )
+        for k in range(3)
+    ]
+    try:
+        assert _wait_until(lambda: pub.get_subscription_count() == 1)
+        for msg in sent:
+            pub.publish(msg)
+        assert _wait_until(lambda: recorder.counts.get("/typed_closures") == 3)
+    finally:
+        spinner.stop()
+        recorder.close()
+        rec_node.destroy_node()
+        talker.destroy_node()
+    decoded = [ma.loop_closure_from_typed_msg(m.msg) for m in bags.read_messages(out)]
+    assert [(c.stamp_i_ns, c.score, c.source) for c in decoded] == [
+        (T0_NS + k, float(k), "t") for k in range(3)
+    ]
+    listener = Listener(context, {"/typed_closures": LoopClosure})
+    spinner = Spinner(context, listener.node)
+    player_node = Node("player", context=context)
+    try:
+        player = BagPlayer(player_node, out, PlayOptions(rate=0.0))
+        assert player.wait_for_subscribers()
+        player.play()
+        assert _wait_until(lambda: listener.count() == 3)
+    finally:
+        spinner.stop()
+        player_node.destroy_node()
+        listener.node.destroy_node()
+    assert listener.received["/typed_closures"] == [serialize_message(m) for m in sent]
+
+
 # ------------------------------------------------------ command lines
 def _cli(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args, "--ros-args", "-r", "__node:=cli_under_test"]
