@@ -5,7 +5,7 @@
   <version>0.36.0</version>
   <description>
     tf2_msgs/msg/TFMessage only, generated at install time by posegraph_ros
-    (tools/gen_tf2_msgs.sh) because tf2_msgs has no PyPI wheel. Its definition
+    (tools/gen_interfaces.sh) because tf2_msgs has no PyPI wheel. Its definition
     is the upstream Jazzy one, so the type hash and the wire format match.
   </description>
   <maintainer email="posegraph-ros@example.com">posegraph_ros maintainers</maintainer>
