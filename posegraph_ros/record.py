@@ -188,9 +188,13 @@ class BagRecorder:
         """Add the topic to the bag with the publisher QoS known now (once)."""
         if topic in self._declared:
             return
-        self._note_offered(
-            topic, [i.qos_profile for i in self.node.get_publishers_info_by_topic(topic)]
-        )
+        try:
+            infos = self.node.get_publishers_info_by_topic(topic)
+        except Exception as err:  # e.g. the context is already shut down at close
+            # The bag must still close; what discovery saw before is kept.
+            self.node.get_logger().warning(f"publisher QoS of {topic} not refreshed: {err}")
+            infos = []
+        self._note_offered(topic, [i.qos_profile for i in infos])
         self.writer.add_topic(
             topic, self._msgtypes[topic], offered_qos=self._offered.get(topic, [])
         )

@@ -409,6 +409,17 @@ def test_recorded_qos_is_reoffered_and_latched_topics_stay_latched(tmp_path, con
         player_node.destroy_node()
 
 
+def test_recorder_closes_a_valid_bag_after_the_context_shut_down(tmp_path):
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    node = Node("recorder", context=ctx)
+    out = tmp_path / "after_shutdown"
+    recorder = BagRecorder(node, bags.BagWriter(out).open(), ["/odom"])
+    ctx.try_shutdown()
+    recorder.close()  # the publisher-QoS query fails now; the bag must close anyway
+    assert bags.bag_summary(out).topics["/odom"].count == 0
+
+
 def test_typed_loop_closures_are_recorded_and_played(tmp_path, context):
     import msg_adapters as ma
     from posegraph_msgs.msg import LoopClosure
