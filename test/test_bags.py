@@ -12,6 +12,8 @@ from rosbags.highlevel import AnyReader
 
 from posegraph_ros import bags, se2
 
+GRAPHS_DIR = Path(__file__).resolve().parent / "data" / "graphs"
+
 T0_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
 
@@ -371,16 +373,48 @@ def test_bundled_bags_stay_small():
     assert total < 20 * 1024 * 1024
 
 
-def test_bundled_intel_bag_is_reproducible(tmp_path, graphs_dir):
-    from posegraph_ros.bag_convert import convert_g2o
+# Regenerated bags are compared by decoded value, never byte for byte: the covariance
+# frame change T Omega^-1 T^T goes through LAPACK/BLAS and numpy's SIMD kernels, whose
+# rounding differs by processor (measured: one to two units in the last place, 4e-16 of
+# the matrix's largest entry, between AVX-512 and SSE4.2 kernels here; 1.5e-14 reported on
+# an AMD EPYC). Tolerances: each covariance element within 1e-12 of its matrix's largest
+# entry, every float scalar (positions in m, quaternion components) within 1e-9: far above
+# rounding, far below the six significant digits the g2o files give.
+REGEN_COV_REL_TOL = 1e-12
+REGEN_ABS_TOL = 1e-9
 
-    out = tmp_path / "intel"
-    convert_g2o(graphs_dir / "intel.g2o", out)
-    fresh = [(m.topic, m.log_time_ns, m.msg) for m in bags.read_messages(out, raw=True)]
-    bundled = [
-        (m.topic, m.log_time_ns, m.msg) for m in bags.read_messages(BAGS_DIR / "intel", raw=True)
+
+def _regenerate(name: str, out: Path) -> None:
+    """The bag as ``bag_convert all`` makes it (same functions, same arguments)."""
+    from posegraph_ros.bag_convert import convert_g2o, convert_simulation
+
+    if name == "simulated":
+        convert_simulation(out)
+    else:
+        convert_g2o(GRAPHS_DIR / f"{name}.g2o", out)
+
+
+@pytest.mark.reproducibility
+@pytest.mark.parametrize("name", ["intel", "m3500", "simulated"])
+def test_bundled_bag_is_reproducible(tmp_path, name):
+    from msg_compare import assert_messages_match
+
+    out = tmp_path / name
+    _regenerate(name, out)
+    fresh = list(bags.read_messages(out, raw=True))
+    bundled = list(bags.read_messages(BAGS_DIR / name, raw=True))
+    assert [(m.topic, m.msgtype, m.log_time_ns) for m in fresh] == [
+        (m.topic, m.msgtype, m.log_time_ns) for m in bundled
     ]
-    assert fresh == bundled
+    for k, (a, b) in enumerate(zip(fresh, bundled, strict=True)):
+        assert_messages_match(
+            bags.deserialize(a.msg, a.msgtype),
+            bags.deserialize(b.msg, b.msgtype),
+            abs_tol=REGEN_ABS_TOL,
+            array_rel_tol=REGEN_COV_REL_TOL,
+            where=f"{name} message {k} ({a.topic})",
+        )
+    assert bags.bag_summary(out).custom_data == bags.bag_summary(BAGS_DIR / name).custom_data
 
 
 def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
@@ -506,31 +540,41 @@ def test_live_bag_inputs_replayed_offline_give_the_recorded_path():
 
 
 def test_bag_messages_serialize_like_the_nodes_rclpy_messages() -> None:
-    """The bag builders and the node's publishers write the same bytes (one implementation)."""
+    """The bag builders and the node's publishers give the same messages (one implementation).
+
+    Compared decoded, field by field and exactly (same process, same inputs): rclpy's
+    serializer leaves the CDR alignment padding uninitialised, so its bytes are not data.
+    """
     from geometry_msgs.msg import PoseWithCovarianceStamped
+    from msg_compare import assert_messages_match
     from nav_msgs.msg import Odometry
     from rclpy.serialization import serialize_message
 
     import msg_adapters as ma
 
+    def same(bag_msg, rclpy_msg, msgtype: str) -> None:
+        ours, theirs = bags.serialize(bag_msg), serialize_message(rclpy_msg)
+        assert len(ours) == len(theirs), msgtype  # padding changes values, not lengths
+        assert_messages_match(bags.deserialize(theirs, msgtype), bag_msg, where=msgtype)
+        assert_messages_match(rclpy_msg, bags.deserialize(ours, msgtype), where=msgtype)
+
     cov = np.array([[0.02, 0.003, 0.001], [0.003, 0.04, -0.002], [0.001, -0.002, 0.01]])
     stamp, pose, twist = 1_700_000_000_123_456_789, [1.5, -2.0, 2.9], [0.4, 0.0, -0.2]
     odom = ma.build_odometry(Odometry, stamp, "odom", "base_link", pose, cov, twist)
     assert (odom.twist.twist.linear.x, odom.twist.twist.angular.z) == (twist[0], twist[2])
-    assert bags.serialize(bags.odometry_msg(stamp, pose, cov, twist_xyt=twist)) == (
-        serialize_message(odom)
-    )
+    same(bags.odometry_msg(stamp, pose, cov, twist_xyt=twist), odom, bags.ODOMETRY)
     loop = ma.loop_closure_to_msg(Odometry, stamp - 10**9, stamp, pose, cov)
-    assert bags.serialize(bags.loop_closure_msg(stamp - 10**9, stamp, pose, cov)) == (
-        serialize_message(loop)
-    )
+    same(bags.loop_closure_msg(stamp - 10**9, stamp, pose, cov), loop, bags.ODOMETRY)
     prior = ma.build_pose_with_covariance(PoseWithCovarianceStamped, stamp, "map", pose, cov)
-    assert bags.serialize(bags.pose_with_covariance_stamped_msg(stamp, pose, cov)) == (
-        serialize_message(prior)
+    same(
+        bags.pose_with_covariance_stamped_msg(stamp, pose, cov),
+        prior,
+        bags.POSE_WITH_COVARIANCE_STAMPED,
     )
     stamps = stamp + 10**8 * np.arange(3)
     poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.3], [2.0, 1.0, -3.1]])
     path = bags.path_msg(stamp + 5, stamps, poses)
     assert (path.header.stamp.sec, path.header.stamp.nanosec) == divmod(stamp + 5, 10**9)
+    # Both encoders below are ours and write zero padding: their bytes may be compared.
     raw = ma.encode_path_cdr("map", stamps, poses, header_stamp_ns=stamp + 5)
     assert bags.serialize(path) == raw

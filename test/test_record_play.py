@@ -22,8 +22,9 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
+from msg_compare import assert_messages_match
 from rosgraph_msgs.msg import Clock
 
 from posegraph_ros import bags
@@ -212,7 +213,7 @@ def test_record_in_process_and_read_back(tmp_path, context):
             msg.pose.pose.orientation.w = 1.0
             msg.pose.covariance[0] = 0.01 * (k + 1)
             odom_pub.publish(msg)
-            sent.append(serialize_message(msg))
+            sent.append(msg)
             pose_pub.publish(PoseWithCovarianceStamped())
         path = PathMsg()
         path.header.frame_id = "map"
@@ -231,8 +232,12 @@ def test_record_in_process_and_read_back(tmp_path, context):
         recorder.subscription_qos["/posegraph_node/path"].reliability
         == ReliabilityPolicy.BEST_EFFORT
     )
+    # Decoded, not as bytes: the publisher's serialization leaves the CDR padding
+    # uninitialised, so the recorded bytes need not equal another serialization's.
     raw = _raw_by_topic(out)
-    assert raw["/odom"] == sent
+    assert len(raw["/odom"]) == len(sent)
+    for k, (data, msg) in enumerate(zip(raw["/odom"], sent, strict=True)):
+        assert_messages_match(deserialize_message(data, Odometry), msg, where=f"odom {k}")
     with AnyReader([out]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         xs = [
