@@ -17,6 +17,7 @@ import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from msg_compare import assert_messages_match
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
@@ -24,7 +25,6 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
-from msg_compare import assert_messages_match
 from rosgraph_msgs.msg import Clock
 
 from posegraph_ros import bags
