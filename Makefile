@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 DEPS_STAMP := $(VENV)/.deps-installed
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo test test-other-cpu lint bench clean
 
 $(DEPS_STAMP): requirements.txt constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -25,9 +25,18 @@ demo: install
 	$(VENV)/bin/posegraph-replay $(VENV)/share/posegraph_ros/bags/turtlebot \
 		--gt-topic /ground_truth --out replay_out/turtlebot
 
+# The reproducibility tests once more as on another processor (numpy SIMD dispatch limited,
+# OpenBLAS on another kernel; test/other_cpu.py checks both took effect): a test that
+# compares rounding with a bundled file fails here, not on a user's machine.
+OTHER_CPU_PASS := $(PY) test/other_cpu.py -q -m reproducibility test
+
 test: install
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q test
+	$(OTHER_CPU_PASS)
+
+test-other-cpu: install
+	$(OTHER_CPU_PASS)
 
 # The side-by-side solver benchmark; gtsam (the optional [bench] extra) is only needed here.
 bench: install

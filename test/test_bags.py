@@ -417,6 +417,7 @@ def test_bundled_bag_is_reproducible(tmp_path, name):
     assert bags.bag_summary(out).custom_data == bags.bag_summary(BAGS_DIR / name).custom_data
 
 
+@pytest.mark.reproducibility
 def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
     from posegraph_ros.bag_convert import check_bag
     from posegraph_ros.g2o import read_graph
@@ -440,6 +441,7 @@ def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
     assert result["chi2"] == pytest.approx(optimum, rel=1e-6)
 
 
+@pytest.mark.reproducibility
 def test_zero_pose_ardrone_bag_is_dropped_without_crashing():
     from posegraph_ros.bag_convert import check_bag
 
@@ -514,6 +516,7 @@ def test_raw_copy_keeps_bytes_and_retimes_to_stamps(tmp_path):
     assert {m.topic for m in copied} == {"/jackal_velocity_controller/odom"}
 
 
+@pytest.mark.reproducibility
 def test_live_bag_inputs_replayed_offline_give_the_recorded_path():
     from posegraph_ros.bag_convert import check_bag
 

@@ -12,6 +12,9 @@ import pytest
 from posegraph_ros import metrics, se2
 from posegraph_ros import trajectory_io as tio
 
+# Reference values computed on other machines (run again by test/other_cpu.py).
+pytestmark = pytest.mark.reproducibility
+
 EVO_DIR = Path(__file__).parent / "data" / "evo"
 CARMEN_DIR = Path(__file__).parent / "data" / "carmen"
 # evo prints 6 significant digits; our numbers agree with its full-precision stats.json to

@@ -26,6 +26,9 @@ from posegraph_ros import g2o, se2, se2_lie, solver
 from posegraph_ros.initialization import DEFAULT_INIT, initialize
 from posegraph_ros.solver import Solver, SolverOptions
 
+# Reference values computed on other machines (run again by test/other_cpu.py).
+pytestmark = pytest.mark.reproducibility
+
 DATA_DIR = Path(__file__).parent / "data"
 # Best-known minima, g2o residual (../shared/datasets/README.md).
 REFERENCE_CHI2 = {"mit": "41.1633", "csail": "40.5551", "intel": "45.0047", "m3500": "137.913"}

@@ -92,6 +92,7 @@ def intel_cut(tmp_path_factory):
 
 
 # ------------------------------------------------------- documented outcomes
+@pytest.mark.reproducibility
 @needs_bag("jackal")
 def test_jackal_odometry_only_path_equals_integrated_odometry(tmp_path):
     report = run_replay(BAGS / "jackal", tmp_path, "--odom-topic", JACKAL_ODOM, "--no-plot")
@@ -112,6 +113,7 @@ def test_jackal_odometry_only_path_equals_integrated_odometry(tmp_path):
     assert report["final_chi2"] < 1e-12
 
 
+@pytest.mark.reproducibility
 @needs_bag("turtlebot")
 def test_turtlebot_loop_closures_lower_ate_by_documented_factor(turtlebot):
     out, report = turtlebot
@@ -138,6 +140,7 @@ def test_turtlebot_loop_closures_lower_ate_by_documented_factor(turtlebot):
     assert (out / "ground_truth.tum").is_file()
 
 
+@pytest.mark.reproducibility
 @needs_bag("simulated")
 @pytest.mark.parametrize("kernel", ["cauchy", pytest.param("none", marks=pytest.mark.slow)])
 def test_simulated_false_closures_need_the_robust_kernel(tmp_path, kernel):
@@ -162,6 +165,7 @@ def test_simulated_false_closures_need_the_robust_kernel(tmp_path, kernel):
         assert opt > odo
 
 
+@pytest.mark.reproducibility
 @needs_bag("live_sim")
 def test_live_recorded_bag_replays_to_the_recorded_path(tmp_path):
     bag = BAGS / "live_sim"
@@ -195,6 +199,7 @@ def test_live_recorded_bag_replays_to_the_recorded_path(tmp_path):
     assert m["odometry"]["ate"]["rmse"] / m["optimized"]["ate"]["rmse"] > 5.0
 
 
+@pytest.mark.reproducibility
 @needs_bag("ardrone")
 def test_ardrone_velocity_only_odometry_is_reported_not_fatal(tmp_path, capsys):
     report = run_replay(BAGS / "ardrone", tmp_path, "--odom-topic", ARDRONE_ODOM)
@@ -222,6 +227,7 @@ def test_ardrone_velocity_only_odometry_is_reported_not_fatal(tmp_path, capsys):
     assert paths and all(len(p.poses) == 0 for p in paths)
 
 
+@pytest.mark.reproducibility
 @needs_bag("intel")
 def test_final_chi2_is_the_batch_optimum_of_the_written_graph(intel_cut):
     out, report, _ = intel_cut
@@ -238,6 +244,7 @@ def test_final_chi2_is_the_batch_optimum_of_the_written_graph(intel_cut):
     assert result.final_chi2 >= written * (1 - 1e-6)
 
 
+@pytest.mark.reproducibility
 @needs_bag("intel")
 def test_replay_is_deterministic(intel_cut, tmp_path):
     out, _, params = intel_cut
@@ -256,6 +263,7 @@ def _raw_messages(bag: Path) -> list[tuple[str, int, bytes]]:
         ]
 
 
+@pytest.mark.reproducibility
 @needs_bag("intel")
 @pytest.mark.slow
 def test_intel_full_replay_reaches_the_reference_optimum(tmp_path):

@@ -8,6 +8,9 @@ import pytest
 
 from posegraph_ros import se2, se2_lie
 
+# Reference values computed on other machines (run again by test/other_cpu.py).
+pytestmark = pytest.mark.reproducibility
+
 DATA = Path(__file__).parent / "data"
 PUBLISHED = json.loads((DATA / "se2_published_cases.json").read_text())["cases"]
 REFERENCE = json.loads((DATA / "se2_gtsam_reference_seed0.json").read_text())["cases"]
