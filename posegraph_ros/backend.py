@@ -693,8 +693,10 @@ class Backend:
         try:
             restored = persistence.restore_state(graph, state, self._config)
         except persistence.RESTORE_ERRORS as exc:
+            # Named by its sidecar: the file that holds the inconsistent record.
             raise PersistenceError(
-                f"save {path} is inconsistent: {type(exc).__name__}: {exc}"
+                f"save {persistence.sidecar_path(path)} is inconsistent: "
+                f"{type(exc).__name__}: {exc}"
             ) from exc
         with self._lock:
             self._reset_locked()

@@ -1,20 +1,24 @@
 """Launch-less rclpy test support: one Context and DDS domain per test, spin-until.
 
-Every test gets its own ``rclpy.context.Context`` on a domain id derived from
-the process id and a per-process counter (other engineers run tests on this
-machine at the same time), and a namespace of its own for the relative topics.
+Every test gets its own ``rclpy.context.Context`` on a domain id of its own
+(``next_domain_id``: from a block of ids this pytest process leases for its
+lifetime, so concurrent test runs on one machine never share one), and a
+namespace of its own for the relative topics.
 ``RosEnv.close`` always shuts the executor and the context down, so no
 executor is left spinning at interpreter exit (which aborts with code 134).
 """
 
 from __future__ import annotations
 
+import fcntl
 import itertools
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -80,9 +84,60 @@ LATCHED = QoSProfile(
 RELIABLE_100 = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
+# DDS domain ids. Valid ones for ROS 2 with Fast DDS on Linux are 0-101 and 215-232
+# (the ports of the others, 7400 + 250 * id + ..., fall in the ephemeral range
+# 32768-60999; above 232 they pass 65535); 0 is everyone's default, left alone. They are
+# cut into blocks; each pytest process leases one block for its lifetime, by an flock on
+# one file per block in the temp directory (the kernel releases it when the process
+# ends, also on SIGKILL), so two test runs on the machine never share an id. Every
+# module of the run draws from that block in turn (``next_domain_id``), so consecutive
+# tests do not share one either (a SIGKILLed node's participant lingers until its lease
+# runs out).
+DOMAIN_BLOCK_SIZE = 8
+DOMAIN_BLOCKS: tuple[range, ...] = (
+    *(range(start, start + DOMAIN_BLOCK_SIZE) for start in range(1, 97, DOMAIN_BLOCK_SIZE)),
+    range(215, 223),
+    range(223, 231),
+)
+_LOCK_DIR = Path(tempfile.gettempdir()) / "posegraph_ros-dds-domains"
+_leased: tuple[range, int] | None = None  # (block, fd holding its lock)
+_domain_turn = itertools.count()
+
+
+def _lease_domain_block() -> range:
+    """This process's block of domain ids (leased on first use, held until exit)."""
+    global _leased
+    if _leased is not None:
+        return _leased[0]
+    _LOCK_DIR.mkdir(mode=0o777, exist_ok=True)
+    first = os.getpid() % len(DOMAIN_BLOCKS)  # spread the search start between processes
+    for k in range(len(DOMAIN_BLOCKS)):
+        block = DOMAIN_BLOCKS[(first + k) % len(DOMAIN_BLOCKS)]
+        try:
+            fd = os.open(_LOCK_DIR / f"domains-{block.start}.lock", os.O_RDONLY | os.O_CREAT, 0o666)
+        except OSError:
+            continue  # another user's file we cannot open: treat as taken
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        _leased = (block, fd)
+        return block
+    block = DOMAIN_BLOCKS[first]
+    warnings.warn(
+        f"all {len(DOMAIN_BLOCKS)} DDS domain blocks are leased by other test runs; "
+        f"sharing ids {block.start}-{block.stop - 1}",
+        stacklevel=2,
+    )
+    _leased = (block, -1)
+    return block
+
+
 def next_domain_id() -> int:
-    """A domain id in 10..99, distinct for consecutive tests of this process."""
-    return 10 + (os.getpid() + next(_sequence)) % 90
+    """A domain id of this process's leased block, the next one in turn."""
+    block = _lease_domain_block()
+    return block[next(_domain_turn) % len(block)]
 
 
 class RosEnv:

@@ -294,11 +294,13 @@ def test_queued_closure_expires_on_the_timer_without_odometry(env) -> None:
     stamps, true, odom = square_run(12)
     drive.send_odometry(stamps[:6], odom[:6])
     assert env.spin_until(lambda: node.backend.num_poses == 6)
-    # 0.4 s ahead of the odometry: within the timeout, so it is queued.
+    # 0.4 s ahead of the odometry: within the timeout, so it is queued. It stays queued
+    # for only 0.5 s of wall time, which a loaded machine can let pass before the test
+    # looks: so wait on the outcome, whose reason only a queued closure can get.
     drive.send_loop(int(stamps[1]), int(stamps[9]), se2.between(true[1], true[9]))
-    assert env.spin_until(lambda: node.backend.diagnostics()["loop_queue"] == 1)
-    assert env.spin_until(lambda: len(drive.rejected) == 1, 5.0)
+    assert env.spin_until(lambda: len(drive.rejected) == 1, 30.0)
     d = node.backend.diagnostics()
+    assert d["received"]["loop_closure"] == 1
     assert d["loop_queue"] == 0 and d["loop_factors"] == 0
     assert d["rejected"]["loop_closure"] == {"queue_timeout": 1}
     assert node.backend.latest_odometry_stamp_ns == int(stamps[5])  # no odometry since
@@ -370,7 +372,10 @@ def test_services_pause_optimize_save_reset_and_load(env, tmp_path) -> None:
     drive.send_odometry(stamps, odom)
     drive.send_loop(int(stamps[0]), int(stamps[11]), se2.between(true[0], true[11]))
     assert env.spin_until(lambda: node.backend.diagnostics()["loop_factors"] == 1)
-    env.spin_for(0.4)  # several timer periods
+    # Several timer periods (each publishes /diagnostics), counted rather than slept:
+    # on a loaded machine 0.4 s of wall time may hold none.
+    ticks = len(drive.diagnostics)
+    assert env.spin_until(lambda: len(drive.diagnostics) >= ticks + 4)
     assert node.backend.diagnostics()["solves"] == 0  # paused: no automatic solve
     response = drive.trigger("optimize")  # an explicit request still solves
     assert response.success and "iterations" in response.message

@@ -36,19 +36,46 @@ def drifting_walk(n: int, seed: int = 1) -> np.ndarray:
 
 
 class Timeline:
-    """Wraps two back-end methods to record when they ran (monotonic seconds)."""
+    """Wraps back-end methods to record when they ran (monotonic seconds).
 
-    def __init__(self, backend) -> None:
+    The solver's ``solve`` (called by ``optimize`` outside the back end's lock)
+    signals ``solve_started``, runs, and then waits until an odometry message
+    has been ingested since it began (``hold_sec`` at most): the overlap the
+    test checks then does not depend on how fast this machine solves. A back
+    end that blocked ingestion during its solve would make that wait run out.
+    """
+
+    def __init__(self, backend, hold_sec: float = 30.0) -> None:
         self.ingest_times: list[float] = []
         self.solves: list[tuple[float, float]] = []
+        self.solve_started = threading.Event()
+        self._ingested_in_solve = threading.Event()
+        self._in_solve = False
+        self._hold_sec = hold_sec
         self._add, self._optimize = backend.add_odometry, backend.optimize
         backend.add_odometry = self.add_odometry
         backend.optimize = self.optimize
+        solver = backend._get_solver()
+        self._solve = solver.solve
+        solver.solve = self.solve
         self._lock = threading.Lock()
 
     def add_odometry(self, *args, **kwargs):
         self.ingest_times.append(time.monotonic())
+        if self._in_solve:
+            self._ingested_in_solve.set()
         return self._add(*args, **kwargs)
+
+    def solve(self, *args, **kwargs):
+        self._ingested_in_solve.clear()
+        self._in_solve = True
+        self.solve_started.set()
+        try:
+            result = self._solve(*args, **kwargs)
+            self._ingested_in_solve.wait(self._hold_sec)
+            return result
+        finally:
+            self._in_solve = False
 
     def optimize(self, *args, **kwargs):
         start = time.monotonic()
@@ -100,11 +127,11 @@ def test_no_odometry_lost_while_a_long_solve_runs() -> None:
         msgs = [odometry(int(stamps[k]), poses[k]) for k in range(N_GRAPH, N_GRAPH + N_DURING)]
         env.spin_in_background()
         assert client.wait_for_service(timeout_sec=10.0)
-        deadline = time.monotonic() + 10.0
-        while odom_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert env.spin_until(lambda: odom_pub.get_subscription_count() > 0), "odom not matched"
 
         future = client.call_async(Trigger.Request())
+        # The stream starts once the solve runs (an event, not a guess of its length).
+        assert timeline.solve_started.wait(30.0), "the solve did not start"
         for start in range(0, len(msgs), 50):  # a steady stream while the solve runs
             for msg in msgs[start : start + 50]:
                 odom_pub.publish(msg)
@@ -122,7 +149,6 @@ def test_no_odometry_lost_while_a_long_solve_runs() -> None:
         assert diag["rejected"].get("odometry", {}) == {}
         assert backend.num_poses == N_GRAPH + N_DURING
         (window,) = timeline.solves
-        assert window[1] - window[0] > 0.2, "the solve was not long enough to test anything"
         assert timeline.ingested_during(window) > 0, "nothing was ingested during the solve"
         assert env.spin_until(
             lambda: (

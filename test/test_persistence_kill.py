@@ -300,7 +300,8 @@ def test_corrupted_save_gives_clear_error_and_clean_start(tmp_path, name, good_s
     path, config = _write_save(tmp_path, CORRUPTIONS[name](good_save))
     with pytest.raises(PersistenceError) as err:
         Backend(config).load(path)
-    assert str(path) in str(err.value) or "sidecar" in str(err.value)
+    # README: "a PersistenceError naming the file": the sidecar, the file that is corrupted.
+    assert str(persistence.sidecar_path(path)) in str(err.value)
     # At start-up (load_path): an error naming the file, then an empty, working graph.
     resumed = Backend(config.replace(load_path=str(path)))
     assert not resumed.resume_from_load_path()
@@ -427,6 +428,24 @@ def _saved_record(path: Path) -> dict:
     return json.loads(persistence.sidecar_path(path).read_text())
 
 
+def _saved_all(path: Path, last_stamp_ns: int, loops: set[tuple[int, int]]) -> bool:
+    """True when the save at ``path`` ends at ``last_stamp_ns`` and holds exactly ``loops``."""
+    try:
+        record = _saved_record(path)
+    except (OSError, ValueError):  # not written yet
+        return False
+    return record["latest"]["stamp_ns"] == last_stamp_ns and _loop_pairs(record) == loops
+
+
+def _node_counts(diagnostics) -> tuple[int, int] | None:
+    """(poses, loop factors) of the newest /diagnostics message in an Inbox, None before one."""
+    last = diagnostics.last
+    if last is None:
+        return None
+    values = {kv.key: kv.value for kv in last.status[0].values}
+    return int(values["poses"]), int(values["loop_factors"])
+
+
 def _loop_pairs(record: dict) -> set[tuple[int, int]]:
     graph = record["graph"]
     stamps = graph["stamps_ns"]
@@ -452,6 +471,7 @@ def _stop(proc: subprocess.Popen, sig: int) -> str:
 
 def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(tmp_path):
     pytest.importorskip("rclpy", reason="the node process needs rclpy")
+    from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
     from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, path_arrays
@@ -463,6 +483,8 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
     params = {**PROCESS_PARAMS, "save_path": str(save)}
     stamps, odom, loops = _process_stream()
     loops_at = {j: (i, j, z) for i, j, z in loops}
+    sent = {(int(stamps[i]), int(stamps[j])) for i, j, _ in loops if j <= KILL_AFTER - 1}
+    last_sent_ns = int(stamps[KILL_AFTER - 1])
     domain = next_domain_id()
 
     def loop_msg(i: int, j: int, z: np.ndarray):
@@ -473,6 +495,7 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
         odom_pub = driver.create_publisher(Odometry, "/odom", 100)
         loop_pub = driver.create_publisher(Odometry, "/loop_closures", 100)
         path_inbox = Inbox(driver, PathMsg, "/posegraph_node/path", LATCHED)
+        diagnostics = Inbox(driver, DiagnosticArray, "/diagnostics")
 
         # ---- first run, killed mid-stream
         proc = _start_node(domain, params)
@@ -486,21 +509,23 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
                 if k in loops_at:
                     loop_pub.publish(loop_msg(*loops_at[k]))
                 env.spin_for(SEND_PERIOD_SEC)
-            env.spin_for(0.5)  # at least one autosave after the last message
+            # Kill once an autosave holds everything sent (waited on the file's content,
+            # not on wall time: a loaded machine may take the messages in late).
+            assert env.spin_until(lambda: _saved_all(save, last_sent_ns, sent), 60.0), (
+                "no autosave came to hold every message sent"
+            )
         finally:
             first_out = _stop(proc, signal.SIGKILL)
         assert proc.returncode == -signal.SIGKILL, first_out
         record = _saved_record(save)
         restart_ns = record["latest"]["stamp_ns"]
         restart = int(np.searchsorted(stamps, restart_ns))
-        assert stamps[restart] == restart_ns and restart > 0
-        # Nothing accepted before the autosave is lost: every odometry message up to
-        # the restart point is a pose; every saved closure is one that was sent.
+        assert restart == KILL_AFTER - 1 and stamps[restart] == restart_ns
+        # Nothing saved is lost by the SIGKILL: every odometry message up to the
+        # restart point is a pose; the saved closures are exactly the ones sent.
         assert record["graph"]["stamps_ns"] == stamps[: restart + 1].tolist()
         saved_loops = _loop_pairs(record)
-        sent = {(int(stamps[i]), int(stamps[j])) for i, j, _ in loops if j <= KILL_AFTER - 1}
-        assert saved_loops <= sent
-        assert {p for p in sent if p[1] < restart_ns - 500_000_000} <= saved_loops
+        assert saved_loops == sent
 
         # ---- restart from the save, then the data after the restart point
         path_inbox.messages.clear()  # only the restarted node's paths count from here
@@ -530,18 +555,16 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
                 if k in loops_at:
                     loop_pub.publish(loop_msg(*loops_at[k]))
                 env.spin_for(SEND_PERIOD_SEC)
-            for i, j, z in loops:
-                if (
-                    restart_ns >= int(stamps[j])
-                    and (int(stamps[i]), int(stamps[j])) not in saved_loops
-                ):
-                    loop_pub.publish(loop_msg(i, j, z))  # sent after the autosave: lost, resent
             client = driver.create_client(Trigger, "/posegraph_node/optimize")
             assert env.spin_until(
                 lambda: path_inbox.last is not None and len(path_inbox.last.poses) == N_PROCESS,
                 20.0,
             )
-            env.spin_for(0.5)  # let the last closures arrive before the final solve
+            # Every closure in the graph before the final solve (the node's /diagnostics
+            # counts, not a pause that a loaded machine may outlast).
+            assert env.spin_until(
+                lambda: _node_counts(diagnostics) == (N_PROCESS, len(loops)), 30.0
+            ), f"the node's graph holds {_node_counts(diagnostics)} (poses, loop factors)"
             response = env.call(client, Trigger.Request(), 30.0)
             assert response.success, response.message
             expected = _uninterrupted_path(stamps, odom, loops)

@@ -24,6 +24,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from rclpy_helpers import next_domain_id
 from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
@@ -32,7 +33,6 @@ from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_
 from posegraph_ros.record import BagRecorder, adapted_qos
 
 REPO = Path(__file__).resolve().parent.parent
-DOMAIN_ID = os.getpid() % 50 + 50
 T0_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -41,7 +41,7 @@ RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 @pytest.fixture
 def context() -> Iterator[rclpy.context.Context]:
     ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    rclpy.init(context=ctx, domain_id=next_domain_id())
     yield ctx
     ctx.try_shutdown()
 
@@ -315,7 +315,7 @@ def _cli(module: str, *args: str) -> list[str]:
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+    env["ROS_DOMAIN_ID"] = str(next_domain_id())
     env["PYTHONPATH"] = str(REPO)
     return env
 

@@ -114,14 +114,22 @@ def test_played_bag_into_live_node_ends_at_the_offline_replay(tmp_path):
         env.call(optimize, Trigger.Request(), timeout_sec=60.0)
         live_diag = backend.diagnostics()
         final_version = backend.graph_version
-        env.spin_until(
-            lambda: (
-                path_inbox.last is not None and len(path_inbox.last.poses) >= len(offline_stamps)
-            ),
-            10.0,
-        )
-        env.spin_for(0.3)  # let any trailing publish of the final estimate arrive
-        assert backend.graph_version == final_version
+        final_stamps, final_xyt = backend.path()
+
+        def final_path_arrived() -> bool:
+            """The newest Path received is the final estimate's (yaw via a quaternion)."""
+            if path_inbox.last is None:
+                return False
+            stamps, xyt = path_arrays(path_inbox.last)
+            return (
+                np.array_equal(stamps, final_stamps)
+                and np.abs(xyt[:, :2] - final_xyt[:, :2]).max() <= 1e-9
+                and np.abs(se2.wrap_angle(xyt[:, 2] - final_xyt[:, 2])).max() <= 1e-9
+            )
+
+        # Waited on the Path of the final graph version, not on a pause.
+        assert env.spin_until(final_path_arrived, 30.0), "the final estimate's Path did not arrive"
+        assert backend.graph_version == final_version  # nothing changed the graph since
         live_stamps, live_xyt = path_arrays(path_inbox.last)
 
     # The same graph: every input accepted, the same poses and factors.

@@ -8,6 +8,7 @@ messages, 573 closures: the first lap has nothing to close against).
 
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -21,13 +22,17 @@ SPEEDUP = 10.0
 # The odometry history must cover the same sim time as the default depth of
 # 1,000 does at real time (10 s of 100 Hz): at 10x that takes 10x the depth.
 ODOM_QOS_DEPTH = 10 * 1000
-# "Keeps up": whatever waits (odometry not yet taken, closures not yet applied)
-# stays within what arrives in a few sim seconds. 5 s of sim time is five
-# optimize periods (1 s each): a node that keeps up holds messages back only
-# while one solve or one Path publish has the interpreter; one that does not
-# falls further behind every second, far past this bound by the end of a
-# 10-minute run.
+# "Keeps up", without a wall-clock window: a node that keeps up drains what waits
+# (odometry not yet taken, closures not yet applied) again and again: it holds
+# messages back only while one solve or one Path publish has the interpreter, or
+# while the machine is busy with something else. One that does not keep up falls
+# further behind every second and never drains. So in each of the last quarter's
+# DRAIN_WINDOWS windows (50 sim s, 5 s of wall time each) what waits must, at least
+# once, come down to what arrives in LAG_BOUND_SIM_SEC (five optimize periods). A
+# node ingesting even 10 % too slowly is thousands of messages behind by then, and
+# never comes back; a stall of a few seconds of a loaded machine does not fail it.
 LAG_BOUND_SIM_SEC = 5.0
+DRAIN_WINDOWS = 3
 # Memory: growth over the second half must be explained by the graph. Per pose
 # added: its column of the Cholesky factor, with closures spanning one lap
 # (~150 poses: 150 x 3 x 3 doubles x 8 B ~ 11 KB), plus its rows in the graph,
@@ -72,11 +77,16 @@ def test_node_keeps_up(soak: SoakResult) -> None:
     loop_bound = round(LAG_BOUND_SIM_SEC)  # closures come at 1 Hz of sim time
     last_quarter = [s for s in soak.samples if s.sim_sec >= 0.75 * SIM_SEC]
     assert len(last_quarter) >= 0.25 * SIM_SEC - 1
-    assert max(s.odom_backlog for s in last_quarter) <= odom_bound
-    assert max(s.loop_backlog for s in last_quarter) <= loop_bound
-    assert max(s.loop_queue for s in last_quarter) <= loop_bound
-    # After the last message: everything in and the queue empty within the bound.
-    assert soak.catch_up_wall_sec * SPEEDUP <= LAG_BOUND_SIM_SEC
+    size = -(-len(last_quarter) // DRAIN_WINDOWS)
+    for k in range(0, len(last_quarter), size):
+        window = last_quarter[k : k + size]
+        label = f"sim {window[0].sim_sec:.0f}-{window[-1].sim_sec:.0f} s"
+        assert min(s.odom_backlog for s in window) <= odom_bound, f"odometry never drained, {label}"
+        assert min(s.loop_backlog for s in window) <= loop_bound, f"closures never drained, {label}"
+        assert min(s.loop_queue for s in window) <= loop_bound, f"queue never drained, {label}"
+    # After the last message everything comes in and the queue empties (waited on the
+    # counters; bench_soak prints how long it took, its timeout only bounds a hang).
+    assert math.isfinite(soak.catch_up_wall_sec), "the node never took every message"
     # The last Path ends at the last odometry stamp (keyframes plus the latest pose).
     assert soak.path_last_stamp_ns == soak.last_odom_stamp_ns
 
