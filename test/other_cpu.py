@@ -49,15 +49,14 @@ def openblas_cores() -> dict[str, str]:
     import numpy.linalg  # noqa: F401  (loads numpy's OpenBLAS)
     import scipy.linalg  # noqa: F401  (loads scipy's)
 
-    paths = set()
-    with open("/proc/self/maps", encoding="utf-8") as maps:
-        for line in maps:
-            path = line.split()[-1]
-            if "openblas" in Path(path).name.lower() and path.startswith("/"):
-                paths.add(path)
+    from posegraph_ros.linear import _loaded_openblas_paths
+
     cores = {}
-    for path in sorted(paths):
-        lib = ctypes.CDLL(path)
+    for path in _loaded_openblas_paths():
+        try:  # RTLD_NOLOAD: a handle to the copy already loaded, never a second one
+            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD)
+        except OSError:
+            continue
         for symbol in _CORENAME_SYMBOLS:
             func = getattr(lib, symbol, None)
             if func is not None:
