@@ -140,9 +140,14 @@ def test_turtlebot_loop_closures_lower_ate_by_documented_factor(turtlebot):
     assert (out / "ground_truth.tum").is_file()
 
 
-@pytest.mark.reproducibility
 @needs_bag("simulated")
-@pytest.mark.parametrize("kernel", ["cauchy", pytest.param("none", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "kernel",
+    [
+        pytest.param("cauchy", marks=pytest.mark.reproducibility),
+        pytest.param("none", marks=pytest.mark.slow),
+    ],
+)
 def test_simulated_false_closures_need_the_robust_kernel(tmp_path, kernel):
     params = write_params(tmp_path / "p.yaml", {**EVERY_MESSAGE, "robust_kernel": kernel})
     out = tmp_path / "out"
@@ -263,7 +268,6 @@ def _raw_messages(bag: Path) -> list[tuple[str, int, bytes]]:
         ]
 
 
-@pytest.mark.reproducibility
 @needs_bag("intel")
 @pytest.mark.slow
 def test_intel_full_replay_reaches_the_reference_optimum(tmp_path):
