@@ -17,12 +17,14 @@ import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from msg_compare import assert_messages_match
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message
+from rclpy_helpers import next_domain_id
 from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
@@ -31,7 +33,6 @@ from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_
 from posegraph_ros.record import BagRecorder, adapted_qos, bag_qos
 
 REPO = Path(__file__).resolve().parent.parent
-DOMAIN_ID = os.getpid() % 50 + 50
 T0_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -40,7 +41,7 @@ RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 @pytest.fixture
 def context() -> Iterator[rclpy.context.Context]:
     ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    rclpy.init(context=ctx, domain_id=next_domain_id())
     yield ctx
     ctx.try_shutdown()
 
@@ -212,7 +213,7 @@ def test_record_in_process_and_read_back(tmp_path, context):
             msg.pose.pose.orientation.w = 1.0
             msg.pose.covariance[0] = 0.01 * (k + 1)
             odom_pub.publish(msg)
-            sent.append(serialize_message(msg))
+            sent.append(msg)
             pose_pub.publish(PoseWithCovarianceStamped())
         path = PathMsg()
         path.header.frame_id = "map"
@@ -231,8 +232,12 @@ def test_record_in_process_and_read_back(tmp_path, context):
         recorder.subscription_qos["/posegraph_node/path"].reliability
         == ReliabilityPolicy.BEST_EFFORT
     )
+    # Decoded, not as bytes: the publisher's serialization leaves the CDR padding
+    # uninitialised, so the recorded bytes need not equal another serialization's.
     raw = _raw_by_topic(out)
-    assert raw["/odom"] == sent
+    assert len(raw["/odom"]) == len(sent)
+    for k, (data, msg) in enumerate(zip(raw["/odom"], sent, strict=True)):
+        assert_messages_match(deserialize_message(data, Odometry), msg, where=f"odom {k}")
     with AnyReader([out]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         xs = [
@@ -472,7 +477,7 @@ def _cli(module: str, *args: str) -> list[str]:
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+    env["ROS_DOMAIN_ID"] = str(next_domain_id())
     env["PYTHONPATH"] = str(REPO)
     return env
 
