@@ -416,7 +416,7 @@ def test_recorded_qos_is_reoffered_and_latched_topics_stay_latched(tmp_path, con
 
 def test_recorder_closes_a_valid_bag_after_the_context_shut_down(tmp_path):
     ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    rclpy.init(context=ctx, domain_id=next_domain_id())
     node = Node("recorder", context=ctx)
     out = tmp_path / "after_shutdown"
     recorder = BagRecorder(node, bags.BagWriter(out).open(), ["/odom"])
@@ -467,7 +467,11 @@ def test_typed_loop_closures_are_recorded_and_played(tmp_path, context):
         spinner.stop()
         player_node.destroy_node()
         listener.node.destroy_node()
-    assert listener.received["/typed_closures"] == [serialize_message(m) for m in sent]
+    # Decoded, not bytes: rclpy leaves CDR alignment padding uninitialised.
+    received = listener.received["/typed_closures"]
+    assert len(received) == len(sent)
+    for k, (data, msg) in enumerate(zip(received, sent, strict=True)):
+        assert_messages_match(deserialize_message(data, LoopClosure), msg, where=f"closure {k}")
 
 
 # ------------------------------------------------------ command lines
