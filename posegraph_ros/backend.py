@@ -1,7 +1,8 @@
-"""The ROS-free back end: keyframes, stamp association, scheduling, persistence.
+"""The ROS-free back end: keyframes, stamp association, solving, persistence.
 
 One :class:`Backend` is driven the same way by the live node and by offline
-replay. Inputs are plain arrays with integer-nanosecond stamps (optionally with
+replay, through one :class:`~posegraph_ros.session.Session` (the schedule and
+the clock policy). Inputs are plain arrays with integer-nanosecond stamps (optionally with
 the message's frames and quaternion, checked by ``validation``), or whole
 messages (``add_*_msg``); every input method returns a :class:`Status` and
 never raises on bad data: a refused input is counted per reason
@@ -19,7 +20,7 @@ The state lives in collaborators without locks of their own: a
 stamp location), :class:`~posegraph_ros.backend_inputs.StampedInputs` (loop
 closures and priors, their queue) and a :class:`~posegraph_ros.backend_inputs.Ledger`
 (counters, events, throttled warnings). ``Backend`` holds the lock, the order
-of operations, the solve schedule, resets and persistence.
+of operations, solving, resets and persistence.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import keyframes as kf
 from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
@@ -56,6 +56,7 @@ from posegraph_ros.association import (
     stamp_reason,
 )
 from posegraph_ros.backend_inputs import Ledger, StampedInputs
+from posegraph_ros.backend_outputs import Estimate, frozen
 from posegraph_ros.backend_solve import (
     SolveRecord,
     build_solver,
@@ -71,6 +72,7 @@ from posegraph_ros.persistence import PersistenceError
 
 __all__ = [
     "Backend",
+    "Estimate",
     "LoopEdges",
     "LoopEvent",
     "PersistenceError",
@@ -128,7 +130,6 @@ class Backend:
         self._settled_rev = -1
         self._version = 0
         self._last_solve: SolveRecord | None = None
-        self._next_due_ns: int | None = None
         self._last_autosave_ns: int | None = None
 
     @property
@@ -152,6 +153,11 @@ class Backend:
     def graph_version(self) -> int:
         """Counter bumped by every change of poses, factors or the estimate."""
         return self._version
+
+    @property
+    def generation(self) -> int:
+        """Counter bumped by every reset and load (a schedule kept outside restarts on it)."""
+        return self._generation
 
     @property
     def changed(self) -> bool:
@@ -200,6 +206,11 @@ class Backend:
         self._version += 1
         if not extension:
             self._non_extension_rev += 1
+
+    @property
+    def last_solve(self) -> SolveRecord | None:
+        """Record of the last solve attempt, None before any."""
+        return self._last_solve
 
     @property
     def skipped_solves(self) -> int:
@@ -513,29 +524,7 @@ class Backend:
             self._version += 1
         self._last_solve = solve_record(result, problem, n, snapshot.num_factors, time_s)
 
-    # ================================================================ tick
-    def tick(self, now_ns: int) -> Any | None:
-        """Timer step in any clock (bag time in replay): optimize every ``optimize_period_sec``.
-
-        The first tick starts the period; later ticks solve when a period
-        boundary was crossed (missed periods are skipped, as a ROS timer does).
-        Also expires the waiting queue and runs the autosave.
-
-        A clock at 0 (sim time before the first /clock) is no time yet: ignored.
-
-        Returns:
-            The SolveResult when a solve ran, else None.
-        """
-        if now_ns <= 0:
-            return None
-        with self._lock:
-            period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
-            due, self._next_due_ns = odometry.advance_schedule(self._next_due_ns, now_ns, period_ns)
-            self._inputs.last_tick_ns = now_ns
-            self._inputs.expire()
-        self.maybe_autosave(now_ns)
-        return self.optimize(skip_if_settled=True) if due else None
-
+    # ============================================================ autosave
     def maybe_autosave(self, now_ns: int) -> bool:
         """Save to ``save_path`` when ``autosave_period_sec`` passed; True when it saved."""
         cfg = self._config
@@ -625,6 +614,27 @@ class Backend:
         """``(3,)`` T_map_odom = X_map(newest keyframe) * X_odom(newest keyframe)^-1."""
         with self._lock:
             return self._trajectory.map_to_odom()
+
+    def estimate(self, loop_edges: bool = False) -> Estimate:
+        """Path, latest pose, map->odom (and loop edges) of one state, under one lock.
+
+        Args:
+            loop_edges: also take the loop edges (markers); they cost a pass over the factors.
+        """
+        with self._lock:
+            trajectory = self._trajectory
+            stamps_ns, poses_xyt = trajectory.path()
+            latest = trajectory.latest_pose()
+            if latest is not None:
+                latest = (latest[0], frozen(latest[1]), frozen(latest[2]))
+            return Estimate(
+                version=self._version,
+                path_stamps_ns=frozen(stamps_ns),
+                path_xyt=frozen(poses_xyt),
+                latest=latest,
+                map_to_odom_xyt=frozen(trajectory.map_to_odom()),
+                loop_edges=trajectory.loop_edges(self._inputs.rejected_log) if loop_edges else None,
+            )
 
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""

@@ -1,8 +1,7 @@
-"""Covariances of the back end's odometry factors, and the solve schedule.
+"""Covariances of the back end's odometry factors.
 
 Plain functions on the values they are given; the state they update is owned
-by :class:`~posegraph_ros.backend_trajectory.Trajectory` (covariances) and
-:class:`~posegraph_ros.backend.Backend` (schedule). Covariances are ``(3, 3)``
+by :class:`~posegraph_ros.backend_trajectory.Trajectory`. Covariances are ``(3, 3)``
 in the frame of the older state (DESIGN.md); stamps are integer nanoseconds.
 """
 
@@ -114,18 +113,3 @@ def factor_covariance(cfg: Config, segment_cov: FloatArray, across_gap: bool) ->
             cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_yaw_rad
         )
     return cov
-
-
-def advance_schedule(next_due_ns: int | None, now_ns: int, period_ns: int) -> tuple[bool, int]:
-    """One timer step of a periodic schedule; returns ``(due, next_due_ns)``.
-
-    The first step starts the period; a step past the due time is due and
-    skips the missed periods (as a ROS timer does); a clock that went back by
-    more than a period restarts the phase.
-    """
-    if next_due_ns is None or now_ns < next_due_ns - period_ns:
-        return False, now_ns + period_ns
-    if now_ns >= next_due_ns:
-        missed = (now_ns - next_due_ns) // period_ns
-        return True, next_due_ns + (missed + 1) * period_ns
-    return False, next_due_ns

@@ -7,6 +7,8 @@ same stamps, so ``compose(map, inverse(odom))`` is the map->odom correction.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,6 +19,37 @@ from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
 
 FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One immutable snapshot of what the back end publishes, taken under one lock.
+
+    The Path, the latest pose and map->odom of one snapshot come from the same
+    solve. Arrays are copies marked read-only.
+
+    Attributes:
+        version: ``Backend.graph_version`` of the snapshot.
+        path_stamps_ns: ``(K,)`` keyframe stamps plus the latest odometry stamp, ascending.
+        path_xyt: ``(K, 3)`` their map poses.
+        latest: ``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` of the newest odometry
+            in the map frame, None while the graph is empty.
+        map_to_odom_xyt: ``(3,)`` the map->odom correction (zero while empty).
+        loop_edges: loop edges for markers, None when not asked for.
+    """
+
+    version: int
+    path_stamps_ns: NDArray[np.int64]
+    path_xyt: FloatArray
+    latest: tuple[int, FloatArray, FloatArray] | None
+    map_to_odom_xyt: FloatArray
+    loop_edges: LoopEdges | None = None
+
+
+def frozen(array: NDArray) -> NDArray:
+    """``array`` made read-only (callers pass copies)."""
+    array.setflags(write=False)
+    return array
 
 
 def path(

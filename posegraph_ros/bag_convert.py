@@ -464,8 +464,9 @@ def check_bag(
     """Feed a bag into a ``Backend`` in log-time order and summarize the outcome.
 
     A quick look at what a bag gives (the documented expected results); the
-    full offline tool is ``posegraph-replay``. The back end's timer runs in
-    bag time (``tick`` per message), one final solve at the end.
+    full offline tool is ``posegraph-replay``. Driven by the same
+    :class:`~posegraph_ros.session.Session` as the replay, in bag time, with
+    no outputs; one final solve at the end.
 
     Args:
         bag: the bag.
@@ -483,6 +484,7 @@ def check_bag(
     from posegraph_ros import metrics, solver
     from posegraph_ros.backend import Backend
     from posegraph_ros.config import Config
+    from posegraph_ros.session import Session
 
     base = Config() if params_file is None else Config.from_yaml(params_file)
     overrides: dict[str, Any] = {}
@@ -490,11 +492,16 @@ def check_bag(
         kind = type(getattr(base, name))
         overrides[name] = (text.lower() in {"1", "true", "yes"}) if kind is bool else kind(text)
     backend = Backend(base.replace(**overrides))
+    session = Session(backend)
     undecodable = 0
     odom = bags.absolute_topic(odom_topic)
+    last_ns = 0
     for item in bags.read_messages(bag, [odom_topic, loop_topic]):
+        last_ns = item.log_time_ns
+        session.tick(last_ns)
+        is_odometry = bags.absolute_topic(item.topic) == odom
         try:
-            if bags.absolute_topic(item.topic) == odom:
+            if is_odometry:
                 o = odometry_from_msg(item.msg)
                 backend.add_odometry(o.stamp_ns, o.pose_xyt, o.cov_xyt)
             else:
@@ -502,8 +509,8 @@ def check_bag(
                 backend.add_loop_closure(lc.stamp_i_ns, lc.stamp_j_ns, lc.z_xyt, lc.cov_xyt)
         except AdapterError:
             undecodable += 1
-        backend.tick(item.log_time_ns)
-    backend.optimize()
+        session.after_input(last_ns, odometry=is_odometry)
+    session.solve("final", last_ns)
     graph = backend.graph_snapshot()
     diag = backend.diagnostics()
     prior = graph.factor_i == graph.factor_j

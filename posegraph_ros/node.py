@@ -1,5 +1,9 @@
 """The rclpy node: ROS wiring around one ROS-free :class:`~posegraph_ros.backend.Backend`.
 
+Subscriptions feed the back end and tell the :class:`~posegraph_ros.session.Session`;
+timers and services call the session, which decides when to solve and what to
+publish (the same driver as offline replay) through ``node_outputs``.
+
 Threading: subscriptions and the cheap services share one mutually exclusive
 callback group (so odometry is applied in arrival order); the optimize timer,
 the ``~/optimize`` service and the immediate-solve trigger share another. Under
@@ -10,7 +14,6 @@ are applied after it.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 import traceback
@@ -41,10 +44,8 @@ from posegraph_ros.node_params import (
     declare_config_parameters,
     set_parameters_result,
 )
+from posegraph_ros.session import LIVE_PUBLISH_PERIOD_SEC, Session
 
-# Path, pose and map->odom go out at most this often as odometry arrives (steady
-# clock, so it also holds in fast replays); every solve publishes at once.
-LIVE_PUBLISH_PERIOD_SEC = 0.1
 # Odometry messages taken per callback after the dispatched one; bounded so the
 # closures and services of the same callback group are not held up long.
 ODOM_DRAIN_MAX = 1000
@@ -87,16 +88,19 @@ class PoseGraphNode(Node):
         self._apply_switch_interval()
 
         self._backend = Backend(self._config, logger=self.get_logger())
-        self._paused = False
         self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
-        # (newest odometry stamp, node clock when it arrived), both ns.
-        self._stamp_clock: tuple[int, int] | None = None
-        self._last_live_publish = -math.inf
-        self._published_version = -1
 
         self._ingest_group = MutuallyExclusiveCallbackGroup()
         self._solve_group = MutuallyExclusiveCallbackGroup()
         self._outputs = NodeOutputs(self, self._config)
+        # The throttle runs on the steady clock so it also holds in fast replays.
+        self._session = Session(
+            self._backend,
+            self._outputs,
+            steady_clock=time.monotonic_ns,
+            request_solve=self._request_solve,
+            diagnostics=self.diagnostics,
+        )
         self._create_subscriptions()
         self._create_services()
         self._timer = self._create_optimize_timer()
@@ -117,7 +121,7 @@ class PoseGraphNode(Node):
             post_callback=self._on_clock_jump,
         )
         if self._backend.resume_from_load_path():
-            self._publish_all()
+            self._session.publish_all(self._now_ns())
 
     # ============================================================== set-up
     def _create_subscriptions(self) -> None:
@@ -193,9 +197,21 @@ class PoseGraphNode(Node):
         return self._backend
 
     @property
+    def session(self) -> Session:
+        """The driver of the back end (schedule, clock policy, publishing)."""
+        return self._session
+
+    @property
     def paused(self) -> bool:
         """True while automatic optimization is paused (``~/pause``)."""
-        return self._paused
+        return self._session.paused
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _request_solve(self) -> None:
+        """Run the session's immediate solve in the solve group (not in the ingesting callback)."""
+        self._solve_request.trigger()
 
     # ======================================================= callback guard
     def _guarded(self, name: str, callback: Callable[..., Any]) -> Callable[..., Any]:
@@ -276,112 +292,34 @@ class PoseGraphNode(Node):
             if pending is None:
                 break
             self._backend.add_odometry_cdr(pending)
-        self._note_stamp_clock()
-        self._after_input()
-
-    def _note_stamp_clock(self) -> None:
-        """Remember the node clock at which the newest odometry stamp arrived.
-
-        The queue timeout runs in stamp time; the timer converts the node clock
-        into it from this pair, so a waiting closure also expires while no
-        odometry arrives, whatever clock the stamps come from. Only a new
-        stamp moves it: dropped messages must not hold stamp time back.
-        """
-        latest = self._backend.latest_odometry_stamp_ns
-        if latest is None or (self._stamp_clock and self._stamp_clock[0] == latest):
-            return
-        now_ns = self.get_clock().now().nanoseconds
-        if now_ns > 0:  # 0: sim time before the first /clock
-            self._stamp_clock = (latest, now_ns)
-
-    def _stamp_time_ns(self, now_ns: int) -> int | None:
-        """Node clock ``now_ns`` in the clock of the odometry stamps, None when unknown."""
-        if self._stamp_clock is None or now_ns <= 0:
-            return None
-        stamp_ns, clock_ns = self._stamp_clock
-        if self._backend.latest_odometry_stamp_ns != stamp_ns:
-            return None  # reset since, or newer odometry not noted yet: next tick
-        return stamp_ns + (now_ns - clock_ns)
+        self._session.after_input(self._now_ns(), odometry=True)
 
     def _on_loop_closure(self, msg: Odometry) -> None:
         status = self._backend.add_loop_closure_msg(msg)
+        now_ns = self._now_ns()
         if not status.decoded:
-            self._outputs.echo_rejected(msg)  # no stamps to rebuild it from: as received
-        self._after_input(force_events=True)
+            self._outputs.echo_rejected(msg, now_ns)  # no stamps to rebuild it from: as received
+        self._session.after_input(now_ns, odometry=False)
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
         self._backend.add_pose_prior_msg(msg)
-        self._after_input(force_events=True)
-
-    def _after_input(self, force_events: bool = False) -> None:
-        """Echo decisions, request a solve after an accepted closure, publish (throttled)."""
-        now = time.monotonic()
-        live_due = now - self._last_live_publish >= LIVE_PUBLISH_PERIOD_SEC
-        if force_events or live_due:
-            # Queued closures are decided inside add_odometry, so odometry drains too.
-            self._outputs.publish_loop_events(self._backend.pop_loop_events())
-        if self._backend.wants_immediate_solve and not self._paused:
-            self._solve_request.trigger()
-        if live_due:
-            self._publish_estimate(now)
-
-    def _publish_estimate(self, now: float) -> None:
-        self._last_live_publish = now
-        self._published_version = self._backend.graph_version
-        self._outputs.publish_estimate(self._backend)
+        self._session.after_input(self._now_ns(), odometry=False)
 
     def _on_live_timer(self) -> None:
         """Publish what the throttle held back (the last messages of a burst)."""
-        version = self._backend.graph_version
-        if version != self._published_version or self._outputs.path_pending(version):
-            self._outputs.publish_loop_events(self._backend.pop_loop_events())
-            self._publish_estimate(time.monotonic())
+        self._session.flush(self._now_ns())
 
     # ========================================================= optimization
-    def _solve_and_publish(self, skip_if_settled: bool = False) -> Any:
-        """One back-end solve (None when nothing changed), then every output.
-
-        ``skip_if_settled`` (the timer): a graph that only grew along the chain
-        since a converged solve is not re-solved, but its outputs (markers
-        included) go out as after a solve.
-        """
-        skipped = self._backend.skipped_solves
-        result = self._backend.optimize(skip_if_settled=skip_if_settled)
-        if result is not None or self._backend.skipped_solves != skipped:
-            self._publish_all()
-        return result
-
     def _on_optimize_timer(self) -> None:
-        now_ns = self.get_clock().now().nanoseconds
-        if self._backend.handle_clock(now_ns):
-            self._outputs.publish_empty_path(now_ns)
-        stamp_now_ns = self._stamp_time_ns(now_ns)
-        if stamp_now_ns is not None and self._backend.expire_queue(stamp_now_ns):
-            self._outputs.publish_loop_events(self._backend.pop_loop_events())
-        if not self._paused:
-            self._solve_and_publish(skip_if_settled=True)
-        self._backend.maybe_autosave(now_ns)
-        self._publish_diagnostics()
+        self._session.on_timer(self._now_ns())
 
     def _on_solve_request(self) -> None:
-        if not self._paused and self._backend.wants_immediate_solve:
-            self._solve_and_publish()
+        self._session.on_solve_request(self._now_ns())
 
     def _on_clock_jump(self, jump: TimeJump) -> None:
         """A backwards jump of the node clock (a looping bag): let the back end reset."""
-        now_ns = self.get_clock().now().nanoseconds
-        before_ns = now_ns - jump.delta.nanoseconds
-        self._stamp_clock = None  # re-learnt from the next odometry
-        self._backend.handle_clock(before_ns)
-        if self._backend.handle_clock(now_ns):
-            self._outputs.publish_empty_path(now_ns)
-
-    def _publish_all(self) -> None:
-        now_ns = self.get_clock().now().nanoseconds
-        self._outputs.publish_loop_events(self._backend.pop_loop_events())
-        self._publish_estimate(time.monotonic())
-        self._outputs.publish_markers(self._backend, now_ns)
-        self._publish_diagnostics()
+        now_ns = self._now_ns()
+        self._session.on_clock_jump(now_ns - jump.delta.nanoseconds, now_ns)
 
     def _apply_switch_interval(self) -> None:
         """Set Python's thread switch interval (``gil_switch_interval_sec``; 0: leave it).
@@ -404,17 +342,13 @@ class PoseGraphNode(Node):
     def diagnostics(self) -> dict[str, Any]:
         """Back-end diagnostics (every input check and its counters are there) plus node state."""
         values = self._backend.diagnostics()
-        values["paused"] = self._paused
+        values["paused"] = self.paused
         values["callback_errors"] = dict(self._callback_errors)
         return values
 
-    def _publish_diagnostics(self) -> None:
-        now_ns = self.get_clock().now().nanoseconds
-        self._outputs.publish_diagnostics(now_ns, self.diagnostics(), self._paused)
-
     # ============================================================= services
     def _on_optimize_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
-        result = self._solve_and_publish()
+        result = self._session.solve("service", self._now_ns())
         response.success = True
         if result is None:
             response.message = "nothing new to optimize"
@@ -427,17 +361,14 @@ class PoseGraphNode(Node):
         return response
 
     def _on_reset_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
-        self._backend.reset()
-        now_ns = self.get_clock().now().nanoseconds
-        self._outputs.publish_empty_path(now_ns)
-        self._outputs.publish_markers(self._backend, now_ns)
+        self._session.reset(self._now_ns())
         self.get_logger().info("graph reset on request")
         response.success, response.message = True, "graph reset"
         return response
 
     def _on_pause_service(self, request: SetBool.Request, response: SetBool.Response) -> Any:
-        self._paused = bool(request.data)
-        state = "paused" if self._paused else "resumed"
+        self._session.paused = bool(request.data)
+        state = "paused" if self._session.paused else "resumed"
         self.get_logger().info(f"automatic optimization {state}")
         response.success, response.message = True, f"optimization {state}"
         return response

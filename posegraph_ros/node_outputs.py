@@ -1,4 +1,4 @@
-"""Publishers of the node and the messages they carry, built from Backend arrays.
+"""Publishers of the node and the messages they carry, built from estimate snapshots.
 
 Kept apart from ``node.py`` so the wiring there stays short. The Path goes out
 as raw CDR bytes built in numpy (``msg_adapters.encode_path_cdr``): a 10,000
@@ -22,7 +22,7 @@ from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
 from posegraph_ros.association import LOOP_CLOSURE, LoopEvent
-from posegraph_ros.backend import Backend
+from posegraph_ros.backend_outputs import Estimate
 from posegraph_ros.config import Config
 
 try:  # generated at install time (tools/gen_tf2_msgs.sh); optional
@@ -49,7 +49,7 @@ def tf2_msgs_available() -> bool:
 
 
 class NodeOutputs:
-    """Every publisher of the node, and what it publishes from a Backend."""
+    """Every publisher of the node: the ``session.Outputs`` of the live node."""
 
     def __init__(self, node: Node, config: Config) -> None:
         self._node = node
@@ -72,29 +72,28 @@ class NodeOutputs:
             )
 
     # ------------------------------------------------------------ estimate
-    def publish_estimate(self, backend: Backend) -> None:
+    def publish_estimate(self, estimate: Estimate, now_ns: int) -> None:
         """Path, latest pose and map->odom (Path and /tf stamped with the newest odometry).
 
         The Path is skipped while nobody subscribes (it is the big one);
-        ``path_pending`` then tells the caller to send it once someone does.
+        ``path_pending`` then tells the session to send it once someone does.
         """
-        version = backend.graph_version
-        if self.path.get_subscription_count() > 0:
-            stamps_ns, poses_xyt = backend.path()
-            self.path.publish(ma.encode_path_cdr(self._config.map_frame, stamps_ns, poses_xyt))
-            self._path_version = version
         cfg = self._config
-        latest = backend.latest_pose()
-        if latest is None:
+        if self.path.get_subscription_count() > 0:
+            self.path.publish(
+                ma.encode_path_cdr(cfg.map_frame, estimate.path_stamps_ns, estimate.path_xyt)
+            )
+            self._path_version = estimate.version
+        if estimate.latest is None:
             return
-        stamp_ns, pose_xyt, cov_xyt = latest
+        stamp_ns, pose_xyt, cov_xyt = estimate.latest
         self.pose.publish(
             ma.build_pose_with_covariance(
                 PoseWithCovarianceStamped, stamp_ns, cfg.map_frame, pose_xyt, cov_xyt
             )
         )
         transform = ma.build_transform(
-            TransformStamped, stamp_ns, cfg.map_frame, cfg.odom_frame, backend.map_to_odom()
+            TransformStamped, stamp_ns, cfg.map_frame, cfg.odom_frame, estimate.map_to_odom_xyt
         )
         self.map_to_odom.publish(transform)
         if self.tf is not None:
@@ -104,27 +103,30 @@ class NodeOutputs:
         """True when the Path of ``version`` was held back and a subscriber now waits."""
         return version != self._path_version and self.path.get_subscription_count() > 0
 
-    def publish_empty_path(self, stamp_ns: int) -> None:
+    def publish_empty_path(self, now_ns: int) -> None:
         """An empty Path after a reset, so viewers drop the old trajectory."""
         empty = np.zeros(0, np.int64)
         self.path.publish(
-            ma.encode_path_cdr(self._config.map_frame, empty, np.zeros((0, 3)), stamp_ns)
+            ma.encode_path_cdr(self._config.map_frame, empty, np.zeros((0, 3)), now_ns)
         )
 
     # ------------------------------------------------------------- markers
-    def publish_markers(self, backend: Backend, stamp_ns: int) -> None:
-        """Graph markers, only when someone listens (thousands of points are costly)."""
-        if self.markers.get_subscription_count() == 0:
+    def wants_markers(self) -> bool:
+        """True when someone listens to the markers (thousands of points are costly)."""
+        return self.markers.get_subscription_count() > 0
+
+    def publish_markers(self, estimate: Estimate, now_ns: int) -> None:
+        """Graph markers of a snapshot taken with its loop edges."""
+        if estimate.loop_edges is None:
             return
-        _, poses_xyt = backend.path()
         self.markers.publish(
             ma.encode_pose_graph_markers_cdr(
-                stamp_ns, self._config.map_frame, poses_xyt, backend.loop_edges()
+                now_ns, self._config.map_frame, estimate.path_xyt, estimate.loop_edges
             )
         )
 
     # --------------------------------------------------------------- echoes
-    def publish_loop_events(self, events: list[LoopEvent]) -> None:
+    def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
         """Echo decided loop closures in the input convention (priors are only counted)."""
         for event in events:
             if event.kind != LOOP_CLOSURE:
@@ -134,19 +136,19 @@ class NodeOutputs:
             )
             (self.accepted if event.accepted else self.rejected).publish(msg)
 
-    def echo_rejected(self, msg: Odometry) -> None:
+    def echo_rejected(self, msg: Odometry, now_ns: int) -> None:
         """Echo a closure the adapter refused (malformed ids) exactly as received."""
         self.rejected.publish(msg)
 
     # ---------------------------------------------------------- diagnostics
-    def publish_diagnostics(self, stamp_ns: int, values: Mapping[str, Any], paused: bool) -> None:
+    def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:
         """One DiagnosticStatus of the back end's key/values; WARN when solves fail."""
         last = values.get("last_solve") or {}
-        level, message = 0, "paused" if paused else "ok"
+        level, message = 0, "paused" if values.get("paused") else "ok"
         if last and not last.get("applied", True):
             level, message = 1, f"last solve not applied: {last.get('reason', '')}"
         self.diagnostics.publish(
             ma.build_diagnostic_array(
-                DiagnosticArray, stamp_ns, DIAGNOSTICS_NAME, values, level, message
+                DiagnosticArray, now_ns, DIAGNOSTICS_NAME, values, level, message
             )
         )

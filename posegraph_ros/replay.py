@@ -1,12 +1,14 @@
 """``posegraph-replay``: deterministic offline replay of a bag through the node's back end.
 
 The bag is read in log-time order, the order in which the live node would
-receive it. Each message first advances the clock: ``Backend.handle_clock``
-and ``Backend.tick`` run at its log time, so the optimize timer fires every
-``optimize_period_sec`` of bag time exactly as the node's timer on sim time
-would; then the message is decoded by ``msg_adapters`` and fed to the Backend;
-then, if configured, an accepted loop closure triggers the immediate solve.
-After the last message one final solve runs. Nothing depends on wall time,
+receive it, and drives the same :class:`~posegraph_ros.session.Session` as the
+node, with bag time for its clocks. Each message first advances the clock
+(``Session.tick`` at its log time: the jump watch, the queue expiry, and the
+optimize timer every ``optimize_period_sec`` of bag time, as the node's timer
+on sim time); then the message is decoded by ``msg_adapters`` and fed to the
+Backend; then ``Session.after_input`` echoes, publishes when due and, if
+configured, runs the immediate solve after an accepted loop closure. After the
+last message one final solve runs. Nothing depends on wall time,
 so two replays give the same trajectory byte for byte.
 
 Outputs (in ``--out``, default ``./replay_out/<bag name>``): ``trajectory.tum``,
@@ -38,6 +40,7 @@ from posegraph_ros.config import Config, ConfigError
 from posegraph_ros.graph import PoseGraph
 from posegraph_ros.progress import ProgressBar
 from posegraph_ros.replay_outputs import OutputBag
+from posegraph_ros.session import LIVE_PUBLISH_PERIOD_SEC, Session
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -64,9 +67,6 @@ GRAPH_FILE = "graph.g2o"
 REPORT_FILE = "report.json"
 PLOT_FILE = "trajectory.png"
 OUTPUT_BAG_DIR = "output_bag"
-# The node publishes Path, pose and map->odom at most this often as inputs arrive
-# (node.LIVE_PUBLISH_PERIOD_SEC, steady clock); the replay applies it in bag time.
-LIVE_PUBLISH_PERIOD_SEC = 0.1
 
 _LOG = logging.getLogger("posegraph_ros.replay")
 
@@ -222,41 +222,11 @@ def absolute_topic(topic: str) -> str:
 
 
 # ============================================================== the loop
-class _PeriodTimer:
-    """When the Backend's optimize timer fires (the rule of ``Backend.tick``), for diagnostics.
-
-    The node publishes diagnostics on every timer period, solve or not; the
-    Backend's ``tick`` only reports solves, so the replay keeps the same phase.
-    """
-
-    def __init__(self, period_sec: float) -> None:
-        self.period_ns = max(1, round(period_sec * 1e9))
-        self.next_due_ns: int | None = None
-
-    def restart(self) -> None:
-        """Forget the phase (the Backend's was reset)."""
-        self.next_due_ns = None
-
-    def fires(self, now_ns: int) -> bool:
-        """Advance to ``now_ns``; True when a period boundary was crossed."""
-        period = self.period_ns
-        if self.next_due_ns is None or now_ns < self.next_due_ns - period:
-            self.next_due_ns = now_ns + period
-            return False
-        if now_ns < self.next_due_ns:
-            return False
-        self.next_due_ns += ((now_ns - self.next_due_ns) // period + 1) * period
-        return True
-
-
 class _Replayer:
-    """One replay run: the Backend, the output bag and the bookkeeping.
+    """One replay run: the Backend, its Session, the output bag and the bookkeeping.
 
-    Publishing follows ``node.PoseGraphNode`` with bag time for its clocks:
-    after every solve (timer, immediate, final) everything (echoes, estimate,
-    markers, diagnostics); diagnostics on every timer period; the estimate
-    after an input at most every ``live_publish_period_sec`` (the node's
-    live-publish throttle); closure echoes after each closure or prior.
+    What is published when is the session's (as in the node), with bag time
+    for its clocks; the live-publish throttle is ``live_publish_period_sec``.
     """
 
     def __init__(self, options: ReplayOptions, summary: bags.BagSummary) -> None:
@@ -269,10 +239,6 @@ class _Replayer:
         self.warnings: list[str] = []
         self._gt_msgs: list[Any] = []
         self._out: OutputBag | None = None
-        self._timer = _PeriodTimer(self._cfg.optimize_period_sec)
-        self._live_period_ns = round(options.live_publish_period_sec * 1e9)
-        self._last_live_ns: int | None = None
-        self._published_version = -1
         self._logged_codes: set[tuple[str, str]] = set()
         self.read_error: str | None = None
         # One topic may serve several roles (e.g. odometry also used as ground truth).
@@ -296,6 +262,13 @@ class _Replayer:
         if opts.output_bag:
             out_path = opts.out_dir / OUTPUT_BAG_DIR
             self._out = OutputBag(out_path, self._cfg, markers=opts.markers).__enter__()
+        self.session = Session(
+            self.backend,
+            self._out,
+            live_publish_period_sec=opts.live_publish_period_sec,
+            diagnostics=self._diagnostics,
+            on_solve=self._record_solve,
+        )
         try:
             for item in self._messages():
                 t = item.log_time_ns
@@ -305,11 +278,11 @@ class _Replayer:
                     first_log = t
                 count += 1
                 last_log = t
-                self._advance_clock(t)
+                self.session.tick(t)
                 roles = self._roles[absolute_topic(item.topic)]
                 for role in roles:
                     self._feed(role, item.msg, t)
-                self._after_input(roles, t)
+                self.session.after_input(t, odometry=ODOMETRY in roles)
                 progress.update((t - start_ns) / span_ns, count)
         except _BagReadError as exc:
             self.read_error = str(exc)
@@ -339,60 +312,10 @@ class _Replayer:
                 raise _BagReadError(f"{type(exc).__name__}: {exc}") from exc
             yield item
 
-    def _advance_clock(self, t: int) -> None:
-        """The node's clock reaches ``t``: jump watch, the optimize timer, its diagnostics."""
-        if self.backend.handle_clock(t):
-            self._timer.restart()
-            if self._out is not None:
-                self._out.write_empty_path(t)
-        fires = self._timer.fires(t)
-        skipped = self.backend.skipped_solves
-        if self.backend.tick(t) is not None:
-            self._after_solve("timer", t)
-        elif self.backend.skipped_solves != skipped:
-            self._publish_outputs(t)  # settled: the node publishes as after a solve
-        if fires and self._out is not None:
-            self._out.write_diagnostics(self._diagnostics(), t)
-
-    def _after_input(self, roles: list[str], t: int) -> None:
-        """Echo decided closures, publish the estimate when due, solve at once if asked."""
-        if self._out is not None:
-            live_due = self._last_live_ns is None or t - self._last_live_ns >= self._live_period_ns
-            if live_due or ODOMETRY not in roles:
-                self._write_events(t)
-            if live_due and self._live_period_ns > 0:
-                self._publish_estimate(t)
-        if self.backend.wants_immediate_solve:
-            self._solve("loop_closure", t)
-
     def _finish(self, t: int) -> None:
         """The final solve; the estimate goes out even without one (the node's trailing edge)."""
-        self._solve("final", t)
-        if self._out is not None and self.backend.graph_version != self._published_version:
-            self._write_events(t)
-            self._publish_estimate(t)
-
-    def _solve(self, trigger: str, t: int) -> None:
-        if self.backend.optimize() is not None:
-            self._after_solve(trigger, t)
-
-    def _after_solve(self, trigger: str, t: int) -> None:
-        self._record_solve(trigger, t)
-        self._publish_outputs(t)
-
-    def _publish_outputs(self, t: int) -> None:
-        """What the node publishes after a solve: events, estimate, markers, diagnostics."""
-        if self._out is not None:
-            self._write_events(t)
-            self._publish_estimate(t)
-            self._out.write_markers(self.backend, t)
-            self._out.write_diagnostics(self._diagnostics(), t)
-
-    def _publish_estimate(self, t: int) -> None:
-        assert self._out is not None
-        self._last_live_ns = t
-        self._published_version = self.backend.graph_version
-        self._out.write_estimate(self.backend, t)
+        self.session.solve("final", t)
+        self.session.flush(t)
 
     def _diagnostics(self) -> dict[str, Any]:
         """The node's diagnostics: the Backend's plus adapter-level rejections."""
@@ -408,26 +331,23 @@ class _Replayer:
         return values
 
     def _record_solve(self, trigger: str, t: int) -> None:
-        last = self.backend.diagnostics()["last_solve"] or {}
+        last = self.backend.last_solve
+        if last is None:
+            return
         self.solves.append(
             SolveEntry(
                 log_time_ns=t,
                 trigger=trigger,
-                time_s=float(last.get("time_s", float("nan"))),
-                iterations=int(last.get("iterations", 0)),
-                initial_chi2=float(last.get("initial_chi2", float("nan"))),
-                final_chi2=float(last.get("final_chi2", float("nan"))),
-                applied=bool(last.get("applied", False)),
-                reason=str(last.get("reason", "")),
-                num_poses=int(last.get("num_poses", 0)),
-                num_factors=int(last.get("num_factors", 0)),
+                time_s=last.time_s,
+                iterations=last.iterations,
+                initial_chi2=last.initial_chi2,
+                final_chi2=last.final_chi2,
+                applied=last.applied,
+                reason=last.reason,
+                num_poses=last.num_poses,
+                num_factors=last.num_factors,
             )
         )
-
-    def _write_events(self, t: int) -> None:
-        events = self.backend.pop_loop_events()
-        if events and self._out is not None:
-            self._out.write_loop_events(events, t)
 
     # ------------------------------------------------------------ inputs
     def _feed(self, role: str, msg: Any, t: int) -> None:

@@ -1,15 +1,17 @@
 """What the live node would publish, written into a rosbag2 MCAP bag (offline replay).
 
-The same messages as ``node_outputs.NodeOutputs`` (topics under
-``/posegraph_node``, plus ``/tf`` and ``/diagnostics``), built from the same
-Backend arrays with the ``msg_adapters`` builders on rosbags classes, and
-logged at the bag time at which the node would have published them. The
+The ``session.Outputs`` of a replay: the same messages as
+``node_outputs.NodeOutputs`` (topics under ``/posegraph_node``, plus ``/tf`` and
+``/diagnostics``), built from the same estimate snapshots with the
+``msg_adapters`` builders on rosbags classes, and logged at the bag time at
+which the node would have published them. The
 Path is written as raw CDR from numpy (``msg_adapters.encode_path_cdr``), as
 the node publishes it. No rclpy here.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +21,7 @@ from numpy.typing import NDArray
 import msg_adapters as ma
 from posegraph_ros import bags
 from posegraph_ros.association import LOOP_CLOSURE, LoopEvent
-from posegraph_ros.backend import Backend
+from posegraph_ros.backend_outputs import Estimate
 from posegraph_ros.config import Config
 
 FloatArray = NDArray[np.float64]
@@ -98,73 +100,80 @@ class OutputBag:
         self.counts[topic] += 1
 
     # ------------------------------------------------------------ estimate
-    def write_estimate(self, backend: Backend, log_time_ns: int) -> None:
+    def publish_estimate(self, estimate: Estimate, now_ns: int) -> None:
         """Path, latest pose and map->odom (stamped with the newest odometry, as the node does)."""
         cfg = self._config
-        stamps_ns, poses_xyt = backend.path()
         self._write_raw(
-            PATH_TOPIC, log_time_ns, ma.encode_path_cdr(cfg.map_frame, stamps_ns, poses_xyt)
+            PATH_TOPIC,
+            now_ns,
+            ma.encode_path_cdr(cfg.map_frame, estimate.path_stamps_ns, estimate.path_xyt),
         )
-        latest = backend.latest_pose()
-        if latest is None:
+        if estimate.latest is None:
             return
-        stamp_ns, pose_xyt, cov_xyt = latest
+        stamp_ns, pose_xyt, cov_xyt = estimate.latest
         pose = ma.build_pose_with_covariance(
             _TYPES[bags.POSE_WITH_COVARIANCE_STAMPED], stamp_ns, cfg.map_frame, pose_xyt, cov_xyt
         )
-        self._write(POSE_TOPIC, log_time_ns, pose)
+        self._write(POSE_TOPIC, now_ns, pose)
         transform = ma.build_transform(
             _TYPES[bags.TRANSFORM_STAMPED],
             stamp_ns,
             cfg.map_frame,
             cfg.odom_frame,
-            backend.map_to_odom(),
+            estimate.map_to_odom_xyt,
         )
-        self._write(MAP_TO_ODOM_TOPIC, log_time_ns, transform)
+        self._write(MAP_TO_ODOM_TOPIC, now_ns, transform)
         if cfg.publish_tf:
             tf = ma.build_tf_message(_TYPES[bags.TF_MESSAGE], [transform])
-            self._write(TF_TOPIC, log_time_ns, tf)
+            self._write(TF_TOPIC, now_ns, tf)
 
-    def write_empty_path(self, log_time_ns: int) -> None:
+    def path_pending(self, version: int) -> bool:
+        """Never: every estimate is written with its Path."""
+        return False
+
+    def publish_empty_path(self, now_ns: int) -> None:
         """An empty Path (after a reset), so viewers drop the old trajectory."""
         empty = ma.encode_path_cdr(
-            self._config.map_frame, np.zeros(0, np.int64), np.zeros((0, 3)), log_time_ns
+            self._config.map_frame, np.zeros(0, np.int64), np.zeros((0, 3)), now_ns
         )
-        self._write_raw(PATH_TOPIC, log_time_ns, empty)
+        self._write_raw(PATH_TOPIC, now_ns, empty)
 
-    def write_markers(self, backend: Backend, log_time_ns: int) -> None:
+    def wants_markers(self) -> bool:
+        """True unless the bag was opened with ``markers=False``."""
+        return self._markers
+
+    def publish_markers(self, estimate: Estimate, now_ns: int) -> None:
         """Graph markers: poses, odometry edges, accepted and rejected loop edges.
 
-        Encoded straight to CDR (``msg_adapters.marker_cdr``), as the node publishes them. Nothing
-        when the bag was opened with ``markers=False``.
+        Encoded straight to CDR (``msg_adapters.marker_cdr``), as the node publishes them.
+        Nothing when the bag was opened with ``markers=False`` or the snapshot has no edges.
         """
-        if not self._markers:
+        if not self._markers or estimate.loop_edges is None:
             return
-        _, poses_xyt = backend.path()
         markers = ma.encode_pose_graph_markers_cdr(
-            log_time_ns, self._config.map_frame, poses_xyt, backend.loop_edges()
+            now_ns, self._config.map_frame, estimate.path_xyt, estimate.loop_edges
         )
-        self._write_raw(MARKERS_TOPIC, log_time_ns, markers)
+        self._write_raw(MARKERS_TOPIC, now_ns, markers)
 
-    def write_diagnostics(self, values: dict[str, Any], log_time_ns: int) -> None:
+    def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:
         """One DiagnosticStatus of the given counters; WARN when the last solve failed.
 
         Args:
             values: the node's diagnostics (``Backend.diagnostics()`` plus the
                 adapter-level rejections), nested mappings flattened with dots.
-            log_time_ns: bag time, also the header stamp.
+            now_ns: bag time, also the header stamp.
         """
         last = values.get("last_solve") or {}
-        level, message = 0, "ok"
+        level, message = 0, "paused" if values.get("paused") else "ok"
         if last and not last.get("applied", True):
             level, message = 1, f"last solve not applied: {last.get('reason', '')}"
         diag = ma.build_diagnostic_array(
-            _TYPES[bags.DIAGNOSTIC_ARRAY], log_time_ns, DIAGNOSTICS_NAME, values, level, message
+            _TYPES[bags.DIAGNOSTIC_ARRAY], now_ns, DIAGNOSTICS_NAME, values, level, message
         )
-        self._write(DIAGNOSTICS_TOPIC, log_time_ns, diag)
+        self._write(DIAGNOSTICS_TOPIC, now_ns, diag)
 
     # --------------------------------------------------------------- echoes
-    def write_loop_events(self, events: list[LoopEvent], log_time_ns: int) -> None:
+    def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
         """Echo decided loop closures in the input convention (priors are only counted)."""
         odometry_cls = _TYPES[bags.ODOMETRY]
         for event in events:
@@ -173,8 +182,8 @@ class OutputBag:
             msg = ma.loop_closure_to_msg(
                 odometry_cls, event.stamp_i_ns, event.stamp_j_ns, event.z_xyt, event.cov_xyt
             )
-            self._write(ACCEPTED_TOPIC if event.accepted else REJECTED_TOPIC, log_time_ns, msg)
+            self._write(ACCEPTED_TOPIC if event.accepted else REJECTED_TOPIC, now_ns, msg)
 
-    def echo_rejected(self, msg: Any, log_time_ns: int) -> None:
+    def echo_rejected(self, msg: Any, now_ns: int) -> None:
         """Echo a closure the adapter refused (malformed ids) exactly as received."""
-        self._write(REJECTED_TOPIC, log_time_ns, msg)
+        self._write(REJECTED_TOPIC, now_ns, msg)

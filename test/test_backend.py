@@ -2,6 +2,7 @@
 
 import itertools
 import threading
+import weakref
 
 import numpy as np
 import pytest
@@ -10,7 +11,19 @@ from posegraph_ros import se2
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind
+from posegraph_ros.session import Session
 from posegraph_ros.solver import Solver, SolverOptions, chi2
+
+_SESSIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def tick(b: Backend, now_ns: int):
+    """``Session.tick`` of the one session that drives ``b`` (the timer in stamp time)."""
+    session = _SESSIONS.get(b)
+    if session is None:
+        session = _SESSIONS[b] = Session(b)
+    return session.tick(now_ns)
+
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp (ns)
 DT = 100_000_000  # 10 Hz odometry
@@ -333,9 +346,9 @@ def test_queued_closure_times_out_in_stamp_time():
     feed(b, poses[:20])
     assert b.add_loop_closure(stamp(1), stamp(35), np.zeros(3)).queued  # 1.5 s ahead
     # Odometry stalls short of stamp 35 but time advances via ticks.
-    b.tick(stamp(25))
+    tick(b, stamp(25))
     assert b.diagnostics()["loop_queue"] == 1
-    b.tick(stamp(19 + 21))  # 2.1 s after it was queued
+    tick(b, stamp(19 + 21))  # 2.1 s after it was queued
     d = b.diagnostics()
     assert d["loop_queue"] == 0
     assert d["rejected"]["loop_closure"] == {"queue_timeout": 1}
@@ -649,14 +662,14 @@ def test_failed_solve_keeps_previous_estimate(mode):
 
 def test_tick_solves_once_per_period_in_its_clock():
     b, _ = loop_backend(optimize_period_sec=1.0)
-    assert b.tick(stamp(80)) is None  # first tick starts the period
-    assert b.tick(stamp(85)) is None  # 0.5 s
-    result = b.tick(stamp(90))  # 1.0 s
+    assert tick(b, stamp(80)) is None  # first tick starts the period
+    assert tick(b, stamp(85)) is None  # 0.5 s
+    result = tick(b, stamp(90))  # 1.0 s
     assert result is not None and result.success
     b.add_loop_closure(stamp(30), stamp(60), np.zeros(3))
-    assert b.tick(stamp(95)) is None  # next boundary is at stamp(100)
-    assert b.tick(stamp(100)) is not None
-    assert b.tick(stamp(130)) is None  # due, but nothing changed
+    assert tick(b, stamp(95)) is None  # next boundary is at stamp(100)
+    assert tick(b, stamp(100)) is not None
+    assert tick(b, stamp(130)) is None  # due, but nothing changed
 
 
 def test_clock_jump_back_resets_or_is_ignored():
@@ -807,8 +820,8 @@ def test_timer_skips_the_solve_when_the_graph_only_grew_along_the_chain():
     solved = b.graph_snapshot()
     feed(b, square_odometry(120)[80:], first=80)
     assert b.changed and b.settled
-    b.tick(stamp(200))  # the first tick starts the period
-    assert b.tick(stamp(200) + 2_000_000_000) is None  # due, but settled
+    tick(b, stamp(200))  # the first tick starts the period
+    assert tick(b, stamp(200) + 2_000_000_000) is None  # due, but settled
     assert b.skipped_solves == 1 and not b.changed and b.diagnostics()["skipped_solves"] == 1
     grown = b.graph_snapshot()
     n = solved.num_poses
@@ -835,8 +848,8 @@ def test_any_other_change_unsettles_and_the_timer_solves(change):
     else:
         b.update_config(b.config.replace(robust_kernel="cauchy"))
     assert not b.settled
-    b.tick(stamp(200))
-    assert b.tick(stamp(200) + 2_000_000_000) is not None
+    tick(b, stamp(200))
+    assert tick(b, stamp(200) + 2_000_000_000) is not None
     assert b.skipped_solves == 0
 
 
@@ -859,5 +872,5 @@ def test_time_limited_solve_is_applied_and_does_not_settle():
     assert b.diagnostics()["last_solve"]["applied"]
     # The estimate moved; more odometry then makes the timer solve again (not skipped).
     feed(b, square_odometry(90)[80:], first=80)
-    b.tick(stamp(100))
-    assert b.tick(stamp(100) + 2_000_000_000) is not None and b.skipped_solves == 0
+    tick(b, stamp(100))
+    assert tick(b, stamp(100) + 2_000_000_000) is not None and b.skipped_solves == 0

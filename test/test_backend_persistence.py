@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 import pytest
-from test_backend import loop_backend, make, square_odometry, stamp
+from test_backend import loop_backend, make, square_odometry, stamp, tick
 
 from posegraph_ros import g2o
 from posegraph_ros.backend import Backend, PersistenceError
@@ -129,7 +129,7 @@ def test_autosave_in_tick(tmp_path):
     poses = square_odometry(60)
     for k, pose in enumerate(poses):
         b.add_odometry(stamp(k), pose)
-        b.tick(stamp(k))
+        tick(b, stamp(k))
     assert path.exists()
     saved = Backend.from_file(path, b.config)
     # Saved at most 2 s (20 messages) before the end.

@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from nav_msgs.msg import Odometry
 from rosbags.typesys import Stores, get_typestore
-from test_backend import square_odometry, stamp
+from test_backend import square_odometry, stamp, tick
 
 import msg_adapters as ma
 from posegraph_ros import keyframes as kf
@@ -532,7 +532,7 @@ def test_random_input_never_raises_and_estimate_stays_finite(mode, calls):
         elif op == "prior":
             b.add_pose_prior(call[1], call[2], call[3])
         elif op == "tick":
-            b.tick(call[1])
+            tick(b, call[1])
         elif op == "clock":
             b.handle_clock(call[1])
         else:

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_backend import square_odometry, stamp
+from test_backend import square_odometry, stamp, tick
 
 from posegraph_ros import persistence, se2
 from posegraph_ros.backend import Backend, PersistenceError
@@ -71,7 +71,7 @@ def apply(b: Backend, event: Event):
         return b.add_odometry(event.stamp_ns, np.array(event.value))
     if event.kind == "loop":
         return b.add_loop_closure(event.stamp_i_ns, event.stamp_ns, np.array(event.value), LOOP_COV)
-    return b.tick(event.stamp_ns)
+    return tick(b, event.stamp_ns)
 
 
 def structure(b: Backend) -> list[bytes]:
@@ -109,7 +109,7 @@ def test_autosave_every_period_with_pending_queue(tmp_path):
         if k == 85:
             # A closure ahead of odometry: must be in the next autosave.
             assert b.add_loop_closure(stamp(10), stamp(99), np.zeros(3)).queued
-        b.tick(stamp(k))
+        tick(b, stamp(k))
         now_id = sidecar_id(path)
         if now_id != last_id:
             saves.append(k)

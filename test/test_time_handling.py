@@ -6,7 +6,7 @@ import logging
 
 import numpy as np
 import pytest
-from test_backend import square_odometry, stamp
+from test_backend import square_odometry, stamp, tick
 from test_bad_input import graph_arrays
 
 from posegraph_ros import keyframes as kf
@@ -79,7 +79,7 @@ def test_sim_time_zero_before_first_clock_is_no_time(tmp_path):
     b = fed(10, autosave_period_sec=1.0, save_path=str(path), optimize_period_sec=1.0)
     # /clock not received yet: the node clock reads 0.
     for _ in range(3):
-        assert b.tick(0) is None
+        assert tick(b, 0) is None
         assert not b.handle_clock(0)
         assert not b.maybe_autosave(0)
     assert not path.exists()
@@ -90,9 +90,9 @@ def test_sim_time_zero_before_first_clock_is_no_time(tmp_path):
     assert b.add_odometry(0, np.zeros(3)).reason == "zero_stamp"
     assert graph_arrays(b) == before
     # The first real clock value starts the period; a solve follows one period later.
-    assert b.tick(stamp(10)) is None
+    assert tick(b, stamp(10)) is None
     assert path.exists()  # the first autosave with a real clock
-    assert b.tick(stamp(20)) is not None
+    assert tick(b, stamp(20)) is not None
     assert not b.handle_clock(stamp(20))
 
 
