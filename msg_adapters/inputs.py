@@ -53,20 +53,40 @@ class OdometrySample(NamedTuple):
 
 
 class LoopClosure(NamedTuple):
-    """A relative pose of state j in the frame of state i (stamps in ns)."""
+    """A relative pose of state j in the frame of state i (stamps in ns).
+
+    ``cov_xyt`` is the usable covariance (None: unknown); ``cov_block_xyt`` the
+    ``(3, 3)`` x, y, yaw block as received and ``quaternion_xyzw`` the
+    orientation as received, for the back end's checks and repairs.
+    """
 
     stamp_i_ns: int
     stamp_j_ns: int
     z_xyt: FloatArray
     cov_xyt: FloatArray | None
+    cov_block_xyt: FloatArray | None = None
+    quaternion_xyzw: tuple[float, float, float, float] | None = None
 
 
 class PosePrior(NamedTuple):
-    """An absolute pose measurement in the map frame."""
+    """An absolute pose measurement in the map frame.
+
+    ``frame_id``, ``cov_block_xyt`` and ``quaternion_xyzw`` as received, for the
+    back end's checks (as :class:`LoopClosure`).
+    """
 
     stamp_ns: int
     pose_xyt: FloatArray
     cov_xyt: FloatArray | None
+    frame_id: str = ""
+    cov_block_xyt: FloatArray | None = None
+    quaternion_xyzw: tuple[float, float, float, float] | None = None
+
+
+def _orientation_xyzw(pose_msg: Any) -> tuple[float, float, float, float]:
+    """``(x, y, z, w)`` of a ``geometry_msgs/Pose``-like object's orientation."""
+    q = pose_msg.orientation
+    return float(q.x), float(q.y), float(q.z), float(q.w)
 
 
 def normalize_frame_id(frame_id: str) -> str:
@@ -80,14 +100,13 @@ def odometry_from_msg(msg: Any) -> OdometrySample:
     Raises:
         AdapterError: non-finite pose or zero quaternion.
     """
-    q = msg.pose.pose.orientation
     return odometry_sample(
         stamp_to_ns(msg.header.stamp),
         pose_msg_to_xyt(msg.pose.pose),
         msg.pose.covariance,
         msg.header.frame_id,
         msg.child_frame_id,
-        (float(q.x), float(q.y), float(q.z), float(q.w)),
+        _orientation_xyzw(msg.pose.pose),
     )
 
 
@@ -170,20 +189,31 @@ def loop_closure_from_msg(msg: Any) -> LoopClosure:
         stamp_j_ns=stamp_j,
         z_xyt=pose_msg_to_xyt(msg.pose.pose),
         cov_xyt=planar_covariance(msg.pose.covariance),
+        cov_block_xyt=planar_block(msg.pose.covariance),
+        quaternion_xyzw=_orientation_xyzw(msg.pose.pose),
     )
 
 
-def pose_prior_from_msg(msg: Any, map_frame: str = "map") -> PosePrior:
+def pose_prior_from_msg(msg: Any, map_frame: str | None = "map") -> PosePrior:
     """Decode a ``geometry_msgs/PoseWithCovarianceStamped`` prior.
+
+    Args:
+        msg: the message.
+        map_frame: the frame the prior must be in; None leaves the frame to the
+            caller (the back end checks it against its configuration).
 
     Raises:
         AdapterError: frame is not ``map_frame``, non-finite pose or covariance.
     """
-    frame = normalize_frame_id(msg.header.frame_id)
-    if frame != normalize_frame_id(map_frame):
+    raw_frame = str(msg.header.frame_id)
+    frame = normalize_frame_id(raw_frame)
+    if map_frame is not None and frame != normalize_frame_id(map_frame):
         raise AdapterError(f"prior frame {frame!r} is not {map_frame!r}", "wrong_frame")
     return PosePrior(
         stamp_ns=stamp_to_ns(msg.header.stamp),
         pose_xyt=pose_msg_to_xyt(msg.pose.pose),
         cov_xyt=planar_covariance(msg.pose.covariance),
+        frame_id=raw_frame,
+        cov_block_xyt=planar_block(msg.pose.covariance),
+        quaternion_xyzw=_orientation_xyzw(msg.pose.pose),
     )

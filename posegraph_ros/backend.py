@@ -2,9 +2,11 @@
 
 One :class:`Backend` is driven the same way by the live node and by offline
 replay, through one :class:`~posegraph_ros.session.Session` (the schedule and
-the clock policy). Inputs are plain arrays with integer-nanosecond stamps (optionally with
-the message's frames and quaternion, checked by ``validation``), or whole
-messages (``add_*_msg``); every input method returns a :class:`Status` and
+the clock policy). Inputs are plain values: integer-nanosecond stamps, poses,
+covariances, and the message's frame ids and quaternion, checked here
+(``validation``: frames, tilt, quaternion norm; ``keyframes``: covariance
+repair) for every driver alike; ``msg_adapters`` turns messages into these
+values outside the back end (``ingest``). Every input method returns a :class:`Status` and
 never raises on bad data: a refused input is counted per reason
 (``diagnostics()["rejected"]``), logged (throttled) and leaves the graph as it was. All methods are
 thread-safe: one re-entrant lock guards the state, and :meth:`Backend.optimize`
@@ -29,7 +31,7 @@ import dataclasses
 import logging
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +60,7 @@ from posegraph_ros.association import (
 from posegraph_ros.backend_inputs import Ledger, StampedInputs
 from posegraph_ros.backend_outputs import Estimate, frozen
 from posegraph_ros.backend_solve import (
+    PoseGraphSolver,
     SolveRecord,
     build_solver,
     load_gating_if_on,
@@ -66,9 +69,12 @@ from posegraph_ros.backend_solve import (
     tail_marginal,
 )
 from posegraph_ros.backend_trajectory import Trajectory
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.persistence import PersistenceError
+
+if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first needed
+    from posegraph_ros.solver import SolveResult
 
 __all__ = [
     "Backend",
@@ -89,7 +95,10 @@ class Backend:
     """Online keyframe pose graph fed by odometry, loop closures and priors."""
 
     def __init__(
-        self, config: Config, logger: logging.Logger | None = None, solver: Any | None = None
+        self,
+        config: BackendConfig,
+        logger: logging.Logger | None = None,
+        solver: PoseGraphSolver | None = None,
     ) -> None:
         """Create an empty back end.
 
@@ -133,11 +142,11 @@ class Backend:
         self._last_autosave_ns: int | None = None
 
     @property
-    def config(self) -> Config:
+    def config(self) -> BackendConfig:
         """The parameters in use."""
         return self._config
 
-    def update_config(self, config: Config) -> None:
+    def update_config(self, config: BackendConfig) -> None:
         """Use new parameters from now on (read-only ones should not change)."""
         load_gating_if_on(config)
         with self._lock:
@@ -382,44 +391,23 @@ class Backend:
             why = validation.prior_frame_problem(frame_id, self._config)
         return self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
 
-    # ====================================================== whole messages
-    def add_odometry_msg(self, msg: Any) -> Status:
-        """Ingest a ``nav_msgs/Odometry`` (rclpy or rosbags) with every input check.
+    # ================================================== unreadable messages
+    def refuse(self, kind: str, reason: str, detail: str) -> Status:
+        """Count and log (throttled) an input its transport could not read into values.
 
-        Decodes with msg_adapters, then checks the quaternion, the tilt and the
-        frames (see ``validation``); anything refused is counted and logged
-        like the array inputs.
+        For a message ``msg_adapters`` refused (``msg_adapters.Refused``): it is
+        received and rejected by ``reason`` like any input, and its Status has
+        ``decoded=False`` (no stamps to echo it by).
+
+        Args:
+            kind: ``odometry``, ``loop_closure`` or ``pose_prior``.
+            reason: the rejection reason.
+            detail: what was wrong, for the log.
         """
-        return self._add_decoded(ODOMETRY, validation.decode_odometry(msg, self._config))
-
-    def add_odometry_cdr(self, data: bytes) -> Status:
-        """Ingest a serialized ``nav_msgs/Odometry`` (a raw subscription's bytes).
-
-        The same checks as :meth:`add_odometry_msg`, without building a message
-        object (what lets the node ingest thousands of messages per second).
-        """
-        return self._add_decoded(ODOMETRY, validation.decode_odometry_cdr(data, self._config))
-
-    def add_loop_closure_msg(self, msg: Any) -> Status:
-        """Ingest a loop closure in the ``nav_msgs/Odometry`` wire convention (DESIGN.md)."""
-        return self._add_decoded(LOOP_CLOSURE, validation.decode_loop_closure(msg, self._config))
-
-    def add_pose_prior_msg(self, msg: Any) -> Status:
-        """Ingest a ``geometry_msgs/PoseWithCovarianceStamped`` prior (must be in ``map_frame``)."""
-        return self._add_decoded(POSE_PRIOR, validation.decode_pose_prior(msg, self._config))
-
-    def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
-        if decoded.reason:
-            with self._lock:
-                self._ledger.counts.received[kind] += 1
-                status = self._ledger.reject(kind, decoded.reason, decoded.detail)
-            return dataclasses.replace(status, decoded=False)
-        method = {
-            ODOMETRY: self.add_odometry,
-            LOOP_CLOSURE: self.add_loop_closure,
-            POSE_PRIOR: self.add_pose_prior,
-        }[kind]
-        return method(*decoded.args, **decoded.kwargs)
+        with self._lock:
+            self._ledger.counts.received[kind] += 1
+            status = self._ledger.reject(kind, reason, detail)
+        return dataclasses.replace(status, decoded=False)
 
     def _add_stamped(
         self,
@@ -457,12 +445,12 @@ class Backend:
             return self._ledger.pop_events()
 
     # ========================================================== optimization
-    def _get_solver(self) -> Any:
+    def _get_solver(self) -> PoseGraphSolver:
         if self._solver is None:
             self._solver = build_solver(self._config)
         return self._solver
 
-    def optimize(self, skip_if_settled: bool = False) -> Any | None:
+    def optimize(self, skip_if_settled: bool = False) -> SolveResult | None:
         """Solve now if anything changed; apply the result when it is sound.
 
         Takes a snapshot under the lock, solves outside it (ingestion goes on),
@@ -499,8 +487,7 @@ class Backend:
             with self._lock:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem, time_s)
-                    converged = getattr(result, "reason", "") in _CONVERGED_REASONS
-                    if not problem and converged:
+                    if not problem and result.reason in _CONVERGED_REASONS:
                         # Settled unless something other than chain growth came in meanwhile.
                         self._settled_rev = non_extension_rev
                     # Keyframes added during the solve keep their propagated covariance.
@@ -510,7 +497,9 @@ class Backend:
         finally:
             self._solve_lock.release()
 
-    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str, time_s: float) -> None:
+    def _apply_result(
+        self, snapshot: PoseGraph, result: SolveResult | None, problem: str, time_s: float
+    ) -> None:
         """Install a sound result and place the poses added during the solve (``time_s``: wall)."""
         self._solve_count += 1
         n = snapshot.num_poses
@@ -719,9 +708,9 @@ class Backend:
     def from_file(
         cls,
         path: str | Path,
-        config: Config,
+        config: BackendConfig,
         logger: logging.Logger | None = None,
-        solver: Any | None = None,
+        solver: PoseGraphSolver | None = None,
     ) -> Backend:
         """A back end resumed from a save (raises PersistenceError on a bad file)."""
         backend = cls(config, logger, solver)

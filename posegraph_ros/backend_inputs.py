@@ -46,7 +46,7 @@ from posegraph_ros.association import (
     stamp_reason,
 )
 from posegraph_ros.backend_trajectory import Trajectory
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind
 
 FloatArray = NDArray[np.float64]
@@ -115,7 +115,7 @@ class StampedInputs:
 
     def __init__(
         self,
-        config: Config,
+        config: BackendConfig,
         trajectory: Trajectory,
         ledger: Ledger,
         on_structure_change: Callable[[], None],

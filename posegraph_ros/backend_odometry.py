@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros import keyframes as kf
 from posegraph_ros import se2
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -32,7 +32,7 @@ def floor_covariance(cov: FloatArray, floor: float) -> FloatArray:
     return (vectors * np.maximum(values, floor)) @ vectors.T
 
 
-def first_prior_covariance(cfg: Config) -> FloatArray:
+def first_prior_covariance(cfg: BackendConfig) -> FloatArray:
     """Covariance of the prior on the first keyframe (fixes the gauge)."""
     return kf.sigmas_covariance(
         cfg.first_pose_prior_sigma_xy_m,
@@ -42,7 +42,7 @@ def first_prior_covariance(cfg: Config) -> FloatArray:
 
 
 def accumulate_step(
-    cfg: Config,
+    cfg: BackendConfig,
     open_cov: FloatArray,
     tail_odom_xyt: FloatArray,
     prev_odom_xyt: FloatArray,
@@ -67,7 +67,7 @@ def accumulate_step(
 
 
 def segment_covariance(
-    cfg: Config,
+    cfg: BackendConfig,
     *,
     tail_odom_xyt: FloatArray,
     tail_travel: FloatArray,
@@ -102,7 +102,7 @@ def segment_covariance(
     return kf.split_covariance(open_cov, z, fraction)
 
 
-def factor_covariance(cfg: Config, segment_cov: FloatArray, across_gap: bool) -> FloatArray:
+def factor_covariance(cfg: BackendConfig, segment_cov: FloatArray, across_gap: bool) -> FloatArray:
     """Covariance of an odometry factor: floored in ``message`` mode, weakened across a gap."""
     cov = segment_cov
     if cfg.covariance_mode == "message":

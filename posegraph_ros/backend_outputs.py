@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from posegraph_ros import keyframes as kf
 from posegraph_ros import se2
 from posegraph_ros.association import LOOP_CLOSURE, LoopEdges, RejectedLog
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind, PoseGraph
 
 FloatArray = NDArray[np.float64]
@@ -71,7 +71,7 @@ def path(
 
 
 def open_covariance(
-    cfg: Config, open_cov: FloatArray, latest_travel: FloatArray, tail_travel: FloatArray
+    cfg: BackendConfig, open_cov: FloatArray, latest_travel: FloatArray, tail_travel: FloatArray
 ) -> FloatArray:
     """``(3, 3)`` covariance of the odometry since the newest keyframe (its frame)."""
     if cfg.covariance_mode == "message":

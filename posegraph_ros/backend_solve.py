@@ -9,16 +9,27 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import marginals, se2
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import PoseGraph
 
+if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first needed
+    from posegraph_ros.solver import SolveResult
+
 FloatArray = NDArray[np.float64]
+
+
+class PoseGraphSolver(Protocol):
+    """What the back end solves with: ``solver.Solver`` or any object of this shape."""
+
+    def solve(self, graph: PoseGraph, initial_xyt: FloatArray | None = None) -> SolveResult:
+        """Optimize ``graph`` from ``initial_xyt`` (``(N, 3)``)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -46,7 +57,7 @@ class SolveRecord:
     num_factors: int
 
 
-def build_solver(cfg: Config) -> Any:
+def build_solver(cfg: BackendConfig) -> PoseGraphSolver:
     """A ``posegraph_ros.solver.Solver`` with the options of ``cfg``."""
     # Imported here: the solver (and CHOLMOD) loads only when a solve is first needed.
     from posegraph_ros.solver import Solver, SolverOptions
@@ -63,7 +74,7 @@ def build_solver(cfg: Config) -> Any:
     )
 
 
-def load_gating_if_on(config: Config) -> None:
+def load_gating_if_on(config: BackendConfig) -> None:
     """Import ``gating`` (and scipy.stats, ~0.5 s) up front when the gate is on.
 
     Otherwise the first gated closure would pay for the import under the lock.
@@ -72,19 +83,23 @@ def load_gating_if_on(config: Config) -> None:
         from posegraph_ros import gating  # noqa: F401
 
 
-def result_problem(result: Any, num_poses: int) -> str:
-    """Why a SolveResult must not replace the estimate ("" when it is sound)."""
+def result_problem(result: SolveResult | None, num_poses: int) -> str:
+    """Why a SolveResult must not replace the estimate ("" when it is sound).
+
+    Raises:
+        AttributeError, TypeError, ValueError: ``result`` is not shaped like a
+            SolveResult (:func:`run_solver` turns that into a problem).
+    """
     if result is None:
         return "solver returned nothing"
-    if not getattr(result, "success", False):
-        return f"solver failed ({getattr(result, 'reason', 'no reason')})"
-    poses = np.asarray(getattr(result, "poses_xyt", None), dtype=np.float64)
+    if not result.success:
+        return f"solver failed ({result.reason})"
+    poses = np.asarray(result.poses_xyt, dtype=np.float64)
     if poses.shape != (num_poses, 3):
         return f"solver returned poses of shape {poses.shape}, expected ({num_poses}, 3)"
     if not np.all(np.isfinite(poses)):
         return "solver returned non-finite poses"
-    initial = float(getattr(result, "initial_chi2", math.nan))
-    final = float(getattr(result, "final_chi2", math.nan))
+    initial, final = float(result.initial_chi2), float(result.final_chi2)
     if not math.isfinite(final):
         return "solver returned a non-finite chi2"
     if math.isfinite(initial) and final > initial + 1e-9 * max(1.0, abs(initial)):
@@ -92,12 +107,16 @@ def result_problem(result: Any, num_poses: int) -> str:
     return ""
 
 
-def run_solver(solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str, float]:
+def run_solver(
+    solver: PoseGraphSolver, snapshot: PoseGraph
+) -> tuple[SolveResult | None, str, float]:
     """Solve a snapshot from its own estimate.
 
     Returns:
         ``(result, problem, time_s)``: problem is "" when the result is usable
-        (:func:`result_problem`); time_s is the wall time of the call (s).
+        (:func:`result_problem`); result is None when the solver raised or
+        returned something not shaped like a SolveResult; time_s is the wall
+        time of the call (s).
     """
     started = time.perf_counter()
     try:
@@ -106,34 +125,50 @@ def run_solver(solver: Any, snapshot: PoseGraph) -> tuple[Any | None, str, float
         time_s = time.perf_counter() - started
         return None, f"solver raised {type(exc).__name__}: {exc}", time_s
     time_s = time.perf_counter() - started
-    return result, result_problem(result, snapshot.num_poses), time_s
+    try:
+        return result, result_problem(result, snapshot.num_poses), time_s
+    except (AttributeError, TypeError, ValueError) as exc:
+        return None, f"solver returned an unusable result ({type(exc).__name__}: {exc})", time_s
 
 
-def tail_marginal(solver: Any, snapshot: PoseGraph, result: Any, tail: int) -> FloatArray | None:
+def tail_marginal(
+    solver: PoseGraphSolver, snapshot: PoseGraph, result: SolveResult, tail: int
+) -> FloatArray | None:
     """``(3, 3)`` marginal of the newest keyframe at the solve's result, or None.
 
     The solver's own (its pattern, symbolic analysis and final evaluation:
     2.5x cheaper at 10,000 poses); :mod:`marginals` for a solver without it.
     """
-    from_solver = getattr(solver, "pose_marginal", None)
-    if from_solver is not None:
-        return from_solver(tail)
+    if hasattr(solver, "pose_marginal"):
+        return solver.pose_marginal(tail)
     return marginals.pose_marginal(
-        snapshot, np.asarray(result.poses_xyt), tail, getattr(result, "loop_weights", None)
+        snapshot, np.asarray(result.poses_xyt), tail, result.loop_weights
     )
 
 
 def solve_record(
-    result: Any, problem: str, num_poses: int, num_factors: int, solve_time_s: float
+    result: SolveResult | None,
+    problem: str,
+    num_poses: int,
+    num_factors: int,
+    solve_time_s: float,
 ) -> SolveRecord:
-    """The :class:`SolveRecord` of one attempt (``problem`` "" when it was applied)."""
+    """The :class:`SolveRecord` of one attempt (``problem`` "" when it was applied).
+
+    ``result`` None (the solver raised or gave no usable result): no iterations,
+    chi2 unknown, the wall time of the call.
+    """
+    if result is None:
+        return SolveRecord(
+            False, problem, 0, math.nan, math.nan, solve_time_s, num_poses, num_factors
+        )
     return SolveRecord(
         applied=not problem,
-        reason=problem or str(getattr(result, "reason", "")),
-        iterations=int(getattr(result, "iterations", 0) or 0),
-        initial_chi2=float(getattr(result, "initial_chi2", math.nan)),
-        final_chi2=float(getattr(result, "final_chi2", math.nan)),
-        time_s=float(getattr(result, "time_s", solve_time_s) or solve_time_s),
+        reason=problem or str(result.reason),
+        iterations=int(result.iterations or 0),
+        initial_chi2=float(result.initial_chi2),
+        final_chi2=float(result.final_chi2),
+        time_s=float(result.time_s or solve_time_s),
         num_poses=num_poses,
         num_factors=num_factors,
     )

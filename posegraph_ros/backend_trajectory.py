@@ -25,7 +25,7 @@ from posegraph_ros import backend_stamps
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import LoopEdges, RejectedLog
 from posegraph_ros.backend_solve import place_new_poses
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.odom_buffer import OdomBuffer
 
@@ -43,7 +43,7 @@ class Trajectory:
         latest_stamp_ns: stamp of the newest accepted odometry, None before any.
     """
 
-    def __init__(self, config: Config, on_structure_change: Callable[..., None]) -> None:
+    def __init__(self, config: BackendConfig, on_structure_change: Callable[..., None]) -> None:
         """Create an empty trajectory.
 
         Args:
@@ -64,7 +64,7 @@ class Trajectory:
         self._open_cov = np.zeros((3, 3))  # message mode: covariance since the last keyframe
         self._tail_cov = np.zeros((3, 3))  # map covariance of the newest keyframe
 
-    def set_config(self, config: Config) -> None:
+    def set_config(self, config: BackendConfig) -> None:
         """Use new parameters from now on (the buffer's age limit follows)."""
         self.config = config
         self.buffer.max_age_ns = round(config.odom_buffer_sec * 1e9)

@@ -479,9 +479,7 @@ def check_bag(
     Returns:
         JSON-ready summary: counts, rejected by reason, chi2, ATE.
     """
-    from msg_adapters.conversions import AdapterError
-    from msg_adapters.inputs import loop_closure_from_msg, odometry_from_msg
-    from posegraph_ros import metrics, solver
+    from posegraph_ros import ingest, metrics, solver
     from posegraph_ros.backend import Backend
     from posegraph_ros.config import Config
     from posegraph_ros.session import Session
@@ -491,7 +489,7 @@ def check_bag(
     for name, text in (params or {}).items():
         kind = type(getattr(base, name))
         overrides[name] = (text.lower() in {"1", "true", "yes"}) if kind is bool else kind(text)
-    backend = Backend(base.replace(**overrides))
+    backend = Backend(base.replace(**overrides).backend_part())
     session = Session(backend)
     undecodable = 0
     odom = bags.absolute_topic(odom_topic)
@@ -500,15 +498,12 @@ def check_bag(
         last_ns = item.log_time_ns
         session.tick(last_ns)
         is_odometry = bags.absolute_topic(item.topic) == odom
-        try:
-            if is_odometry:
-                o = odometry_from_msg(item.msg)
-                backend.add_odometry(o.stamp_ns, o.pose_xyt, o.cov_xyt)
-            else:
-                lc = loop_closure_from_msg(item.msg)
-                backend.add_loop_closure(lc.stamp_i_ns, lc.stamp_j_ns, lc.z_xyt, lc.cov_xyt)
-        except AdapterError:
-            undecodable += 1
+        # The node's intake: the same decoding and the same checks (frames, quaternion, tilt).
+        if is_odometry:
+            status = ingest.add_odometry_msg(backend, item.msg)
+        else:
+            status = ingest.add_loop_closure_msg(backend, item.msg)
+        undecodable += not status.decoded
         session.after_input(last_ns, odometry=is_odometry)
     session.solve("final", last_ns)
     graph = backend.graph_snapshot()

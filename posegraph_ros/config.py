@@ -1,7 +1,11 @@
-"""Every parameter of the back end and the node, in one frozen dataclass.
+"""Every parameter of the back end and the node: two frozen dataclasses and their union.
 
-Each field carries its ROS parameter metadata (description, numeric range or
-string choices, read-only flag) so the node can declare parameters with
+:class:`BackendConfig` holds what the back end reads (frames, checks,
+keyframes, covariances, solving, persistence); :class:`NodeConfig` what only
+the node reads (topics, QoS, ``publish_tf``, the thread switch interval);
+:class:`Config` is both, the flat set of ROS parameters. Each field carries
+its ROS parameter metadata (description, numeric range or string choices,
+read-only flag) so the node can declare parameters with
 descriptors straight from :meth:`Config.parameter_specs`, and the same checks
 run when a configuration is built from a dict or a ROS 2 parameter file.
 """
@@ -12,7 +16,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import yaml
 
@@ -72,11 +76,93 @@ def _param(
 _BIG = 1.0e9  # upper bound for "practically unbounded" numeric parameters
 
 
-@dataclass(frozen=True)
-class Config:
-    """All parameters (flat ROS names); build with from_dict / from_yaml to validate."""
+class _Parameters:
+    """Loaders and checks shared by the parameter dataclasses (fields carry ``_param`` metadata)."""
 
-    # ------------------------------------------------------------ topics, QoS, frames
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            # Direct construction may pass an int for a float field: store the float.
+            object.__setattr__(self, f.name, _coerce(f, getattr(self, f.name)))
+            _check_value(f, getattr(self, f.name))
+
+    # ------------------------------------------------------------------ loaders
+    @classmethod
+    def parameter_specs(cls) -> list[ParamSpec]:
+        """Descriptors of every parameter, in declaration order."""
+        return [
+            ParamSpec(
+                name=f.name,
+                default=f.default,
+                description=f.metadata["description"],
+                min=f.metadata["min"],
+                max=f.metadata["max"],
+                choices=f.metadata["choices"],
+                read_only=f.metadata["read_only"],
+            )
+            for f in dataclasses.fields(cls)
+        ]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, ignore_unknown: bool = False) -> Self:
+        """Validated parameters from ``{name: value}``; missing names keep their defaults.
+
+        Raises:
+            ConfigError: unknown name (unless ``ignore_unknown``), wrong type or out of range.
+        """
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for name, value in values.items():
+            if name not in fields:
+                if ignore_unknown or name in _ROS_STANDARD_PARAMS or name.startswith("qos_"):
+                    continue
+                raise ConfigError(f"unknown parameter '{name}'")
+            kwargs[name] = _coerce(fields[name], value)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, node_name: str = NODE_NAME) -> Self:
+        """Load a ROS 2 parameter file (``node: ros__parameters: {...}``).
+
+        The ``/**`` wildcard section applies first, then ``/**/node_name``,
+        ``node_name`` and ``/node_name`` (later sections override earlier ones).
+
+        Raises:
+            ConfigError: unreadable file, bad structure, or an invalid value.
+        """
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+            doc = yaml.safe_load(text) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"cannot read parameter file {path}: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise ConfigError(f"{path}: top level must be a mapping of node names")
+        merged: dict[str, Any] = {}
+        bare = node_name.lstrip("/")
+        for key in ("/**", f"/**/{bare}", bare, f"/{bare}"):
+            section = doc.get(key)
+            if section is None:
+                continue
+            if not isinstance(section, dict) or not isinstance(
+                section.get("ros__parameters", {}), dict
+            ):
+                raise ConfigError(f"{path}: section '{key}' needs a ros__parameters mapping")
+            merged.update(_flatten(section.get("ros__parameters") or {}))
+        return cls.from_dict(merged)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{name: value}`` of every parameter."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> Self:
+        """Validated copy with some parameters changed."""
+        return type(self).from_dict({**self.to_dict(), **changes})
+
+
+@dataclass(frozen=True)
+class NodeConfig(_Parameters):
+    """The node's own parameters: its topics, QoS, /tf and the process (not the back end's)."""
+
+    # ------------------------------------------------------------ topics, QoS
     odom_topic: str = _param("odom", "odometry input topic (nav_msgs/Odometry)", read_only=True)
     loop_closure_topic: str = _param(
         "loop_closures",
@@ -108,10 +194,27 @@ class Config:
         choices=("reliable", "best_effort"),
         read_only=True,
     )
+    publish_tf: bool = _param(True, "publish map->odom on /tf when tf2_msgs is available")
+
+    # ------------------------------------------------------------------ process
+    gil_switch_interval_sec: float = _param(
+        0.0005,
+        "the node sets Python's thread switch interval to this at start-up, so odometry "
+        "callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's",
+        min=0.0,
+        max=0.1,
+        read_only=True,
+    )
+
+
+@dataclass(frozen=True)
+class BackendConfig(_Parameters):
+    """The back end's parameters: frames, input checks, keyframes, covariances, solving, saving."""
+
+    # ------------------------------------------------------------ frames
     map_frame: str = _param("map", "global frame of the Path and priors", read_only=True)
     odom_frame: str = _param("odom", "odometry frame (child of map_frame)", read_only=True)
     base_frame: str = _param("base_link", "robot body frame", read_only=True)
-    publish_tf: bool = _param(True, "publish map->odom on /tf when tf2_msgs is available")
 
     # ------------------------------------------------------------ input checks
     max_tilt_rad: float = _param(
@@ -321,93 +424,27 @@ class Config:
         5.0, "at most one warning per reason per this many seconds", min=0.0, max=_BIG
     )
 
-    # ------------------------------------------------------------------ process
-    gil_switch_interval_sec: float = _param(
-        0.0005,
-        "the node sets Python's thread switch interval to this at start-up, so odometry "
-        "callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's",
-        min=0.0,
-        max=0.1,
-        read_only=True,
-    )
 
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            # Direct construction may pass an int for a float field: store the float.
-            object.__setattr__(self, f.name, _coerce(f, getattr(self, f.name)))
-            _check_value(f, getattr(self, f.name))
+@dataclass(frozen=True)
+class Config(BackendConfig, NodeConfig):
+    """All parameters (flat ROS names): the node's part and the back end's part.
 
-    # ------------------------------------------------------------------ loaders
-    @classmethod
-    def parameter_specs(cls) -> list[ParamSpec]:
-        """Descriptors of every parameter, in declaration order."""
-        return [
-            ParamSpec(
-                name=f.name,
-                default=f.default,
-                description=f.metadata["description"],
-                min=f.metadata["min"],
-                max=f.metadata["max"],
-                choices=f.metadata["choices"],
-                read_only=f.metadata["read_only"],
-            )
-            for f in dataclasses.fields(cls)
-        ]
+    Build with from_dict / from_yaml to validate. :meth:`backend_part` is what
+    the back end takes (``Backend`` also accepts a whole Config).
+    """
 
-    @classmethod
-    def from_dict(cls, values: dict[str, Any], *, ignore_unknown: bool = False) -> Config:
-        """Validated Config from ``{name: value}``; missing names keep their defaults.
+    def backend_part(self) -> BackendConfig:
+        """The back end's parameters of this configuration."""
+        return BackendConfig(**_values(self, BackendConfig))
 
-        Raises:
-            ConfigError: unknown name (unless ``ignore_unknown``), wrong type or out of range.
-        """
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for name, value in values.items():
-            if name not in fields:
-                if ignore_unknown or name in _ROS_STANDARD_PARAMS or name.startswith("qos_"):
-                    continue
-                raise ConfigError(f"unknown parameter '{name}'")
-            kwargs[name] = _coerce(fields[name], value)
-        return cls(**kwargs)
+    def node_part(self) -> NodeConfig:
+        """The node's own parameters of this configuration."""
+        return NodeConfig(**_values(self, NodeConfig))
 
-    @classmethod
-    def from_yaml(cls, path: str | Path, node_name: str = NODE_NAME) -> Config:
-        """Load a ROS 2 parameter file (``node: ros__parameters: {...}``).
 
-        The ``/**`` wildcard section applies first, then ``/**/node_name``,
-        ``node_name`` and ``/node_name`` (later sections override earlier ones).
-
-        Raises:
-            ConfigError: unreadable file, bad structure, or an invalid value.
-        """
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-            doc = yaml.safe_load(text) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError(f"cannot read parameter file {path}: {exc}") from exc
-        if not isinstance(doc, dict):
-            raise ConfigError(f"{path}: top level must be a mapping of node names")
-        merged: dict[str, Any] = {}
-        bare = node_name.lstrip("/")
-        for key in ("/**", f"/**/{bare}", bare, f"/{bare}"):
-            section = doc.get(key)
-            if section is None:
-                continue
-            if not isinstance(section, dict) or not isinstance(
-                section.get("ros__parameters", {}), dict
-            ):
-                raise ConfigError(f"{path}: section '{key}' needs a ros__parameters mapping")
-            merged.update(_flatten(section.get("ros__parameters") or {}))
-        return cls.from_dict(merged)
-
-    def to_dict(self) -> dict[str, Any]:
-        """``{name: value}`` of every parameter."""
-        return dataclasses.asdict(self)
-
-    def replace(self, **changes: Any) -> Config:
-        """Validated copy with some parameters changed."""
-        return Config.from_dict({**self.to_dict(), **changes})
+def _values(config: Any, part: type) -> dict[str, Any]:
+    """``{name: value}`` of ``config`` for the fields of the dataclass ``part``."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(part)}
 
 
 def _flatten(params: dict[str, Any], prefix: str = "") -> dict[str, Any]:

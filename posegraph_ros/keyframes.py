@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -53,7 +53,7 @@ def compose_scalar(a: FloatArray, b: FloatArray) -> FloatArray:
     )
 
 
-def is_keyframe_due(config: Config, rel_xyt: FloatArray, elapsed_ns: int) -> bool:
+def is_keyframe_due(config: BackendConfig, rel_xyt: FloatArray, elapsed_ns: int) -> bool:
     """Whether the motion since the last keyframe makes the current message one.
 
     A threshold of 0 is off; both motion thresholds 0 make every message a keyframe.
@@ -146,14 +146,16 @@ def compound_covariance(
     return 0.5 * (out + out.T)
 
 
-def fixed_covariance(config: Config) -> FloatArray:
+def fixed_covariance(config: BackendConfig) -> FloatArray:
     """``(3, 3)`` covariance of one keyframe step in ``fixed`` mode (frame i)."""
     return np.diag(
         [config.fixed_sigma_x_m**2, config.fixed_sigma_y_m**2, config.fixed_sigma_yaw_rad**2]
     )
 
 
-def motion_scaled_covariance(config: Config, distance_m: float, rotation_rad: float) -> FloatArray:
+def motion_scaled_covariance(
+    config: BackendConfig, distance_m: float, rotation_rad: float
+) -> FloatArray:
     """``(3, 3)`` covariance of a step in ``motion_scaled`` mode.
 
     Sigmas grow linearly with the distance travelled and the rotation turned

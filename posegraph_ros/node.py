@@ -35,6 +35,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_srvs.srv import SetBool, Trigger
 
+from posegraph_ros import ingest
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import NODE_NAME, Config, ConfigError
 from posegraph_ros.node_outputs import NodeOutputs
@@ -87,7 +88,9 @@ class PoseGraphNode(Node):
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._apply_switch_interval()
 
-        self._backend = Backend(self._config, logger=self.get_logger())
+        # The back end gets its part of the parameters; topics, QoS, /tf and the
+        # switch interval are the node's.
+        self._backend = Backend(self._config.backend_part(), logger=self.get_logger())
         self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
 
         self._ingest_group = MutuallyExclusiveCallbackGroup()
@@ -138,7 +141,7 @@ class PoseGraphNode(Node):
             QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
             callback_group=self._ingest_group,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
-            raw=True,  # decoded by msg_adapters.decode_odometry_cdr, 5x cheaper
+            raw=True,  # decoded by msg_adapters.read_odometry_cdr, 5x cheaper
         )
         stamped_qos = QoSProfile(
             depth=cfg.loop_closure_qos_depth, reliability=ReliabilityPolicy.RELIABLE
@@ -195,6 +198,11 @@ class PoseGraphNode(Node):
     def backend(self) -> Backend:
         """The back end this node drives (tests and tools inspect it)."""
         return self._backend
+
+    @property
+    def config(self) -> Config:
+        """Every parameter in use (the node's and the back end's)."""
+        return self._config
 
     @property
     def session(self) -> Session:
@@ -272,7 +280,7 @@ class PoseGraphNode(Node):
         except ConfigError as exc:  # cannot happen after validation; keep running
             self.get_logger().error(f"parameter update ignored: {exc}")
             return
-        self._backend.update_config(self._config)
+        self._backend.update_config(self._config.backend_part())
         if self._config.optimize_period_sec != old_period:
             self.destroy_timer(self._timer)
             self._timer = self._create_optimize_timer()
@@ -286,23 +294,24 @@ class PoseGraphNode(Node):
         the same callback, is what lets a burst go in at thousands per second.
         """
         # Every check (and the count and log of what it drops) is the back end's.
-        self._backend.add_odometry_cdr(msg)
+        backend = self._backend
+        ingest.add_odometry_cdr(backend, msg)
         for _ in range(ODOM_DRAIN_MAX):
             pending = take_pending(self._odom_subscription)
             if pending is None:
                 break
-            self._backend.add_odometry_cdr(pending)
+            ingest.add_odometry_cdr(backend, pending)
         self._session.after_input(self._now_ns(), odometry=True)
 
     def _on_loop_closure(self, msg: Odometry) -> None:
-        status = self._backend.add_loop_closure_msg(msg)
+        status = ingest.add_loop_closure_msg(self._backend, msg)
         now_ns = self._now_ns()
         if not status.decoded:
             self._outputs.echo_rejected(msg, now_ns)  # no stamps to rebuild it from: as received
         self._session.after_input(now_ns, odometry=False)
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
-        self._backend.add_pose_prior_msg(msg)
+        ingest.add_pose_prior_msg(self._backend, msg)
         self._session.after_input(self._now_ns(), odometry=False)
 
     def _on_live_timer(self) -> None:
@@ -353,7 +362,7 @@ class PoseGraphNode(Node):
         if result is None:
             response.message = "nothing new to optimize"
         else:
-            response.success = bool(getattr(result, "success", True))
+            response.success = bool(result.success)
             response.message = (
                 f"{result.reason}: {result.iterations} iterations, "
                 f"chi2 {result.initial_chi2:.6g} -> {result.final_chi2:.6g}"

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros.association import PendingInput
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.keyframes import KeyframeChain
 from posegraph_ros.odom_buffer import OdomBuffer
@@ -233,7 +233,7 @@ def _check_chain_links(graph: PoseGraph, indices: NDArray[np.int64], next_factor
         raise ValueError("chain factors do not link consecutive keyframes")
 
 
-def restore_state(graph: PoseGraph, state: dict[str, Any], config: Config) -> dict[str, Any]:
+def restore_state(graph: PoseGraph, state: dict[str, Any], config: BackendConfig) -> dict[str, Any]:
     """Arrays of a saved state, checked against the graph (ValueError & co. when broken)."""
     n = graph.num_poses
     odom = _finite("odom_xyt", state["odom_xyt"], (n, 3))
@@ -295,7 +295,7 @@ def state_to_dict(
     pending: list[PendingInput],
     seen: dict[tuple[str, int, int], NDArray[np.float64]],
     counters: dict[str, Any],
-    config: Config,
+    config: BackendConfig,
 ) -> dict[str, Any]:
     """The back end's JSON-ready state besides the graph (read back by :func:`restore_state`).
 

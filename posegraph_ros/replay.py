@@ -5,10 +5,11 @@ receive it, and drives the same :class:`~posegraph_ros.session.Session` as the
 node, with bag time for its clocks. Each message first advances the clock
 (``Session.tick`` at its log time: the jump watch, the queue expiry, and the
 optimize timer every ``optimize_period_sec`` of bag time, as the node's timer
-on sim time); then the message is decoded by ``msg_adapters`` and fed to the
-Backend; then ``Session.after_input`` echoes, publishes when due and, if
-configured, runs the immediate solve after an accepted loop closure. After the
-last message one final solve runs. Nothing depends on wall time,
+on sim time); then the message goes in through ``ingest`` (decoded by
+``msg_adapters``, checked by the Backend, as in the node); then
+``Session.after_input`` echoes, publishes when due and, if configured, runs
+the immediate solve after an accepted loop closure. After the last message
+one final solve runs. Nothing depends on wall time,
 so two replays give the same trajectory byte for byte.
 
 Outputs (in ``--out``, default ``./replay_out/<bag name>``): ``trajectory.tum``,
@@ -34,7 +35,7 @@ import yaml
 from numpy.typing import NDArray
 
 import msg_adapters as ma
-from posegraph_ros import bags, g2o, solver, trajectory_io  # noqa: F401  (solver: imported before timing)
+from posegraph_ros import bags, g2o, ingest, solver, trajectory_io  # noqa: F401  (solver: imported before timing)
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config, ConfigError
 from posegraph_ros.graph import PoseGraph
@@ -233,7 +234,7 @@ class _Replayer:
         self._opts = options
         self._cfg = options.config
         self._summary = summary
-        self.backend = Backend(self._cfg, _LOG)
+        self.backend = Backend(self._cfg.backend_part(), _LOG)
         self.stats = InputStats()
         self.solves: list[SolveEntry] = []
         self.warnings: list[str] = []
@@ -355,15 +356,15 @@ class _Replayer:
         try:
             if role == ODOMETRY:
                 self._feed_odometry(msg)
-            # The message-level entry points run exactly the checks the live node runs
-            # (frames, quaternion, tilt, covariance), so live and offline agree on bad data.
+            # The same intake as the live node's (msg_adapters, then the back end's
+            # checks of frames, quaternion, tilt, covariance): live and offline agree on bad data.
             elif role == LOOP_CLOSURE:
-                status = self.backend.add_loop_closure_msg(msg)
+                status = ingest.add_loop_closure_msg(self.backend, msg)
                 # As the node does: a closure the back end could not decode is echoed as received.
                 if not status.decoded and self._out is not None:
                     self._out.echo_rejected(msg, t)
             elif role == POSE_PRIOR:
-                self.backend.add_pose_prior_msg(msg)
+                ingest.add_pose_prior_msg(self.backend, msg)
             else:
                 self._gt_msgs.append(msg)
         except ma.AdapterError as exc:
@@ -373,7 +374,7 @@ class _Replayer:
 
     def _feed_odometry(self, msg: Any) -> None:
         self._check_velocity_only(msg)
-        self.backend.add_odometry_msg(msg)
+        ingest.add_odometry_msg(self.backend, msg)
 
     def _check_velocity_only(self, msg: Any) -> None:
         """Count messages whose planar pose is zero (x = y = 0, no heading), and those moving.

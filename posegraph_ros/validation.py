@@ -1,7 +1,8 @@
 """Checks of incoming data that the message adapters leave to the back end.
 
-The adapters turn messages into arrays and refuse what cannot be converted
-(NaN, zero quaternion, malformed ids). What depends on the configuration --
+The adapters (``msg_adapters``, outside the back end) turn messages into plain
+values and refuse what cannot be converted (NaN, zero quaternion, malformed
+ids). What depends on the configuration --
 the frames, how far from unit a quaternion may be, how tilted a "planar" pose
 may be -- is checked here, so the back end (and through it the node and the
 replay) applies one policy. Everything is scalar ``math``: these run once per
@@ -24,29 +25,23 @@ Policy (the README documents it):
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
-import msg_adapters as ma
 from posegraph_ros.association import (
-    MALFORMED_ID,
-    MALFORMED_MESSAGE,
     NON_UNIT_QUATERNION,
-    NONFINITE_COVARIANCE,
     NONFINITE_POSE,
     NOT_PLANAR,
-    SELF_LOOP,
-    STAMP_ORDER,
     WRONG_CHILD_FRAME,
     WRONG_FRAME,
     ZERO_QUATERNION,
 )
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 
 # Below this norm a quaternion carries no orientation (as msg_adapters decides).
 MIN_QUATERNION_NORM = 1e-6
 
 
-def quaternion_problem(quaternion_xyzw: Any, config: Config) -> tuple[str, str]:
+def quaternion_problem(quaternion_xyzw: Any, config: BackendConfig) -> tuple[str, str]:
     """Why an orientation is unusable for a planar pose.
 
     Args:
@@ -113,7 +108,9 @@ def frame_problem(
     return reason, f"frame {frame_id!r} is not the configured {expected!r}"
 
 
-def odometry_frames_problem(frame_id: Any, child_frame_id: Any, config: Config) -> tuple[str, str]:
+def odometry_frames_problem(
+    frame_id: Any, child_frame_id: Any, config: BackendConfig
+) -> tuple[str, str]:
     """``header.frame_id`` must be ``odom_frame`` and ``child_frame_id`` ``base_frame``."""
     why = frame_problem(frame_id, config.odom_frame, WRONG_FRAME)
     if why[0]:
@@ -121,131 +118,6 @@ def odometry_frames_problem(frame_id: Any, child_frame_id: Any, config: Config) 
     return frame_problem(child_frame_id, config.base_frame, WRONG_CHILD_FRAME)
 
 
-def prior_frame_problem(frame_id: Any, config: Config) -> tuple[str, str]:
+def prior_frame_problem(frame_id: Any, config: BackendConfig) -> tuple[str, str]:
     """A prior must be stated in ``map_frame`` (an empty id is ambiguous: refused)."""
     return frame_problem(frame_id, config.map_frame, WRONG_FRAME, allow_empty=False)
-
-
-def orientation_xyzw(pose_msg: Any) -> tuple[float, float, float, float]:
-    """``(x, y, z, w)`` of a ``geometry_msgs/Pose``-like object's orientation."""
-    q = pose_msg.orientation
-    return float(q.x), float(q.y), float(q.z), float(q.w)
-
-
-# ------------------------------------------------------------ whole messages
-class Decoded(NamedTuple):
-    """A message turned into back-end call arguments, or the reason it cannot be.
-
-    Attributes:
-        args: positional arguments of the ``Backend.add_*`` method.
-        kwargs: keyword arguments (frames, quaternion) for its checks.
-        reason: "" when decoded, else the rejection reason.
-        detail: what was wrong, for the log.
-    """
-
-    args: tuple
-    kwargs: dict
-    reason: str = ""
-    detail: str = ""
-
-
-# msg_adapters' AdapterError codes -> the back end's reason vocabulary.
-_ADAPTER_REASONS = {
-    "non_finite": NONFINITE_POSE,
-    "bad_covariance": NONFINITE_COVARIANCE,
-    "zero_quaternion": ZERO_QUATERNION,
-    "malformed_id": MALFORMED_ID,
-    "stamp_order": STAMP_ORDER,
-    "wrong_frame": WRONG_FRAME,
-    "malformed_cdr": MALFORMED_MESSAGE,
-}
-# What reading a message with missing or mistyped fields can raise.
-_FIELD_ERRORS = (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError)
-
-
-def _refused(exc: Exception) -> Decoded:
-    if isinstance(exc, ma.AdapterError):
-        return Decoded((), {}, _ADAPTER_REASONS.get(exc.code, exc.code), exc.reason)
-    return Decoded((), {}, MALFORMED_MESSAGE, f"unreadable message ({type(exc).__name__}: {exc})")
-
-
-def _odometry_args(sample: ma.OdometrySample, config: Config) -> Decoded:
-    """``Backend.add_odometry`` arguments of a decoded sample, frames and quaternion included.
-
-    In ``message`` covariance mode the planar block is passed on as received,
-    so the back end applies (and counts) its covariance policy.
-    """
-    cov = sample.cov_block_xyt if config.covariance_mode == "message" else None
-    return Decoded(
-        (sample.stamp_ns, sample.pose_xyt, cov),
-        {
-            "frame_id": sample.frame_id,
-            "child_frame_id": sample.child_frame_id,
-            "quaternion_xyzw": sample.quaternion_xyzw,
-        },
-    )
-
-
-def decode_odometry(msg: Any, config: Config) -> Decoded:
-    """``nav_msgs/Odometry`` (rclpy or rosbags) -> ``Backend.add_odometry`` arguments."""
-    try:
-        sample = ma.odometry_from_msg(msg)
-    except _FIELD_ERRORS as exc:  # AdapterError is a ValueError
-        return _refused(exc)
-    return _odometry_args(sample, config)
-
-
-def decode_odometry_cdr(data: bytes, config: Config) -> Decoded:
-    """Serialized ``nav_msgs/Odometry`` (a raw subscription's bytes) -> ``add_odometry`` args.
-
-    The same checks and arguments as :func:`decode_odometry` of the decoded message;
-    the covariance is read only in ``message`` mode (the other modes ignore it).
-    """
-    try:
-        sample = ma.decode_odometry_cdr(data, with_covariance=config.covariance_mode == "message")
-    except _FIELD_ERRORS as exc:
-        return _refused(exc)
-    return _odometry_args(sample, config)
-
-
-def _equal_stamp_ids(msg: Any) -> bool:
-    """True when a loop closure's two stamps are one (a self-loop, not a mis-ordering)."""
-    try:
-        stamp_i = ma.parse_stamp_id(msg.header.frame_id, "frame_id")
-        child = msg.child_frame_id
-        if child.strip():
-            return stamp_i == ma.parse_stamp_id(child, "child_frame_id")
-        return stamp_i == ma.stamp_to_ns(msg.header.stamp)
-    except _FIELD_ERRORS:
-        return False
-
-
-def decode_loop_closure(msg: Any, config: Config) -> Decoded:
-    """Loop closure in the ``nav_msgs/Odometry`` wire convention -> ``add_loop_closure`` args."""
-    try:
-        closure = ma.loop_closure_from_msg(msg)
-        quaternion = orientation_xyzw(msg.pose.pose)
-        cov = ma.planar_block(msg.pose.covariance)
-    except _FIELD_ERRORS as exc:
-        decoded = _refused(exc)
-        if decoded.reason == STAMP_ORDER and _equal_stamp_ids(msg):
-            return decoded._replace(reason=SELF_LOOP)
-        return decoded
-    return Decoded(
-        (closure.stamp_i_ns, closure.stamp_j_ns, closure.z_xyt, cov),
-        {"quaternion_xyzw": quaternion},
-    )
-
-
-def decode_pose_prior(msg: Any, config: Config) -> Decoded:
-    """``geometry_msgs/PoseWithCovarianceStamped`` -> ``add_pose_prior`` arguments."""
-    try:
-        prior = ma.pose_prior_from_msg(msg, config.map_frame)
-        quaternion = orientation_xyzw(msg.pose.pose)
-        cov = ma.planar_block(msg.pose.covariance)
-        frame = str(msg.header.frame_id)
-    except _FIELD_ERRORS as exc:
-        return _refused(exc)
-    return Decoded(
-        (prior.stamp_ns, prior.pose_xyt, cov), {"frame_id": frame, "quaternion_xyzw": quaternion}
-    )

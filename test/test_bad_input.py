@@ -1,12 +1,14 @@
 """Bad input: every case dropped with a named reason, counted, logged (throttled), graph unchanged.
 
-Each case runs at adapter level (msg_adapters' decoders plus ``validation`` on
-rclpy and rosbags messages), at back-end level (``Backend.add_*_msg``) and at
-node level (an in-process node, one for the whole module).
+Each case runs at adapter level (msg_adapters' readers on rclpy and rosbags
+messages), at back-end level (``ingest.add_*_msg``: the readers, then the back
+end's checks on the values) and at node level (an in-process node, one for the
+whole module).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable
@@ -23,8 +25,8 @@ from rosbags.typesys import Stores, get_typestore
 from test_backend import square_odometry, stamp, tick
 
 import msg_adapters as ma
+from posegraph_ros import ingest
 from posegraph_ros import keyframes as kf
-from posegraph_ros import validation
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind
@@ -177,7 +179,7 @@ ODOMETRY_CASES = [
 
 
 def _send_original_loop(b: Backend, flavour: str) -> None:
-    assert b.add_loop_closure_msg(loop_msg(flavour, stamp(4), stamp(50))).accepted
+    assert ingest.add_loop_closure_msg(b, loop_msg(flavour, stamp(4), stamp(50))).accepted
 
 
 def _loop_with_ids(flavour: str, frame_id: str, child: str) -> Any:
@@ -221,9 +223,9 @@ LOOP_CASES = [
 ]  # fmt: skip
 
 PRIOR_CASES = [
-    Case("wrong_frame", lambda f: prior_msg(f, stamp(20), frame="odom"), "wrong_frame",
-         "wrong_frame"),
-    Case("empty_frame", lambda f: prior_msg(f, stamp(20), frame=""), "wrong_frame", "wrong_frame"),
+    # The frame is the back end's check (its configured map_frame), not the adapter's.
+    Case("wrong_frame", lambda f: prior_msg(f, stamp(20), frame="odom"), "wrong_frame"),
+    Case("empty_frame", lambda f: prior_msg(f, stamp(20), frame=""), "wrong_frame"),
     Case("nan_pose", lambda f: with_position(prior_msg(f, stamp(20)), 1.0, math.nan),
          "nonfinite_pose", "non_finite"),
     Case("zero_quaternion", lambda f: set_quaternion(prior_msg(f, stamp(20)), 0, 0, 0, 0),
@@ -236,9 +238,9 @@ PRIOR_CASES = [
 ]  # fmt: skip
 
 KINDS = {
-    "odometry": (ODOMETRY_CASES, validation.decode_odometry, "add_odometry_msg"),
-    "loop_closure": (LOOP_CASES, validation.decode_loop_closure, "add_loop_closure_msg"),
-    "pose_prior": (PRIOR_CASES, validation.decode_pose_prior, "add_pose_prior_msg"),
+    "odometry": (ODOMETRY_CASES, ma.read_odometry, ingest.add_odometry_msg),
+    "loop_closure": (LOOP_CASES, ma.read_loop_closure, ingest.add_loop_closure_msg),
+    "pose_prior": (PRIOR_CASES, ma.read_pose_prior, ingest.add_pose_prior_msg),
 }
 ALL_CASES = [
     pytest.param(kind, case, id=f"{kind}-{case.name}")
@@ -248,7 +250,7 @@ ALL_CASES = [
 ADAPTERS = {
     "odometry": ma.odometry_from_msg,
     "loop_closure": ma.loop_closure_from_msg,
-    "pose_prior": ma.pose_prior_from_msg,
+    "pose_prior": lambda msg: ma.pose_prior_from_msg(msg, map_frame=None),
 }
 
 
@@ -256,19 +258,19 @@ ADAPTERS = {
 @pytest.mark.parametrize("flavour", FLAVOURS)
 @pytest.mark.parametrize(("kind", "case"), ALL_CASES)
 def test_adapter_level_refuses_or_passes_on_to_validation(kind, case, flavour):
-    config = Config.from_dict({**BASE, **case.config})
     msg = case.build(flavour)
-    decode = KINDS[kind][1]
-    decoded = decode(msg, config)
+    read = KINDS[kind][1]
+    decoded = read(msg)
     if case.adapter_code is not None:
         with pytest.raises(ma.AdapterError) as err:
             ADAPTERS[kind](msg)
         assert err.value.code == case.adapter_code
+        assert isinstance(decoded, ma.Refused)
         assert decoded.reason == case.reason and decoded.detail
     else:
         # The adapter converts it; the configured checks in the back end decide.
         ADAPTERS[kind](msg)
-        assert decoded.reason == ""
+        assert not isinstance(decoded, ma.Refused)
 
 
 # =============================================================== back-end level
@@ -281,7 +283,7 @@ def test_backend_drops_counts_warns_once_and_keeps_graph(kind, case, flavour, ca
     before = graph_arrays(b)
     latest = b.latest_pose()[0]
     queue = b.diagnostics()["loop_queue"]
-    add = getattr(b, KINDS[kind][2])
+    add = functools.partial(KINDS[kind][2], b)
     with caplog.at_level(logging.WARNING, logger="posegraph_ros.backend"):
         first = add(case.build(flavour))
         second = add(case.build(flavour))  # within log_throttle_sec: no second warning
@@ -322,21 +324,23 @@ def test_backend_array_api_checks_frames_and_quaternion_when_given(flavour):
 def test_empty_or_slash_frames_and_nearly_unit_quaternion_are_accepted(flavour):
     b = fed_backend()
     msg = odom_msg(flavour, NEXT, NEXT_POSE, frame="", child="")
-    assert b.add_odometry_msg(msg).accepted
+    assert ingest.add_odometry_msg(b, msg).accepted
     msg = odom_msg(flavour, stamp(61), NEXT_POSE, frame="/odom", child="/base_link")
-    assert b.add_odometry_msg(msg).accepted
+    assert ingest.add_odometry_msg(b, msg).accepted
     # |q| = 1.005 is within quaternion_norm_tolerance: normalized, same heading.
     msg = odom_msg(flavour, stamp(62), NEXT_POSE)
     q = msg.pose.pose.orientation
     set_quaternion(msg, 1.005 * q.x, 1.005 * q.y, 1.005 * q.z, 1.005 * q.w)
-    assert b.add_odometry_msg(msg).accepted
+    assert ingest.add_odometry_msg(b, msg).accepted
     assert b.latest_pose()[0] == stamp(62)
     unit = Backend(Config.from_dict(BASE))
-    assert unit.add_odometry_msg(odom_msg(flavour, stamp(62), NEXT_POSE)).accepted
+    assert ingest.add_odometry_msg(unit, odom_msg(flavour, stamp(62), NEXT_POSE)).accepted
     np.testing.assert_allclose(unit.latest_pose()[1], NEXT_POSE, atol=1e-12)
     assert not b.diagnostics()["rejected"]
     # A small tilt below max_tilt_rad is planar enough.
-    assert b.add_odometry_msg(tilted(odom_msg(flavour, stamp(63), NEXT_POSE), roll=0.2)).accepted
+    assert ingest.add_odometry_msg(
+        b, tilted(odom_msg(flavour, stamp(63), NEXT_POSE), roll=0.2)
+    ).accepted
 
 
 def _expected_floor(cov: np.ndarray, floor: float) -> np.ndarray:
@@ -363,7 +367,7 @@ def test_loop_covariance_policy_default_or_floor_is_applied_and_counted(
     z = np.array([0.3, -0.1, 0.2])
     msg = loop_msg(flavour, stamp(4), stamp(50), z=z, cov=None)
     msg.pose.covariance = ma.planar_to_covariance36(cov)
-    assert b.add_loop_closure_msg(msg).accepted
+    assert ingest.add_loop_closure_msg(b, msg).accepted
     g = b.graph_snapshot()
     info = g.factor_info[g.factor_kind == FactorKind.LOOP][0]
     cfg = b.config
@@ -384,7 +388,7 @@ def test_loop_covariance_policy_default_or_floor_is_applied_and_counted(
 @pytest.mark.parametrize("flavour", FLAVOURS)
 def test_message_mode_zero_covariance_falls_back_to_motion_scaled(flavour):
     b = fed_backend(covariance_mode="message")
-    assert b.add_odometry_msg(odom_msg(flavour, NEXT, NEXT_POSE)).accepted
+    assert ingest.add_odometry_msg(b, odom_msg(flavour, NEXT, NEXT_POSE)).accepted
     assert b.diagnostics()["adjusted"]["odometry"] == {"covariance_default": 1}
 
 

@@ -534,3 +534,28 @@ def test_bag_messages_serialize_like_the_nodes_rclpy_messages() -> None:
     assert (path.header.stamp.sec, path.header.stamp.nanosec) == divmod(stamp + 5, 10**9)
     raw = ma.encode_path_cdr("map", stamps, poses, header_stamp_ns=stamp + 5)
     assert bags.serialize(path) == raw
+
+
+def test_check_runs_the_nodes_frame_and_quaternion_checks(tmp_path):
+    """``bag_convert check`` drops what the node drops: frames and quaternions are checked."""
+    from posegraph_ros.bag_convert import check_bag
+
+    bag = tmp_path / "frames"
+    with bags.BagWriter(bag) as writer:
+        for k in range(10):
+            stamp = 1_000_000_000 * (k + 1)
+            frame, child = ("map", "base_link") if k in (3, 4) else ("odom", "base_link")
+            if k == 6:
+                child = "laser"
+            msg = bags.odometry_msg(
+                stamp, [0.5 * k, 0.0, 0.0], frame_id=frame, child_frame_id=child
+            )
+            if k == 8:
+                q = msg.pose.pose.orientation
+                q.z, q.w = 0.0, 0.9  # |q| = 0.9: beyond quaternion_norm_tolerance
+            writer.write("/odom", stamp, msg)
+    result = check_bag(bag)
+    assert result["rejected"] == {
+        "odometry": {"wrong_frame": 2, "wrong_child_frame": 1, "non_unit_quaternion": 1}
+    }
+    assert result["undecodable_messages"] == 0

@@ -299,6 +299,11 @@ def test_pose_prior(types) -> None:
     with pytest.raises(ma.AdapterError, match="not 'map'"):
         ma.pose_prior_from_msg(msg)
     assert ma.pose_prior_from_msg(msg, map_frame="odom").stamp_ns == 42
+    # The reader leaves the frame to the back end and carries what it checks.
+    read = ma.read_pose_prior(msg)
+    assert not isinstance(read, ma.Refused)
+    assert read.frame_id == "odom" and read.quaternion_xyzw[3] == pytest.approx(np.cos(-0.5))
+    np.testing.assert_array_equal(read.cov_block_xyt, cov)
 
 
 # ---------------------------------------------------------------- builders
@@ -509,3 +514,12 @@ def test_decode_odometry_cdr_validates_like_messages() -> None:
     with pytest.raises(ma.AdapterError) as info:
         ma.decode_odometry_cdr(serialize_message(msg))
     assert info.value.code == "zero_quaternion"
+
+
+def test_refusal_reasons_are_the_back_ends_reasons() -> None:
+    """Every reason a reader gives is one the back end counts under (one vocabulary)."""
+    from posegraph_ros import association
+
+    reasons = {v for k, v in vars(association).items() if k.isupper() and isinstance(v, str)}
+    assert set(ma.REFUSAL_REASONS.values()) <= reasons
+    assert {"malformed_message", "self_loop"} <= reasons

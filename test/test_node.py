@@ -410,7 +410,7 @@ def test_params_file_is_loaded(env, tmp_path) -> None:
     )
     assert node.get_parameter("min_translation_m").value == 0.75
     assert node.backend.config.covariance_mode == "message"
-    assert node.backend.config.odom_qos_depth == 321
+    assert node.config.odom_qos_depth == 321
 
 
 def test_shipped_params_file_gives_the_config_defaults(env) -> None:
@@ -418,7 +418,8 @@ def test_shipped_params_file_gives_the_config_defaults(env) -> None:
     node = env.add(
         PoseGraphNode(context=env.context, cli_args=["--ros-args", "--params-file", str(shipped)])
     )
-    assert node.backend.config == Config.from_yaml(shipped)
+    assert node.config == Config.from_yaml(shipped)
+    assert node.backend.config == Config.from_yaml(shipped).backend_part()
 
 
 @pytest.mark.parametrize(
@@ -549,16 +550,18 @@ def test_a_failing_callback_is_logged_and_counted_and_the_node_goes_on(env, monk
     node = make_node(env, min_translation_m=0.0, min_rotation_rad=0.0)
     driver = Driver(env)
     stamps, _, odom = square_run(12)
-    real = node.backend.add_odometry_cdr
+    from posegraph_ros import ingest
+
+    real = ingest.add_odometry_cdr
     calls = {"n": 0}
 
-    def fail_on_the_third(data):
+    def fail_on_the_third(backend, data):
         calls["n"] += 1
         if calls["n"] == 3:
             raise RuntimeError("injected fault")
-        return real(data)
+        return real(backend, data)
 
-    monkeypatch.setattr(node.backend, "add_odometry_cdr", fail_on_the_third)
+    monkeypatch.setattr(ingest, "add_odometry_cdr", fail_on_the_third)
     for k in range(12):  # one at a time: each message is its own callback
         driver.send_odometry(stamps[k : k + 1], odom[k : k + 1])
         assert env.spin_until(lambda k=k: calls["n"] >= k + 1), f"message {k} not delivered"

@@ -100,3 +100,62 @@ def test_core_and_adapters_import_no_rclpy():
         if f.stem not in DDS_MODULES and not f.stem.startswith("node_") and "rclpy" in _imports(f)
     ]
     assert offenders == [], f"rclpy imported outside the node and DDS tools: {offenders}"
+
+
+def _package_imports(path: Path) -> set[str]:
+    """Full names of every ``posegraph_ros`` module ``path`` imports (in functions too)."""
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module)
+            # ``from posegraph_ros import backend_solve``: the names may be modules.
+            names |= {f"{node.module}.{alias.name}" for alias in node.names}
+    return {n for n in names if n.startswith("posegraph_ros.")}
+
+
+def _module_path(name: str) -> Path | None:
+    path = REPO.joinpath(*name.split(".")).with_suffix(".py")
+    return path if path.exists() else None
+
+
+def _core_closure() -> dict[str, Path]:
+    """The back end and the session with everything they import from the package, recursively."""
+    todo = ["posegraph_ros.backend", "posegraph_ros.session"]
+    seen: dict[str, Path] = {}
+    while todo:
+        name = todo.pop()
+        path = _module_path(name)
+        if name in seen or path is None:
+            continue
+        seen[name] = path
+        todo.extend(_package_imports(path))
+    return seen
+
+
+def test_core_imports_no_ros_and_no_message_adapters():
+    """The rule of the core by its imports: what the back end and the session pull in.
+
+    Every module reachable by import from ``backend`` and ``session`` (the math
+    core they use included) imports no rclpy, no ``*_msgs`` package and no
+    ``msg_adapters``: messages are turned into plain values outside it.
+    """
+    closure = _core_closure()
+    # The closure is found, not listed: it reaches the solver and the input checks.
+    assert {"posegraph_ros.solver", "posegraph_ros.validation", "posegraph_ros.graph"} <= set(
+        closure
+    )
+    offenders = {
+        name: sorted(bad)
+        for name, path in closure.items()
+        if (
+            bad := {
+                top
+                for top in _imports(path)
+                if top == "rclpy" or top.endswith("_msgs") or top == "msg_adapters"
+            }
+        )
+    }
+    assert offenders == {}, f"the core imports ROS or message code: {offenders}"
