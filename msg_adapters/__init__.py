@@ -23,6 +23,14 @@ from msg_adapters.conversions import (
     stamps_to_ns,
     yaw_to_quaternion,
 )
+from msg_adapters.decoders import (
+    REFUSAL_REASONS,
+    Refused,
+    read_loop_closure,
+    read_odometry,
+    read_odometry_cdr,
+    read_pose_prior,
+)
 from msg_adapters.definitions import LOOP_CLOSURE, register_posegraph_types
 from msg_adapters.inputs import (
     LoopClosure,
@@ -66,11 +74,13 @@ __all__ = [
     "MARKER_POSES",
     "MARKER_REJECTED",
     "NS_PER_SEC",
+    "REFUSAL_REASONS",
     "AdapterError",
     "LoopClosure",
     "OdometrySample",
     "PoseArrays",
     "PosePrior",
+    "Refused",
     "build_diagnostic_array",
     "build_graph_markers",
     "build_odometry",
@@ -105,6 +115,10 @@ __all__ = [
     "pose_with_covariance_arrays",
     "quaternion_to_rpy",
     "quaternion_to_yaw",
+    "read_loop_closure",
+    "read_odometry",
+    "read_odometry_cdr",
+    "read_pose_prior",
     "register_posegraph_types",
     "segments_xy",
     "set_rosbags_typestore",

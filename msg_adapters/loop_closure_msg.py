@@ -18,12 +18,13 @@ from msg_adapters.construct import field_class, make
 from msg_adapters.conversions import (
     AdapterError,
     ns_to_sec_nanosec,
+    planar_block,
     planar_covariance,
     planar_to_covariance36,
     pose_msg_to_xyt,
     stamp_to_ns,
 )
-from msg_adapters.inputs import LoopClosure
+from msg_adapters.inputs import LoopClosure, orientation_xyzw
 from msg_adapters.outputs import fill_pose
 
 
@@ -59,6 +60,9 @@ def loop_closure_from_typed_msg(msg: Any) -> LoopClosure:
         cov_xyt=planar_covariance(msg.pose.covariance),
         score=score,
         source=str(msg.source),
+        # As received, for the back end's covariance repair and quaternion checks.
+        cov_block_xyt=planar_block(msg.pose.covariance),
+        quaternion_xyzw=orientation_xyzw(msg.pose.pose),
     )
 
 

@@ -1,9 +1,12 @@
-"""The ROS-free back end: keyframes, stamp association, scheduling, persistence.
+"""The ROS-free back end: keyframes, stamp association, solving, persistence.
 
 One :class:`Backend` is driven the same way by the live node and by offline
-replay. Inputs are plain arrays with integer-nanosecond stamps (optionally with
-the message's frames and quaternion, checked by ``validation``), or whole
-messages (``add_*_msg``); every input method returns a :class:`Status` and
+replay, through one :class:`~posegraph_ros.session.Session` (the schedule and
+the clock policy). Inputs are plain values: integer-nanosecond stamps, poses,
+covariances, and the message's frame ids and quaternion, checked here
+(``validation``: frames, tilt, quaternion norm; ``keyframes``: covariance
+repair) for every driver alike; ``msg_adapters`` turns messages into these
+values outside the back end (``ingest``). Every input method returns a :class:`Status` and
 never raises on bad data: a refused input is counted per reason
 (``diagnostics()["rejected"]``), logged (throttled) and leaves the graph as it was. All methods are
 thread-safe: one re-entrant lock guards the state, and :meth:`Backend.optimize`
@@ -19,7 +22,7 @@ The state lives in collaborators without locks of their own: a
 stamp location), :class:`~posegraph_ros.backend_inputs.StampedInputs` (loop
 closures and priors, their queue) and a :class:`~posegraph_ros.backend_inputs.Ledger`
 (counters, events, throttled warnings). ``Backend`` holds the lock, the order
-of operations, the solve schedule, resets and persistence.
+of operations, solving, resets and persistence.
 """
 
 from __future__ import annotations
@@ -28,12 +31,11 @@ import dataclasses
 import logging
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import keyframes as kf
 from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
@@ -56,7 +58,9 @@ from posegraph_ros.association import (
     stamp_reason,
 )
 from posegraph_ros.backend_inputs import Ledger, StampedInputs
+from posegraph_ros.backend_outputs import Estimate, frozen
 from posegraph_ros.backend_solve import (
+    PoseGraphSolver,
     SolveRecord,
     build_solver,
     load_gating_if_on,
@@ -65,12 +69,16 @@ from posegraph_ros.backend_solve import (
     tail_marginal,
 )
 from posegraph_ros.backend_trajectory import Trajectory
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.persistence import PersistenceError
 
+if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first needed
+    from posegraph_ros.solver import SolveResult
+
 __all__ = [
     "Backend",
+    "Estimate",
     "LoopEdges",
     "LoopEvent",
     "PersistenceError",
@@ -87,7 +95,10 @@ class Backend:
     """Online keyframe pose graph fed by odometry, loop closures and priors."""
 
     def __init__(
-        self, config: Config, logger: logging.Logger | None = None, solver: Any | None = None
+        self,
+        config: BackendConfig,
+        logger: logging.Logger | None = None,
+        solver: PoseGraphSolver | None = None,
     ) -> None:
         """Create an empty back end.
 
@@ -128,15 +139,14 @@ class Backend:
         self._settled_rev = -1
         self._version = 0
         self._last_solve: SolveRecord | None = None
-        self._next_due_ns: int | None = None
         self._last_autosave_ns: int | None = None
 
     @property
-    def config(self) -> Config:
+    def config(self) -> BackendConfig:
         """The parameters in use."""
         return self._config
 
-    def update_config(self, config: Config) -> None:
+    def update_config(self, config: BackendConfig) -> None:
         """Use new parameters from now on (read-only ones should not change)."""
         load_gating_if_on(config)
         with self._lock:
@@ -152,6 +162,11 @@ class Backend:
     def graph_version(self) -> int:
         """Counter bumped by every change of poses, factors or the estimate."""
         return self._version
+
+    @property
+    def generation(self) -> int:
+        """Counter bumped by every reset and load (a schedule kept outside restarts on it)."""
+        return self._generation
 
     @property
     def changed(self) -> bool:
@@ -200,6 +215,11 @@ class Backend:
         self._version += 1
         if not extension:
             self._non_extension_rev += 1
+
+    @property
+    def last_solve(self) -> SolveRecord | None:
+        """Record of the last solve attempt, None before any."""
+        return self._last_solve
 
     @property
     def skipped_solves(self) -> int:
@@ -371,44 +391,23 @@ class Backend:
             why = validation.prior_frame_problem(frame_id, self._config)
         return self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
 
-    # ====================================================== whole messages
-    def add_odometry_msg(self, msg: Any) -> Status:
-        """Ingest a ``nav_msgs/Odometry`` (rclpy or rosbags) with every input check.
+    # ================================================== unreadable messages
+    def refuse(self, kind: str, reason: str, detail: str) -> Status:
+        """Count and log (throttled) an input its transport could not read into values.
 
-        Decodes with msg_adapters, then checks the quaternion, the tilt and the
-        frames (see ``validation``); anything refused is counted and logged
-        like the array inputs.
+        For a message ``msg_adapters`` refused (``msg_adapters.Refused``): it is
+        received and rejected by ``reason`` like any input, and its Status has
+        ``decoded=False`` (no stamps to echo it by).
+
+        Args:
+            kind: ``odometry``, ``loop_closure`` or ``pose_prior``.
+            reason: the rejection reason.
+            detail: what was wrong, for the log.
         """
-        return self._add_decoded(ODOMETRY, validation.decode_odometry(msg, self._config))
-
-    def add_odometry_cdr(self, data: bytes) -> Status:
-        """Ingest a serialized ``nav_msgs/Odometry`` (a raw subscription's bytes).
-
-        The same checks as :meth:`add_odometry_msg`, without building a message
-        object (what lets the node ingest thousands of messages per second).
-        """
-        return self._add_decoded(ODOMETRY, validation.decode_odometry_cdr(data, self._config))
-
-    def add_loop_closure_msg(self, msg: Any) -> Status:
-        """Ingest a loop closure in the ``nav_msgs/Odometry`` wire convention (DESIGN.md)."""
-        return self._add_decoded(LOOP_CLOSURE, validation.decode_loop_closure(msg, self._config))
-
-    def add_pose_prior_msg(self, msg: Any) -> Status:
-        """Ingest a ``geometry_msgs/PoseWithCovarianceStamped`` prior (must be in ``map_frame``)."""
-        return self._add_decoded(POSE_PRIOR, validation.decode_pose_prior(msg, self._config))
-
-    def _add_decoded(self, kind: str, decoded: validation.Decoded) -> Status:
-        if decoded.reason:
-            with self._lock:
-                self._ledger.counts.received[kind] += 1
-                status = self._ledger.reject(kind, decoded.reason, decoded.detail)
-            return dataclasses.replace(status, decoded=False)
-        method = {
-            ODOMETRY: self.add_odometry,
-            LOOP_CLOSURE: self.add_loop_closure,
-            POSE_PRIOR: self.add_pose_prior,
-        }[kind]
-        return method(*decoded.args, **decoded.kwargs)
+        with self._lock:
+            self._ledger.counts.received[kind] += 1
+            status = self._ledger.reject(kind, reason, detail)
+        return dataclasses.replace(status, decoded=False)
 
     def _add_stamped(
         self,
@@ -446,12 +445,12 @@ class Backend:
             return self._ledger.pop_events()
 
     # ========================================================== optimization
-    def _get_solver(self) -> Any:
+    def _get_solver(self) -> PoseGraphSolver:
         if self._solver is None:
             self._solver = build_solver(self._config)
         return self._solver
 
-    def optimize(self, skip_if_settled: bool = False) -> Any | None:
+    def optimize(self, skip_if_settled: bool = False) -> SolveResult | None:
         """Solve now if anything changed; apply the result when it is sound.
 
         Takes a snapshot under the lock, solves outside it (ingestion goes on),
@@ -488,8 +487,7 @@ class Backend:
             with self._lock:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem, time_s)
-                    converged = getattr(result, "reason", "") in _CONVERGED_REASONS
-                    if not problem and converged:
+                    if not problem and result.reason in _CONVERGED_REASONS:
                         # Settled unless something other than chain growth came in meanwhile.
                         self._settled_rev = non_extension_rev
                     # Keyframes added during the solve keep their propagated covariance.
@@ -499,7 +497,9 @@ class Backend:
         finally:
             self._solve_lock.release()
 
-    def _apply_result(self, snapshot: PoseGraph, result: Any, problem: str, time_s: float) -> None:
+    def _apply_result(
+        self, snapshot: PoseGraph, result: SolveResult | None, problem: str, time_s: float
+    ) -> None:
         """Install a sound result and place the poses added during the solve (``time_s``: wall)."""
         self._solve_count += 1
         n = snapshot.num_poses
@@ -513,29 +513,7 @@ class Backend:
             self._version += 1
         self._last_solve = solve_record(result, problem, n, snapshot.num_factors, time_s)
 
-    # ================================================================ tick
-    def tick(self, now_ns: int) -> Any | None:
-        """Timer step in any clock (bag time in replay): optimize every ``optimize_period_sec``.
-
-        The first tick starts the period; later ticks solve when a period
-        boundary was crossed (missed periods are skipped, as a ROS timer does).
-        Also expires the waiting queue and runs the autosave.
-
-        A clock at 0 (sim time before the first /clock) is no time yet: ignored.
-
-        Returns:
-            The SolveResult when a solve ran, else None.
-        """
-        if now_ns <= 0:
-            return None
-        with self._lock:
-            period_ns = max(1, round(self._config.optimize_period_sec * 1e9))
-            due, self._next_due_ns = odometry.advance_schedule(self._next_due_ns, now_ns, period_ns)
-            self._inputs.last_tick_ns = now_ns
-            self._inputs.expire()
-        self.maybe_autosave(now_ns)
-        return self.optimize(skip_if_settled=True) if due else None
-
+    # ============================================================ autosave
     def maybe_autosave(self, now_ns: int) -> bool:
         """Save to ``save_path`` when ``autosave_period_sec`` passed; True when it saved."""
         cfg = self._config
@@ -626,6 +604,27 @@ class Backend:
         with self._lock:
             return self._trajectory.map_to_odom()
 
+    def estimate(self, loop_edges: bool = False) -> Estimate:
+        """Path, latest pose, map->odom (and loop edges) of one state, under one lock.
+
+        Args:
+            loop_edges: also take the loop edges (markers); they cost a pass over the factors.
+        """
+        with self._lock:
+            trajectory = self._trajectory
+            stamps_ns, poses_xyt = trajectory.path()
+            latest = trajectory.latest_pose()
+            if latest is not None:
+                latest = (latest[0], frozen(latest[1]), frozen(latest[2]))
+            return Estimate(
+                version=self._version,
+                path_stamps_ns=frozen(stamps_ns),
+                path_xyt=frozen(poses_xyt),
+                latest=latest,
+                map_to_odom_xyt=frozen(trajectory.map_to_odom()),
+                loop_edges=trajectory.loop_edges(self._inputs.rejected_log) if loop_edges else None,
+            )
+
     def loop_edges(self) -> LoopEdges:
         """Accepted loop factors and recent rejected closures, as arrays for markers."""
         with self._lock:
@@ -711,9 +710,9 @@ class Backend:
     def from_file(
         cls,
         path: str | Path,
-        config: Config,
+        config: BackendConfig,
         logger: logging.Logger | None = None,
-        solver: Any | None = None,
+        solver: PoseGraphSolver | None = None,
     ) -> Backend:
         """A back end resumed from a save (raises PersistenceError on a bad file)."""
         backend = cls(config, logger, solver)

@@ -1,8 +1,7 @@
-"""Covariances of the back end's odometry factors, and the solve schedule.
+"""Covariances of the back end's odometry factors.
 
 Plain functions on the values they are given; the state they update is owned
-by :class:`~posegraph_ros.backend_trajectory.Trajectory` (covariances) and
-:class:`~posegraph_ros.backend.Backend` (schedule). Covariances are ``(3, 3)``
+by :class:`~posegraph_ros.backend_trajectory.Trajectory`. Covariances are ``(3, 3)``
 in the frame of the older state (DESIGN.md); stamps are integer nanoseconds.
 """
 
@@ -13,7 +12,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros import keyframes as kf
 from posegraph_ros import se2
-from posegraph_ros.config import Config
+from posegraph_ros.config import BackendConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -33,7 +32,7 @@ def floor_covariance(cov: FloatArray, floor: float) -> FloatArray:
     return (vectors * np.maximum(values, floor)) @ vectors.T
 
 
-def first_prior_covariance(cfg: Config) -> FloatArray:
+def first_prior_covariance(cfg: BackendConfig) -> FloatArray:
     """Covariance of the prior on the first keyframe (fixes the gauge)."""
     return kf.sigmas_covariance(
         cfg.first_pose_prior_sigma_xy_m,
@@ -43,7 +42,7 @@ def first_prior_covariance(cfg: Config) -> FloatArray:
 
 
 def accumulate_step(
-    cfg: Config,
+    cfg: BackendConfig,
     open_cov: FloatArray,
     tail_odom_xyt: FloatArray,
     prev_odom_xyt: FloatArray,
@@ -68,7 +67,7 @@ def accumulate_step(
 
 
 def segment_covariance(
-    cfg: Config,
+    cfg: BackendConfig,
     *,
     tail_odom_xyt: FloatArray,
     tail_travel: FloatArray,
@@ -103,7 +102,7 @@ def segment_covariance(
     return kf.split_covariance(open_cov, z, fraction)
 
 
-def factor_covariance(cfg: Config, segment_cov: FloatArray, across_gap: bool) -> FloatArray:
+def factor_covariance(cfg: BackendConfig, segment_cov: FloatArray, across_gap: bool) -> FloatArray:
     """Covariance of an odometry factor: floored in ``message`` mode, weakened across a gap."""
     cov = segment_cov
     if cfg.covariance_mode == "message":
@@ -114,18 +113,3 @@ def factor_covariance(cfg: Config, segment_cov: FloatArray, across_gap: bool) ->
             cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_yaw_rad
         )
     return cov
-
-
-def advance_schedule(next_due_ns: int | None, now_ns: int, period_ns: int) -> tuple[bool, int]:
-    """One timer step of a periodic schedule; returns ``(due, next_due_ns)``.
-
-    The first step starts the period; a step past the due time is due and
-    skips the missed periods (as a ROS timer does); a clock that went back by
-    more than a period restarts the phase.
-    """
-    if next_due_ns is None or now_ns < next_due_ns - period_ns:
-        return False, now_ns + period_ns
-    if now_ns >= next_due_ns:
-        missed = (now_ns - next_due_ns) // period_ns
-        return True, next_due_ns + (missed + 1) * period_ns
-    return False, next_due_ns

@@ -464,8 +464,9 @@ def check_bag(
     """Feed a bag into a ``Backend`` in log-time order and summarize the outcome.
 
     A quick look at what a bag gives (the documented expected results); the
-    full offline tool is ``posegraph-replay``. The back end's timer runs in
-    bag time (``tick`` per message), one final solve at the end.
+    full offline tool is ``posegraph-replay``. Driven by the same
+    :class:`~posegraph_ros.session.Session` as the replay, in bag time, with
+    no outputs; one final solve at the end.
 
     Args:
         bag: the bag.
@@ -478,32 +479,33 @@ def check_bag(
     Returns:
         JSON-ready summary: counts, rejected by reason, chi2, ATE.
     """
-    from msg_adapters.conversions import AdapterError
-    from msg_adapters.inputs import loop_closure_from_msg, odometry_from_msg
-    from posegraph_ros import metrics, solver
+    from posegraph_ros import ingest, metrics, solver
     from posegraph_ros.backend import Backend
     from posegraph_ros.config import Config
+    from posegraph_ros.session import Session
 
     base = Config() if params_file is None else Config.from_yaml(params_file)
     overrides: dict[str, Any] = {}
     for name, text in (params or {}).items():
         kind = type(getattr(base, name))
         overrides[name] = (text.lower() in {"1", "true", "yes"}) if kind is bool else kind(text)
-    backend = Backend(base.replace(**overrides))
+    backend = Backend(base.replace(**overrides).backend_part())
+    session = Session(backend)
     undecodable = 0
     odom = bags.absolute_topic(odom_topic)
+    last_ns = 0
     for item in bags.read_messages(bag, [odom_topic, loop_topic]):
-        try:
-            if bags.absolute_topic(item.topic) == odom:
-                o = odometry_from_msg(item.msg)
-                backend.add_odometry(o.stamp_ns, o.pose_xyt, o.cov_xyt)
-            else:
-                lc = loop_closure_from_msg(item.msg)
-                backend.add_loop_closure(lc.stamp_i_ns, lc.stamp_j_ns, lc.z_xyt, lc.cov_xyt)
-        except AdapterError:
-            undecodable += 1
-        backend.tick(item.log_time_ns)
-    backend.optimize()
+        last_ns = item.log_time_ns
+        session.tick(last_ns)
+        is_odometry = bags.absolute_topic(item.topic) == odom
+        # The node's intake: the same decoding and the same checks (frames, quaternion, tilt).
+        if is_odometry:
+            status = ingest.add_odometry_msg(backend, item.msg)
+        else:
+            status = ingest.add_loop_closure_msg(backend, item.msg)
+        undecodable += not status.decoded
+        session.after_input(last_ns, odometry=is_odometry)
+    session.solve("final", last_ns)
     graph = backend.graph_snapshot()
     diag = backend.diagnostics()
     prior = graph.factor_i == graph.factor_j
