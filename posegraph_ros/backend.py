@@ -350,7 +350,8 @@ class Backend:
         """Ingest a relative measurement between the states at two stamps.
 
         Args:
-            stamp_i_ns: stamp of state i (the older one, by convention).
+            stamp_i_ns: stamp of state i (either order is taken as given here; the
+                wire convention requires i older and is checked by the decoder).
             stamp_j_ns: stamp of state j.
             z_xyt: ``(3,)`` pose of j in the frame of i.
             cov_xyt: ``(3, 3)`` covariance in frame i; None, all-zero or a

@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import keyframes as kf
-from posegraph_ros import se2
-from posegraph_ros.association import BEFORE_FIRST_POSE, IN_ODOM_GAP, OUTSIDE_ODOM_BUFFER
+from posegraph_ros import se2, se2_lie
+from posegraph_ros.association import BEFORE_FIRST_POSE, IN_ODOM_GAP
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.odom_buffer import OdomBuffer
 
@@ -66,6 +66,67 @@ def odom_at(
     return odom_xyt[loc].copy() if loc is not None else _NAN3.copy()
 
 
+def _is_gap_factor(graph: PoseGraph, factor: int, gap_var_xy: float) -> bool:
+    """True for an odometry factor made across a gap (it holds the ``odom_gap_sigma_*`` part).
+
+    A gap factor's covariance is its segment's plus the gap covariance, so its
+    x-y block's smallest eigenvalue is at least ``gap_var_xy`` (the gap part is
+    isotropic); an ordinary factor reaches that only over hundreds of metres.
+    """
+    z = graph.factor_z_xyt[factor]
+    cov = kf.covariance_from_information(graph.factor_info[factor], float(z[2]))
+    return bool(np.linalg.eigvalsh(cov[:2, :2])[0] >= gap_var_xy * (1.0 - 1e-9))
+
+
+def _between_keyframes(
+    stamp: int,
+    pos: int,
+    chain: kf.KeyframeChain,
+    buffer: OdomBuffer,
+    odom_xyt: FloatArray,
+    travel: FloatArray,
+    graph: PoseGraph,
+    gap_var_xy: float,
+) -> tuple[FloatArray, FloatArray] | None:
+    """Odom pose and travel at a stamp older than the buffer, from the states around it.
+
+    The states are the chain entry before the stamp and the nearer of the
+    chain entry after it and the oldest buffered message. The pose is on the
+    SE(2) arc between them at the time fraction, the travel linear in it (so
+    the split of the odometry factor gets the same fraction as the buffered
+    path would give a robot moving evenly). None when the stamp falls in an
+    odometry gap (``gap_var_xy`` > 0 and the factor there is a gap factor).
+
+    Args:
+        stamp: the stamp (ns), inside the chain's span or before the buffer.
+        pos: insertion position of the stamp in the chain (>= 1).
+        chain: keyframe chain.
+        buffer: recent odometry (not empty; its oldest stamp is after ``stamp``).
+        odom_xyt: ``(N, 3)`` odom pose of each graph pose.
+        travel: ``(N, 2)`` running ``(distance_m, rotation_rad)`` of each graph pose.
+        graph: the graph (factor covariances for the gap test).
+        gap_var_xy: ``odom_gap_sigma_xy_m**2`` when gaps are detected, else 0.
+    """
+    a = int(chain.indices[pos - 1])
+    t_a = int(chain.stamps_ns[pos - 1])
+    t_m = buffer.first_stamp_ns
+    if pos < len(chain) and (t_m is None or int(chain.stamps_ns[pos]) <= t_m):
+        b = int(chain.indices[pos])
+        if gap_var_xy > 0.0 and _is_gap_factor(graph, int(chain.next_factor[pos - 1]), gap_var_xy):
+            return None  # no odometry was measured inside a gap
+        t_b, odom_b, travel_b = int(chain.stamps_ns[pos]), odom_xyt[b], travel[b]
+    elif t_m is None:
+        return None
+    else:
+        # A message between keyframe a and the stamp's next keyframe: no gap in between.
+        odom_b, travel_b = buffer.lookup(t_m)
+        t_b = t_m
+    alpha = (stamp - t_a) / (t_b - t_a)
+    odom_p = se2_lie.geodesic_interpolate(odom_xyt[a], odom_b, np.array([alpha]))[0]
+    travel_p = travel[a] + alpha * (travel_b - travel[a])
+    return odom_p, travel_p
+
+
 def locate(
     stamp: int,
     *,
@@ -73,11 +134,19 @@ def locate(
     buffer: OdomBuffer,
     poses_xyt: FloatArray,
     odom_xyt: FloatArray,
+    travel: FloatArray,
+    graph: PoseGraph,
     latest_stamp_ns: int | None,
     tol_ns: float,
     max_gap_ns: float,
+    gap_var_xy: float,
 ) -> Location:
     """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected.
+
+    Inside the buffer the pose is interpolated between the two messages
+    around the stamp; older (but after the first keyframe) between the chain
+    states around it (:func:`_between_keyframes`). Only a stamp before the
+    first keyframe, or in an odometry gap, is rejected.
 
     Args:
         stamp: the stamp (ns).
@@ -85,9 +154,12 @@ def locate(
         buffer: recent odometry.
         poses_xyt: ``(N, 3)`` map estimates.
         odom_xyt: ``(N, 3)`` odom pose of each graph pose.
+        travel: ``(N, 2)`` running travel totals of each graph pose.
+        graph: the graph (gap test of factors older than the buffer).
         latest_stamp_ns: newest odometry stamp.
         tol_ns: ``stamp_tolerance_sec`` in ns.
         max_gap_ns: ``max_odom_gap_sec`` in ns (<= 0: no gap check).
+        gap_var_xy: ``odom_gap_sigma_xy_m**2`` (used when ``max_gap_ns`` > 0).
     """
     if not len(chain):
         return Location("pending", stamp)
@@ -99,14 +171,18 @@ def locate(
         return Location("reject", stamp, reason=BEFORE_FIRST_POSE)
     if stamp > latest_stamp_ns:
         return Location("pending", stamp)
+    pos = int(np.searchsorted(stamps, stamp))
     found = buffer.lookup(stamp)
     if found is None:
-        return Location("reject", stamp, reason=OUTSIDE_ODOM_BUFFER)
-    if max_gap_ns > 0.0 and buffer.spacing_around_ns(stamp) > max_gap_ns:
+        # Older than the buffer but inside the trajectory: between the keyframes around it.
+        gap_var = gap_var_xy if max_gap_ns > 0.0 else 0.0
+        found = _between_keyframes(stamp, pos, chain, buffer, odom_xyt, travel, graph, gap_var)
+        if found is None:
+            return Location("reject", stamp, reason=IN_ODOM_GAP)
+    elif max_gap_ns > 0.0 and buffer.spacing_around_ns(stamp) > max_gap_ns:
         # Interpolating across a silence of the odometry would invent the pose.
         return Location("reject", stamp, reason=IN_ODOM_GAP)
     odom_p, travel_p = found
-    pos = int(np.searchsorted(stamps, stamp))
     anchor = int(chain.indices[pos - 1])
     map_p = se2.compose(poses_xyt[anchor], se2.between(odom_xyt[anchor], odom_p))
     return Location("new", stamp, chain_pos=pos, odom_xyt=odom_p, travel=travel_p, map_xyt=map_p)

@@ -213,9 +213,12 @@ class Trajectory:
             buffer=self.buffer,
             poses_xyt=self.graph.poses_xyt,
             odom_xyt=self._odom_xyt,
+            travel=self._travel,
+            graph=self.graph,
             latest_stamp_ns=self.latest_stamp_ns,
             tol_ns=self.config.stamp_tolerance_sec * 1e9,
             max_gap_ns=self.config.max_odom_gap_sec * 1e9,
+            gap_var_xy=self.config.odom_gap_sigma_xy_m**2,
         )
 
     def materialize(self, loc: backend_stamps.Location) -> int:

@@ -162,3 +162,18 @@ def between_factor_error(
     jlog = logmap_derivative(err_pose)
     h1, _ = between_jacobians(xi, xj)
     return logmap(err_pose), jlog @ h1, jlog
+
+
+def geodesic_interpolate(a: FloatArray, b: FloatArray, alpha: FloatArray) -> FloatArray:
+    """``a * Exp(alpha * Log(a^-1 b))``: the constant-curvature arc from a to b, ``(N, 3)``.
+
+    A robot between two keyframes drives close to such an arc, so this is the
+    interpolation for poses sparser than the odometry messages.
+
+    Args:
+        a: ``(N, 3)`` poses at alpha = 0.
+        b: ``(N, 3)`` poses at alpha = 1.
+        alpha: ``(N,)`` fractions in [0, 1].
+    """
+    alpha = np.asarray(alpha, dtype=np.float64).reshape(-1, 1)
+    return lie_retract(np.atleast_2d(a), alpha * local_coordinates(np.atleast_2d(a), b))

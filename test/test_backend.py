@@ -436,16 +436,16 @@ def test_self_loop_onto_one_keyframe_and_duplicate_rejected():
     assert b.add_loop_closure(stamp(4), stamp(50), z + 0.01).accepted
 
 
-def test_closure_older_than_odometry_buffer_rejected():
+def test_closure_older_than_odometry_buffer_located_between_keyframes():
     b = make(odom_buffer_size=10)
     feed(b, square_odometry(60))
-    before = graph_state(b)
-    status = b.add_loop_closure(stamp(12.5), stamp(58), np.zeros(3))
-    assert status.reason == "outside_odom_buffer"
-    assert_graph_unchanged(before, b)
+    n = b.num_poses
+    # Interpolated between the keyframes around it (test_old_stamps has the details).
+    assert b.add_loop_closure(stamp(12.5), stamp(58), np.zeros(3)).accepted
+    assert stamp(12.5) in b.graph_snapshot().stamps_ns and b.num_poses == n + 1
     # A keyframe stamp remains usable after its messages left the buffer.
     kf = int(b.graph_snapshot().stamps_ns[2])
-    assert b.add_loop_closure(kf, stamp(58), np.zeros(3)).accepted
+    assert b.add_loop_closure(kf, stamp(58), np.zeros(3) + 0.01).accepted
 
 
 @pytest.mark.parametrize(

@@ -198,8 +198,6 @@ LOOP_CASES = [
     Case("stamp_zero", lambda f: _loop_with_ids(f, "0", str(stamp(50))), "zero_stamp"),
     Case("reversed_ids", lambda f: loop_msg(f, stamp(50), stamp(4)), "stamp_order", "stamp_order"),
     Case("self_loop", lambda f: loop_msg(f, stamp(30), stamp(30)), "self_loop", "stamp_order"),
-    Case("unknown_outside_buffer", lambda f: loop_msg(f, stamp(12.5), stamp(58)),
-         "outside_odom_buffer", config={"odom_buffer_size": 10}),
     Case("unknown_in_odom_gap", lambda f: loop_msg(f, stamp(45), stamp(80)), "in_odom_gap",
          gap=True),
     Case("future_beyond_timeout", lambda f: loop_msg(f, stamp(10), stamp(59) + 10 * 10**9),
