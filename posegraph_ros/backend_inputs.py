@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
-from posegraph_ros import backend_stamps
+from posegraph_ros import backend_stamps, prior_axes
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import (
     CHI2_GATE,
@@ -172,7 +172,11 @@ class StampedInputs:
             return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
         if problem[0]:
             return self._reject(kind, problem[0], f"{problem[1]} ({si}->{sj})", raw_stamps, z)
-        cov, why, adjusted = kf.check_covariance(cov_xyt, self.config.min_covariance_eigenvalue)
+        floor = self.config.min_covariance_eigenvalue
+        if kind == LOOP_CLOSURE:
+            cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
+        else:  # a prior may leave axes unknown (prior_axes)
+            cov, why, adjusted = prior_axes.check_prior_covariance(cov_xyt, floor)
         if why:
             return self._reject(kind, why, f"covariance of {kind} {si}->{sj}", raw_stamps, z)
         if adjusted:
@@ -240,7 +244,10 @@ class StampedInputs:
             and loc_i.index == loc_j.index
         ):
             return self._reject(kind, SELF_LOOP, f"{si} and {sj} are one keyframe", stamps, z, cov)
-        info = kf.information_from_covariance(cov, z[2])
+        if kind == LOOP_CLOSURE:
+            info = kf.information_from_covariance(cov, z[2])
+        else:
+            info = prior_axes.prior_information(cov, z[2])
         gate = self.config.loop_chi2_gate
         if kind == LOOP_CLOSURE and gate > 0.0:
             chi2 = backend_stamps.gate_chi2(
@@ -256,6 +263,12 @@ class StampedInputs:
             self.loop_since_solve = True
         else:
             trajectory.graph.add_prior(i, z, info)
+            if prior_axes.constrains_position(cov) and trajectory.release_gauge():
+                self._ledger.warn(
+                    "gauge_released",
+                    "first absolute prior with a position: the first-pose prior is "
+                    "weakened to yaw only (sigma pi), the priors fix the map frame",
+                )
         self._touch()
         self.seen[(kind, si, sj)] = z
         self._ledger.counts.accepted[kind] += 1

@@ -21,6 +21,8 @@ ADJUSTMENT_TEXT = {
     "covariance_default": "unknown (all zero or a diagonal entry <= 0): default used",
     "covariance_asymmetric": "not symmetric: its symmetric part used",
     "covariance_floored": "not positive definite: eigenvalues raised to min_covariance_eigenvalue",
+    "covariance_axes_unknown": "has axes with a variance <= 0 or >= 1e4: those axes are left "
+    "unconstrained, the others kept",
 }
 
 

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import backend_outputs as outputs
-from posegraph_ros import backend_stamps
+from posegraph_ros import backend_stamps, prior_axes
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import LoopEdges, RejectedLog
 from posegraph_ros.backend_solve import place_new_poses
@@ -220,6 +220,25 @@ class Trajectory:
             max_gap_ns=self.config.max_odom_gap_sec * 1e9,
             gap_var_xy=self.config.odom_gap_sigma_xy_m**2,
         )
+
+    def release_gauge(self) -> bool:
+        """Weaken the first-pose prior once absolute priors hold the position; True if done now.
+
+        The first keyframe's prior (factor 0) only fixes the gauge; an absolute
+        prior with x and y fixes it instead, and a strong first-pose prior would
+        pull the map frame towards the odometry origin (see ``prior_axes``).
+        """
+        graph = self.graph
+        if not len(self.chain) or graph.num_factors == 0:
+            return False
+        if graph.factor_kind[0] != FactorKind.PRIOR or graph.factor_i[0] != self.chain.indices[0]:
+            return False
+        released = prior_axes.released_gauge_information()
+        if np.array_equal(graph.factor_info[0], released):
+            return False
+        graph.factor_info[0] = released
+        self._touch()
+        return True
 
     def materialize(self, loc: backend_stamps.Location) -> int:
         """Graph index of a located stamp ("pose" or "new"), inserting the interpolated pose."""

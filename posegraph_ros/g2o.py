@@ -193,8 +193,13 @@ def toro_to_g2o_information(info_toro: FloatArray, dtheta: FloatArray) -> FloatA
     return np.einsum("kba,kbc,kcd->kad", t, info_toro, t)
 
 
-def _check_positive_definite(path: Path, tag: str, numbers: list[int], info: FloatArray) -> None:
-    """Raise naming the first line whose information is not positive definite."""
+def _check_positive_definite(
+    path: Path, tag: str, numbers: list[int], info: FloatArray, semi: bool = False
+) -> None:
+    """Raise naming the first line whose information is not positive definite.
+
+    ``semi``: semi-definite and not zero is enough (priors with unknown axes).
+    """
     if info.shape[0] == 0:
         return
     # Huge entries can overflow to inf in the TORO rotation; eigvalsh needs finite input.
@@ -203,6 +208,9 @@ def _check_positive_definite(path: Path, tag: str, numbers: list[int], info: Flo
     if finite.any():
         smallest[finite] = np.linalg.eigvalsh(info[finite])[:, 0]
     ok = smallest > 0.0
+    if semi:
+        scale = np.abs(info).max(axis=(1, 2))
+        ok |= (smallest >= -1e-12 * scale) & (scale > 0.0)
     if not ok.all():
         bad = int(np.argmin(ok))
         raise G2OFormatError(
@@ -247,7 +255,7 @@ def _parse_edges(path: Path, groups: dict[str, _Lines], rotate_toro: bool) -> _E
                 info = toro_to_g2o_information(info, z[:, 2])
         else:
             info = _info_from_upper(values[:, 3:], _G2O_INFO_ORDER)
-        _check_positive_definite(path, tag, lines.numbers, info)
+        _check_positive_definite(path, tag, lines.numbers, info, semi=tag == _PRIOR_TAG)
         if n_ids == 1:
             ids = np.repeat(ids, 2, axis=1)
         is_prior = np.full(len(lines.numbers), tag == _PRIOR_TAG)

@@ -110,7 +110,7 @@ def graph_from_dict(d: dict[str, Any]) -> PoseGraph:
         raise PersistenceError("graph record holds non-finite values")
     if not np.all(np.isin(kind, [int(k) for k in FactorKind])):
         raise PersistenceError("graph record holds unknown factor kinds")
-    if len(info) and not _positive_definite(info):
+    if len(info) and not _positive_definite(info, kind == FactorKind.PRIOR):
         raise PersistenceError("graph record holds information matrices that are not SPD")
     graph = PoseGraph()
     graph.add_poses(poses, stamps)
@@ -123,12 +123,18 @@ def graph_from_dict(d: dict[str, Any]) -> PoseGraph:
     return graph
 
 
-def _positive_definite(info: np.ndarray) -> bool:
-    """True when every ``(M, 3, 3)`` block is symmetric positive definite."""
+def _positive_definite(info: np.ndarray, semi: NDArray[np.bool_]) -> bool:
+    """True when every ``(M, 3, 3)`` block is symmetric positive definite.
+
+    Blocks where ``semi`` (``(M,)``) need only be semi-definite and not zero:
+    priors with unknown axes (``prior_axes``).
+    """
     scale = np.abs(info).max(axis=(1, 2), keepdims=True)
     if not np.all(np.abs(info - np.transpose(info, (0, 2, 1))) <= 1e-9 * scale):
         return False
-    return bool(np.all(np.linalg.eigvalsh(info)[:, 0] > 0.0))
+    smallest = np.linalg.eigvalsh(info)[:, 0]
+    semi_ok = semi & (smallest >= -1e-12 * scale[:, 0, 0]) & (scale[:, 0, 0] > 0.0)
+    return bool(np.all((smallest > 0.0) | semi_ok))
 
 
 def write_save(path: str | Path, graph: PoseGraph, state: dict[str, Any]) -> None:
