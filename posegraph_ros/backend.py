@@ -122,6 +122,9 @@ class Backend:
         self._solve_failures = 0
         self._resets = 0
         self._last_clock_ns: int | None = None
+        # Set by an owner that wants the full-rate trajectory (replay): every accepted
+        # odometry message of the current graph (full_rate.OdometryLog), cleared on reset.
+        self.odometry_log: Any | None = None
         self._init_graph_state()
         load_gating_if_on(config)
 
@@ -129,6 +132,8 @@ class Backend:
     def _init_graph_state(self) -> None:
         """Empty graph, buffer, queue and schedule (under the lock or in __init__)."""
         cfg = self._config
+        if self.odometry_log is not None:
+            self.odometry_log.clear()
         self._trajectory = Trajectory(cfg, self._touch_structure)
         self._inputs = StampedInputs(cfg, self._trajectory, self._ledger, self._touch_structure)
         self._structure_rev = 0
@@ -298,6 +303,8 @@ class Backend:
             if adjusted:
                 self._ledger.note_adjusted(ODOMETRY, adjusted, stamp)
             keyframe = self._ingest_odometry(stamp, pose, cov)
+            if self.odometry_log is not None:
+                self.odometry_log.append(stamp, pose)
             self._inputs.process_queue()
             self._version += 1
             self._ledger.counts.accepted[ODOMETRY] += 1

@@ -129,24 +129,26 @@ class _Parameters:
         Raises:
             ConfigError: unreadable file, bad structure, or an invalid value.
         """
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-            doc = yaml.safe_load(text) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError(f"cannot read parameter file {path}: {exc}") from exc
-        if not isinstance(doc, dict):
-            raise ConfigError(f"{path}: top level must be a mapping of node names")
+        return cls.from_dict(yaml_values(path, node_name))
+
+    @classmethod
+    def from_yaml_files(cls, paths: list[str | Path], node_name: str = NODE_NAME) -> Self:
+        """Parameter files applied in order, as ``--params-file A --params-file B`` does.
+
+        Each file sets only the names it holds; a later file overrides an earlier one.
+
+        Raises:
+            ConfigError: an unreadable file, bad structure, or an invalid value
+                (the file is named when its own values are invalid).
+        """
         merged: dict[str, Any] = {}
-        bare = node_name.lstrip("/")
-        for key in ("/**", f"/**/{bare}", bare, f"/{bare}"):
-            section = doc.get(key)
-            if section is None:
-                continue
-            if not isinstance(section, dict) or not isinstance(
-                section.get("ros__parameters", {}), dict
-            ):
-                raise ConfigError(f"{path}: section '{key}' needs a ros__parameters mapping")
-            merged.update(_flatten(section.get("ros__parameters") or {}))
+        for path in paths:
+            values = yaml_values(path, node_name)
+            try:
+                cls.from_dict(values)
+            except ConfigError as exc:
+                raise ConfigError(f"{path}: {exc}") from None
+            merged.update(values)
         return cls.from_dict(merged)
 
     def to_dict(self) -> dict[str, Any]:
@@ -445,6 +447,33 @@ class Config(BackendConfig, NodeConfig):
 def _values(config: Any, part: type) -> dict[str, Any]:
     """``{name: value}`` of ``config`` for the fields of the dataclass ``part``."""
     return {f.name: getattr(config, f.name) for f in dataclasses.fields(part)}
+
+
+def yaml_values(path: str | Path, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """``{name: value}`` a ROS 2 parameter file sets for the node (see ``from_yaml``).
+
+    Raises:
+        ConfigError: unreadable file or bad structure.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+        doc = yaml.safe_load(text) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"cannot read parameter file {path}: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of node names")
+    merged: dict[str, Any] = {}
+    bare = node_name.lstrip("/")
+    for key in ("/**", f"/**/{bare}", bare, f"/{bare}"):
+        section = doc.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(
+            section.get("ros__parameters", {}), dict
+        ):
+            raise ConfigError(f"{path}: section '{key}' needs a ros__parameters mapping")
+        merged.update(_flatten(section.get("ros__parameters") or {}))
+    return merged
 
 
 def _flatten(params: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -13,8 +13,9 @@ one final solve runs. Nothing depends on wall time,
 so two replays give the same trajectory byte for byte.
 
 Outputs (in ``--out``, default ``./replay_out/<bag name>``): ``trajectory.tum``,
-``odometry.tum``, ``ground_truth.tum`` (with ``--gt-topic``), ``graph.g2o``,
-``report.json``, ``trajectory.png`` and ``output_bag/`` (see README).
+``trajectory_full.tum`` (``full_rate``), ``odometry.tum``, ``ground_truth.tum`` (with
+``--gt-topic``), ``graph.g2o``, ``report.json``, ``trajectory.png``
+and ``output_bag/`` (see README).
 """
 
 from __future__ import annotations
@@ -35,7 +36,14 @@ import yaml
 from numpy.typing import NDArray
 
 import msg_adapters as ma
-from posegraph_ros import bags, g2o, ingest, solver, trajectory_io  # noqa: F401  (solver: imported before timing)
+from posegraph_ros import (  # noqa: F401  (solver: imported before timing)
+    bags,
+    full_rate,
+    g2o,
+    ingest,
+    solver,
+    trajectory_io,
+)
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config, ConfigError
 from posegraph_ros.graph import PoseGraph
@@ -62,6 +70,7 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
 }
 
 TRAJECTORY_FILE = "trajectory.tum"
+TRAJECTORY_FULL_FILE = "trajectory_full.tum"  # corrected pose at every odometry stamp
 ODOMETRY_FILE = "odometry.tum"
 GROUND_TRUTH_FILE = "ground_truth.tum"
 GRAPH_FILE = "graph.g2o"
@@ -88,7 +97,7 @@ class ReplayOptions:
         bag: rosbag2 directory (or ROS 1 ``.bag``).
         out_dir: output directory (created).
         config: back-end parameters.
-        params_file: the parameter file ``config`` came from, for the report.
+        params_file: the parameter files ``config`` came from (", "-joined), for the report.
         topics: ``{role: absolute topic or None}`` for the roles in ``ROLES``.
         duration_sec: replay only this much bag time from the start; None = all.
         output_bag: write ``output_bag/``.
@@ -235,6 +244,7 @@ class _Replayer:
         self._cfg = options.config
         self._summary = summary
         self.backend = Backend(self._cfg.backend_part(), _LOG)
+        self.backend.odometry_log = full_rate.OdometryLog()  # for trajectory_full.tum
         self.stats = InputStats()
         self.solves: list[SolveEntry] = []
         self.warnings: list[str] = []
@@ -537,6 +547,7 @@ def write_outputs(options: ReplayOptions, result: ReplayResult) -> dict[str, Any
 
     out = options.out_dir
     trajectory_io.write_tum(out / TRAJECTORY_FILE, result.stamps_ns, result.optimized_xyt)
+    trajectory_io.write_tum(out / TRAJECTORY_FULL_FILE, *full_rate.of_replay(result))
     trajectory_io.write_tum(out / ODOMETRY_FILE, result.stamps_ns, result.odometry_xyt)
     if options.topics.get(GROUND_TRUTH):
         trajectory_io.write_tum(out / GROUND_TRUTH_FILE, result.gt_stamps_ns, result.gt_xyt)
@@ -560,7 +571,14 @@ def _parser() -> argparse.ArgumentParser:
         "and a bag of what the live node would have published.",
     )
     p.add_argument("bag", help="rosbag2 directory (metadata.yaml + .mcap) or ROS 1 .bag")
-    p.add_argument("--params", help="ROS 2 parameter file (the /** section included)")
+    p.add_argument(
+        "--params",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="ROS 2 parameter file (the /** section included); repeatable, applied in order "
+        "(a later file overrides the names it sets), as --params-file for the node",
+    )
     p.add_argument(
         "-p",
         "--param",
@@ -637,7 +655,7 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
         ReplayError: bad parameter file or option value.
     """
     try:
-        config = Config.from_yaml(args.params) if args.params else Config()
+        config = Config.from_yaml_files(args.params)
         if args.param:
             config = config.replace(**parse_param_overrides(args.param))
     except ConfigError as exc:
@@ -658,7 +676,7 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
         bag=bag,
         out_dir=out,
         config=config,
-        params_file=args.params,
+        params_file=", ".join(args.params) if args.params else None,
         topics=topics,
         duration_sec=args.duration,
         output_bag=not args.no_output_bag,

@@ -5,7 +5,10 @@ stamps) with the ground truth interpolated at those stamps (``se2.interpolate``
 between the two ground-truth poses around each stamp; keyframes outside the
 ground truth's time span are left out). ATE aligns with planar SE(2) Umeyama;
 RPE is unaligned, between consecutive keyframes and between keyframes
-``RPE_DELTA_M`` of path apart. No rclpy here.
+``RPE_DELTA_M`` of path apart. When the ground truth is denser than the
+keyframes, ``metrics.full_rate`` holds the same metrics at the ground-truth
+stamps from ``trajectory_full.tum`` (RPE "1 keyframe" then means between
+consecutive matched stamps). No rclpy here.
 """
 
 from __future__ import annotations
@@ -58,12 +61,54 @@ def _trajectory_metrics(
     }
 
 
+def _full_rate_metrics(result: ReplayResult) -> dict[str, Any] | None:
+    """Metrics at the ground-truth stamps from the full-rate trajectory, when GT is denser.
+
+    The rule: ground truth is denser than the keyframes when it has more poses
+    within the keyframes' time span than there are keyframes. Then the
+    full-rate estimate (``full_rate``) and the raw odometry are interpolated at
+    every ground-truth stamp inside their span, so every fix or reference pose
+    counts, not only those near a keyframe. None otherwise.
+    """
+    from posegraph_ros import full_rate
+
+    keys = result.stamps_ns
+    gt_stamps = result.gt_stamps_ns
+    if keys.size < 2:
+        return None
+    in_span = int(np.count_nonzero((gt_stamps >= keys[0]) & (gt_stamps <= keys[-1])))
+    if in_span <= keys.size:
+        return None
+    full_stamps, full_xyt = full_rate.of_replay(result)
+    if full_stamps.size < 2:
+        return None
+    odom_stamps, odom_xyt = result.backend.odometry_log.arrays()
+    est, valid = metrics.poses_at_stamps(full_stamps, full_xyt, gt_stamps, lookup="interpolate")
+    raw, valid_raw = metrics.poses_at_stamps(odom_stamps, odom_xyt, gt_stamps, lookup="interpolate")
+    valid &= valid_raw
+    if valid.sum() < 2:
+        return None
+    stamps, gt = gt_stamps[valid], result.gt_xyt[valid]
+    optimized = _trajectory_metrics(stamps, est[valid], gt)
+    odometry = _trajectory_metrics(stamps, raw[valid], gt)
+    opt_rmse, odom_rmse = optimized["ate"]["rmse"], odometry["ate"]["rmse"]
+    return {
+        "association": "full-rate trajectory interpolated at the ground-truth stamps",
+        "ground_truth_matched": int(valid.sum()),
+        "ground_truth_total": int(gt_stamps.size),
+        "optimized": optimized,
+        "odometry": odometry,
+        "ate_rmse_ratio": odom_rmse / opt_rmse if opt_rmse > 0 else math.nan,
+    }
+
+
 def evaluate(result: ReplayResult) -> dict[str, Any] | None:
     """Metrics of the optimized keyframes and of the odometry against ground truth.
 
     Returns:
-        None without ground truth; else the matched count, both metric sets and
-        ``ate_rmse_ratio`` = odometry ATE RMSE / optimized ATE RMSE.
+        None without ground truth; else the matched count, both metric sets,
+        ``ate_rmse_ratio`` = odometry ATE RMSE / optimized ATE RMSE, and
+        ``full_rate`` (:func:`_full_rate_metrics`, None unless GT is denser).
     """
     if result.gt_stamps_ns.size == 0:
         return None
@@ -83,6 +128,7 @@ def evaluate(result: ReplayResult) -> dict[str, Any] | None:
         "optimized": optimized,
         "odometry": odometry,
         "ate_rmse_ratio": ratio,
+        "full_rate": _full_rate_metrics(result),
     }
 
 
@@ -165,6 +211,7 @@ def build_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]
     replayed_sec = (result.last_log_ns - result.first_log_ns) / 1e9
     outputs = {
         "trajectory": rp.TRAJECTORY_FILE,
+        "trajectory_full": rp.TRAJECTORY_FULL_FILE,
         "odometry": rp.ODOMETRY_FILE,
         "graph": rp.GRAPH_FILE,
         "report": rp.REPORT_FILE,
@@ -269,6 +316,14 @@ def summary_text(report: dict[str, Any], out_dir: Path) -> str:
             f"odometry {_fmt(m['odometry']['ate']['rmse'])} m "
             f"(ratio {_fmt(m['ate_rmse_ratio'], '.3g')}, {m['keyframes_matched']} keyframes)"
         )
+        full = m.get("full_rate")
+        if full is not None:
+            lines.append(
+                f"ATE RMSE at the ground-truth stamps (full rate): optimized "
+                f"{_fmt(full['optimized']['ate']['rmse'])} m, odometry "
+                f"{_fmt(full['odometry']['ate']['rmse'])} m "
+                f"({full['ground_truth_matched']} of {full['ground_truth_total']} matched)"
+            )
     for warning in report["warnings"]:
         lines.append(f"warning: {warning}")
     lines.append(f"report: {out_dir / report['outputs']['report']}")
