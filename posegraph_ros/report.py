@@ -175,6 +175,24 @@ def _solve_report(result: ReplayResult) -> dict[str, Any]:
     }
 
 
+def _noise_report(result: ReplayResult) -> dict[str, Any]:
+    """Suggested odometry sigma scale from the accepted closures (``noise_scale``)."""
+    from posegraph_ros import noise_scale
+
+    found = noise_scale.suggest_scale(result.graph, result.order, result.odom_xyt)
+    return {
+        "suggested_scale": found.suggested_scale,
+        "translation_scale": found.translation_scale,
+        "yaw_scale": found.yaw_scale,
+        "closures_used": found.closures_used,
+        "median_closure_chi2_at_scale_1": found.median_chi2_at_scale_1,
+        "method": "scale s on every odometry sigma at which the median chi2 of the closures "
+        "against the raw odometry, with s^2 times the odometry covariance plus the closure's, "
+        "is the chi2(3) median; yaw_scale from the closures' yaw alone (1 dof), "
+        "translation_scale then with it",
+    }
+
+
 def _solve_dict(entry: SolveEntry) -> dict[str, Any]:
     """One solve as JSON (chi2 values are the solver's: robust-weighted with a kernel)."""
     return dataclasses.asdict(entry)
@@ -254,6 +272,7 @@ def build_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]
             "resets": diag["resets"],
         },
         "final_chi2": final_chi2,
+        "odometry_noise": _noise_report(result),
         "solves": _solve_report(result),
         "metrics": evaluate(result),
         "timing": {
