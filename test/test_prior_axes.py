@@ -175,3 +175,21 @@ def test_geodesic_interpolation_is_the_arc():
     np.testing.assert_allclose(
         mid, [math.sin(math.pi / 4), 1 - math.cos(math.pi / 4), math.pi / 4], atol=1e-12
     )
+
+
+def test_yaw_unknown_prior_message_keeps_its_position():
+    """The message path (msg_adapters reader -> ingest) passes the raw block on."""
+    from rosbags.typesys import Stores, get_typestore
+
+    import msg_adapters as ma
+    from posegraph_ros import ingest
+
+    cls = get_typestore(Stores.ROS2_JAZZY).types["geometry_msgs/msg/PoseWithCovarianceStamped"]
+    b = Backend(Config())
+    b.add_odometry(stamp(0), np.zeros(3))
+    msg = ma.build_pose_with_covariance(
+        cls, stamp(0), "map", np.array([3.0, 4.0, 0.0]), GPS_COV_YAW_UNKNOWN
+    )
+    assert ingest.add_pose_prior_msg(b, msg).accepted
+    info = b.graph_snapshot().factor_info[-1]
+    np.testing.assert_allclose(info, np.diag([4.0, 4.0, 0.0]), atol=1e-12)
