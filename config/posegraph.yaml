@@ -117,6 +117,8 @@ posegraph_node:
     load_path: ""
     # autosave to save_path every this many seconds; 0 = off
     autosave_period_sec: 0.0
+    # in localization mode, live keyframes kept beyond the fixed map; older ones are dropped into a prior on the window start (count)
+    localization_window_keyframes: 50
     # at most one warning per reason per this many seconds
     log_throttle_sec: 5.0
     # the node sets Python's thread switch interval to this at start-up, so odometry callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's

@@ -54,6 +54,7 @@ STAMP_ORDER = "stamp_order"
 MALFORMED_MESSAGE = "malformed_message"
 IN_ODOM_GAP = "in_odom_gap"
 OUT_OF_RANGE_POSE = "out_of_range_pose"
+MAP_FIXED = "map_fixed"  # localization: an input touching only the fixed map
 
 # Inputs the back end repaired instead of dropping (diagnostics "adjusted").
 COVARIANCE_DEFAULT = "covariance_default"

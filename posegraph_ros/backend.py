@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros import backend_maps as maps
 from posegraph_ros import keyframes as kf
 from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
@@ -125,6 +126,8 @@ class Backend:
         # Set by an owner that wants the full-rate trajectory (replay): every accepted
         # odometry message of the current graph (full_rate.OdometryLog), cleared on reset.
         self.odometry_log: Any | None = None
+        # A setting, not graph state: it survives resets and loads.
+        self._mode = maps.MAPPING
         self._init_graph_state()
         load_gating_if_on(config)
 
@@ -501,6 +504,8 @@ class Backend:
                     # Keyframes added during the solve keep their propagated covariance.
                     if tail_cov is not None:
                         self._trajectory.adopt_tail_marginal(tail, tail_cov)
+                    if not problem and self._mode == maps.LOCALIZATION:
+                        self._prune_window()
             return result
         finally:
             self._solve_lock.release()
@@ -668,6 +673,8 @@ class Backend:
                 "accepted": counters["accepted"],
                 "rejected": counters["rejected"],
                 "rejected_total": self._ledger.counts.rejected_total,
+                "mode": self._mode,
+                "map_poses": len(trajectory.map),
                 "adjusted": counters["adjusted"],
                 "time_events": counters["time_events"],
             }
@@ -689,13 +696,43 @@ class Backend:
             config=self._config,
         )
 
-    def load(self, path: str | Path) -> None:
-        """Replace the state by a save; later odometry continues the chain.
+    def load(
+        self,
+        path: str | Path,
+        mode: str = maps.LOAD_REPLACE,
+        initial_pose: Any | None = None,
+        initial_cov: Any | None = None,
+    ) -> int:
+        """Load a save: replace the state by it, or append it as a map.
+
+        ``replace`` without an initial pose resumes the save (its chain, odometry
+        and queue; later odometry continues the chain). ``replace`` with one
+        drops the current state and takes the save as a map: the next odometry
+        message becomes the first keyframe, placed at ``initial_pose``.
+        ``append`` adds the save's poses and factors as a map next to the
+        current graph (its queue, odometry and counters are not taken). Without
+        an initial pose the two share the map frame as they are (each keeps its
+        own first-pose prior) until closures relate them; with one, the current
+        chain is moved so the robot's newest odometry is at ``initial_pose`` and
+        gets a prior there instead of its first-keyframe prior. In localization
+        the loaded map poses are held fixed.
+
+        Args:
+            path: the .g2o path of the save (its ``.json`` sidecar is read).
+            mode: ``"replace"`` or ``"append"``.
+            initial_pose: ``(3,)`` map pose of the robot's base now, or None.
+            initial_cov: ``(3, 3)`` covariance of ``initial_pose`` (map frame);
+                None or all-zero: the ``prior_sigma_*`` defaults.
+
+        Returns:
+            Poses in the graph afterwards.
 
         Raises:
-            PersistenceError: missing, truncated, corrupted or inconsistent file;
-                the current state is left unchanged.
+            ValueError: an unknown mode or an unusable initial pose/covariance.
+            PersistenceError: missing, truncated, corrupted or inconsistent file.
+            On either the current state is left unchanged.
         """
+        placement = self._check_load_request(mode, initial_pose, initial_cov)
         graph, state = persistence.read_save(path)
         try:
             restored = persistence.restore_state(graph, state, self._config)
@@ -706,12 +743,87 @@ class Backend:
                 f"{type(exc).__name__}: {exc}"
             ) from exc
         with self._lock:
-            self._reset_locked()
-            self._resets -= 1  # a load is not a reset
-            self._trajectory.restore(graph, restored)
-            self._inputs.restore(restored["pending"], restored["seen"])
-            self._ledger.counts = Counters.from_dict(restored["counters"])
+            if mode == maps.LOAD_REPLACE:
+                self._reset_locked()
+                self._resets -= 1  # a load is not a reset
+            if mode == maps.LOAD_REPLACE and placement is None:
+                self._trajectory.restore(graph, restored)
+                self._inputs.restore(restored["pending"], restored["seen"])
+                self._ledger.counts = Counters.from_dict(restored["counters"])
+                if self._mode == maps.LOCALIZATION:
+                    self._trajectory.freeze_chain()
+            else:
+                self._trajectory.append_map(graph, restored["odom_xyt"], restored["travel"])
+                if placement is not None:
+                    maps.place_live_chain(self._trajectory, *placement)
+            maps.hold_map(self._trajectory, self._mode == maps.LOCALIZATION)
             # The loaded estimate is not known to be optimal: solve once.
+            self._touch_structure()
+            return self._graph.num_poses
+
+    def _check_load_request(
+        self, mode: str, initial_pose: Any, initial_cov: Any
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """``(pose, cov)`` of a valid initial pose, None without one; ValueError when unusable."""
+        if mode not in maps.LOAD_MODES:
+            raise ValueError(f"load mode {mode!r} is not one of {', '.join(maps.LOAD_MODES)}")
+        if initial_pose is None:
+            return None
+        pose, why = as_pose(initial_pose)
+        if pose is None:
+            raise ValueError(f"initial pose {initial_pose!r} is unusable ({why})")
+        cov, why, _ = kf.check_covariance(initial_cov, self._config.min_covariance_eigenvalue)
+        if why:
+            raise ValueError(f"initial pose covariance is unusable ({why})")
+        if cov is None:
+            cfg = self._config
+            cov = kf.sigmas_covariance(
+                cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
+            )
+        return pose, cov
+
+    # ========================================================= localization
+    @property
+    def mode(self) -> str:
+        """``"mapping"`` or ``"localization"``."""
+        return self._mode
+
+    def set_mode(self, mode: str) -> str:
+        """Switch between mapping and localization; returns what changed.
+
+        Entering localization makes every live keyframe but the newest a map
+        pose, and holds all map poses fixed; from then on the live chain is kept
+        to ``localization_window_keyframes`` after each solve (``backend_maps``).
+        Back in mapping the map poses are released; the graph stays as it is.
+
+        Raises:
+            ValueError: an unknown mode (the mode is unchanged).
+        """
+        if mode not in maps.MODES:
+            raise ValueError(f"mode {mode!r} is not one of {', '.join(maps.MODES)}")
+        with self._lock:
+            if mode == self._mode:
+                return f"already in {mode}"
+            self._mode = mode
+            frozen = self._trajectory.freeze_chain() if mode == maps.LOCALIZATION else 0
+            maps.hold_map(self._trajectory, mode == maps.LOCALIZATION)
+            self._touch_structure()
+            held = "fixed" if mode == maps.LOCALIZATION else "free"
+            return (
+                f"{mode}: {len(self._trajectory.map)} map poses {held} "
+                f"({frozen} taken from the live chain)"
+            )
+
+    def _prune_window(self) -> None:
+        """Keep the live chain to ``localization_window_keyframes`` (under the lock)."""
+        dropped, head_stamp = maps.prune_window(
+            self._trajectory, self._config.localization_window_keyframes
+        )
+        if dropped:
+            # Inputs wholly before the window can no longer be placed: forget them.
+            seen = self._inputs.seen
+            for key in [k for k in seen if max(k[1], k[2]) < head_stamp]:
+                del seen[key]
             self._touch_structure()
 
     @classmethod

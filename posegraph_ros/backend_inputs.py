@@ -30,6 +30,7 @@ from posegraph_ros.association import (
     DUPLICATE,
     FUTURE_STAMP,
     LOOP_CLOSURE,
+    MAP_FIXED,
     OK,
     QUEUE_FULL,
     QUEUE_TIMEOUT,
@@ -238,6 +239,11 @@ class StampedInputs:
                 return self._reject(kind, loc.reason, f"stamp {loc.stamp_ns}", stamps, z, cov)
         if "pending" in (loc_i.kind, loc_j.kind):
             return self._enqueue(item)
+        if trajectory.map.frozen and all(
+            loc.kind == "pose" and trajectory.map.contains(loc.index) for loc in (loc_i, loc_j)
+        ):
+            # In localization the map does not grow: only inputs on live poses count.
+            return self._reject(kind, MAP_FIXED, f"stamps {si}, {sj} are map poses", stamps, z, cov)
         if (
             kind == LOOP_CLOSURE
             and loc_i.kind == loc_j.kind == "pose"

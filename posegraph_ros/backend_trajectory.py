@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros import backend_maps as maps
 from posegraph_ros import backend_odometry as odometry
 from posegraph_ros import backend_outputs as outputs
 from posegraph_ros import backend_stamps, prior_axes
@@ -38,7 +39,10 @@ class Trajectory:
 
     Attributes:
         graph: the pose graph (replaced only by :meth:`restore`).
-        chain: its poses in stamp order with the odometry factors between them.
+        chain: its live poses in stamp order with the odometry factors between them.
+        map: the other poses (loaded or frozen maps, ``backend_maps``), found by stamp.
+        first_prior: ``(pose_xyt (3,), cov_xyt (3, 3))`` the next first keyframe is
+            placed at with a prior (an initial pose in a loaded map), else None.
         buffer: recent odometry, for poses at arbitrary stamps.
         latest_stamp_ns: stamp of the newest accepted odometry, None before any.
     """
@@ -55,6 +59,8 @@ class Trajectory:
         self._touch = on_structure_change
         self.graph = PoseGraph()
         self.chain = kf.KeyframeChain()
+        self.map = maps.MapPoses()
+        self.first_prior: tuple[FloatArray, FloatArray] | None = None
         self.buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
         self.latest_stamp_ns: int | None = None
         self._odom_xyt = np.zeros((_INITIAL_CAPACITY, 3))  # odom pose of each graph pose
@@ -156,10 +162,17 @@ class Trajectory:
             self._add_keyframe(prev_stamp, self._latest_odom_xyt, self._latest_travel)
 
     def _add_first_keyframe(self, stamp: int, pose: FloatArray, travel: FloatArray) -> None:
-        """First keyframe at its odom pose, with the prior that fixes the gauge."""
-        index = self._new_pose(pose, stamp, pose, travel)
-        cov = odometry.first_prior_covariance(self.config)
-        self.graph.add_prior(index, pose, kf.information_from_covariance(cov, pose[2]))
+        """First keyframe at its odom pose, with the prior that fixes the gauge.
+
+        With a pending :attr:`first_prior` (an initial pose in a loaded map) the
+        keyframe is placed at that map pose instead, with that prior.
+        """
+        map_pose, cov = pose, odometry.first_prior_covariance(self.config)
+        if self.first_prior is not None:
+            map_pose, cov = self.first_prior
+            self.first_prior = None
+        index = self._new_pose(map_pose, stamp, pose, travel)
+        self.graph.add_prior(index, map_pose, kf.information_from_covariance(cov, map_pose[2]))
         self.chain.append(stamp, index, -1)
         self._tail_cov = cov
         self._open_cov = np.zeros((3, 3))
@@ -206,7 +219,19 @@ class Trajectory:
         return backend_stamps.odom_at(self.buffer, self.chain, self._odom_xyt, stamp, tol_ns)
 
     def locate(self, stamp: int) -> backend_stamps.Location:
-        """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected."""
+        """Resolve a stamp: exact/nearest keyframe, a new interpolated pose, pending or rejected.
+
+        A stamp outside the live chain's span (first keyframe to newest
+        odometry, widened by the tolerance) that matches a map pose names it.
+        """
+        tol_ns = self.config.stamp_tolerance_sec * 1e9
+        if len(self.map):
+            live = len(self.chain) and (
+                self.chain.stamps_ns[0] - tol_ns <= stamp <= self.latest_stamp_ns + tol_ns
+            )
+            index = None if live else self.map.lookup(stamp, tol_ns)
+            if index is not None:
+                return backend_stamps.Location("pose", stamp, index=index)
         return backend_stamps.locate(
             stamp,
             chain=self.chain,
@@ -254,6 +279,54 @@ class Trajectory:
         )
         self._touch()
         return p
+
+    # ================================================================= maps
+    def append_map(
+        self, loaded: PoseGraph, odom_xyt: FloatArray, travel: FloatArray
+    ) -> NDArray[np.int64]:
+        """Add a loaded graph as map poses (``(K, 3)`` odom, ``(K, 2)`` travel); new indices."""
+        new = maps.append_graph(self.graph, loaded)
+        self._reserve(self.graph.num_poses)
+        self._odom_xyt[new] = odom_xyt
+        self._travel[new] = travel
+        self.map.add(new, loaded.stamps_ns)
+        self._touch()
+        return new
+
+    def freeze_chain(self) -> int:
+        """Make every live keyframe but the newest a map pose; how many moved."""
+        n = len(self.chain)
+        if n <= 1:
+            return 0
+        self.map.add(self.chain.indices[:-1], self.chain.stamps_ns[:-1])
+        self.chain = kf.KeyframeChain.from_arrays(
+            self.chain.stamps_ns[-1:], self.chain.indices[-1:], np.array([-1], dtype=np.int64)
+        )
+        self._touch()
+        return n - 1
+
+    def drop_poses(self, keep: NDArray[np.bool_]) -> NDArray[np.int64]:
+        """Remove the poses where ``keep`` is False (and their factors); ``new_index[old]``.
+
+        The removed poses must be the oldest entries of the chain (or map poses).
+        """
+        new_index, factor_kept = self.graph.remove_poses(keep)
+        n_old = len(keep)
+        for name in ("_odom_xyt", "_travel"):
+            arr = getattr(self, name)
+            kept = arr[:n_old][keep]
+            arr[: len(kept)] = kept
+        factor_new = np.where(factor_kept, np.cumsum(factor_kept) - 1, -1)
+        chain_keep = keep[self.chain.indices]
+        nxt = self.chain.next_factor[chain_keep]
+        self.chain = kf.KeyframeChain.from_arrays(
+            self.chain.stamps_ns[chain_keep],
+            new_index[self.chain.indices[chain_keep]],
+            np.where(nxt >= 0, factor_new[np.maximum(nxt, 0)], -1),
+        )
+        self.map.remap(new_index)
+        self._touch()
+        return new_index
 
     # ============================================================= estimate
     def install_estimate(self, num_solved: int, poses_xyt: Any) -> None:
@@ -317,6 +390,7 @@ class Trajectory:
             "odom_buffer": self.buffer,
             "open_cov": self._open_cov,
             "tail_cov": self._tail_cov,
+            "map_indices": self.map.indices,
         }
 
     def restore(self, graph: PoseGraph, restored: dict[str, Any]) -> None:
@@ -336,3 +410,5 @@ class Trajectory:
         if latest is not None:
             self.latest_stamp_ns, self._latest_odom_xyt, self._latest_travel = latest
         self.buffer = restored["odom_buffer"]
+        map_indices = restored["map_indices"]
+        self.map.add(map_indices, graph.stamps_ns[map_indices])

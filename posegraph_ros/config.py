@@ -422,6 +422,13 @@ class BackendConfig(_Parameters):
     autosave_period_sec: float = _param(
         0.0, "autosave to save_path every this many seconds; 0 = off", min=0.0, max=_BIG
     )
+    localization_window_keyframes: int = _param(
+        50,
+        "in localization mode, live keyframes kept beyond the fixed map; older ones are "
+        "dropped into a prior on the window start (count)",
+        min=1,
+        max=10_000_000,
+    )
     log_throttle_sec: float = _param(
         5.0, "at most one warning per reason per this many seconds", min=0.0, max=_BIG
     )

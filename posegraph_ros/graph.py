@@ -228,6 +228,31 @@ class PoseGraph:
         self._n_factors = int(keep.sum())
         self.structure_version += 1
 
+    def remove_poses(self, keep_mask: ArrayLike) -> tuple[IntArray, NDArray[np.bool_]]:
+        """Keep the poses where ``keep_mask`` (``(N,)`` bool) is True, and the factors between them.
+
+        Factors touching a removed pose are removed; kept poses and factors
+        keep their order and are renumbered.
+
+        Returns:
+            ``(new_index (N,), factor_kept (M,))``: the new index of every old
+            pose (-1 when removed) and which old factors were kept.
+        """
+        keep = np.asarray(keep_mask, dtype=bool).reshape(self._n_poses)
+        new_index = np.where(keep, np.cumsum(keep) - 1, -1).astype(np.int64)
+        factor_kept = keep[self.factor_i] & keep[self.factor_j]
+        self.remove_factors(factor_kept)
+        m = self._n_factors
+        self._fi[:m] = new_index[self._fi[:m]]
+        self._fj[:m] = new_index[self._fj[:m]]
+        for name in ("_poses", "_stamps", "_fixed"):
+            arr = getattr(self, name)
+            kept = arr[: self._n_poses][keep]
+            arr[: kept.shape[0]] = kept
+        self._n_poses = int(keep.sum())
+        self.structure_version += 1
+        return new_index, factor_kept
+
     # ---------------------------------------------------------------- copies
     def copy(self) -> PoseGraph:
         """Deep copy trimmed to size (a snapshot the solver can work on)."""

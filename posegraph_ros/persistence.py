@@ -246,13 +246,16 @@ def restore_state(graph: PoseGraph, state: dict[str, Any], config: BackendConfig
     travel = _finite("travel", state["travel"], (n, 2))
     indices = np.asarray(state["chain_indices"], dtype=np.int64).reshape(-1)
     next_factor = np.asarray(state["chain_next_factor"], dtype=np.int64).reshape(-1)
-    if len(indices) != n or len(next_factor) != n:
-        raise ValueError("chain length differs from the number of poses")
-    if n and (indices.min() < 0 or indices.max() >= n or len(np.unique(indices)) != n):
-        raise ValueError("chain refers to unknown or repeated poses")
+    # Saves from before loaded maps have no map poses: the chain holds every pose.
+    map_indices = np.asarray(state.get("map_indices", []), dtype=np.int64).reshape(-1)
+    if len(indices) + len(map_indices) != n or len(next_factor) != len(indices):
+        raise ValueError("chain and map poses do not add up to the number of poses")
+    every = np.concatenate([indices, map_indices])
+    if n and (every.min() < 0 or every.max() >= n or len(np.unique(every)) != n):
+        raise ValueError("chain or map refers to unknown or repeated poses")
     _check_chain_links(graph, indices, next_factor)
     stamps = graph.stamps_ns[indices]
-    if np.any(np.diff(stamps) <= 0) or (n and stamps[0] <= 0):
+    if np.any(np.diff(stamps) <= 0) or (len(stamps) and stamps[0] <= 0):
         raise ValueError("chain stamps are not positive and increasing")
     buffer = OdomBuffer(config.odom_buffer_size, round(config.odom_buffer_sec * 1e9))
     buffer.restore(state["odom_buffer"])
@@ -265,7 +268,7 @@ def restore_state(graph: PoseGraph, state: dict[str, Any], config: BackendConfig
             _finite("latest.odom_xyt", latest["odom_xyt"], (3,)),
             _finite("latest.travel", latest["travel"], (2,)),
         )
-        if n and latest[0] < stamps[-1]:
+        if len(stamps) and latest[0] < stamps[-1]:
             raise ValueError("latest odometry stamp is older than the newest keyframe")
     pending = [PendingInput.from_dict(d) for d in state.get("pending", [])]
     for item in pending:
@@ -276,6 +279,7 @@ def restore_state(graph: PoseGraph, state: dict[str, Any], config: BackendConfig
         "odom_xyt": odom,
         "travel": travel,
         "chain": KeyframeChain.from_arrays(stamps, indices, next_factor),
+        "map_indices": map_indices,
         "open_cov": _finite("open_cov", state["open_cov"], (3, 3)),
         "tail_cov": _finite("tail_cov", state["tail_cov"], (3, 3)),
         "latest": latest,
@@ -302,6 +306,7 @@ def state_to_dict(
     seen: dict[tuple[str, int, int], NDArray[np.float64]],
     counters: dict[str, Any],
     config: BackendConfig,
+    map_indices: NDArray[np.int64] | None = None,
 ) -> dict[str, Any]:
     """The back end's JSON-ready state besides the graph (read back by :func:`restore_state`).
 
@@ -317,6 +322,7 @@ def state_to_dict(
         seen: ``(kind, stamp_i_ns, stamp_j_ns) -> z_xyt`` of inputs already taken.
         counters: ``association.Counters.to_dict()`` output.
         config: parameters in use.
+        map_indices: graph indices of the map poses (not on the chain); None = none.
     """
     return {
         "odom_xyt": odom_xyt.tolist(),
@@ -333,4 +339,5 @@ def state_to_dict(
         "seen": [[k[0], k[1], k[2], v.tolist()] for k, v in seen.items()],
         "counters": counters,
         "parameters": config.to_dict(),
+        "map_indices": [] if map_indices is None else np.asarray(map_indices).tolist(),
     }
