@@ -9,10 +9,13 @@ the stamp lies outside the live chain's span.
 In localization the map poses are held fixed by the solver, and the live
 chain is a window of at most ``localization_window_keyframes`` keyframes: after
 each solve the oldest ones are dropped with every factor touching them, and
-what those factors said about the new window start is kept as one prior on it
-(the Schur complement of the dropped poses at the solved estimate, the other
-end of a factor to a pose outside the window held fixed). Map poses are fixed
-there, so factors to them are marginalized exactly at that linearization point.
+what those factors said about the new window start is kept as one prior on it:
+the dropped poses are eliminated from the factors' quadratic model at the
+solved estimate (Schur complement, information and gradient, so the prior
+pulls as they did), the other end of a factor to a pose outside the window held
+fixed. Map poses are fixed there, so factors to them lose nothing but their
+relinearization; a closure from a dropped keyframe to a later one in the window
+is the one approximation.
 
 Plain functions and a small container; the back end holds its lock around every call.
 """
@@ -133,23 +136,37 @@ def rigid_move(poses_xyt: FloatArray, at: int, target_xyt: FloatArray) -> FloatA
     return se2.compose(np.asarray(target_xyt, dtype=np.float64), se2.inverse(poses_xyt[at]))
 
 
-def _local_information(
+def _local_system(
     graph: PoseGraph, poses_xyt: FloatArray, local: IntArray, factors: NDArray[np.bool_]
-) -> FloatArray:
-    """Dense ``(3L, 3L)`` Gauss-Newton information of ``factors`` over the poses ``local``.
+) -> tuple[FloatArray, FloatArray]:
+    """Dense Gauss-Newton system of ``factors`` over the poses ``local``.
 
     Endpoints outside ``local`` are held (their blocks are left out).
+
+    Returns:
+        ``(H (3L, 3L), g (3L,))``: information ``J^T Omega J`` and gradient ``J^T Omega e``.
     """
     n_local = len(local)
     position = np.full(graph.num_poses, -1, dtype=np.int64)
     position[local] = np.arange(n_local)
     h = np.zeros((3 * n_local, 3 * n_local))
+    grad = np.zeros(3 * n_local)
     fi, fj = graph.factor_i[factors], graph.factor_j[factors]
     z, info = graph.factor_z_xyt[factors], graph.factor_info[factors]
     prior = graph.factor_kind[factors] == FactorKind.PRIOR
     rel = ~prior
-    _, ji, jj = se2.edge_error_jacobians(poses_xyt[fi[rel]], poses_xyt[fj[rel]], z[rel])
-    _, jp = se2.prior_error_jacobian(poses_xyt[fi[prior]], z[prior])
+    e_rel, ji, jj = se2.edge_error_jacobians(poses_xyt[fi[rel]], poses_xyt[fj[rel]], z[rel])
+    e_prior, jp = se2.prior_error_jacobian(poses_xyt[fi[prior]], z[prior])
+    for a, ja, e, omega in (
+        (fi[rel], ji, e_rel, info[rel]),
+        (fj[rel], jj, e_rel, info[rel]),
+        (fi[prior], jp, e_prior, info[prior]),
+    ):
+        pa = position[a]
+        inside = pa >= 0
+        g = np.einsum("kji,kjl,kl->ki", ja[inside], omega[inside], e[inside])
+        rows = 3 * pa[inside][:, None] + np.arange(3)[None, :]
+        np.add.at(grad, rows, g)
     # One (pose a, pose b, J_a, J_b, Omega) term per factor endpoint pair.
     terms = [
         (fi[rel], fi[rel], ji, ji, info[rel]),
@@ -166,36 +183,43 @@ def _local_information(
         cols = 3 * pb[inside][:, None, None] + np.arange(3)[None, None, :]
         shape = blocks.shape
         np.add.at(h, (np.broadcast_to(rows, shape), np.broadcast_to(cols, shape)), blocks)
-    return h
+    return h, grad
 
 
-def window_prior(graph: PoseGraph, dropped: IntArray, head: int) -> FloatArray | None:
-    """``(3, 3)`` information of a prior on ``head`` that stands for the ``dropped`` poses.
+def window_prior(
+    graph: PoseGraph, dropped: IntArray, head: int
+) -> tuple[FloatArray, FloatArray] | None:
+    """A prior on ``head`` that stands for the ``dropped`` poses and their factors.
 
     The factors touching ``dropped`` are linearized at the current estimate
-    and the dropped poses eliminated (Schur complement onto ``head``). The
-    result is expressed in the prior residual ``t2v(Z^-1 X)`` at ``Z = X``.
+    and the dropped poses eliminated (Schur complement onto ``head``): the
+    quadratic ``1/2 dx^T L dx + g^T dx`` they leave on ``head``. As a prior that
+    is information ``L`` centred at ``x_head - L^-1 g`` (their residuals pull the
+    head as they did), expressed in the prior residual ``t2v(Z^-1 X)``.
 
     Returns:
-        The information, or None when the dropped factors say nothing definite
-        about ``head`` (not positive definite: it is anchored elsewhere).
+        ``(z_xyt (3,), info (3, 3))``, or None when the dropped factors say
+        nothing definite about ``head`` (not positive definite: it is anchored elsewhere).
     """
     poses = graph.poses_xyt
     touching = np.isin(graph.factor_i, dropped) | np.isin(graph.factor_j, dropped)
     local = np.concatenate([np.asarray(dropped, dtype=np.int64), [head]])
-    h = _local_information(graph, poses, local, touching)
+    h, grad = _local_system(graph, poses, local, touching)
     d = 3 * len(dropped)
-    h_dd, h_dh, h_hh = h[:d, :d], h[:d, d:], h[d:, d:]
-    lam = h_hh - h_dh.T @ np.linalg.pinv(h_dd, hermitian=True) @ h_dh
+    h_dd_inv = np.linalg.pinv(h[:d, :d], hermitian=True)
+    h_dh = h[:d, d:]
+    lam = h[d:, d:] - h_dh.T @ h_dd_inv @ h_dh
     lam = 0.5 * (lam + lam.T)
+    g = grad[d:] - h_dh.T @ h_dd_inv @ grad[:d]
     eig = np.linalg.eigvalsh(lam)
     if not np.all(np.isfinite(eig)) or eig[-1] <= 0.0 or eig[0] <= _SPD_RATIO * eig[-1]:
         return None
-    x = poses[head][None, :]
-    _, jp = se2.prior_error_jacobian(x, x)
+    z = poses[head] - np.linalg.solve(lam, g)  # the solver's additive retraction
+    z[2] = se2.wrap_angle(z[2])
+    _, jp = se2.prior_error_jacobian(poses[head][None, :], z[None, :])
     jinv = np.linalg.inv(jp[0])
     omega = jinv.T @ lam @ jinv
-    return 0.5 * (omega + omega.T)
+    return z, 0.5 * (omega + omega.T)
 
 
 def prior_information(pose_xyt: FloatArray, cov_xyt: FloatArray) -> FloatArray:
@@ -257,9 +281,9 @@ def prune_window(trajectory: Trajectory, window: int) -> tuple[int, int]:
     head = int(chain.indices[excess])
     head_stamp = int(chain.stamps_ns[excess])
     graph = trajectory.graph
-    info = window_prior(graph, dropped, head)
-    if info is not None:
-        graph.add_prior(head, graph.poses_xyt[head].copy(), info)
+    prior = window_prior(graph, dropped, head)
+    if prior is not None:
+        graph.add_prior(head, *prior)
     keep = np.ones(graph.num_poses, dtype=bool)
     keep[dropped] = False
     trajectory.drop_poses(keep)

@@ -48,6 +48,8 @@ def mapped(tmp_path, **overrides):
 def localize(b, map_stamps, map_poses, steps, start, closures=True, check=None):
     """Drive session 2 from ground-truth step ``start``; a closure to the map every second.
 
+    ``closures``: True, False, or the number of steps that get closures.
+
     Returns ``(position error m, |yaw error| rad)`` of the final latest pose.
     """
     truth = circle(steps, start)
@@ -56,7 +58,7 @@ def localize(b, map_stamps, map_poses, steps, start, closures=True, check=None):
         s = stamp(SESSION2_START + k)
         assert b.add_odometry(s, odom[k]).accepted
         if k % 10 == 9:
-            if closures:
+            if closures is True or (closures is not False and k < closures):
                 m = int(np.argmin(np.hypot(*(map_poses[:, :2] - truth[k, :2]).T)))
                 z = se2.between(map_poses[m], truth[k])
                 assert b.add_loop_closure(int(map_stamps[m]), s, z, CLOSURE_COV).accepted
@@ -271,10 +273,10 @@ def test_window_prior_is_the_marginal_of_the_dropped_chain():
         z = se2.between(g.poses_xyt[i], g.poses_xyt[j])
         g.add_factor(i, j, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY)
     expected = marginals.pose_marginal(g, g.poses_xyt, 2)
-    info = backend_maps.window_prior(g, np.array([1]), 2)
+    z, info = backend_maps.window_prior(g, np.array([1]), 2)
     prior = PoseGraph()
     prior.add_poses(g.poses_xyt[2:])
-    prior.add_prior(0, g.poses_xyt[2], info)
+    prior.add_prior(0, z, info)
     np.testing.assert_allclose(
         marginals.pose_marginal(prior, prior.poses_xyt, 0), expected, rtol=1e-9
     )
@@ -283,3 +285,24 @@ def test_window_prior_is_the_marginal_of_the_dropped_chain():
     loose.add_poses([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     loose.add_factor(0, 1, [1.0, 0.0, 0.0], np.eye(3), FactorKind.ODOMETRY)
     assert backend_maps.window_prior(loose, np.array([0]), 1) is None
+
+
+def test_window_prior_keeps_estimate_and_uncertainty_when_closures_stop(tmp_path):
+    # 200 steps with closures, then 150 without (30 keyframes, beyond the window of 8):
+    # the pruned window must still solve, and agree with the unpruned graph on the
+    # robot's pose and its covariance, because the prior stands for what was dropped.
+    path, map_stamps, map_poses = mapped(tmp_path)
+    results = []
+    for window in (8, 100_000):
+        b = make(localization_window_keyframes=window)
+        b.set_mode("localization")
+        b.load(path, mode="replace", initial_pose=circle(1, 50)[0], initial_cov=GUESS_COV)
+        localize(b, map_stamps, map_poses, 350, 50, closures=200)
+        d = b.diagnostics()
+        assert d["solve_failures"] == 0
+        results.append((b.latest_pose(), d["keyframes"]))
+    (_, pose_w, cov_w), kept_w = results[0]
+    (_, pose_all, cov_all), kept_all = results[1]
+    assert kept_w <= 8 < kept_all
+    np.testing.assert_allclose(pose_w, pose_all, atol=1e-5)
+    np.testing.assert_allclose(cov_w, cov_all, rtol=1e-3, atol=1e-9)
