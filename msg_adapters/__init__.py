@@ -30,6 +30,7 @@ from msg_adapters.decoders import (
     read_odometry,
     read_odometry_cdr,
     read_pose_prior,
+    read_typed_loop_closure,
 )
 from msg_adapters.definitions import LOOP_CLOSURE, register_posegraph_types
 from msg_adapters.inputs import (
@@ -119,6 +120,7 @@ __all__ = [
     "read_odometry",
     "read_odometry_cdr",
     "read_pose_prior",
+    "read_typed_loop_closure",
     "register_posegraph_types",
     "segments_xy",
     "set_rosbags_typestore",

@@ -25,6 +25,7 @@ from msg_adapters.inputs import (
     parse_stamp_id,
     pose_prior_from_msg,
 )
+from msg_adapters.loop_closure_msg import loop_closure_from_typed_msg
 
 # AdapterError codes -> the back end's rejection reasons.
 REFUSAL_REASONS = {
@@ -100,6 +101,19 @@ def read_loop_closure(msg: Any) -> LoopClosure | Refused:
     except _FIELD_ERRORS as exc:
         refused = _refused(exc)
         if refused.reason == "stamp_order" and _equal_stamp_ids(msg):
+            return refused._replace(reason=SELF_LOOP)
+        return refused
+
+
+def read_typed_loop_closure(msg: Any) -> LoopClosure | Refused:
+    """``posegraph_msgs/LoopClosure`` -> its values, or why not."""
+    try:
+        return loop_closure_from_typed_msg(msg)
+    except _FIELD_ERRORS as exc:
+        refused = _refused(exc)
+        if refused.reason == "stamp_order" and stamp_to_ns(msg.stamp_i) == stamp_to_ns(
+            msg.stamp_j
+        ):
             return refused._replace(reason=SELF_LOOP)
         return refused
 

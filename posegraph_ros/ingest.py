@@ -59,6 +59,20 @@ def add_loop_closure_msg(backend: Backend, msg: Any) -> Status:
     )
 
 
+def add_typed_loop_closure_msg(backend: Backend, msg: Any) -> Status:
+    """Feed a ``posegraph_msgs/LoopClosure`` (the ``~/add_loop_closure`` service's)."""
+    closure = ma.read_typed_loop_closure(msg)
+    if isinstance(closure, ma.Refused):
+        return backend.refuse(LOOP_CLOSURE, closure.reason, closure.detail)
+    return backend.add_loop_closure(
+        closure.stamp_i_ns,
+        closure.stamp_j_ns,
+        closure.z_xyt,
+        closure.cov_block_xyt,
+        quaternion_xyzw=closure.quaternion_xyzw,
+    )
+
+
 def add_pose_prior_msg(backend: Backend, msg: Any) -> Status:
     """Feed a ``geometry_msgs/PoseWithCovarianceStamped`` prior (must be in ``map_frame``)."""
     prior = ma.read_pose_prior(msg)

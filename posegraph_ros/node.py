@@ -38,6 +38,8 @@ from std_srvs.srv import SetBool, Trigger
 from posegraph_ros import ingest
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import NODE_NAME, Config, ConfigError
+from posegraph_ros.node_map_services import SERVICES as MAP_SERVICES
+from posegraph_ros.node_map_services import MapServices
 from posegraph_ros.node_outputs import NodeOutputs
 from posegraph_ros.node_params import (
     check_parameter_changes,
@@ -186,6 +188,21 @@ class PoseGraphNode(Node):
             self._guarded_service("save_graph", self._on_save_service),
             callback_group=self._ingest_group,
         )
+        # The typed posegraph_msgs services: save to a name, load, add a closure, set the mode.
+        maps = MapServices(
+            self._backend,
+            self._session,
+            lambda: self._config.save_path,
+            self._now_ns,
+            self.get_logger(),
+        )
+        for name, (srv_type, handler) in MAP_SERVICES.items():
+            self.create_service(
+                srv_type,
+                f"~/{name}",
+                self._guarded_service(name, getattr(maps, handler)),
+                callback_group=self._ingest_group,
+            )
 
     def _create_optimize_timer(self) -> Any:
         return self.create_timer(
