@@ -173,7 +173,7 @@ class Backend:
 
     @property
     def generation(self) -> int:
-        """Counter bumped by every reset and load (a schedule kept outside restarts on it)."""
+        """Bumped by every reset, load and mode switch (a schedule kept outside restarts on it)."""
         return self._generation
 
     @property
@@ -757,6 +757,8 @@ class Backend:
                 if placement is not None:
                     maps.place_live_chain(self._trajectory, *placement)
             maps.hold_map(self._trajectory, self._mode == maps.LOCALIZATION)
+            # A solve in flight would write back poses as they were before: drop its result.
+            self._generation += 1
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
             return self._graph.num_poses
@@ -807,6 +809,7 @@ class Backend:
             self._mode = mode
             frozen = self._trajectory.freeze_chain() if mode == maps.LOCALIZATION else 0
             maps.hold_map(self._trajectory, mode == maps.LOCALIZATION)
+            self._generation += 1  # a solve in flight had them free: it must not move the map
             self._touch_structure()
             held = "fixed" if mode == maps.LOCALIZATION else "free"
             return (

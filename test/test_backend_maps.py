@@ -1,5 +1,7 @@
 """Back end maps: load replace/append with an initial pose, localization window, save/load."""
 
+import threading
+
 import numpy as np
 import pytest
 from test_backend import graph_state, loop_backend, make, square_odometry, stamp
@@ -8,6 +10,7 @@ from posegraph_ros import backend_maps, marginals, se2
 from posegraph_ros import keyframes as kf
 from posegraph_ros.backend import Backend, PersistenceError
 from posegraph_ros.graph import FactorKind, PoseGraph
+from posegraph_ros.solver import Solver, SolverOptions
 
 RADIUS = 5.0
 STEP = 0.1
@@ -306,3 +309,42 @@ def test_window_prior_keeps_estimate_and_uncertainty_when_closures_stop(tmp_path
     assert kept_w <= 8 < kept_all
     np.testing.assert_allclose(pose_w, pose_all, atol=1e-5)
     np.testing.assert_allclose(cov_w, cov_all, rtol=1e-3, atol=1e-9)
+
+
+class HeldSolver:
+    """The real solver, held at the start of each solve until the test lets it go."""
+
+    def __init__(self) -> None:
+        self.inner = Solver(SolverOptions())
+        self.started, self.go = threading.Event(), threading.Event()
+
+    def solve(self, graph, initial_xyt=None):
+        self.started.set()
+        assert self.go.wait(10.0)
+        return self.inner.solve(graph, initial_xyt)
+
+    def pose_marginal(self, index, relinearize=False):
+        return self.inner.pose_marginal(index, relinearize)
+
+
+def test_a_solve_in_flight_does_not_move_the_map_frozen_meanwhile(tmp_path):
+    # Mapping with a closure to solve; localization starts while the solve runs: the
+    # solve's result (poses free when it started) must not be written over the frozen map.
+    solver = HeldSolver()
+    b = Backend(make().config, solver=solver)
+    for k, pose in enumerate(square_odometry(80)):
+        b.add_odometry(stamp(k), pose)
+    assert b.add_loop_closure(stamp(0), stamp(78.5), np.zeros(3)).accepted
+    before = b.graph_snapshot().poses_xyt.copy()
+    worker = threading.Thread(target=b.optimize)
+    worker.start()
+    assert solver.started.wait(10.0)
+    b.set_mode("localization")
+    solver.go.set()
+    worker.join(10.0)
+    g = b.graph_snapshot()
+    np.testing.assert_array_equal(g.poses_xyt[g.fixed], before[g.fixed])
+    assert g.fixed.sum() == b.num_poses - 1
+    # The next solve runs with the map fixed.
+    assert b.optimize() is not None
+    np.testing.assert_array_equal(b.graph_snapshot().poses_xyt[g.fixed], before[g.fixed])
