@@ -705,10 +705,13 @@ class Backend:
     ) -> int:
         """Load a save: replace the state by it, or append it as a map.
 
-        ``replace`` without an initial pose resumes the save (its chain, odometry
-        and queue; later odometry continues the chain). ``replace`` with one
-        drops the current state and takes the save as a map: the next odometry
-        message becomes the first keyframe, placed at ``initial_pose``.
+        ``replace`` before any odometry and without an initial pose resumes the
+        save (its chain, odometry and queue; later odometry continues the
+        chain), as ``load_path`` does. Otherwise it drops the current state and
+        takes the save as a map, with the robot's newest odometry message made
+        the first keyframe at ``initial_pose`` (without one: where the current
+        estimate puts it, so map->odom is kept); before any odometry, the next
+        message becomes that keyframe.
         ``append`` adds the save's poses and factors as a map next to the
         current graph (its queue, odometry and counters are not taken). Without
         an initial pose the two share the map frame as they are (each keeps its
@@ -743,7 +746,11 @@ class Backend:
                 f"{type(exc).__name__}: {exc}"
             ) from exc
         with self._lock:
+            live = self._trajectory.latest_odometry()
             if mode == maps.LOAD_REPLACE:
+                if placement is None and live is not None:
+                    # A robot is running: it stays where the current estimate puts it.
+                    placement = self._current_placement()
                 self._reset_locked()
                 self._resets -= 1  # a load is not a reset
             if mode == maps.LOAD_REPLACE and placement is None:
@@ -756,12 +763,28 @@ class Backend:
                 self._trajectory.append_map(graph, restored["odom_xyt"], restored["travel"])
                 if placement is not None:
                     maps.place_live_chain(self._trajectory, *placement)
+                if mode == maps.LOAD_REPLACE and live is not None:
+                    # The newest message again: the first keyframe, at the placement, now.
+                    self._trajectory.ingest(live[0], live[1], None)
             maps.hold_map(self._trajectory, self._mode == maps.LOCALIZATION)
             # A solve in flight would write back poses as they were before: drop its result.
             self._generation += 1
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
             return self._graph.num_poses
+
+    def _current_placement(self) -> tuple[FloatArray, FloatArray]:
+        """``(pose, cov)`` of the newest odometry in the current estimate (under the lock)."""
+        _, pose, cov = self._trajectory.latest_pose()
+        cov, why, _ = kf.check_covariance(cov, self._config.min_covariance_eigenvalue)
+        return pose, (cov if not why and cov is not None else self._default_prior_cov())
+
+    def _default_prior_cov(self) -> FloatArray:
+        """``(3, 3)`` the ``prior_sigma_*`` covariance (a prior stated without one)."""
+        cfg = self._config
+        return kf.sigmas_covariance(
+            cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
+        )
 
     def _check_load_request(
         self, mode: str, initial_pose: Any, initial_cov: Any
@@ -777,12 +800,7 @@ class Backend:
         cov, why, _ = kf.check_covariance(initial_cov, self._config.min_covariance_eigenvalue)
         if why:
             raise ValueError(f"initial pose covariance is unusable ({why})")
-        if cov is None:
-            cfg = self._config
-            cov = kf.sigmas_covariance(
-                cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
-            )
-        return pose, cov
+        return pose, (self._default_prior_cov() if cov is None else cov)
 
     # ========================================================= localization
     @property

@@ -349,6 +349,12 @@ class Trajectory:
         """``(stamps_ns (K,), poses_xyt (K, 3))``: keyframes plus the latest pose, map frame."""
         return outputs.path(self.chain, self.graph.poses_xyt, self.latest_pose())
 
+    def latest_odometry(self) -> tuple[int, FloatArray] | None:
+        """``(stamp_ns, odom_xyt (3,))`` of the newest accepted odometry, None before any."""
+        if self.latest_stamp_ns is None:
+            return None
+        return self.latest_stamp_ns, self._latest_odom_xyt.copy()
+
     def latest_pose(self) -> tuple[int, FloatArray, FloatArray] | None:
         """``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` of the newest odometry, None when empty."""
         if not len(self.chain):

@@ -348,3 +348,26 @@ def test_a_solve_in_flight_does_not_move_the_map_frozen_meanwhile(tmp_path):
     # The next solve runs with the map fixed.
     assert b.optimize() is not None
     np.testing.assert_array_equal(b.graph_snapshot().poses_xyt[g.fixed], before[g.fixed])
+
+
+@pytest.mark.parametrize("with_pose", [False, True])
+def test_replace_while_odometry_runs_keeps_the_robot_moving_on(tmp_path, with_pose):
+    # A runtime replace does not resume the file's odometry: the newest live message
+    # becomes the first keyframe, at the initial pose or where the estimate had it.
+    path, _, _ = mapped(tmp_path)
+    b, odom = loop_backend()
+    b.optimize()
+    latest_stamp, before, _ = b.latest_pose()
+    initial = np.array([1.0, -2.0, 0.4]) if with_pose else None
+    n = b.load(path, mode="replace", initial_pose=initial)
+    n_map = b.diagnostics()["map_poses"]
+    assert n == n_map + 1 and b.diagnostics()["keyframes"] == 1
+    stamp_now, pose, _ = b.latest_pose()
+    assert stamp_now == latest_stamp
+    np.testing.assert_allclose(pose, before if initial is None else initial, atol=1e-12)
+    # Odometry goes on from the live message, in the live odom frame.
+    step = se2.compose(odom[-1], [0.3, 0.0, 0.0])
+    assert b.add_odometry(stamp(80), step).accepted
+    np.testing.assert_allclose(b.latest_pose()[1], se2.compose(pose, [0.3, 0.0, 0.0]), atol=1e-12)
+    b.optimize()
+    np.testing.assert_allclose(b.latest_pose()[1], se2.compose(pose, [0.3, 0.0, 0.0]), atol=1e-6)

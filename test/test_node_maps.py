@@ -93,7 +93,9 @@ def test_save_as_load_append_with_initial_pose_and_localize(env, tmp_path) -> No
     np.testing.assert_array_equal(before.poses_xyt, after.poses_xyt)
     assert after.num_factors == before.num_factors
 
-    # Session 2 in the same node: replace by the map, robot placed at an initial pose.
+    # Session 2 in the same node, restarted (no odometry yet): replace by the map, the
+    # robot placed at an initial pose.
+    mapper.backend.reset()
     initial = np.array([2.0, 0.5, 0.3])
     loaded = clients.load_graph(
         str(target), LoadGraph.Request.MODE_REPLACE, initial, np.diag([0.01, 0.01, 0.001])
