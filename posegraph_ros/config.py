@@ -2,7 +2,7 @@
 
 :class:`BackendConfig` holds what the back end reads (frames, checks,
 keyframes, covariances, solving, persistence); :class:`NodeConfig` what only
-the node reads (topics, QoS, ``publish_tf``, the thread switch interval);
+the node reads (topics, QoS, /tf timing, ``autostart``, the thread switch interval);
 :class:`Config` is both, the flat set of ROS parameters. Each field carries
 its ROS parameter metadata (description, numeric range or string choices,
 read-only flag) so the node can declare parameters with
@@ -162,7 +162,7 @@ class _Parameters:
 
 @dataclass(frozen=True)
 class NodeConfig(_Parameters):
-    """The node's own parameters: its topics, QoS, /tf and the process (not the back end's)."""
+    """The node's own parameters: topics, QoS, /tf, lifecycle, the process (not the back end's)."""
 
     # ------------------------------------------------------------ topics, QoS
     odom_topic: str = _param("odom", "odometry input topic (nav_msgs/Odometry)", read_only=True)
@@ -197,6 +197,29 @@ class NodeConfig(_Parameters):
         read_only=True,
     )
     publish_tf: bool = _param(True, "publish map->odom on /tf when tf2_msgs is available")
+    transform_publish_period: float = _param(
+        0.05,
+        "period of the map->odom timer on /tf, on the node clock (s); 0 = /tf only after "
+        "updates, stamped with the newest odometry",
+        min=0.0,
+        max=10.0,
+        read_only=True,
+    )
+    transform_timeout: float = _param(
+        0.1,
+        "the map->odom timer stamps each transform this far after now (future-dated, so "
+        "lookups at fresh sensor stamps do not extrapolate) (s)",
+        min=0.0,
+        max=10.0,
+    )
+
+    # ---------------------------------------------------------------- lifecycle
+    autostart: bool = _param(
+        True,
+        "configure and activate at start-up; false = stay unconfigured until ~/change_state "
+        "(a launch file or lifecycle manager drives the transitions)",
+        read_only=True,
+    )
 
     # ------------------------------------------------------------------ process
     gil_switch_interval_sec: float = _param(

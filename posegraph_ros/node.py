@@ -4,6 +4,14 @@ Subscriptions feed the back end and tell the :class:`~posegraph_ros.session.Sess
 timers and services call the session, which decides when to solve and what to
 publish (the same driver as offline replay) through ``node_outputs``.
 
+Lifecycle (a managed node, ``rclpy.lifecycle``): parameters are declared at
+construction; *configure* reads them and builds the back end and the session
+(``load_path`` is loaded here); *activate* creates the publishers,
+subscriptions, timers and the services that act; *deactivate* destroys those
+again (after the callbacks still running have finished), *cleanup* drops the
+back end and the session, *shutdown* does both. ``autostart`` (default true)
+configures and activates at construction, so a plain start works as before.
+
 Threading: subscriptions and the cheap services share one mutually exclusive
 callback group (so odometry is applied in arrival order); the optimize timer,
 the ``~/optimize`` service and the immediate-solve trigger share another. Under
@@ -15,6 +23,7 @@ are applied after it.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -26,13 +35,18 @@ from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import InvalidHandle, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.guard_condition import GuardCondition
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
-from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.service import Service
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 from std_srvs.srv import SetBool, Trigger
 
 from posegraph_ros import ingest
@@ -47,15 +61,25 @@ from posegraph_ros.node_params import (
     declare_config_parameters,
     set_parameters_result,
 )
-from posegraph_ros.session import LIVE_PUBLISH_PERIOD_SEC, Session
+from posegraph_ros.session import LIVE_PUBLISH_PERIOD_SEC, NullOutputs, Session
 
 # Odometry messages taken per callback after the dispatched one; bounded so the
 # closures and services of the same callback group are not held up long.
 ODOM_DRAIN_MAX = 1000
 # Executor threads: ingestion, solving, and the default group (clock, parameters).
 EXECUTOR_THREADS = 3
-# At exit, a solve still running gets this long to finish before the node goes.
+# Wait-set builds in a row that may meet an entity destroyed meanwhile (see NodeExecutor);
+# each retry follows a destruction, so more than a few in a row would be a different fault.
+WAIT_SET_RETRIES = 100
+# At exit or deactivation, a solve still running gets this long to finish before
+# the publishers go.
 SHUTDOWN_WAIT_SEC = 30.0
+SUCCESS = TransitionCallbackReturn.SUCCESS
+FAILURE = TransitionCallbackReturn.FAILURE
+
+
+class LifecycleError(RuntimeError):
+    """An ``autostart`` transition failed (the log has the reason)."""
 
 
 def take_pending(subscription: Any) -> Any | None:
@@ -72,7 +96,7 @@ def take_pending(subscription: Any) -> Any | None:
     return None if taken is None else taken[0]
 
 
-class PoseGraphNode(Node):
+class PoseGraphNode(LifecycleNode):
     """Online pose-graph back end: odometry and loop closures in, Path and map->odom out."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -80,6 +104,7 @@ class PoseGraphNode(Node):
 
         Raises:
             ParameterException: a start-up parameter value is invalid.
+            LifecycleError: ``autostart`` could not configure or activate the node.
         """
         super().__init__(NODE_NAME, **kwargs)
         self._config = Config()
@@ -88,45 +113,170 @@ class PoseGraphNode(Node):
         declare_config_parameters(self)
         self._config = config_from_node(self)
         self.add_post_set_parameters_callback(self._on_parameters_set)
-        self._apply_switch_interval()
-
-        # The back end gets its part of the parameters; topics, QoS, /tf and the
-        # switch interval are the node's.
-        self._backend = Backend(self._config.backend_part(), logger=self.get_logger())
         self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
-
         self._ingest_group = MutuallyExclusiveCallbackGroup()
         self._solve_group = MutuallyExclusiveCallbackGroup()
-        self._outputs = NodeOutputs(self, self._config)
-        # The throttle runs on the steady clock so it also holds in fast replays.
-        self._session = Session(
-            self._backend,
-            self._outputs,
-            steady_clock=time.monotonic_ns,
-            request_solve=self._request_solve,
-            diagnostics=self.diagnostics,
-        )
-        self._create_subscriptions()
-        self._create_services()
-        self._timer = self._create_optimize_timer()
-        # Trailing edge of the live-publish throttle, on the steady clock so it
-        # also runs while a simulated clock stands still.
-        self._live_timer = self.create_timer(
-            LIVE_PUBLISH_PERIOD_SEC,
-            self._guarded("live_timer", self._on_live_timer),
-            callback_group=self._ingest_group,
-            clock=Clock(clock_type=ClockType.STEADY_TIME),
-        )
-        self._solve_request = self.create_guard_condition(
-            self._guarded("solve_request", self._on_solve_request), callback_group=self._solve_group
-        )
-        # Any backwards jump is reported; the back end applies its threshold.
-        self._jump_handle = self.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1)),
-            post_callback=self._on_clock_jump,
-        )
-        if self._backend.resume_from_load_path():
-            self._session.publish_all(self._now_ns())
+        # The /tf timer is not held up by an odometry burst or a solve.
+        self._tf_group = MutuallyExclusiveCallbackGroup()
+
+        # Configured state (configure .. cleanup).
+        self._backend: Backend | None = None
+        self._session: Session | None = None
+        # Active state (activate .. deactivate): what activation created, destroyed again
+        # on deactivation, whatever ``_create_*`` added.
+        self._outputs: NodeOutputs | None = None
+        self._active_entities: list[Any] = []
+        self._timer: Timer | None = None
+        self._tf_timer: Timer | None = None
+        self._solve_request: GuardCondition | None = None
+        self._jump_handle: Any = None
+        # Callbacks run only while active; deactivation waits for the running ones.
+        self._active = False
+        self._running = 0
+        self._running_changed = threading.Condition()
+
+        if self._config.autostart:
+            for name, transition in (
+                ("configure", self.trigger_configure),
+                ("activate", self.trigger_activate),
+            ):
+                if transition() != SUCCESS:
+                    raise LifecycleError(f"autostart: {name} failed (see the log)")
+
+    # ============================================================ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Parameters and state: the back end (resumed from ``load_path``) and its session."""
+        try:
+            self._config = config_from_node(self)
+            self._apply_switch_interval()
+            # The back end gets its part of the parameters; topics, QoS, /tf and the
+            # switch interval are the node's.
+            backend = Backend(self._config.backend_part(), logger=self.get_logger())
+            # The throttle runs on the steady clock so it also holds in fast replays.
+            # Outputs go nowhere until activation gives the session the publishers.
+            self._session = Session(
+                backend,
+                NullOutputs(),
+                steady_clock=time.monotonic_ns,
+                request_solve=self._request_solve,
+                diagnostics=self.diagnostics,
+            )
+            self._backend = backend
+            backend.resume_from_load_path()
+        except Exception:  # a transition must answer, not raise (rclpy would hide it)
+            self.get_logger().error(f"configure failed:\n{traceback.format_exc()}")
+            self._release_state()
+            return FAILURE
+        return SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Publishers, subscriptions, timers, the services that act; a loaded graph goes out."""
+        try:
+            with self._running_changed:
+                self._active = True
+            before = self._entities()
+            self._outputs = NodeOutputs(self, self._config)
+            self._create_subscriptions()
+            self._create_services()
+            self._create_timers()
+            self._active_entities = [e for e in self._entities() if e not in before]
+            # Any backwards jump is reported; the back end applies its threshold.
+            self._jump_handle = self.get_clock().create_jump_callback(
+                JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1)),
+                post_callback=self._guarded("clock_jump", self._on_clock_jump),
+            )
+            self.session.outputs = self._outputs
+            if self.backend.num_poses > 0:  # loaded at configure, or kept while inactive
+                self.session.publish_all(self._now_ns())
+        except Exception:  # as on_configure
+            self.get_logger().error(f"activate failed:\n{traceback.format_exc()}")
+            self._release_active()
+            return FAILURE
+        return SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what activation created; the graph stays (a reactivation goes on with it)."""
+        self._release_active()
+        return SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Drop the back end and the session (a new configure starts afresh)."""
+        self._release_state()
+        return SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything, from whichever state."""
+        self._release_active()
+        self._release_state()
+        return SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """A transition raised: release everything and go back to unconfigured."""
+        self._release_active()
+        self._release_state()
+        return SUCCESS
+
+    @property
+    def lifecycle_state(self) -> str:
+        """Label of the current lifecycle state (``unconfigured``, ``inactive``, ``active``...)."""
+        return self._state_machine.current_state[1]
+
+    def _entities(self) -> list[Any]:
+        """Every publisher, subscription, service, timer and guard condition of the node."""
+        return [
+            *self.publishers,
+            *self.subscriptions,
+            *self.services,
+            *self.timers,
+            *self.guards,
+        ]
+
+    def _release_active(self) -> None:
+        """Undo activation: nothing new runs, running callbacks finish, then the entities go."""
+        with self._running_changed:
+            self._active = False
+            # Callbacks already running finish first: they may still publish. Under a
+            # single-threaded executor none runs while this transition does.
+            if not self._running_changed.wait_for(
+                lambda: self._running == 0, timeout=SHUTDOWN_WAIT_SEC
+            ):
+                self.get_logger().error(
+                    f"deactivating with {self._running} callback(s) still running after "
+                    f"{SHUTDOWN_WAIT_SEC:g} s"
+                )
+        if self._jump_handle is not None:
+            self._jump_handle.unregister()
+            self._jump_handle = None
+        for entity in self._active_entities:
+            self._destroy_entity(entity)
+        self._active_entities = []
+        self._timer = self._tf_timer = self._solve_request = None
+        if self._session is not None:
+            self._session.outputs = NullOutputs()
+        self._outputs = None
+
+    def _release_state(self) -> None:
+        """Undo configuration: the back end and the session go."""
+        self._session = None
+        self._backend = None
+
+    def destroy_node(self) -> None:
+        """Release the active entities and the state (as shutdown does), then the node."""
+        self._release_active()
+        self._release_state()
+        super().destroy_node()
+
+    def _destroy_entity(self, entity: Any) -> None:
+        if isinstance(entity, Publisher):
+            self.destroy_publisher(entity)
+        elif isinstance(entity, Subscription):
+            self.destroy_subscription(entity)
+        elif isinstance(entity, Service):
+            self.destroy_service(entity)
+        elif isinstance(entity, Timer):
+            self.destroy_timer(entity)
+        elif isinstance(entity, GuardCondition):
+            self.destroy_guard_condition(entity)
 
     # ============================================================== set-up
     def _create_subscriptions(self) -> None:
@@ -145,22 +295,27 @@ class PoseGraphNode(Node):
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
             raw=True,  # decoded by msg_adapters.read_odometry_cdr, 5x cheaper
         )
-        stamped_qos = QoSProfile(
-            depth=cfg.loop_closure_qos_depth, reliability=ReliabilityPolicy.RELIABLE
-        )
         self.create_subscription(
             Odometry,
             cfg.loop_closure_topic,
             self._guarded("loop_closure", self._on_loop_closure),
-            stamped_qos,
+            self._stamped_qos(),
             callback_group=self._ingest_group,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
         )
         self.create_subscription(
             PoseWithCovarianceStamped,
             cfg.pose_prior_topic,
             self._guarded("pose_prior", self._on_pose_prior),
-            stamped_qos,
+            self._stamped_qos(),
             callback_group=self._ingest_group,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        )
+
+    def _stamped_qos(self) -> QoSProfile:
+        """QoS of the closure and prior subscriptions (a new profile each: overrides edit it)."""
+        return QoSProfile(
+            depth=self._config.loop_closure_qos_depth, reliability=ReliabilityPolicy.RELIABLE
         )
 
     def _create_services(self) -> None:
@@ -204,7 +359,28 @@ class PoseGraphNode(Node):
                 callback_group=self._ingest_group,
             )
 
-    def _create_optimize_timer(self) -> Any:
+    def _create_timers(self) -> None:
+        self._timer = self._create_optimize_timer()
+        # Trailing edge of the live-publish throttle, on the steady clock so it
+        # also runs while a simulated clock stands still.
+        self.create_timer(
+            LIVE_PUBLISH_PERIOD_SEC,
+            self._guarded("live_timer", self._on_live_timer),
+            callback_group=self._ingest_group,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
+        # map->odom on /tf on the node clock (simulated time when use_sim_time).
+        if self._config.transform_publish_period > 0.0 and self._outputs.tf is not None:
+            self._tf_timer = self.create_timer(
+                self._config.transform_publish_period,
+                self._guarded("tf_timer", self._on_tf_timer),
+                callback_group=self._tf_group,
+            )
+        self._solve_request = self.create_guard_condition(
+            self._guarded("solve_request", self._on_solve_request), callback_group=self._solve_group
+        )
+
+    def _create_optimize_timer(self) -> Timer:
         return self.create_timer(
             self._config.optimize_period_sec,
             self._guarded("optimize_timer", self._on_optimize_timer),
@@ -213,7 +389,13 @@ class PoseGraphNode(Node):
 
     @property
     def backend(self) -> Backend:
-        """The back end this node drives (tests and tools inspect it)."""
+        """The back end this node drives (tests and tools inspect it).
+
+        Raises:
+            RuntimeError: the node is not configured.
+        """
+        if self._backend is None:
+            raise RuntimeError(f"{NODE_NAME} is {self.lifecycle_state}: no back end")
         return self._backend
 
     @property
@@ -223,20 +405,28 @@ class PoseGraphNode(Node):
 
     @property
     def session(self) -> Session:
-        """The driver of the back end (schedule, clock policy, publishing)."""
+        """The driver of the back end (schedule, clock policy, publishing).
+
+        Raises:
+            RuntimeError: the node is not configured.
+        """
+        if self._session is None:
+            raise RuntimeError(f"{NODE_NAME} is {self.lifecycle_state}: no session")
         return self._session
 
     @property
     def paused(self) -> bool:
         """True while automatic optimization is paused (``~/pause``)."""
-        return self._session.paused
+        return self.session.paused
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
     def _request_solve(self) -> None:
         """Run the session's immediate solve in the solve group (not in the ingesting callback)."""
-        self._solve_request.trigger()
+        request = self._solve_request
+        if request is not None:  # None: deactivated, automatic solves stop
+            request.trigger()
 
     # ======================================================= callback guard
     def _guarded(self, name: str, callback: Callable[..., Any]) -> Callable[..., Any]:
@@ -246,15 +436,20 @@ class PoseGraphNode(Node):
         the node. A bug met by one message or one solve must not stop the
         ingestion of the next: it is logged with its traceback (throttled per
         callback), counted in ``callback_errors`` on ``/diagnostics``, and the
-        node goes on.
+        node goes on. Outside the active state the callback is skipped (one the
+        executor had already picked up when deactivation began).
         """
 
         def run(*args: Any) -> Any:
+            if not self._enter_callback():
+                return None
             try:
                 return callback(*args)
             except Exception:  # see the docstring: nothing may stop the node
                 self._note_callback_error(name)
                 return None
+            finally:
+                self._leave_callback()
 
         return run
 
@@ -262,6 +457,11 @@ class PoseGraphNode(Node):
         """As :meth:`_guarded` for a service: the caller gets ``success=False`` and the error."""
 
         def run(request: Any, response: Any) -> Any:
+            if not self._enter_callback():
+                response.success = False
+                if hasattr(response, "message"):
+                    response.message = f"{name}: {NODE_NAME} is not active"
+                return response
             try:
                 return callback(request, response)
             except Exception as exc:  # as _guarded
@@ -270,8 +470,23 @@ class PoseGraphNode(Node):
                 if hasattr(response, "message"):
                     response.message = f"{name} failed: {exc!r}"
                 return response
+            finally:
+                self._leave_callback()
 
         return run
+
+    def _enter_callback(self) -> bool:
+        """Count a callback as running; False (not counted) when the node is not active."""
+        with self._running_changed:
+            if not self._active:
+                return False
+            self._running += 1
+            return True
+
+    def _leave_callback(self) -> None:
+        with self._running_changed:
+            self._running -= 1
+            self._running_changed.notify_all()
 
     def _note_callback_error(self, name: str) -> None:
         self._callback_errors[name] = self._callback_errors.get(name, 0) + 1
@@ -288,7 +503,7 @@ class PoseGraphNode(Node):
         return set_parameters_result(reason)
 
     def _on_parameters_set(self, params: list[Parameter]) -> None:
-        """Apply accepted runtime changes to the back end and the timer."""
+        """Apply accepted runtime changes to the back end and the timer (when there are)."""
         if not hasattr(self, "_backend"):
             return  # still declaring in __init__
         old_period = self._config.optimize_period_sec
@@ -297,10 +512,15 @@ class PoseGraphNode(Node):
         except ConfigError as exc:  # cannot happen after validation; keep running
             self.get_logger().error(f"parameter update ignored: {exc}")
             return
-        self._backend.update_config(self._config.backend_part())
-        if self._config.optimize_period_sec != old_period:
-            self.destroy_timer(self._timer)
+        if self._backend is not None:
+            self._backend.update_config(self._config.backend_part())
+        if self._timer is not None and self._config.optimize_period_sec != old_period:
+            old_timer = self._timer
             self._timer = self._create_optimize_timer()
+            self._active_entities = [
+                self._timer if e is old_timer else e for e in self._active_entities
+            ]
+            self.destroy_timer(old_timer)
 
     # =============================================================== inputs
     def _on_odometry(self, msg: bytes) -> None:
@@ -311,41 +531,48 @@ class PoseGraphNode(Node):
         the same callback, is what lets a burst go in at thousands per second.
         """
         # Every check (and the count and log of what it drops) is the back end's.
-        backend = self._backend
+        backend = self.backend
         ingest.add_odometry_cdr(backend, msg)
         for _ in range(ODOM_DRAIN_MAX):
             pending = take_pending(self._odom_subscription)
             if pending is None:
                 break
             ingest.add_odometry_cdr(backend, pending)
-        self._session.after_input(self._now_ns(), odometry=True)
+        self.session.after_input(self._now_ns(), odometry=True)
 
     def _on_loop_closure(self, msg: Odometry) -> None:
-        status = ingest.add_loop_closure_msg(self._backend, msg)
+        status = ingest.add_loop_closure_msg(self.backend, msg)
         now_ns = self._now_ns()
         if not status.decoded:
             self._outputs.echo_rejected(msg, now_ns)  # no stamps to rebuild it from: as received
-        self._session.after_input(now_ns, odometry=False)
+        self.session.after_input(now_ns, odometry=False)
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
-        ingest.add_pose_prior_msg(self._backend, msg)
-        self._session.after_input(self._now_ns(), odometry=False)
+        ingest.add_pose_prior_msg(self.backend, msg)
+        self.session.after_input(self._now_ns(), odometry=False)
 
     def _on_live_timer(self) -> None:
         """Publish what the throttle held back (the last messages of a burst)."""
-        self._session.flush(self._now_ns())
+        self.session.flush(self._now_ns())
+
+    def _on_tf_timer(self) -> None:
+        """map->odom on /tf stamped now + ``transform_timeout`` (node clock)."""
+        now_ns = self._now_ns()
+        if now_ns <= 0:  # simulated time before the first /clock
+            return
+        self._outputs.publish_tf_at(now_ns + round(self._config.transform_timeout * 1e9))
 
     # ========================================================= optimization
     def _on_optimize_timer(self) -> None:
-        self._session.on_timer(self._now_ns())
+        self.session.on_timer(self._now_ns())
 
     def _on_solve_request(self) -> None:
-        self._session.on_solve_request(self._now_ns())
+        self.session.on_solve_request(self._now_ns())
 
     def _on_clock_jump(self, jump: TimeJump) -> None:
         """A backwards jump of the node clock (a looping bag): let the back end reset."""
         now_ns = self._now_ns()
-        self._session.on_clock_jump(now_ns - jump.delta.nanoseconds, now_ns)
+        self.session.on_clock_jump(now_ns - jump.delta.nanoseconds, now_ns)
 
     def _apply_switch_interval(self) -> None:
         """Set Python's thread switch interval (``gil_switch_interval_sec``; 0: leave it).
@@ -367,14 +594,14 @@ class PoseGraphNode(Node):
 
     def diagnostics(self) -> dict[str, Any]:
         """Back-end diagnostics (every input check and its counters are there) plus node state."""
-        values = self._backend.diagnostics()
+        values = self.backend.diagnostics()
         values["paused"] = self.paused
         values["callback_errors"] = dict(self._callback_errors)
         return values
 
     # ============================================================= services
     def _on_optimize_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
-        result = self._session.solve("service", self._now_ns())
+        result = self.session.solve("service", self._now_ns())
         response.success = True
         if result is None:
             response.message = "nothing new to optimize"
@@ -387,14 +614,14 @@ class PoseGraphNode(Node):
         return response
 
     def _on_reset_service(self, request: Trigger.Request, response: Trigger.Response) -> Any:
-        self._session.reset(self._now_ns())
+        self.session.reset(self._now_ns())
         self.get_logger().info("graph reset on request")
         response.success, response.message = True, "graph reset"
         return response
 
     def _on_pause_service(self, request: SetBool.Request, response: SetBool.Response) -> Any:
-        self._session.paused = bool(request.data)
-        state = "paused" if self._session.paused else "resumed"
+        self.session.paused = bool(request.data)
+        state = "paused" if self.session.paused else "resumed"
         self.get_logger().info(f"automatic optimization {state}")
         response.success, response.message = True, f"optimization {state}"
         return response
@@ -405,16 +632,39 @@ class PoseGraphNode(Node):
             response.success, response.message = False, "save_path is empty"
             return response
         try:
-            self._backend.save(path)
+            self.backend.save(path)
         except (OSError, ValueError) as exc:
             response.success, response.message = False, f"saving to {path} failed: {exc}"
             self.get_logger().error(response.message)
             return response
         response.success, response.message = (
             True,
-            f"saved {self._backend.num_poses} poses to {path}",
+            f"saved {self.backend.num_poses} poses to {path}",
         )
         return response
+
+
+class NodeExecutor(MultiThreadedExecutor):
+    """A ``MultiThreadedExecutor`` that survives entities destroyed while it builds a wait set.
+
+    Deactivation and cleanup destroy publishers and subscriptions in a
+    transition callback, on one executor thread, while the spinning thread may
+    be collecting the node's entities. Jazzy's rclpy then raises
+    ``InvalidHandle`` for the event handler of an entity destroyed in between
+    (ros2/rclpy#1284: an invalid waitable is skipped but still added) and
+    ``spin()`` ends. The entity is already gone from the node's lists, so
+    building the wait set again is all it takes.
+    """
+
+    def wait_for_ready_callbacks(self, *args: Any, **kwargs: Any) -> Any:
+        """As the base class; a wait set that met a destroyed entity is built again."""
+        for _ in range(WAIT_SET_RETRIES):
+            try:
+                return super().wait_for_ready_callbacks(*args, **kwargs)
+            except InvalidHandle:
+                # The failed generator is closed; the next call starts a new one.
+                continue
+        return super().wait_for_ready_callbacks(*args, **kwargs)
 
 
 def wait_for_callbacks(executor: MultiThreadedExecutor, timeout_sec: float) -> bool:
@@ -441,17 +691,20 @@ def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT or external shutdown; 0 on a clean exit, 1 on bad parameters."""
     rclpy.init(args=args)
     node: PoseGraphNode | None = None
-    executor: MultiThreadedExecutor | None = None
+    executor: NodeExecutor | None = None
     exit_code = 0
     try:
         node = PoseGraphNode()
-        executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        executor = NodeExecutor(num_threads=EXECUTOR_THREADS)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, ConfigError) as exc:
         get_logger(NODE_NAME).fatal(f"invalid parameters: {exc}")
+        exit_code = 1
+    except LifecycleError as exc:
+        get_logger(NODE_NAME).fatal(str(exc))
         exit_code = 1
     finally:
         if executor is not None:

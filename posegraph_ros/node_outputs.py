@@ -62,6 +62,11 @@ class NodeOutputs:
         self.rejected = node.create_publisher(Odometry, "~/loop_closures/rejected", ECHO_QOS)
         self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self._path_version = -1
+        # /tf on the node's timer (``publish_tf_at``) or, with period 0, after each update.
+        self._tf_on_timer = config.transform_publish_period > 0.0
+        # map->odom (x, y, yaw) of the last estimate published; None before the first pose
+        # and after a reset. Replaced whole (one reference), so the timer thread reads it safely.
+        self.latest_map_to_odom: FloatArray | None = None
         self.tf = None
         if config.publish_tf and tf2_msgs_available():
             self.tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
@@ -73,10 +78,12 @@ class NodeOutputs:
 
     # ------------------------------------------------------------ estimate
     def publish_estimate(self, estimate: Estimate, now_ns: int) -> None:
-        """Path, latest pose and map->odom (Path and /tf stamped with the newest odometry).
+        """Path, latest pose and map->odom (stamped with the newest odometry).
 
         The Path is skipped while nobody subscribes (it is the big one);
         ``path_pending`` then tells the session to send it once someone does.
+        /tf gets the transform here only when ``transform_publish_period`` is 0;
+        else the node's timer sends it (``publish_tf_at``).
         """
         cfg = self._config
         if self.path.get_subscription_count() > 0:
@@ -85,7 +92,9 @@ class NodeOutputs:
             )
             self._path_version = estimate.version
         if estimate.latest is None:
+            self.latest_map_to_odom = None
             return
+        self.latest_map_to_odom = np.asarray(estimate.map_to_odom_xyt, dtype=np.float64)
         stamp_ns, pose_xyt, cov_xyt = estimate.latest
         self.pose.publish(
             ma.build_pose_with_covariance(
@@ -96,8 +105,24 @@ class NodeOutputs:
             TransformStamped, stamp_ns, cfg.map_frame, cfg.odom_frame, estimate.map_to_odom_xyt
         )
         self.map_to_odom.publish(transform)
-        if self.tf is not None:
+        if self.tf is not None and not self._tf_on_timer:
             self.tf.publish(ma.build_tf_message(TFMessage, [transform]))
+
+    def publish_tf_at(self, stamp_ns: int) -> bool:
+        """map->odom of the last published estimate on /tf, stamped ``stamp_ns`` (the timer).
+
+        Returns:
+            False when nothing went out (no /tf publisher, or no pose yet).
+        """
+        map_to_odom_xyt = self.latest_map_to_odom
+        if self.tf is None or map_to_odom_xyt is None:
+            return False
+        cfg = self._config
+        transform = ma.build_transform(
+            TransformStamped, stamp_ns, cfg.map_frame, cfg.odom_frame, map_to_odom_xyt
+        )
+        self.tf.publish(ma.build_tf_message(TFMessage, [transform]))
+        return True
 
     def path_pending(self, version: int) -> bool:
         """True when the Path of ``version`` was held back and a subscriber now waits."""
@@ -105,6 +130,7 @@ class NodeOutputs:
 
     def publish_empty_path(self, now_ns: int) -> None:
         """An empty Path after a reset, so viewers drop the old trajectory."""
+        self.latest_map_to_odom = None  # the graph is gone: no map->odom until a new pose
         empty = np.zeros(0, np.int64)
         self.path.publish(
             ma.encode_path_cdr(self._config.map_frame, empty, np.zeros((0, 3)), now_ns)

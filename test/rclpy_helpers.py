@@ -27,13 +27,12 @@ import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 import msg_adapters as ma
-from posegraph_ros.node import wait_for_callbacks
+from posegraph_ros.node import NodeExecutor, wait_for_callbacks
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FASTDDS_PROFILE = REPO_ROOT / "tools" / "fastdds_profile.xml"
@@ -148,7 +147,8 @@ class RosEnv:
         self.namespace = f"/t{os.getpid()}_{next(_sequence)}"
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain_id)
-        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        # NodeExecutor: lifecycle transitions destroy entities while it spins.
+        self.executor = NodeExecutor(num_threads=3, context=self.context)
         self.nodes: list[Node] = []
         self._spinner: threading.Thread | None = None
 

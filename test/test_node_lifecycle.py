@@ -1,0 +1,293 @@
+"""PoseGraphNode as a managed node, driven through lifecycle_msgs services (no launch).
+
+Transitions, what each state has (publishers, subscriptions, timers, services),
+that an inactive node neither publishes nor takes inputs, that cleanup
+releases everything and a new configure starts afresh; the /tf timer under
+simulated time; QoS overrides on the closure subscription.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from nav_msgs.msg import Odometry, Path
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry
+from std_srvs.srv import Trigger
+
+import msg_adapters as ma
+from posegraph_ros.node import PoseGraphNode
+from posegraph_ros.node_outputs import tf2_msgs_available
+
+T0_NS = 1_700_000_000_000_000_000
+STEP_NS = 100_000_000
+# Every odometry message a keyframe, so counts of poses are counts of messages.
+KEYFRAME_EACH = {"min_translation_m": 0.0, "min_rotation_rad": 0.0, "covariance_mode": "fixed"}
+# Topics and services the node creates on activation (relative to its namespace).
+OUTPUT_TOPICS = ("path", "pose", "map_to_odom", "graph_markers")
+ACTING_SERVICES = ("optimize", "reset", "pause", "save_graph")
+
+
+@pytest.fixture
+def env():
+    with RosEnv() as ros:
+        yield ros
+
+
+def make_node(env: RosEnv, **params) -> PoseGraphNode:
+    overrides = [Parameter(name, value=value) for name, value in params.items()]
+    node = PoseGraphNode(
+        context=env.context, namespace=env.namespace, parameter_overrides=overrides
+    )
+    return env.add(node)
+
+
+class Manager:
+    """A lifecycle manager's view of the node: ``~/change_state`` and ``~/get_state``."""
+
+    def __init__(self, env: RosEnv, helper) -> None:
+        self.env = env
+        self.change = helper.create_client(ChangeState, "posegraph_node/change_state")
+        self.get = helper.create_client(GetState, "posegraph_node/get_state")
+
+    def state(self) -> str:
+        return self.env.call(self.get, GetState.Request()).current_state.label
+
+    def transition(self, transition_id: int) -> bool:
+        request = ChangeState.Request()
+        request.transition.id = transition_id
+        return self.env.call(self.change, request).success
+
+
+def entity_names(node: PoseGraphNode) -> dict[str, object]:
+    """Names of the node's publishers, subscriptions and services; counts of timers and guards."""
+    return {
+        "publishers": {p.topic_name for p in node.publishers},
+        "subscriptions": {s.topic_name for s in node.subscriptions},
+        "services": {s.srv_name for s in node.services},
+        "timers": len(list(node.timers)),
+        "guards": len(list(node.guards)),
+    }
+
+
+def send(env: RosEnv, publisher, first: int, count: int) -> None:
+    for k in range(first, first + count):
+        publisher.publish(odometry(T0_NS + k * STEP_NS, [0.1 * k, 0.0, 0.0]))
+
+
+def test_transitions_create_and_release_the_node_entities(env) -> None:
+    node = make_node(env, autostart=False, **KEYFRAME_EACH)
+    helper = env.node("manager")
+    manager = Manager(env, helper)
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    baseline = entity_names(node)
+    ns = f"{env.namespace}/posegraph_node"
+    assert manager.state() == "unconfigured"
+    assert f"{env.namespace}/odom" not in baseline["subscriptions"]
+    assert f"{ns}/path" not in baseline["publishers"]
+    assert "~/optimize" not in baseline["services"]
+    with pytest.raises(RuntimeError, match="unconfigured"):
+        _ = node.backend
+
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "inactive"
+    assert node.backend.num_poses == 0  # state exists, nothing to take inputs or publish
+    assert entity_names(node) == baseline
+
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert manager.state() == "active"
+    active = entity_names(node)
+    assert f"{env.namespace}/odom" in active["subscriptions"]
+    assert {f"{env.namespace}/loop_closures", f"{env.namespace}/pose_priors"} <= active[
+        "subscriptions"
+    ]
+    assert {f"{ns}/{t}" for t in OUTPUT_TOPICS} <= active["publishers"]
+    assert {f"~/{s}" for s in ACTING_SERVICES} <= active["services"]
+    # Optimize, live-publish and /tf timers; the immediate-solve guard condition.
+    assert active["timers"] == baseline["timers"] + (3 if tf2_msgs_available() else 2)
+    assert active["guards"] == baseline["guards"] + 1
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 0, 3)
+    assert env.spin_until(lambda: node.backend.num_poses == 3)
+
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.state() == "inactive"
+    assert entity_names(node) == baseline
+    assert node.backend.num_poses == 3  # the graph stays while inactive
+    assert env.spin_until(lambda: odom.get_subscription_count() == 0)
+
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    assert manager.state() == "unconfigured"
+    assert entity_names(node) == baseline
+    with pytest.raises(RuntimeError, match="unconfigured"):
+        _ = node.backend
+
+    # A new configure starts from an empty graph and works as the first did.
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert node.backend.num_poses == 0
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 10, 2)
+    assert env.spin_until(lambda: node.backend.num_poses == 2)
+    assert node.backend.diagnostics()["received"]["odometry"] == 2
+
+    assert manager.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
+    assert manager.state() == "finalized"
+    assert entity_names(node) == baseline
+
+
+def test_an_inactive_node_publishes_nothing_and_takes_no_input(env) -> None:
+    node = make_node(env, **KEYFRAME_EACH)  # autostart: active at once
+    helper = env.node("manager")
+    manager = Manager(env, helper)
+    assert manager.state() == "active"
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    path = Inbox(helper, Path, "posegraph_node/path", LATCHED)
+    optimize = helper.create_client(Trigger, "posegraph_node/optimize")
+    assert env.spin_until(
+        lambda: odom.get_subscription_count() == 1 and path.subscription.get_publisher_count() == 1
+    )
+    send(env, odom, 0, 3)
+    assert env.spin_until(lambda: path.last is not None and len(path.last.poses) == 3)
+    assert env.spin_until(optimize.service_is_ready)
+
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    # No publisher and no subscription left on the graph: nothing can go out or come in.
+    assert env.spin_until(
+        lambda: path.subscription.get_publisher_count() == 0 and odom.get_subscription_count() == 0
+    )
+    assert env.spin_until(lambda: not optimize.service_is_ready())  # the acting services go
+    published = len(path)
+    send(env, odom, 3, 5)  # while inactive: nobody takes these
+
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    # Reactivation re-sends the kept graph on the latched Path before new input.
+    assert env.spin_until(lambda: len(path) > published)
+    assert len(path.last.poses) == 3
+    send(env, odom, 8, 1)
+    assert env.spin_until(lambda: node.backend.num_poses == 4)
+    assert node.backend.diagnostics()["received"]["odometry"] == 4  # 3 + 1: none while inactive
+    assert env.spin_until(lambda: len(path.last.poses) == 4)
+    assert ma.stamp_to_ns(path.last.poses[-1].header.stamp) == T0_NS + 8 * STEP_NS
+
+
+def test_load_path_is_read_at_configure_and_published_at_activate(env, tmp_path) -> None:
+    save = tmp_path / "graph.g2o"
+    first = make_node(env, save_path=str(save), **KEYFRAME_EACH)
+    helper = env.node("writer")
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 0, 4)
+    assert env.spin_until(lambda: first.backend.num_poses == 4)
+    first.backend.save(str(save))
+    first.trigger_shutdown()
+    assert first.lifecycle_state == "finalized"
+
+    node = make_node(env, autostart=False, load_path=str(save))
+    assert node.lifecycle_state == "unconfigured"
+    node.trigger_configure()
+    assert node.lifecycle_state == "inactive" and node.backend.num_poses == 4
+    path = Inbox(helper, Path, "posegraph_node/path", LATCHED)
+    node.trigger_activate()
+    assert env.spin_until(lambda: path.last is not None and len(path.last.poses) == 4)
+
+
+@pytest.mark.skipif(
+    not tf2_msgs_available(), reason="tf2_msgs not generated (make install does it)"
+)
+def test_tf_timer_under_sim_time_is_future_dated_once_per_period(env) -> None:
+    from rosgraph_msgs.msg import Clock
+    from tf2_msgs.msg import TFMessage
+
+    period_ns, timeout_ns = 50_000_000, 100_000_000
+    node = make_node(
+        env,
+        use_sim_time=True,
+        transform_publish_period=period_ns / 1e9,
+        transform_timeout=timeout_ns / 1e9,
+        optimize_period_sec=1000.0,
+        **KEYFRAME_EACH,
+    )
+    helper = env.node("sim")
+    clock = helper.create_publisher(Clock, "/clock", 10)
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    tf = Inbox(helper, TFMessage, "/tf")
+    assert env.spin_until(
+        lambda: clock.get_subscription_count() > 0 and odom.get_subscription_count() > 0
+    )
+
+    def set_clock(ns: int) -> None:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = ma.ns_to_sec_nanosec(ns)
+        clock.publish(msg)
+        assert env.spin_until(lambda: node.get_clock().now().nanoseconds == ns)
+
+    # Mid-period clock values: each step crosses exactly one period boundary.
+    start_ns = 100 * 10**9 + period_ns // 2
+    set_clock(start_ns)
+    send(env, odom, 0, 3)
+    assert env.spin_until(lambda: node.backend.num_poses == 3)
+    assert env.spin_until(lambda: node._outputs.latest_map_to_odom is not None)
+    assert len(tf) == 0  # no /tf from updates: only the timer sends it
+
+    expected = []
+    for k in range(1, 21):  # one simulated second
+        now_ns = start_ns + k * period_ns
+        set_clock(now_ns)
+        expected.append(now_ns + timeout_ns)
+        assert env.spin_until(lambda k=k: len(tf) >= k), f"no transform in period {k}"
+        assert len(tf) == k, f"{len(tf)} transforms after {k} periods"
+    transforms = [t for m in tf.messages for t in m.transforms]
+    assert [ma.stamp_to_ns(t.header.stamp) for t in transforms] == expected
+    assert {(t.header.frame_id, t.child_frame_id) for t in transforms} == {("map", "odom")}
+
+
+def test_transform_publish_period_zero_sends_tf_only_after_updates(env) -> None:
+    node = make_node(env, transform_publish_period=0.0, **KEYFRAME_EACH)
+    assert node._tf_timer is None
+    assert node.lifecycle_state == "active"
+
+
+def test_best_effort_closures_connect_through_a_qos_override(env) -> None:
+    best_effort = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+    helper = env.node("front_end")
+    incompatible: list = []
+    closures = helper.create_publisher(
+        Odometry,
+        "loop_closures",
+        best_effort,
+        event_callbacks=PublisherEventCallbacks(incompatible_qos=incompatible.append),
+    )
+    # Default (reliable) subscription: the best-effort publisher is refused.
+    plain = make_node(env, **KEYFRAME_EACH)
+    assert env.spin_until(lambda: len(incompatible) > 0)
+    assert closures.get_subscription_count() == 0
+    plain.trigger_shutdown()
+    env.nodes.remove(plain)
+    plain.destroy_node()
+
+    key = f"qos_overrides.{env.namespace}/loop_closures.subscription.reliability"
+    node = make_node(env, **{key: "best_effort", **KEYFRAME_EACH})
+    assert node.get_parameter(key).value == "best_effort"
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    assert env.spin_until(
+        lambda: closures.get_subscription_count() == 1 and odom.get_subscription_count() == 1
+    )
+    send(env, odom, 0, 10)
+    assert env.spin_until(lambda: node.backend.num_poses == 10)
+    z = np.array([0.9, 0.0, 0.0])
+    closures.publish(
+        ma.loop_closure_to_msg(
+            Odometry, T0_NS, T0_NS + 9 * STEP_NS, z, np.diag([0.01, 0.01, 0.001])
+        )
+    )
+    assert env.spin_until(lambda: node.backend.diagnostics()["loop_factors"] == 1)
+    # Every subscription carries override parameters (priors and odometry too).
+    for topic in ("odom", "pose_priors"):
+        name = f"qos_overrides.{env.namespace}/{topic}.subscription.reliability"
+        assert node.has_parameter(name), name
