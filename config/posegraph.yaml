@@ -23,6 +23,10 @@ posegraph_node:
     base_frame: "base_link"
     # publish map->odom on /tf when tf2_msgs is available
     publish_tf: true
+    # period of the map->odom timer on /tf, on the node clock (s); 0 = /tf only after updates, stamped with the newest odometry
+    transform_publish_period: 0.05
+    # the map->odom timer stamps each transform this far after now (future-dated, so lookups at fresh sensor stamps do not extrapolate) (s)
+    transform_timeout: 0.1
     # drop a pose whose roll or pitch exceeds this (rad): the robot is not planar
     max_tilt_rad: 0.3
     # a quaternion with | |q| - 1 | up to this is normalized, beyond it dropped
@@ -123,3 +127,5 @@ posegraph_node:
     log_throttle_sec: 5.0
     # the node sets Python's thread switch interval to this at start-up, so odometry callbacks get the interpreter back quickly while a solve runs (s); 0 = leave Python's
     gil_switch_interval_sec: 0.0005
+    # configure and activate at start-up; false = stay unconfigured until ~/change_state (a launch file or lifecycle manager drives the transitions)
+    autostart: true

@@ -248,8 +248,7 @@ def test_node_is_the_installed_executable_of_the_package(launch_module):
 def test_every_parameter_name_is_declared_by_the_node(launch_module):
     (parameters,) = _node(_run(launch_module, use_sim_time="true")).kwargs["parameters"]
     declared = {s.name for s in config.Config.parameter_specs()} | set(config._ROS_STANDARD_PARAMS)
-    # `autostart` belongs to the lifecycle node of issue 12 (not yet in config.py).
-    unknown = sorted(set(parameters) - declared - {"autostart"})
+    unknown = sorted(set(parameters) - declared)
     assert unknown == []
     assert parameters["use_sim_time"] is True and parameters["autostart"] is False
     shipped = yaml.safe_load((REPO / "config" / "posegraph.yaml").read_text())

@@ -521,7 +521,8 @@ def test_sim_time_drives_the_timer_and_a_backwards_jump_resets(env) -> None:
 def test_tf_carries_map_to_odom(env) -> None:
     from tf2_msgs.msg import TFMessage
 
-    make_node(env, **EVERY_MESSAGE_A_KEYFRAME)
+    # transform_publish_period 0: /tf after each update, stamped with the newest odometry.
+    make_node(env, transform_publish_period=0.0, **EVERY_MESSAGE_A_KEYFRAME)
     drive = Driver(env)
     tf_inbox = Inbox(drive.node, TFMessage, "/tf")
     stamps, _, odom = square_run(3)

@@ -247,12 +247,6 @@ def test_tf_timer_under_sim_time_is_future_dated_once_per_period(env) -> None:
     assert {(t.header.frame_id, t.child_frame_id) for t in transforms} == {("map", "odom")}
 
 
-def test_transform_publish_period_zero_sends_tf_only_after_updates(env) -> None:
-    node = make_node(env, transform_publish_period=0.0, **KEYFRAME_EACH)
-    assert node._tf_timer is None
-    assert node.lifecycle_state == "active"
-
-
 def test_best_effort_closures_connect_through_a_qos_override(env) -> None:
     best_effort = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
     helper = env.node("front_end")
