@@ -8,6 +8,10 @@ simulated time; QoS overrides on the closure subscription.
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import threading
+
 import numpy as np
 import pytest
 from lifecycle_msgs.msg import Transition
@@ -16,7 +20,7 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry
+from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, start_node_process
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
@@ -285,3 +289,68 @@ def test_best_effort_closures_connect_through_a_qos_override(env) -> None:
     for topic in ("odom", "pose_priors"):
         name = f"qos_overrides.{env.namespace}/{topic}.subscription.reliability"
         assert node.has_parameter(name), name
+
+
+def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
+    """posegraph-node unmanaged at start, cycled by a manager while odometry keeps coming.
+
+    Each deactivation destroys subscriptions and publishers while the executor
+    is busy with the stream: the process must keep serving (rclpy#1284 would
+    end its spin) and exit cleanly.
+    """
+    domain = next_domain_id()
+    keyframes = ["-p", "min_translation_m:=0.0", "-p", "min_rotation_rad:=0.0"]
+    proc = start_node_process(domain, ["-p", "autostart:=false", *keyframes])
+    stop = threading.Event()
+    try:
+        with RosEnv(domain_id=domain) as env:
+            helper = env.node("manager")
+            change = helper.create_client(ChangeState, "/posegraph_node/change_state")
+            get = helper.create_client(GetState, "/posegraph_node/get_state")
+            odom = helper.create_publisher(Odometry, "/odom", 100)
+            path = Inbox(helper, Path, "/posegraph_node/path", LATCHED)
+            assert get.wait_for_service(timeout_sec=20.0), "posegraph-node not discovered"
+
+            def state() -> str:
+                return env.call(get, GetState.Request()).current_state.label
+
+            def transition(transition_id: int) -> bool:
+                request = ChangeState.Request()
+                request.transition.id = transition_id
+                return env.call(change, request, 20.0).success
+
+            assert state() == "unconfigured"
+            assert transition(Transition.TRANSITION_CONFIGURE)
+
+            def stream() -> None:
+                k = 0
+                while not stop.is_set():
+                    odom.publish(odometry(T0_NS + k * STEP_NS, [0.01 * k, 0.0, 0.0]))
+                    k += 1
+                    stop.wait(0.002)
+
+            streamer = threading.Thread(target=stream)
+            streamer.start()
+            for cycle in range(8):
+                assert transition(Transition.TRANSITION_ACTIVATE), f"activate {cycle}"
+                assert env.spin_until(lambda: odom.get_subscription_count() == 1, 20.0)
+                seen = len(path)
+                assert env.spin_until(lambda seen=seen: len(path) > seen + 2, 20.0), cycle
+                assert transition(Transition.TRANSITION_DEACTIVATE), f"deactivate {cycle}"
+                assert state() == "inactive"
+            assert transition(Transition.TRANSITION_ACTIVATE)
+            assert state() == "active"
+            stop.set()
+            streamer.join()
+            assert path.last.poses  # the graph outlived every cycle
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out and "callback failed" not in out, out
