@@ -18,6 +18,7 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from nav_msgs.msg import Odometry, Path
 from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, start_node_process
@@ -178,6 +179,44 @@ def test_an_inactive_node_publishes_nothing_and_takes_no_input(env) -> None:
     assert node.backend.diagnostics()["received"]["odometry"] == 4  # 3 + 1: none while inactive
     assert env.spin_until(lambda: len(path.last.poses) == 4)
     assert ma.stamp_to_ns(path.last.poses[-1].header.stamp) == T0_NS + 8 * STEP_NS
+
+
+def test_deactivation_waits_for_a_running_solve(env, monkeypatch) -> None:
+    node = make_node(env, optimize_period_sec=1000.0, **KEYFRAME_EACH)
+    helper = env.node("client")
+    odom = helper.create_publisher(Odometry, "odom", 100)
+    optimize = helper.create_client(Trigger, "posegraph_node/optimize")
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 0, 3)
+    assert env.spin_until(lambda: node.backend.num_poses == 3)
+    assert optimize.wait_for_service(timeout_sec=10.0)
+
+    entered, release = threading.Event(), threading.Event()
+    outputs_after_solve: list[bool] = []
+    real_optimize = node.backend.optimize
+
+    def held_optimize(**kwargs):
+        entered.set()
+        release.wait(30.0)
+        result = real_optimize(**kwargs)
+        outputs_after_solve.append(node._outputs is not None)  # still there to publish
+        return result
+
+    monkeypatch.setattr(node.backend, "optimize", held_optimize)
+    env.spin_in_background()
+    optimize.call_async(Trigger.Request())
+    assert entered.wait(10.0), "the solve did not start"
+    results: list = []
+    deactivator = threading.Thread(target=lambda: results.append(node.trigger_deactivate()))
+    deactivator.start()
+    assert env.spin_until(lambda: not node._active)  # deactivation began, the solve runs on
+    release.set()
+    deactivator.join(30.0)
+    assert results == [TransitionCallbackReturn.SUCCESS]
+    assert outputs_after_solve == [True]
+    assert node.diagnostics()["callback_errors"] == {}  # nothing published on a destroyed topic
+    assert node.backend.diagnostics()["solves"] == 1
+    assert node.lifecycle_state == "inactive"
 
 
 def test_load_path_is_read_at_configure_and_published_at_activate(env, tmp_path) -> None:
