@@ -171,27 +171,30 @@ class PoseGraphNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Publishers, subscriptions, timers, the services that act; a loaded graph goes out."""
+        before = self._entities()
         try:
+            self._outputs = NodeOutputs(self, self._config)
+            self.session.outputs = self._outputs
+            # Active before the subscriptions exist, so their first messages are taken.
             with self._running_changed:
                 self._active = True
-            before = self._entities()
-            self._outputs = NodeOutputs(self, self._config)
             self._create_subscriptions()
             self._create_services()
             self._create_timers()
-            self._active_entities = [e for e in self._entities() if e not in before]
             # Any backwards jump is reported; the back end applies its threshold.
             self._jump_handle = self.get_clock().create_jump_callback(
                 JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1)),
                 post_callback=self._guarded("clock_jump", self._on_clock_jump),
             )
-            self.session.outputs = self._outputs
             if self.backend.num_poses > 0:  # loaded at configure, or kept while inactive
                 self.session.publish_all(self._now_ns())
         except Exception:  # as on_configure
             self.get_logger().error(f"activate failed:\n{traceback.format_exc()}")
+            self._active_entities = [e for e in self._entities() if e not in before]
             self._release_active()
             return FAILURE
+        # Whatever the _create_* functions made (and NodeOutputs), found rather than listed.
+        self._active_entities = [e for e in self._entities() if e not in before]
         return SUCCESS
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -219,6 +222,7 @@ class PoseGraphNode(LifecycleNode):
     @property
     def lifecycle_state(self) -> str:
         """Label of the current lifecycle state (``unconfigured``, ``inactive``, ``active``...)."""
+        # The mixin's state machine: Jazzy's rclpy has no public getter besides ~/get_state.
         return self._state_machine.current_state[1]
 
     def _entities(self) -> list[Any]:
@@ -232,7 +236,11 @@ class PoseGraphNode(LifecycleNode):
         ]
 
     def _release_active(self) -> None:
-        """Undo activation: nothing new runs, running callbacks finish, then the entities go."""
+        """Undo activation: nothing new runs, running callbacks finish, then the entities go.
+
+        Called by transitions and ``destroy_node``, never from a guarded callback
+        (it would wait for itself).
+        """
         with self._running_changed:
             self._active = False
             # Callbacks already running finish first: they may still publish. Under a
