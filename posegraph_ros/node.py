@@ -353,8 +353,8 @@ class PoseGraphNode(LifecycleNode):
         )
         # The typed posegraph_msgs services: save to a name, load, add a closure, set the mode.
         maps = MapServices(
-            self._backend,
-            self._session,
+            self.backend,
+            self.session,
             lambda: self._config.save_path,
             self._now_ns,
             self.get_logger(),

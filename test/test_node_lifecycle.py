@@ -34,7 +34,16 @@ STEP_NS = 100_000_000
 KEYFRAME_EACH = {"min_translation_m": 0.0, "min_rotation_rad": 0.0, "covariance_mode": "fixed"}
 # Topics and services the node creates on activation (relative to its namespace).
 OUTPUT_TOPICS = ("path", "pose", "map_to_odom", "graph_markers")
-ACTING_SERVICES = ("optimize", "reset", "pause", "save_graph")
+ACTING_SERVICES = (
+    "optimize",
+    "reset",
+    "pause",
+    "save_graph",
+    "save_graph_as",
+    "load_graph",
+    "add_loop_closure",
+    "set_mode",
+)
 
 
 @pytest.fixture
