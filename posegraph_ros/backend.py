@@ -37,19 +37,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_maps as maps
+from posegraph_ros import input_frames, persistence, validation
 from posegraph_ros import keyframes as kf
-from posegraph_ros import persistence, validation
 from posegraph_ros.association import (
     CLOCK_JUMP_IGNORED,
     CLOCK_JUMP_RESET,
     DUPLICATE_STAMP,
     LOOP_CLOSURE,
+    MALFORMED_ID,
     ODOM_GAP,
     ODOM_STAMP_RESET,
     ODOMETRY,
     OK,
     POSE_PRIOR,
     STAMP_NOT_INCREASING,
+    WRONG_CHILD_FRAME,
+    WRONG_FRAME,
     Counters,
     LoopEdges,
     LoopEvent,
@@ -118,6 +121,7 @@ class Backend:
         self._generation = 0
         # Lifetime counters survive reset(): they describe the process, not the graph.
         self._ledger = Ledger(self._log, config.log_throttle_sec)
+        self._base_frame = input_frames.BaseFrameChoice()  # base_frame '' adopts one
         self._solve_count = 0
         self._skipped_solves = 0
         self._solve_failures = 0
@@ -279,8 +283,11 @@ class Backend:
         why, detail = "", ""
         if quaternion_xyzw is not None:
             why, detail = validation.quaternion_problem(quaternion_xyzw, cfg)
+        base_frame = self._base_frame.expected(cfg)
         if not why and (frame_id is not None or child_frame_id is not None):
-            why, detail = validation.odometry_frames_problem(frame_id, child_frame_id, cfg)
+            why, detail = validation.odometry_frames_problem(
+                frame_id, child_frame_id, cfg, base_frame
+            )
         cov, why_cov, adjusted = None, "", ""
         if cfg.covariance_mode == "message":
             cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
@@ -295,7 +302,10 @@ class Backend:
                     ODOMETRY, why_pose, f"pose {pose_xyt!r} at stamp {stamp}"
                 )
             if why:
-                return self._ledger.reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
+                status = self._ledger.reject(ODOMETRY, why, f"{detail} at stamp {stamp}")
+                if why in (WRONG_FRAME, WRONG_CHILD_FRAME):
+                    self._advise_odometry_frames(frame_id, child_frame_id, base_frame, why)
+                return status
             if why_cov:
                 return self._ledger.reject(ODOMETRY, why_cov, f"covariance at stamp {stamp}")
             latest = self._trajectory.latest_stamp_ns
@@ -311,7 +321,19 @@ class Backend:
             self._inputs.process_queue()
             self._version += 1
             self._ledger.counts.accepted[ODOMETRY] += 1
+            self._base_frame.note_accepted(child_frame_id, cfg, self._log)
         return Status(True, OK, keyframe)
+
+    def _advise_odometry_frames(
+        self, frame_id: Any, child_frame_id: Any, base_frame: str | None, reason: str
+    ) -> None:
+        """ERROR once per parameter while no odometry was taken: which frame to set to what."""
+        found = input_frames.odometry_mismatches(frame_id, child_frame_id, self._config, base_frame)
+        if found:
+            key = "odometry:" + ",".join(m.parameter for m in found)
+            self._ledger.advise(
+                key, ODOMETRY, lambda n: input_frames.odometry_advice(found, n, reason)
+            )
 
     def _odometry_backwards(self, stamp: int, latest: int) -> Status | None:
         """Reject a non-increasing stamp, or reset on a large backwards jump (looping bag)."""
@@ -400,7 +422,16 @@ class Backend:
             why = validation.quaternion_problem(quaternion_xyzw, self._config)
         if not why[0] and frame_id is not None:
             why = validation.prior_frame_problem(frame_id, self._config)
-        return self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
+        status = self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
+        if status.reason == WRONG_FRAME and why[0] == WRONG_FRAME:
+            seen = input_frames.prior_mismatch(frame_id, self._config)
+            with self._lock:
+                self._ledger.advise(
+                    "pose_prior:map_frame",
+                    POSE_PRIOR,
+                    lambda n: input_frames.prior_advice(seen, n, WRONG_FRAME),
+                )
+        return status
 
     # ================================================== unreadable messages
     def refuse(self, kind: str, reason: str, detail: str) -> Status:
@@ -418,6 +449,12 @@ class Backend:
         with self._lock:
             self._ledger.counts.received[kind] += 1
             status = self._ledger.reject(kind, reason, detail)
+            if kind == LOOP_CLOSURE and reason == MALFORMED_ID:
+                self._ledger.advise(
+                    "loop_closure:ids",
+                    kind,
+                    lambda n: input_frames.closure_id_advice(detail, n, reason),
+                )
         return dataclasses.replace(status, decoded=False)
 
     def _add_stamped(
@@ -449,6 +486,12 @@ class Backend:
         with self._lock:
             self._inputs.advance_time(now_ns)
             return self._inputs.expire()
+
+    @property
+    def frame_advice(self) -> list[tuple[str, str]]:
+        """``(kind, error)`` logged once each for inputs that never matched their frames."""
+        with self._lock:
+            return list(self._ledger.advice)
 
     def pop_loop_events(self) -> list[LoopEvent]:
         """Decisions on loop closures and priors since the last call (for the echo topics)."""

@@ -70,6 +70,9 @@ class Ledger:
         self.throttle_sec = throttle_sec
         self._log = logger
         self._throttle: dict[str, tuple[float, int]] = {}  # key -> (last warned, suppressed)
+        # (kind, error) naming the parameter to set (input_frames), each logged once.
+        self.advice: list[tuple[str, str]] = []
+        self._advised: set[str] = set()
 
     def warn(self, key: str, message: str) -> None:
         """Warning at most once per ``throttle_sec`` per key, counting the suppressed ones."""
@@ -87,6 +90,27 @@ class Ledger:
         self.counts.rejected[kind][reason] += 1
         self.warn(f"{kind}:{reason}", f"dropped {kind} ({reason}): {detail}")
         return Status(False, reason)
+
+    def nothing_taken(self, kind: str) -> bool:
+        """True when every ``kind`` input received so far was rejected (none taken or queued)."""
+        c = self.counts
+        received = c.received.get(kind, 0)
+        return received > 0 and sum(c.rejected.get(kind, {}).values()) == received
+
+    def advise(self, key: str, kind: str, make_text: Callable[[int], str]) -> None:
+        """ERROR once per ``key`` while nothing of ``kind`` was taken: what to change.
+
+        Args:
+            key: what the advice is about (e.g. ``odometry:odom_frame``).
+            kind: the input kind.
+            make_text: the message from the count received so far (built only when logged).
+        """
+        if key in self._advised or not self.nothing_taken(kind):
+            return
+        self._advised.add(key)
+        text = make_text(self.counts.received[kind])
+        self.advice.append((kind, text))
+        self._log.error(text)
 
     def note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
         """Count and log (throttled) an input covariance the back end repaired."""

@@ -56,12 +56,15 @@ IntArray = NDArray[np.int64]
 
 EXIT_OK = 0
 EXIT_USAGE = 2
+# An input topic (odometry, loop closures, priors) had messages and none was accepted.
+EXIT_NOTHING_ACCEPTED = 3
 
 ODOMETRY = "odometry"
 LOOP_CLOSURE = "loop_closure"
 POSE_PRIOR = "pose_prior"
 GROUND_TRUTH = "ground_truth"
 ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH)
+INPUT_ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR)  # the graph's inputs (also its kind names)
 ROLE_TYPES: dict[str, tuple[str, ...]] = {
     ODOMETRY: (bags.ODOMETRY,),
     LOOP_CLOSURE: (bags.ODOMETRY,),
@@ -208,6 +211,11 @@ class ReplayResult:
     output_counts: dict[str, int]
     warnings: list[str]
     read_error: str | None = None
+
+    def unaccepted_inputs(self) -> list[str]:
+        """Input roles whose topic had messages of which none was accepted."""
+        accepted = self.backend.diagnostics()["accepted"]
+        return [r for r in INPUT_ROLES if self.stats.seen[r] and not accepted.get(r, 0)]
 
     @property
     def stamps_ns(self) -> IntArray:
@@ -421,6 +429,7 @@ class _Replayer:
         order = np.argsort(graph.stamps_ns, kind="stable").astype(np.int64)
         gt_stamps, gt_xyt = self._ground_truth_arrays()
         self._odometry_warnings()
+        self._unaccepted_warnings()
         return ReplayResult(
             backend=backend,
             graph=graph,
@@ -461,17 +470,32 @@ class _Replayer:
                 f"({stats.moving_twist_odometry} with a non-zero twist): velocity-only "
                 "odometry; the back end takes poses, not twists, so it is not integrated"
             )
-        accepted = self.backend.diagnostics()["accepted"].get(ODOMETRY, 0)
-        if seen and not accepted:
-            reasons = Counter(stats.decode_rejected[ODOMETRY])
-            reasons.update(self.backend.diagnostics()["rejected"].get(ODOMETRY, {}))
-            listed = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
-            self._warn(
-                f"none of the {seen} odometry messages was accepted ({listed}): "
-                "the graph and the trajectory are empty"
-            )
-        elif not seen:
+        if not seen:
             self._warn(f"no message on the odometry topic {self._opts.topics[ODOMETRY]}")
+
+    def _unaccepted_warnings(self) -> None:
+        """Per input topic with messages and none accepted: the counts, then the frame advice."""
+        diag = self.backend.diagnostics()
+        consequence = {
+            ODOMETRY: "the graph and the trajectory are empty",
+            LOOP_CLOSURE: "the trajectory has no loop closure",
+            POSE_PRIOR: "the trajectory has no absolute pose",
+        }
+        for role in INPUT_ROLES:
+            seen = self.stats.seen[role]
+            if not seen or diag["accepted"].get(role, 0):
+                continue
+            reasons = Counter(self.stats.decode_rejected[role])
+            reasons.update(diag["rejected"].get(role, {}))
+            listed = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+            if role == LOOP_CLOSURE and diag["loop_queue"]:
+                listed = ", ".join(filter(None, (listed, f"still queued {diag['loop_queue']}")))
+            self._warn(
+                f"none of the {seen} {role} messages on {self._opts.topics[role]} was accepted "
+                f"({listed}): {consequence[role]}"
+            )
+            # Logged already (an ERROR, once): only repeated in the summary and report.
+            self.warnings += [text for kind, text in self.backend.frame_advice if kind == role]
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
@@ -688,7 +712,11 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit code (0 ok, 2 usage or unreadable bag)."""
+    """Run the command line; returns the exit code.
+
+    0 ok; 2 usage error or unreadable bag; 3 (``EXIT_NOTHING_ACCEPTED``) an
+    input topic had messages and none was accepted (the outputs are written).
+    """
     from posegraph_ros import report as report_mod
 
     args = _parser().parse_args(argv)
@@ -705,6 +733,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if result.read_error is not None:
         print(f"posegraph-replay: error: the bag is damaged: {result.read_error}", file=sys.stderr)
         return EXIT_USAGE
+    unaccepted = result.unaccepted_inputs()
+    if unaccepted:
+        topics = ", ".join(f"{options.topics[r]} ({r})" for r in unaccepted)
+        print(
+            f"posegraph-replay: error: no message accepted on {topics}; see the warnings "
+            f"above (exit status {EXIT_NOTHING_ACCEPTED})",
+            file=sys.stderr,
+        )
+        return EXIT_NOTHING_ACCEPTED
     return EXIT_OK
 
 

@@ -312,19 +312,34 @@ def _fmt(value: float | None, spec: str = ".4g") -> str:
     return format(value, spec)
 
 
+_INPUT_LABELS = (
+    (ODOMETRY, "odometry"),
+    (LOOP_CLOSURE, "loop closures"),
+    (POSE_PRIOR, "pose priors"),
+)
+
+
+def _input_line(label: str, counts: dict[str, Any]) -> str:
+    """``label: N seen, A accepted, R rejected (reason n, ...)`` of one input kind."""
+    rejected = ", ".join(f"{k} {v}" for k, v in counts["rejected"].items()) or "none"
+    queued = counts.get("queued_at_end", 0)
+    tail = f", {queued} still queued" if queued else ""
+    return (
+        f"{label}: {counts['seen']} seen, {counts['accepted']} accepted, "
+        f"{counts['rejected_total']} rejected ({rejected}){tail}"
+    )
+
+
 def summary_text(report: dict[str, Any], out_dir: Path) -> str:
-    """A few lines for the terminal: poses, closures, chi2, ATE, where the files are."""
+    """A few lines for the terminal: poses, a line per input kind, chi2, ATE, the files."""
     inputs, graph, solves = report["inputs"], report["graph"], report["solves"]
-    loops = inputs["loop_closure"]
-    rejected = ", ".join(f"{k} {v}" for k, v in loops["rejected"].items()) or "none"
     lines = [
         f"replayed {report['bag']['replayed_messages']} messages of {report['bag']['name']} "
         f"in {report['timing']['wall_time_s']:.2f} s "
         f"({_fmt(report['timing']['messages_per_s'], '.0f')} msg/s)",
         f"poses {graph['poses']} (keyframes {inputs['odometry']['keyframes']}), "
         f"factors {graph['factors']}",
-        f"loop closures: {loops['seen']} seen, {loops['accepted']} accepted, "
-        f"{loops['rejected_total']} rejected ({rejected})",
+        *(_input_line(label, inputs[kind]) for kind, label in _INPUT_LABELS),
         f"final chi2 {_fmt(report['final_chi2'], '.6g')} after {solves['count']} solves "
         f"(median {_fmt(solves['time_s']['median'] * 1e3 if solves['count'] else None, '.1f')} ms)",
     ]

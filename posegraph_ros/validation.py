@@ -19,7 +19,8 @@ Policy (the README documents it):
 - frames: a non-empty frame id that differs from the configured one (after
   dropping a leading ``/``) -> ``wrong_frame`` / ``wrong_child_frame``; an empty
   id means "not stated" and is accepted for odometry (many drivers and bag
-  converters leave it empty); a prior must state ``map_frame``.
+  converters leave it empty); a prior must state ``map_frame``. ``base_frame: ''``
+  takes the body frame from the first accepted odometry message (``input_frames``).
 """
 
 from __future__ import annotations
@@ -109,13 +110,17 @@ def frame_problem(
 
 
 def odometry_frames_problem(
-    frame_id: Any, child_frame_id: Any, config: BackendConfig
+    frame_id: Any, child_frame_id: Any, config: BackendConfig, base_frame: str | None
 ) -> tuple[str, str]:
-    """``header.frame_id`` must be ``odom_frame`` and ``child_frame_id`` ``base_frame``."""
+    """``header.frame_id`` must be ``odom_frame`` and ``child_frame_id`` ``base_frame``.
+
+    ``base_frame`` is the expected body frame (``input_frames.BaseFrameChoice``);
+    None accepts any (``base_frame: ''`` before the first accepted message).
+    """
     why = frame_problem(frame_id, config.odom_frame, WRONG_FRAME)
-    if why[0]:
+    if why[0] or base_frame is None:
         return why
-    return frame_problem(child_frame_id, config.base_frame, WRONG_CHILD_FRAME)
+    return frame_problem(child_frame_id, base_frame, WRONG_CHILD_FRAME)
 
 
 def prior_frame_problem(frame_id: Any, config: BackendConfig) -> tuple[str, str]:
