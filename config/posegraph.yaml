@@ -19,7 +19,7 @@ posegraph_node:
     map_frame: "map"
     # odometry frame (child of map_frame)
     odom_frame: "odom"
-    # robot body frame
+    # robot body frame, the odometry's child_frame_id; '' = the first odometry message's
     base_frame: "base_link"
     # publish map->odom on /tf when tf2_msgs is available
     publish_tf: true

@@ -239,7 +239,11 @@ class BackendConfig(_Parameters):
     # ------------------------------------------------------------ frames
     map_frame: str = _param("map", "global frame of the Path and priors", read_only=True)
     odom_frame: str = _param("odom", "odometry frame (child of map_frame)", read_only=True)
-    base_frame: str = _param("base_link", "robot body frame", read_only=True)
+    base_frame: str = _param(
+        "base_link",
+        "robot body frame, the odometry's child_frame_id; '' = the first odometry message's",
+        read_only=True,
+    )
 
     # ------------------------------------------------------------ input checks
     max_tilt_rad: float = _param(
@@ -456,6 +460,10 @@ class BackendConfig(_Parameters):
         5.0, "at most one warning per reason per this many seconds", min=0.0, max=_BIG
     )
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_frames(self.map_frame, self.odom_frame, self.base_frame)
+
 
 @dataclass(frozen=True)
 class Config(BackendConfig, NodeConfig):
@@ -516,6 +524,31 @@ def _flatten(params: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[name] = value
     return out
+
+
+def _check_frames(map_frame: str, odom_frame: str, base_frame: str) -> None:
+    """REP-105's chain map -> odom -> base: named, and three different frames.
+
+    Raises:
+        ConfigError: an empty map or odom frame, or two of the frames equal
+            (the map->odom transform would be published between one frame).
+    """
+    names = {"map_frame": map_frame, "odom_frame": odom_frame, "base_frame": base_frame}
+    for name in ("map_frame", "odom_frame"):
+        if not names[name].strip():
+            raise ConfigError(f"parameter '{name}' must name a frame, got {names[name]!r}")
+    bare = {n: v.strip().lstrip("/") for n, v in names.items() if v.strip()}
+    for a, b in (
+        ("map_frame", "odom_frame"),
+        ("map_frame", "base_frame"),
+        ("odom_frame", "base_frame"),
+    ):
+        if a in bare and b in bare and bare[a] == bare[b]:
+            raise ConfigError(
+                f"parameters '{a}' {names[a]!r} and '{b}' {names[b]!r} name one frame: "
+                "map -> odom -> base "
+                "must be three different frames (REP-105)"
+            )
 
 
 def _range_text(f: dataclasses.Field) -> str:

@@ -18,7 +18,7 @@ import pytest
 
 from posegraph_ros import bags, ingest, replay
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import BackendConfig
+from posegraph_ros.config import BackendConfig, Config, ConfigError
 
 T0 = 1_700_000_000_000_000_000
 N = 40
@@ -159,6 +159,24 @@ def test_empty_base_frame_takes_the_first_messages_child_frame(caplog):
 def test_default_frames_are_rep105():
     cfg = BackendConfig()
     assert (cfg.map_frame, cfg.odom_frame, cfg.base_frame) == ("map", "odom", "base_link")
+
+
+@pytest.mark.parametrize(
+    ("values", "fragment"),
+    [
+        ({"odom_frame": "map"}, "'map_frame' 'map' and 'odom_frame' 'map' name one frame"),
+        ({"base_frame": "/odom"}, "'odom_frame' 'odom' and 'base_frame' '/odom' name one"),
+        ({"map_frame": "base_link"}, "'map_frame' 'base_link' and 'base_frame' 'base_link'"),
+        ({"odom_frame": ""}, "'odom_frame' must name a frame"),
+        ({"map_frame": " "}, "'map_frame' must name a frame"),
+    ],
+)
+def test_frames_that_break_the_rep105_chain_are_refused(values, fragment):
+    with pytest.raises(ConfigError, match=r"REP-105|must name a frame") as err:
+        Config.from_dict(values)
+    assert fragment in str(err.value)
+    # The advised settings themselves pass the check.
+    Config.from_dict({"base_frame": "", "odom_frame": "wheel_odometry"})
 
 
 # ================================================================== replay
