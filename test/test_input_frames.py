@@ -15,10 +15,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nav_msgs.msg import Odometry
+from rclpy.parameter import Parameter
+from rclpy_helpers import RosEnv
 
+import msg_adapters as ma
 from posegraph_ros import bags, ingest, replay
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import BackendConfig, Config, ConfigError
+from posegraph_ros.node import PoseGraphNode
 
 T0 = 1_700_000_000_000_000_000
 N = 40
@@ -254,3 +259,46 @@ def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path
     assert code == 0
     assert report["inputs"]["pose_prior"]["accepted"] == 3
     assert report["graph"]["prior_factors"] >= 3
+
+
+# ==================================================================== node
+def test_node_logs_the_advice_once_and_takes_base_frame_from_the_first_message(capfd):
+    def odometry(k: int, child: str) -> Odometry:
+        msg = ma.loop_closure_to_msg(Odometry, 0, int(STAMPS[k]), POSES[k])
+        msg.header.frame_id, msg.child_frame_id = "odom", child
+        return msg
+
+    with RosEnv() as env:
+        nodes = {
+            name: env.add(
+                PoseGraphNode(
+                    context=env.context,
+                    namespace=f"{env.namespace}/{name}",
+                    parameter_overrides=[Parameter("base_frame", value=value)],
+                )
+            )
+            for name, value in (("defaults", "base_link"), ("empty", ""))
+        }
+        driver = env.node("driver")
+        pubs = {
+            name: driver.create_publisher(Odometry, f"{env.namespace}/{name}/odom", 100)
+            for name in nodes
+        }
+        assert env.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()))
+        for k in range(10):
+            for pub in pubs.values():
+                pub.publish(odometry(k, "base_footprint"))
+        defaults, empty = nodes["defaults"].backend, nodes["empty"].backend
+        assert env.spin_until(
+            lambda: (
+                defaults.diagnostics()["rejected"].get("odometry", {}).get("wrong_child_frame")
+                == 10
+                and empty.diagnostics()["accepted"].get("odometry") == 10
+            )
+        )
+    ((kind, text),) = defaults.frame_advice
+    assert kind == "odometry" and "set base_frame:=base_footprint" in text
+    # rcutils writes the node's log to stderr: the ERROR once, naming the parameter.
+    logged = [line for line in capfd.readouterr().err.splitlines() if "[ERROR]" in line]
+    assert len(logged) == 1 and text in logged[0], logged
+    assert empty.frame_advice == [] and empty.num_poses > 1

@@ -58,9 +58,8 @@ def write_params(path: Path, values: dict, section: str = "/**") -> Path:
     return path
 
 
-def run_replay(bag: Path, out: Path, *extra: str) -> dict:
-    code = replay.main([str(bag), "--out", str(out), "--progress", "off", *extra])
-    assert code == 0
+def run_replay(bag: Path, out: Path, *extra: str, code: int = replay.EXIT_OK) -> dict:
+    assert replay.main([str(bag), "--out", str(out), "--progress", "off", *extra]) == code
     return json.loads((out / "report.json").read_text())
 
 
@@ -207,7 +206,10 @@ def test_live_recorded_bag_replays_to_the_recorded_path(tmp_path):
 @pytest.mark.reproducibility
 @needs_bag("ardrone")
 def test_ardrone_velocity_only_odometry_is_reported_not_fatal(tmp_path, capsys):
-    report = run_replay(BAGS / "ardrone", tmp_path, "--odom-topic", ARDRONE_ODOM)
+    # Outputs are written; the exit status says that no odometry message was accepted.
+    report = run_replay(
+        BAGS / "ardrone", tmp_path, "--odom-topic", ARDRONE_ODOM, code=replay.EXIT_NOTHING_ACCEPTED
+    )
     odo = report["inputs"]["odometry"]
     # README: every one of the 1991 messages is rejected (zero quaternion); no pose enters.
     assert odo["seen"] == 1991
@@ -433,6 +435,9 @@ def _bad_input_bag(path: Path) -> Path:
             writer.write("/loop_closures", log + k, msg)
         prior = bags.pose_with_covariance_stamped_msg(int(stamps[5]), poses[5], frame_id="odom")
         writer.write("/pose_priors", log + 10, prior)
+        # One prior in map_frame is taken: a topic with none accepted fails the replay (exit 3).
+        prior = bags.pose_with_covariance_stamped_msg(int(stamps[6]), poses[6], frame_id="map")
+        writer.write("/pose_priors", log + 11, prior)
     return path
 
 
@@ -444,6 +449,7 @@ def test_rejected_inputs_are_counted_by_reason_and_echoed(tmp_path):
     assert loops["accepted"] == 1
     assert loops["rejected"] == {"before_first_pose": 1, "duplicate": 1, "malformed_id": 1}
     assert report["inputs"]["pose_prior"]["rejected"] == {"wrong_frame": 1}
+    assert report["inputs"]["pose_prior"]["accepted"] == 1
     with AnyReader([tmp_path / "out" / "output_bag"]) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts[ACCEPTED_TOPIC] == 1
