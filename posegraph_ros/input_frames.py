@@ -123,10 +123,9 @@ def closure_id_advice(detail: str, received: int, reason: str) -> str:
     """ERROR text for loop closures whose frame ids are not stamps (the wire convention)."""
     return (
         f"no loop closure accepted yet ({received} received): this closure's {detail}; "
-        "a loop closure on nav_msgs/Odometry carries its stamps in "
-        "the frame ids (header.frame_id = stamp i, child_frame_id = stamp j, decimal ns; "
-        "README: the back end's wire convention) ("
-        f"{_counted(reason)})"
+        "a loop closure on nav_msgs/Odometry carries its stamps in the frame ids "
+        "(header.frame_id = stamp i, child_frame_id = stamp j, decimal ns: README, "
+        f"'Loop closures on the wire'; {_counted(reason)})"
     )
 
 
