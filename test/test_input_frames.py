@@ -25,6 +25,7 @@ from posegraph_ros.backend import Backend
 from posegraph_ros.config import BackendConfig, Config, ConfigError
 from posegraph_ros.node import PoseGraphNode
 
+README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 T0 = 1_700_000_000_000_000_000
 N = 40
 STAMPS = T0 + 100_000_000 * np.arange(N)  # 10 Hz
@@ -34,6 +35,11 @@ POSES = np.column_stack([0.1 * np.arange(N), np.zeros(N), 0.01 * np.arange(N)])
 
 def errors(caplog: pytest.LogCaptureFixture) -> list[str]:
     return [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+
+
+def quoted_in_readme(line: str) -> bool:
+    """The README's "Bringing up a new robot" copies the messages the code prints."""
+    return f"    {line}\n" in README
 
 
 def feed_odometry(backend: Backend, frame: str, child: str, n: int = N, start: int = 0) -> list:
@@ -180,6 +186,8 @@ def test_frames_that_break_the_rep105_chain_are_refused(values, fragment):
     with pytest.raises(ConfigError, match=r"REP-105|must name a frame") as err:
         Config.from_dict(values)
     assert fragment in str(err.value)
+    if values == {"odom_frame": "map"}:
+        assert quoted_in_readme(str(err.value))
     # The advised settings themselves pass the check.
     Config.from_dict({"base_frame": "", "odom_frame": "wheel_odometry"})
 
@@ -226,6 +234,8 @@ def test_replay_turtlebot_frames_exit_3_then_advised_setting_succeeds(tmp_path, 
     assert "no message accepted on /odom (odometry)" in captured.err
     (err,) = errors(caplog)
     assert "base_frame:=base_footprint" in err and err in report["warnings"]
+    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert all(quoted_in_readme(line) for line in lines.values())
     code, report = run(bag, tmp_path / "fixed", "-p", "base_frame:=base_footprint")
     assert code == replay.EXIT_OK
     assert report["inputs"]["odometry"]["accepted"] == N and report["graph"]["poses"] > 1
@@ -234,23 +244,30 @@ def test_replay_turtlebot_frames_exit_3_then_advised_setting_succeeds(tmp_path, 
     assert code == replay.EXIT_OK and again["graph"]["poses"] == report["graph"]["poses"]
 
 
-def test_replay_wheel_odometry_frame_exit_3_then_advised_setting_succeeds(tmp_path, capsys):
+def test_replay_wheel_odometry_frame_exit_3_then_advised_setting_succeeds(tmp_path, capsys, caplog):
     bag = write_bag(tmp_path / "car", frame="wheel_odometry")
-    code, report = run(bag, tmp_path / "out")
+    with caplog.at_level(logging.WARNING):
+        code, report = run(bag, tmp_path / "out")
     printed = capsys.readouterr().out
     assert code == 3
+    (err,) = errors(caplog)
+    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
     assert summary_lines(printed)["odometry"].endswith(f"(wrong_frame {N})")
     assert any("set odom_frame:=wheel_odometry" in w for w in report["warnings"])
     code, report = run(bag, tmp_path / "fixed", "-p", "odom_frame:=wheel_odometry")
     assert code == 0 and report["inputs"]["odometry"]["rejected_total"] == 0
 
 
-def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path, capsys):
+def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path, capsys, caplog):
     bag = write_bag(tmp_path / "gps", prior_frame="gps")
-    code, report = run(bag, tmp_path / "out")
+    with caplog.at_level(logging.WARNING):
+        code, report = run(bag, tmp_path / "out")
     captured = capsys.readouterr()
     assert code == 3
+    (err,) = errors(caplog)
+    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
     lines = summary_lines(captured.out)
+    assert quoted_in_readme(lines["pose priors"])
     assert lines["pose priors"] == "pose priors: 3 seen, 0 accepted, 3 rejected (wrong_frame 3)"
     assert lines["odometry"] == f"odometry: {N} seen, {N} accepted, 0 rejected (none)"
     assert "no message accepted on /pose_priors (pose_prior)" in captured.err
@@ -259,6 +276,28 @@ def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path
     assert code == 0
     assert report["inputs"]["pose_prior"]["accepted"] == 3
     assert report["graph"]["prior_factors"] >= 3
+
+
+def test_replay_closures_with_frame_names_exit_3_with_the_wire_convention(tmp_path, capsys, caplog):
+    bag = tmp_path / "closures"
+    with bags.BagWriter(bag) as writer:
+        bags.write_odometry(writer, "/odom", STAMPS, POSES)
+        writer.add_topic("/loop_closures", bags.ODOMETRY)
+        for k in (30, 35):
+            msg = bags.loop_closure_msg(int(STAMPS[2]), int(STAMPS[k]), POSES[k] - POSES[2])
+            msg.header.frame_id, msg.child_frame_id = "odom", "base_link"
+            writer.write("/loop_closures", int(STAMPS[k]) + 1, msg)
+    with caplog.at_level(logging.WARNING):
+        code, report = run(bag, tmp_path / "out")
+    lines = summary_lines(capsys.readouterr().out)
+    assert code == 3
+    assert (
+        lines["loop closures"] == "loop closures: 2 seen, 0 accepted, 2 rejected (malformed_id 2)"
+    )
+    (err,) = errors(caplog)
+    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert quoted_in_readme(lines["loop closures"])
+    assert report["inputs"]["loop_closure"]["rejected"] == {"malformed_id": 2}
 
 
 # ==================================================================== node
