@@ -278,6 +278,22 @@ def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path
     assert report["graph"]["prior_factors"] >= 3
 
 
+def test_readme_quotes_the_warnings_of_position_only_priors_far_from_the_origin(tmp_path, caplog):
+    bag = tmp_path / "far"
+    k = np.array([10, 20, 30])
+    with bags.BagWriter(bag) as writer:
+        bags.write_odometry(writer, "/odom", STAMPS, POSES)
+        cov = np.tile(np.diag([0.25, 0.25, 0.0]), (3, 1, 1))  # yaw variance 0: unknown
+        bags.write_pose_stamped_covariances(
+            writer, "/pose_priors", STAMPS[k] + 1, POSES[k] + [100.0, 50.0, 0.0], cov
+        )
+    with caplog.at_level(logging.WARNING):
+        code, report = run(bag, tmp_path / "out")
+    assert code == 0 and report["inputs"]["pose_prior"]["accepted"] == 3
+    logged = [f"WARNING posegraph_ros.replay: {r.getMessage()}" for r in caplog.records]
+    assert sum(quoted_in_readme(line) for line in logged) == 2, logged
+
+
 def test_replay_closures_with_frame_names_exit_3_with_the_wire_convention(tmp_path, capsys, caplog):
     bag = tmp_path / "closures"
     with bags.BagWriter(bag) as writer:
