@@ -546,8 +546,7 @@ def _check_frames(map_frame: str, odom_frame: str, base_frame: str) -> None:
         if a in bare and b in bare and bare[a] == bare[b]:
             raise ConfigError(
                 f"parameters '{a}' {names[a]!r} and '{b}' {names[b]!r} name one frame: "
-                "map -> odom -> base "
-                "must be three different frames (REP-105)"
+                "map -> odom -> base must be three different frames (REP-105)"
             )
 
 

@@ -478,8 +478,8 @@ class _Replayer:
         diag = self.backend.diagnostics()
         consequence = {
             ODOMETRY: "the graph and the trajectory are empty",
-            LOOP_CLOSURE: "the trajectory has no loop closure",
-            POSE_PRIOR: "the trajectory has no absolute pose",
+            LOOP_CLOSURE: "the graph has no loop closure",
+            POSE_PRIOR: "the graph has no absolute pose prior",
         }
         for role in INPUT_ROLES:
             seen = self.stats.seen[role]

@@ -316,6 +316,22 @@ def test_replay_closures_with_frame_names_exit_3_with_the_wire_convention(tmp_pa
     assert report["inputs"]["loop_closure"]["rejected"] == {"malformed_id": 2}
 
 
+def test_replay_counts_a_closure_still_waiting_at_the_end(tmp_path, capsys):
+    """A closure ahead of the last odometry (inside the queue timeout): not taken, not dropped."""
+    bag = tmp_path / "ahead"
+    with bags.BagWriter(bag) as writer:
+        bags.write_odometry(writer, "/odom", STAMPS, POSES)
+        msg = bags.loop_closure_msg(int(STAMPS[2]), int(STAMPS[-1]) + 2 * 10**9, (1.0, 0, 0))
+        writer.write("/loop_closures", int(STAMPS[-1]) + 1, msg)
+    code, report = run(bag, tmp_path / "out")
+    lines = summary_lines(capsys.readouterr().out)
+    assert code == 3  # the closure topic had a message and none was accepted
+    assert lines["loop closures"] == (
+        "loop closures: 1 seen, 0 accepted, 0 rejected (none), 1 still queued"
+    )
+    assert any("(still queued 1)" in w for w in report["warnings"])
+
+
 # ==================================================================== node
 def test_node_logs_the_advice_once_and_takes_base_frame_from_the_first_message(capfd):
     def odometry(k: int, child: str) -> Odometry:
