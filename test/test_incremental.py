@@ -1,0 +1,210 @@
+"""The incremental online solver against the batch Solver (not timed)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from posegraph_ros import linear, marginals
+from posegraph_ros.bench import load_dataset
+from posegraph_ros.graph import FactorKind, PoseGraph
+from posegraph_ros.incremental import IncrementalOptions, IncrementalSolver
+from posegraph_ros.online_stream import stream_ticks
+from posegraph_ros.simulate import simulate_manhattan
+from posegraph_ros.solver import Solver, SolverOptions
+
+EXACT = SolverOptions(rel_chi2_tol=1e-10, max_iterations=100)
+TICK_BOUND = 1e-3  # every tick within 0.1 % chi2 of that tick's optimum
+
+
+def _stream(graph: PoseGraph, solver: IncrementalSolver, check_every: int, per_tick: int = 10):
+    """Run ``solver`` tick by tick; compare sampled ticks with a batch solve from there.
+
+    Returns:
+        ``(worst relative chi2 gap, ticks checked, last tick's graph)``.
+    """
+    reference = Solver(EXACT)
+    worst, checked, last = 0.0, 0, None
+    for n_tick, tick in enumerate(stream_ticks(graph, per_tick)):
+        g = tick.graph
+        last = g
+        if g.num_factors == 0:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        assert result.success, result.reason
+        assert result.final_chi2 <= result.initial_chi2 * (1 + 1e-9) + 1e-9
+        g.set_poses(result.poses_xyt)
+        if n_tick % check_every == 0 or tick.first_new_pose + per_tick >= graph.num_poses:
+            optimum = reference.solve(g, result.poses_xyt.copy())
+            assert optimum.reason in ("rel_chi2", "step"), optimum.reason
+            gap = (result.final_chi2 - optimum.final_chi2) / max(optimum.final_chi2, 1e-12)
+            worst = max(worst, gap)
+            checked += 1
+    return worst, checked, last
+
+
+@pytest.mark.parametrize(
+    ("name", "check_every"),
+    [("m3500.g2o", 10), ("intel.g2o", 4), ("mit.g2o", 2), ("csail.g2o", 3)],
+)
+def test_dataset_streams_stay_within_a_tenth_percent(graphs_dir, name, check_every):
+    graph = load_dataset(graphs_dir / name)
+    solver = IncrementalSolver(EXACT)
+    worst, checked, _ = _stream(graph, solver, check_every)
+    assert checked >= 10
+    assert worst <= TICK_BOUND, f"{name}: a tick was {worst:.3g} above its optimum"
+    # The incremental path did the work (not the batch fallback on every tick).
+    assert solver.ticks > 0 and solver.rebuilds < solver.ticks / 2
+
+
+def test_exact_solve_is_the_batch_optimum(graphs_dir):
+    graph = load_dataset(graphs_dir / "intel.g2o")
+    solver = IncrementalSolver(EXACT)
+    for tick in stream_ticks(graph, 50):
+        result = solver.solve(tick.graph, tick.graph.poses_xyt.copy())
+        tick.graph.set_poses(result.poses_xyt)
+    final = tick.graph
+    exact = solver.solve(final, final.poses_xyt.copy(), exact=True)
+    batch = Solver(EXACT).solve(final, final.poses_xyt.copy())
+    assert exact.reason in ("rel_chi2", "step")
+    assert abs(exact.final_chi2 - batch.final_chi2) <= 1e-6 * batch.final_chi2
+    np.testing.assert_allclose(exact.poses_xyt, batch.poses_xyt, atol=1e-6)
+
+
+def test_manhattan_stream_with_rebuilds_by_limit():
+    """Small limits force every kind of rebuild; the bound still holds."""
+    sim = simulate_manhattan(1500, seed=3)
+    graph = sim.to_graph()
+    graph.set_fixed([0])
+    solver = IncrementalSolver(EXACT, IncrementalOptions(max_new_poses=60, max_touched_poses=20))
+    worst, _, _ = _stream(graph, solver, check_every=5)
+    assert worst <= TICK_BOUND
+    assert solver.rebuild_reasons.get("new poses limit", 0) > 0
+    assert solver.rebuild_reasons.get("touched poses limit", 0) > 0
+    assert solver.fallbacks == 0
+
+
+def _grown(n: int = 300, seed: int = 1) -> tuple[PoseGraph, IncrementalSolver]:
+    """A solver that has run the ticks of a small simulation (state kept)."""
+    sim = simulate_manhattan(n, seed=seed)
+    graph = sim.to_graph()
+    graph.set_fixed([0])
+    solver = IncrementalSolver(EXACT)
+    for tick in stream_ticks(graph, 10):
+        if tick.graph.num_factors:
+            result = solver.solve(tick.graph, tick.graph.poses_xyt.copy())
+            tick.graph.set_poses(result.poses_xyt)
+    return tick.graph, solver
+
+
+def test_bad_update_falls_back_to_batch_with_a_warning(monkeypatch, caplog):
+    graph, solver = _grown()
+    graph.add_pose(graph.poses_xyt[-1])
+    graph.add_factor(graph.num_poses - 2, graph.num_poses - 1, [0.0, 0.0, 0.0], np.eye(3))
+
+    def not_positive_definite(*_args, **_kwargs):
+        raise linear.NotPositiveDefiniteError("injected")
+
+    monkeypatch.setattr(solver, "_reduced_step", not_positive_definite)
+    with caplog.at_level(logging.WARNING, logger="posegraph_ros.incremental"):
+        result = solver.solve(graph, graph.poses_xyt.copy())
+    assert solver.fallbacks == 1
+    assert any("batch solve of the whole graph" in r.getMessage() for r in caplog.records)
+    batch = Solver(EXACT).solve(graph, graph.poses_xyt.copy())
+    assert result.success
+    assert abs(result.final_chi2 - batch.final_chi2) <= 1e-6 * batch.final_chi2
+    # The next tick rebuilds and runs incrementally again.
+    monkeypatch.undo()
+    graph.set_poses(result.poses_xyt)
+    graph.add_pose(graph.poses_xyt[-1])
+    graph.add_factor(graph.num_poses - 2, graph.num_poses - 1, [0.1, 0.0, 0.0], np.eye(3))
+    again = solver.solve(graph, graph.poses_xyt.copy())
+    assert again.linear_solver == "incremental" and solver.fallbacks == 1
+
+
+def test_step_raising_chi2_falls_back(monkeypatch):
+    graph, solver = _grown()
+    graph.add_pose(graph.poses_xyt[-1])
+    graph.add_factor(graph.num_poses - 2, graph.num_poses - 1, [0.0, 0.0, 0.0], np.eye(3))
+    real_step = solver._reduced_step
+
+    def overshooting(*args, **kwargs):
+        real_step(*args, **kwargs)
+        solver._state.delta[:-1] += 5.0  # a corrupted update
+
+    monkeypatch.setattr(solver, "_reduced_step", overshooting)
+    result = solver.solve(graph, graph.poses_xyt.copy())
+    assert solver.fallbacks == 1 and result.success
+    batch = Solver(EXACT).solve(graph, graph.poses_xyt.copy())
+    assert abs(result.final_chi2 - batch.final_chi2) <= 1e-6 * batch.final_chi2
+
+
+def test_structure_changes_rebuild_the_state():
+    graph, solver = _grown()
+    before = solver.rebuilds
+    # A removed loop closure (as a load of an edited graph would give).
+    keep = np.ones(graph.num_factors, dtype=bool)
+    keep[np.flatnonzero(graph.factor_kind == FactorKind.LOOP)[-1]] = False
+    graph.remove_factors(keep)
+    result = solver.solve(graph, graph.poses_xyt.copy())
+    assert solver.rebuilds == before + 1
+    assert solver.rebuild_reasons["structure or estimate changed"] >= 1
+    graph.set_poses(result.poses_xyt)
+    # An estimate other than the one returned (a reset or load hands in new values).
+    moved = graph.poses_xyt.copy()
+    moved[5] += 0.3
+    result = solver.solve(graph, moved)
+    assert solver.rebuilds == before + 2
+    batch = Solver(EXACT).solve(graph, moved)
+    assert result.final_chi2 <= batch.final_chi2 * (1 + TICK_BOUND)
+    # invalidate() (parameter change, clock jump) forces it too.
+    graph.set_poses(result.poses_xyt)
+    solver.invalidate()
+    solver.solve(graph, graph.poses_xyt.copy())
+    assert solver.rebuilds == before + 3
+
+
+@pytest.mark.parametrize("kernel", ["dcs", "cauchy", "huber"])
+def test_robust_kernels_stream_within_bound(kernel):
+    sim = simulate_manhattan(800, seed=5, false_fraction=0.1)
+    graph = sim.to_graph()
+    graph.set_fixed([0])
+    options = SolverOptions(rel_chi2_tol=1e-10, max_iterations=100, robust_kernel=kernel)
+    solver = IncrementalSolver(options)
+    reference = Solver(options)
+    worst = 0.0
+    for n_tick, tick in enumerate(stream_ticks(graph, 10)):
+        g = tick.graph
+        if not g.num_factors:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        assert result.loop_weights is not None and result.loop_weights.shape == (g.num_factors,)
+        g.set_poses(result.poses_xyt)
+        if n_tick % 4 == 0:
+            optimum = reference.solve(g, result.poses_xyt.copy())
+            worst = max(worst, (result.final_chi2 - optimum.final_chi2) / optimum.final_chi2)
+    assert worst <= TICK_BOUND
+    # The false closures end down-weighted, as with the batch solver.
+    loops = sim.loop_mask
+    assert np.median(result.loop_weights[loops & sim.is_false]) < 0.5
+
+
+def test_tail_marginal_matches_the_exact_marginal():
+    graph, solver = _grown(400)
+    graph.add_poses(graph.poses_xyt[-1:])
+    n = graph.num_poses
+    graph.add_factor(n - 2, n - 1, [1.0, 0.0, 0.1], np.diag([400.0, 400.0, 1e4]))
+    graph.add_factor(n - 50, n - 1, [0.0, 0.0, 0.0], np.diag([100.0, 100.0, 1e3]))
+    result = solver.solve(graph, graph.poses_xyt.copy())
+    assert result.linear_solver == "incremental"
+    ours = solver.pose_marginal(n - 1)
+    exact = marginals.pose_marginal(graph, result.poses_xyt, n - 1)
+    assert ours is not None
+    # H at the tick's linearization point (the iterate before the step, frozen
+    # factors at theta0), not at the result: close, not equal, after a large
+    # correction like this closure's (the batch solver's marginal is the same kind).
+    rel = np.linalg.norm(ours - exact) / np.linalg.norm(exact)
+    assert rel <= 2e-3, rel
+    assert np.all(np.linalg.eigvalsh(ours) > 0)
