@@ -126,6 +126,8 @@ class Backend:
         self._skipped_solves = 0
         self._solve_failures = 0
         self._resets = 0
+        self._solver_stale = False
+        self._retired_fallbacks = 0  # batch fallbacks of replaced incremental solvers
         self._last_clock_ns: int | None = None
         # Set by an owner that wants the full-rate trajectory (replay): every accepted
         # odometry message of the current graph (full_rate.OdometryLog), cleared on reset.
@@ -168,6 +170,7 @@ class Backend:
             self._inputs.config = config
             self._non_extension_rev += 1  # the optimum may differ under new parameters
             if self._own_solver:
+                self._retired_fallbacks += getattr(self._solver, "fallbacks", 0)
                 self._solver = None  # rebuilt with the new options at the next solve
 
     @property
@@ -504,7 +507,9 @@ class Backend:
             self._solver = build_solver(self._config)
         return self._solver
 
-    def optimize(self, skip_if_settled: bool = False) -> SolveResult | None:
+    def optimize(
+        self, skip_if_settled: bool = False, online: bool | None = None
+    ) -> SolveResult | None:
         """Solve now if anything changed; apply the result when it is sound.
 
         Takes a snapshot under the lock, solves outside it (ingestion goes on),
@@ -516,6 +521,12 @@ class Backend:
         is not re-solved (:attr:`settled`: its estimate is already the optimum);
         ``skipped_solves`` counts those. Returns None when nothing changed, the
         solve was skipped or one is already running, else the SolveResult.
+
+        ``online``: an online tick of the incremental solver (``solver_mode``)
+        instead of a batch solve to the optimum; by default the timer's solves
+        (``skip_if_settled``) are online and any other call (``~/optimize``, a
+        replay's final solve) is exact; the session passes True for the solves
+        a loop closure asks for.
         """
         if not self._solve_lock.acquire(blocking=False):
             return None
@@ -527,6 +538,8 @@ class Backend:
                     self._solved_rev = self._structure_rev
                     self._skipped_solves += 1
                     return None
+                if online is None:
+                    online = skip_if_settled
                 snapshot = self._graph.copy()
                 generation, revision = self._generation, self._structure_rev
                 non_extension_rev = self._non_extension_rev
@@ -534,7 +547,12 @@ class Backend:
                 self._solved_rev = revision
                 self._inputs.loop_since_solve = False
                 solver = self._get_solver()
-            result, problem, time_s = run_solver(solver, snapshot)
+                if self._solver_stale:
+                    # A reset, load or clock jump: the incremental state restarts from
+                    # the graph (here, under the solve lock, not while a solve runs).
+                    getattr(solver, "invalidate", lambda: None)()
+                    self._solver_stale = False
+            result, problem, time_s = run_solver(solver, snapshot, exact=not online)
             tail_cov = None
             if not problem and self._config.compute_pose_covariance:
                 tail_cov = tail_marginal(solver, snapshot, result, tail)
@@ -623,6 +641,7 @@ class Backend:
 
     def _reset_locked(self) -> None:
         self._generation += 1
+        self._solver_stale = True
         self._resets += 1
         version = self._version
         self._init_graph_state()
@@ -709,6 +728,7 @@ class Backend:
                 "solves": self._solve_count,
                 "skipped_solves": self._skipped_solves,
                 "solve_failures": self._solve_failures,
+                "solver_fallbacks": self._retired_fallbacks + getattr(self._solver, "fallbacks", 0),
                 "resets": self._resets,
                 "changed": self.changed,
                 "last_solve": None if last is None else dataclasses.asdict(last),

@@ -58,20 +58,28 @@ class SolveRecord:
 
 
 def build_solver(cfg: BackendConfig) -> PoseGraphSolver:
-    """A ``posegraph_ros.solver.Solver`` with the options of ``cfg``."""
+    """The solver of ``cfg.solver_mode``, with the options of ``cfg``.
+
+    ``incremental``: a ``posegraph_ros.incremental.IncrementalSolver`` (its
+    exact solves are the batch solver with these options); ``batch``: a
+    ``posegraph_ros.solver.Solver``.
+    """
     # Imported here: the solver (and CHOLMOD) loads only when a solve is first needed.
     from posegraph_ros.solver import Solver, SolverOptions
 
-    return Solver(
-        SolverOptions(
-            max_iterations=cfg.max_iterations,
-            max_time_s=cfg.max_solve_time_sec,
-            rel_chi2_tol=cfg.solver_rel_chi2_tol,
-            step_tol=cfg.solver_step_tol,
-            robust_kernel=cfg.robust_kernel,
-            robust_scale=cfg.robust_scale,
-        )
+    options = SolverOptions(
+        max_iterations=cfg.max_iterations,
+        max_time_s=cfg.max_solve_time_sec,
+        rel_chi2_tol=cfg.solver_rel_chi2_tol,
+        step_tol=cfg.solver_step_tol,
+        robust_kernel=cfg.robust_kernel,
+        robust_scale=cfg.robust_scale,
     )
+    if cfg.solver_mode == "incremental":
+        from posegraph_ros.incremental import IncrementalSolver
+
+        return IncrementalSolver(options)
+    return Solver(options)
 
 
 def load_gating_if_on(config: BackendConfig) -> None:
@@ -108,9 +116,12 @@ def result_problem(result: SolveResult | None, num_poses: int) -> str:
 
 
 def run_solver(
-    solver: PoseGraphSolver, snapshot: PoseGraph
+    solver: PoseGraphSolver, snapshot: PoseGraph, exact: bool = True
 ) -> tuple[SolveResult | None, str, float]:
     """Solve a snapshot from its own estimate.
+
+    ``exact=False`` asks a solver that has an online mode (``supports_exact``:
+    the incremental one) for one online tick; other solvers ignore it.
 
     Returns:
         ``(result, problem, time_s)``: problem is "" when the result is usable
@@ -120,7 +131,12 @@ def run_solver(
     """
     started = time.perf_counter()
     try:
-        result = solver.solve(snapshot, initial_xyt=snapshot.poses_xyt.copy())
+        if getattr(solver, "supports_exact", False):
+            result = solver.solve(  # type: ignore[call-arg]
+                snapshot, initial_xyt=snapshot.poses_xyt.copy(), exact=exact
+            )
+        else:
+            result = solver.solve(snapshot, initial_xyt=snapshot.poses_xyt.copy())
     except Exception as exc:  # a solver fault must not stop ingestion
         time_s = time.perf_counter() - started
         return None, f"solver raised {type(exc).__name__}: {exc}", time_s

@@ -402,6 +402,13 @@ class BackendConfig(_Parameters):
     solver_step_tol: float = _param(
         1e-9, "solver stops when the step norm is below this", min=0.0, max=_BIG
     )
+    solver_mode: str = _param(
+        "incremental",
+        "timer and loop-closure solves: incremental (a kept factorization, only what changed "
+        "is relinearized; each estimate within 0.1% chi2 of the optimum) or batch (the whole "
+        "graph every time); ~/optimize and a replay's final solve are batch either way",
+        choices=("incremental", "batch"),
+    )
     compute_pose_covariance: bool = _param(
         True,
         "after each solve, ~/pose covariance from the marginal of the newest keyframe "

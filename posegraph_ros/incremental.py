@@ -437,7 +437,20 @@ class IncrementalSolver:
             if not stepped:
                 before = state.delta.copy()
                 self._select_active(graph, state, base)
-                self._reduced_step(graph, meas, loop_mask)
+                if self._touches_cost_more(graph, state, base) or (
+                    len(state.touched) > opts.max_touched_poses
+                ):
+                    # Many poses moved within the tick: relinearize everything here.
+                    current = (state.ref + state.delta)[:n_poses]
+                    self._rebuild(graph, current, meas)
+                    self.rebuild_reasons["within a tick"] = (
+                        self.rebuild_reasons.get("within a tick", 0) + 1
+                    )
+                    base, state = self._base, self._state
+                    assert base is not None and state is not None
+                    before = np.zeros_like(state.delta)
+                else:
+                    self._reduced_step(graph, meas, loop_mask)
                 iterations += 1
             stepped = False
             poses_ext = state.ref + state.delta
@@ -446,7 +459,17 @@ class IncrementalSolver:
             if not math.isfinite(cost):
                 raise _BadUpdateError("non-finite cost after the step")
             tol = opts.tick_rel_chi2_tol * prev_cost + 1e-9  # absolute part: chi2 near 0
-            if cost > prev_cost + tol:
+            for _ in range(2):  # an overshooting Gauss-Newton step: try it shorter
+                if cost <= prev_cost + tol:
+                    break
+                state.delta = before + 0.5 * (state.delta - before)
+                poses_ext = state.ref + state.delta
+                poses_ext[n_poses] = 0.0
+                cost, weights = self._cost(meas, poses_ext, loop_mask)
+            if cost > prev_cost + tol and iterations > 1:
+                state.delta = before  # keep the last good point; the next tick goes on
+                cost, weights = prev_cost, state.weights
+            elif cost > prev_cost + tol:
                 raise _BadUpdateError(f"the step raised chi2 from {prev_cost:.6g} to {cost:.6g}")
             if cost > prev_cost:  # round-off at the minimum: keep the previous point
                 state.delta = before

@@ -300,7 +300,9 @@ class Session:
         """
         backend = self.backend
         skipped = backend.skipped_solves
-        result = backend.optimize(skip_if_settled=skip_if_settled)
+        # The timer's and a closure's solves are online ticks (solver_mode); others exact.
+        online = skip_if_settled or trigger == "loop_closure"
+        result = backend.optimize(skip_if_settled=skip_if_settled, online=online)
         if result is not None:
             if self._on_solve is not None:
                 self._on_solve(trigger, now_ns)

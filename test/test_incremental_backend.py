@@ -1,0 +1,152 @@
+"""The back end with the incremental solver (``solver_mode``), fed as the node's timer would."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posegraph_ros import se2
+from posegraph_ros.backend import Backend
+from posegraph_ros.bench_online import feed, stream_from_graph
+from posegraph_ros.config import Config
+from posegraph_ros.incremental import IncrementalSolver
+from posegraph_ros.simulate import simulate_manhattan
+from posegraph_ros.solver import Solver, SolverOptions, chi2
+
+EVERY_MESSAGE = {
+    "min_translation_m": 0.0,
+    "min_rotation_rad": 0.0,
+    "optimize_on_loop_closure": False,
+    "covariance_mode": "message",
+}
+EXACT = SolverOptions(rel_chi2_tol=1e-10, max_iterations=100)
+
+
+def _backend(**overrides) -> Backend:
+    return Backend(Config.from_dict({**EVERY_MESSAGE, **overrides}))
+
+
+def _stream(n: int = 600, seed: int = 2):
+    return stream_from_graph("sim", simulate_manhattan(n, seed=seed).to_graph())
+
+
+def test_default_mode_is_incremental():
+    b = _backend()
+    assert b.config.solver_mode == "incremental"
+    assert isinstance(b._get_solver(), IncrementalSolver)
+    assert isinstance(_backend(solver_mode="batch")._get_solver(), Solver)
+
+
+def test_timer_ticks_stay_near_the_optimum_and_optimize_is_exact():
+    stream = _stream()
+    b = _backend()
+    reference = Solver(EXACT)
+    n = stream.stamps_ns.shape[0]
+    worst = 0.0
+    online = 0
+    for t, lo in enumerate(range(0, n, 10)):
+        feed(b, stream, lo, min(n, lo + 10))
+        result = b.optimize(skip_if_settled=True)
+        online += result is not None and result.linear_solver == "incremental"
+        if t % 6 == 0 and b.num_factors:
+            g = b.graph_snapshot()
+            optimum = reference.solve(g, g.poses_xyt.copy()).final_chi2
+            # Relative to the optimum, with a floor for the first ticks (chi2 near 0).
+            worst = max(worst, (chi2(g) - optimum) / max(optimum, 1e-3))
+    assert worst <= 1e-3
+    assert online > 20  # the timer's solves were incremental ticks
+    g = b.graph_snapshot()
+    batch = reference.solve(g, g.poses_xyt.copy())
+    assert b.optimize() is None  # nothing changed since the last tick
+    b.add_odometry(int(stream.stamps_ns[-1]) + 100_000_000, stream.odom_xyt[-1] + [0.5, 0, 0])
+    result = b.optimize()  # ~/optimize and a replay's final solve: the batch optimum
+    assert result.linear_solver != "incremental"
+    g = b.graph_snapshot()
+    batch = reference.solve(g, g.poses_xyt.copy())
+    assert abs(result.final_chi2 - batch.final_chi2) <= 1e-6 * batch.final_chi2
+    assert b.diagnostics()["solver_fallbacks"] == 0
+    # The newest keyframe's covariance came from the solve (finite, positive definite).
+    _, _, cov = b.latest_pose()
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_reset_load_and_parameter_change_rebuild_the_incremental_state(tmp_path):
+    stream = _stream(300)
+    b = _backend()
+    for lo in range(0, 200, 10):
+        feed(b, stream, lo, lo + 10)
+        b.optimize(skip_if_settled=True)
+    solver = b._get_solver()
+
+    def restarts() -> int:  # rebuilds from no state (invalidated), not by a limit
+        return solver.rebuild_reasons.get("no state", 0)
+
+    before = restarts()
+    b.save(tmp_path / "g.g2o")
+    # A load: the state restarts from the loaded graph (not extended).
+    b.load(tmp_path / "g.g2o")
+    feed(b, stream, 200, 210)
+    b.optimize(skip_if_settled=True)
+    assert restarts() == before + 1
+    # A reset: an empty graph that grows again.
+    b.reset()
+    feed(b, stream, 0, 20)
+    b.optimize(skip_if_settled=True)
+    assert restarts() == before + 2
+    # New parameters: a new solver with them.
+    b.update_config(b.config.replace(robust_kernel="cauchy"))
+    feed(b, stream, 20, 30)
+    b.optimize(skip_if_settled=True)
+    assert b._get_solver() is not solver
+    assert b._get_solver().options.robust_kernel == "cauchy"
+
+
+def test_fallbacks_are_counted_in_the_diagnostics(monkeypatch):
+    stream = _stream(200)
+    b = _backend()
+    for lo in range(0, 100, 10):
+        feed(b, stream, lo, lo + 10)
+        b.optimize(skip_if_settled=True)
+    solver = b._get_solver()
+
+    def broken(*_args, **_kwargs):
+        raise np.linalg.LinAlgError("injected")
+
+    monkeypatch.setattr(solver, "_reduced_step", broken)
+    feed(b, stream, 100, 110)
+    result = b.optimize(skip_if_settled=True)
+    assert result is not None and "batch fallback" in result.reason
+    assert b.diagnostics()["solver_fallbacks"] == 1
+    assert b.diagnostics()["last_solve"]["applied"]
+
+
+@pytest.mark.parametrize("kernel", ["dcs", "cauchy"])
+def test_gate_and_robust_kernels_work_with_incremental_ticks(kernel):
+    from posegraph_ros.gating import chi2_threshold
+
+    stream = _stream(300, seed=4)
+    b = _backend(loop_chi2_gate=chi2_threshold(0.999), robust_kernel=kernel, robust_scale=2.0)
+    for lo in range(0, 300, 10):
+        feed(b, stream, lo, lo + 10)
+        b.optimize(skip_if_settled=True)
+    g = b.graph_snapshot()
+    # A false closure (3 m and 1 rad off the estimate) is rejected by the gate.
+    z_false = se2.between(g.poses_xyt[20][None], g.poses_xyt[250][None])[0] + [3.0, -2.0, 1.0]
+    status = b.add_loop_closure(
+        int(stream.stamps_ns[20]), int(stream.stamps_ns[250]), z_false, np.diag([0.01, 0.01, 1e-3])
+    )
+    assert not status.accepted and status.reason == "chi2_gate"
+    # A true one goes in, and the next tick is still near the optimum.
+    z_true = se2.between(g.poses_xyt[30][None], g.poses_xyt[260][None])[0]
+    assert b.add_loop_closure(
+        int(stream.stamps_ns[30]), int(stream.stamps_ns[260]), z_true, np.diag([0.01, 0.01, 1e-3])
+    ).accepted
+    result = b.optimize(skip_if_settled=True)
+    assert result is not None and result.loop_weights is not None
+    g = b.graph_snapshot()
+    optimum = Solver(
+        SolverOptions(
+            rel_chi2_tol=1e-10, max_iterations=100, robust_kernel=kernel, robust_scale=2.0
+        )
+    ).solve(g, g.poses_xyt.copy())
+    assert result.final_chi2 <= optimum.final_chi2 * (1 + 1e-3)
