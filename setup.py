@@ -12,6 +12,7 @@ PACKAGE = "posegraph_ros"
 CONSOLE_SCRIPTS = [
     "posegraph-optimize = posegraph_ros.optimize_cli:main",
     "posegraph-bench = posegraph_ros.bench:main",
+    "posegraph-bench-online = posegraph_ros.bench_online:main",
     "posegraph-simulate = posegraph_ros.simulate:main",
     "posegraph-node = posegraph_ros.node:main",
     "posegraph_node = posegraph_ros.node:main",

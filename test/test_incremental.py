@@ -55,8 +55,10 @@ def test_dataset_streams_stay_within_a_tenth_percent(graphs_dir, name, check_eve
     worst, checked, _ = _stream(graph, solver, check_every)
     assert checked >= 10
     assert worst <= TICK_BOUND, f"{name}: a tick was {worst:.3g} above its optimum"
-    # The incremental path did the work (not the batch fallback on every tick).
-    assert solver.ticks > 0 and solver.rebuilds < solver.ticks / 2
+    # Some ticks ran incrementally (on closure-dense M3500 most rebuild: cheaper there)
+    # and none needed the batch fallback.
+    assert solver.ticks > 0 and solver.rebuilds < 0.9 * solver.ticks
+    assert solver.fallbacks == 0
 
 
 def test_exact_solve_is_the_batch_optimum(graphs_dir):

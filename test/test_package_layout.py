@@ -18,6 +18,7 @@ EXECUTABLES = [
     "posegraph-node",
     "posegraph-optimize",
     "posegraph-bench",
+    "posegraph-bench-online",
     "posegraph-simulate",
     "posegraph-replay",
     "posegraph-record",
