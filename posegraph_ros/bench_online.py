@@ -180,7 +180,9 @@ def _stats_ms(values: list[float]) -> dict[str, float]:
     return {"median_ms": 1e3 * statistics.median(values), "max_ms": 1e3 * max(values)}
 
 
-def run_graph(name: str, per_tick: int, samples: int, factorization: str | None) -> dict[str, Any]:
+def run_graph(
+    name: str, per_tick: int, samples: int, factorization: str | None, mode: str = "incremental"
+) -> dict[str, Any]:
     """Stream one graph through the back end (and iSAM2); the summary as a dict."""
     stream = load_stream(name)
     n = stream.stamps_ns.shape[0]
@@ -190,6 +192,7 @@ def run_graph(name: str, per_tick: int, samples: int, factorization: str | None)
             "min_rotation_rad": 0.0,
             "optimize_on_loop_closure": False,
             "covariance_mode": "message",
+            "solver_mode": mode,
         }
     )
     backend = Backend(config)
@@ -225,7 +228,7 @@ def run_graph(name: str, per_tick: int, samples: int, factorization: str | None)
     tail = max(1, len(ours_t) // 10)
     solver = backend._get_solver()
     out: dict[str, Any] = {
-        "graph": name,
+        "graph": name if mode == "incremental" else f"{name} ({mode})",
         "poses": n,
         "factors": final.num_factors,
         "ticks": len(ours_t),
@@ -255,20 +258,20 @@ def run_graph(name: str, per_tick: int, samples: int, factorization: str | None)
     return out
 
 
-def _child(name: str, per_tick: int, samples: int) -> dict[str, Any]:
+def _child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
     """One graph; with GTSAM's Cholesky first, QR when that reports an indeterminate system."""
     try:
-        return run_graph(name, per_tick, samples, None)
+        return run_graph(name, per_tick, samples, None, mode)
     except RuntimeError as err:
         text = str(err)
         if gtsam is None or ("ndeterminant" not in text and "ndeterminate" not in text):
             raise
-        record = run_graph(name, per_tick, samples, "QR")
+        record = run_graph(name, per_tick, samples, "QR", mode)
         record["isam_cholesky_error"] = str(err).splitlines()[0][:120]
         return record
 
 
-def _run_in_child(name: str, per_tick: int, samples: int) -> dict[str, Any]:
+def _run_in_child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
     """:func:`_child` in a fresh interpreter, so that its peak RSS is its own."""
     proc = subprocess.run(
         [
@@ -281,6 +284,8 @@ def _run_in_child(name: str, per_tick: int, samples: int) -> dict[str, Any]:
             str(per_tick),
             "--samples",
             str(samples),
+            "--solver-mode",
+            mode,
         ],
         capture_output=True,
         text=True,
@@ -348,6 +353,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--samples", type=int, default=20, help="ticks whose chi2 is compared with the optimum"
     )
+    parser.add_argument(
+        "--solver-mode",
+        choices=("incremental", "batch"),
+        default="incremental",
+        help="the back end's solver_mode (batch: today's whole-graph solve per tick)",
+    )
     parser.add_argument("--json", type=Path, help="also write the records here")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     return parser
@@ -360,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         print("--poses-per-tick must be >= 1", file=sys.stderr)
         return 2
     if args.child:
-        print(json.dumps(_child(args.child, args.poses_per_tick, args.samples)))
+        print(json.dumps(_child(args.child, args.poses_per_tick, args.samples, args.solver_mode)))
         return 0
     names = [g.strip() for g in args.graphs.split(",") if g.strip()]
     unknown = [g for g in names if g not in DATASETS and g not in SIMULATED]
@@ -372,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         print("gtsam is not installed: iSAM2 columns skipped (pip install gtsam==4.3.0)")
     records = []
     for name in names:
-        record = _run_in_child(name, args.poses_per_tick, args.samples)
+        record = _run_in_child(name, args.poses_per_tick, args.samples, args.solver_mode)
         records.append(record)
         print(json.dumps({k: v for k, v in record.items() if k != "ours_gaps"}), flush=True)
     print(format_rows(records))

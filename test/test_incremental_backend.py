@@ -9,6 +9,7 @@ from posegraph_ros import se2
 from posegraph_ros.backend import Backend
 from posegraph_ros.bench_online import feed, stream_from_graph
 from posegraph_ros.config import Config
+from posegraph_ros.graph import FactorKind
 from posegraph_ros.incremental import IncrementalSolver
 from posegraph_ros.simulate import simulate_manhattan
 from posegraph_ros.solver import Solver, SolverOptions, chi2
@@ -150,3 +151,21 @@ def test_gate_and_robust_kernels_work_with_incremental_ticks(kernel):
         )
     ).solve(g, g.poses_xyt.copy())
     assert result.final_chi2 <= optimum.final_chi2 * (1 + 1e-3)
+
+
+def test_bench_stream_reproduces_the_graph_in_the_back_end():
+    sim = simulate_manhattan(80, seed=6)
+    source = sim.to_graph()
+    stream = stream_from_graph("sim", source)
+    b = _backend()
+    feed(b, stream, 0, 80)
+    g = b.graph_snapshot()
+    relative = np.flatnonzero(g.factor_kind != FactorKind.PRIOR)  # the back end's own anchor
+    assert g.num_poses == 80 and relative.shape[0] == source.num_factors
+    # Same measurements and information (message covariances, every message a keyframe).
+    a = np.lexsort((source.factor_i, source.factor_j))
+    c = relative[np.lexsort((g.factor_i[relative], g.factor_j[relative]))]
+    np.testing.assert_array_equal(source.factor_i[a], g.factor_i[c])
+    np.testing.assert_allclose(source.factor_z_xyt[a], g.factor_z_xyt[c], atol=1e-9)
+    scale = np.abs(source.factor_info[a]).max(axis=(1, 2))[:, None, None]
+    np.testing.assert_allclose(source.factor_info[a] / scale, g.factor_info[c] / scale, atol=1e-9)
