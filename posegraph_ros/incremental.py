@@ -171,7 +171,6 @@ class IncrementalSolver:
         self._fi_ext = np.zeros(0, dtype=np.int64)
         self._meas: batch._Measurements | None = None
         self._meas_factors = 0
-        self._meas_version = -1
         self._predicted = 0.0  # the quadratic model's decrease for the last step
         self._column_time_s = 0.0  # measured cost of one column of H0^-1 (s)
         self._rebuild_time_s = 0.0  # measured cost of the last rebuild (s)
@@ -266,11 +265,11 @@ class IncrementalSolver:
         return result
 
     # -------------------------------------------------------------- helpers
-    def _measurements(self, graph: PoseGraph) -> batch._Measurements:
-        """Measurement columns of all factors, extended for appended factors only."""
+    def _measurements(self, graph: PoseGraph, extends: bool) -> batch._Measurements:
+        """Measurement columns of all factors; only the appended ones when ``extends``."""
         m = graph.num_factors
         meas = self._meas
-        if meas is None or self._meas_factors > m or self._base is None:
+        if meas is None or self._meas_factors > m or not extends:
             meas = batch._measurements(graph)
         elif self._meas_factors < m:
             sub = PoseGraph()
@@ -393,7 +392,7 @@ class IncrementalSolver:
             raise _BadUpdateError("non-finite or misshaped starting poses")
         extends = self._extends_base(graph, initial)
         why = "no state" if self._base is None else "structure or estimate changed"
-        meas = self._measurements(graph)
+        meas = self._measurements(graph, extends)
         if not meas.all_finite():
             raise _BadUpdateError("non-finite factor values")
         self._fi_graph = graph.factor_i.copy()
