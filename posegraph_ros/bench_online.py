@@ -322,7 +322,7 @@ def format_row(r: dict[str, Any]) -> str:
         + (f"{100 * r['isam_worst_gap']:.3f} %" if isam else "–"),
         f"{r['ours_final_chi2']:.3f} ({r['exact_final_chi2']:.3f}) / "
         + (f"{r['isam_final_chi2']:.3f}" if isam else "–"),
-        f"{r['rebuilds']} / {r['fallbacks']}",
+        "–" if r["rebuilds"] is None else f"{r['rebuilds']} / {r['fallbacks']}",
         f"{r['peak_rss_mb']:.0f} MB",
     ]
     return "| " + " | ".join(cells) + " |"
