@@ -76,9 +76,11 @@ class IncrementalOptions:
         max_new_poses: rebuild once this many poses were added since the last one.
         max_touched_poses: rebuild once this many old poses are in the reduced system.
         max_touched_per_tick: rebuild when a tick would add more old poses
-            than this to the reduced system; fewer also rebuild when their
-            columns of ``H0^-1`` (three solves with the kept factor each, timed)
-            would cost more than the last rebuild took.
+            than this to the reduced system: each costs three columns of
+            ``H0^-1`` (three solves with the kept factor, no cheaper together),
+            and a rebuild costs about 25 such solves (10,000 poses, loaded
+            machine: structure 87-94 ms + numeric 77 ms against 6.6 ms per
+            solve). A count, not a timing, so that replays stay deterministic.
         max_active_factors: rebuild once this many factors are relinearized per tick.
         tick_rel_chi2_tol: a tick iterates (relinearizing the active factors)
             until a step lowers the cost by less than this fraction.
@@ -97,7 +99,7 @@ class IncrementalOptions:
     weight_change: float = 0.01
     max_new_poses: int = 300
     max_touched_poses: int = 120
-    max_touched_per_tick: int = 12
+    max_touched_per_tick: int = 8
     max_active_factors: int = 1500
     tick_rel_chi2_tol: float = 1e-5
     tick_model_tol: float = 1e-4
@@ -172,8 +174,6 @@ class IncrementalSolver:
         self._meas: batch._Measurements | None = None
         self._meas_factors = 0
         self._predicted = 0.0  # the quadratic model's decrease for the last step
-        self._column_time_s = 0.0  # measured cost of one column of H0^-1 (s)
-        self._rebuild_time_s = 0.0  # measured cost of the last rebuild (s)
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
@@ -331,7 +331,6 @@ class IncrementalSolver:
         """Linearize everything at ``initial`` and factorize H0 (the batch pattern)."""
         self.invalidate()
         self.rebuilds += 1
-        started = time.perf_counter()
         n_poses, m = graph.num_poses, graph.num_factors
         fixed, anchored = batch.anchor_mask(graph)
         st = batch._build_structure(graph, "cholmod" if linear.HAVE_CHOLMOD else "scipy")
@@ -354,7 +353,6 @@ class IncrementalSolver:
         )
         h0 = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(st.n, st.n))
         self._predicted = _quad_lower(h0, u0)
-        self._rebuild_time_s = time.perf_counter() - started
         self._base = _Base(
             n_poses=n_poses,
             n_factors=m,
@@ -595,11 +593,8 @@ class IncrementalSolver:
         return int(ends.shape[0])
 
     def _touches_cost_more(self, graph: PoseGraph, state: _State, base: _Base) -> bool:
-        """True when the poses to add to T0 cost more than a rebuild (measured times)."""
-        pending = self._pending_touches(graph, state, base)
-        if pending > self.incremental.max_touched_per_tick:
-            return True
-        return 3 * pending * self._column_time_s > self._rebuild_time_s
+        """True when the poses to add to T0 cost more than a rebuild (``max_touched_per_tick``)."""
+        return self._pending_touches(graph, state, base) > self.incremental.max_touched_per_tick
 
     def _touch(self, poses: IntArray, base: _Base, state: _State) -> None:
         """Add V0 poses to T0 and grow ``G^-1`` (``G = E^T H0^-1 E``) by bordering.
@@ -620,11 +615,7 @@ class IncrementalSolver:
             state.touched_pos[p] = len(state.touched)
             state.touched.append(p)
         t = 3 * len(state.touched)
-        started = time.perf_counter()
         cols = _unit_columns(base.backend, base.n0, _scalar_rows(base.col0[np.asarray(new)]))
-        per_column = (time.perf_counter() - started) / (t - t_old)
-        # A running mean of the cost of one column (the load of the machine varies).
-        self._column_time_s = 0.7 * self._column_time_s + 0.3 * per_column
         rows = _scalar_rows(base.col0[np.asarray(state.touched)])
         c_old = cols[rows[:t_old]]  # G[old, new]
         d_new = cols[rows[t_old:]]
