@@ -68,9 +68,9 @@ class IncrementalOptions:
             poses moved more than this from its linearization point (m and
             rad, per component; iSAM2's default is 0.1).
         robust_relinearize_threshold: the same with a robust kernel (its
-            weights make a frozen linearization go stale sooner: measured on
-            a simulation with 10 % false closures, 0.03 left a tick 0.5 %
-            above its optimum under DCS, 0.01 none).
+            weights make a frozen linearization go stale sooner: on a
+            simulation with 10 % false closures under DCS, 0.03 and 0.01 left
+            a tick 0.5 % above its optimum, 0.005 none).
         weight_change: an old loop factor is relinearized once its robust
             weight changed by more than this (absolute, weights are in [0, 1]).
         max_new_poses: rebuild once this many poses were added since the last one.
@@ -95,7 +95,7 @@ class IncrementalOptions:
     """
 
     relinearize_threshold: float = 0.1
-    robust_relinearize_threshold: float = 0.01
+    robust_relinearize_threshold: float = 0.005
     weight_change: float = 0.01
     max_new_poses: int = 300
     max_touched_poses: int = 120
