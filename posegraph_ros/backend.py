@@ -153,6 +153,8 @@ class Backend:
         self._settled_rev = -1
         self._version = 0
         self._last_solve: SolveRecord | None = None
+        # False after an online tick of the incremental solver (see optimize).
+        self._estimate_exact = True
         self._last_autosave_ns: int | None = None
 
     @property
@@ -532,14 +534,17 @@ class Backend:
             return None
         try:
             with self._lock:
-                if not self.changed or not self._graph.num_poses:
+                if online is None:
+                    online = skip_if_settled
+                # An exact request after online ticks solves even if nothing changed:
+                # their estimate is within the tick tolerance, not the optimum.
+                stale = not online and not self._estimate_exact
+                if not (self.changed or stale) or not self._graph.num_poses:
                     return None
                 if skip_if_settled and self.settled:
                     self._solved_rev = self._structure_rev
                     self._skipped_solves += 1
                     return None
-                if online is None:
-                    online = skip_if_settled
                 snapshot = self._graph.copy()
                 generation, revision = self._generation, self._structure_rev
                 non_extension_rev = self._non_extension_rev
@@ -559,6 +564,8 @@ class Backend:
             with self._lock:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem, time_s)
+                    if not problem:
+                        self._estimate_exact = getattr(result, "linear_solver", "") != "incremental"
                     if not problem and result.reason in _CONVERGED_REASONS:
                         # Settled unless something other than chain growth came in meanwhile.
                         self._settled_rev = non_extension_rev

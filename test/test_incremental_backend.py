@@ -56,11 +56,15 @@ def test_timer_ticks_stay_near_the_optimum_and_optimize_is_exact():
             worst = max(worst, (chi2(g) - optimum) / max(optimum, 1e-3))
     assert worst <= 1e-3
     assert online > 20  # the timer's solves were incremental ticks
+    # ~/optimize right after the ticks (nothing changed): still an exact solve, the batch optimum.
     g = b.graph_snapshot()
     batch = reference.solve(g, g.poses_xyt.copy())
-    assert b.optimize() is None  # nothing changed since the last tick
+    result = b.optimize()
+    assert result is not None and result.linear_solver != "incremental"
+    assert abs(result.final_chi2 - batch.final_chi2) <= 1e-6 * batch.final_chi2
+    assert b.optimize() is None  # now exact and unchanged
     b.add_odometry(int(stream.stamps_ns[-1]) + 100_000_000, stream.odom_xyt[-1] + [0.5, 0, 0])
-    result = b.optimize()  # ~/optimize and a replay's final solve: the batch optimum
+    result = b.optimize()  # and after a change
     assert result.linear_solver != "incremental"
     g = b.graph_snapshot()
     batch = reference.solve(g, g.poses_xyt.copy())
