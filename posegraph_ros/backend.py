@@ -839,6 +839,7 @@ class Backend:
             maps.hold_map(self._trajectory, self._mode == maps.LOCALIZATION)
             # A solve in flight would write back poses as they were before: drop its result.
             self._generation += 1
+            self._solver_stale = True
             # The loaded estimate is not known to be optimal: solve once.
             self._touch_structure()
             return self._graph.num_poses
@@ -898,6 +899,7 @@ class Backend:
             frozen = self._trajectory.freeze_chain() if mode == maps.LOCALIZATION else 0
             maps.hold_map(self._trajectory, mode == maps.LOCALIZATION)
             self._generation += 1  # a solve in flight had them free: it must not move the map
+            self._solver_stale = True
             self._touch_structure()
             held = "fixed" if mode == maps.LOCALIZATION else "free"
             return (
