@@ -56,6 +56,7 @@ ma.register_posegraph_types(TYPESTORE)
 
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 PATH = "nav_msgs/msg/Path"
 TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"

@@ -42,6 +42,8 @@ class ParamSpec:
         max: inclusive upper bound for numbers, else None.
         choices: allowed strings, else None.
         read_only: True when the value may only be set at start-up.
+        item_type: element type (float or str) of an array parameter, else None.
+        lengths: allowed lengths of an array parameter, else None.
     """
 
     name: str
@@ -51,6 +53,8 @@ class ParamSpec:
     max: float | int | None = None
     choices: tuple[str, ...] | None = None
     read_only: bool = False
+    item_type: type | None = None
+    lengths: tuple[int, ...] | None = None
 
 
 def _param(
@@ -61,14 +65,22 @@ def _param(
     max: float | None = None,
     choices: tuple[str, ...] | None = None,
     read_only: bool = False,
+    item_type: type | None = None,
+    lengths: tuple[int, ...] | None = None,
 ) -> Any:
-    """Dataclass field with parameter metadata."""
+    """Dataclass field with parameter metadata.
+
+    An array parameter has a tuple default and ``item_type`` (float or str);
+    ``min``/``max`` then bound every element and ``lengths`` the length.
+    """
     meta = {
         "description": description,
         "min": min,
         "max": max,
         "choices": choices,
         "read_only": read_only,
+        "item_type": item_type,
+        "lengths": lengths,
     }
     return field(default=default, metadata=meta)
 
@@ -98,6 +110,8 @@ class _Parameters:
                 max=f.metadata["max"],
                 choices=f.metadata["choices"],
                 read_only=f.metadata["read_only"],
+                item_type=f.metadata["item_type"],
+                lengths=f.metadata["lengths"],
             )
             for f in dataclasses.fields(cls)
         ]
@@ -221,6 +235,44 @@ class NodeConfig(_Parameters):
         read_only=True,
     )
 
+    # ------------------------------------------------ GNSS fixes (converted before the back end)
+    gps_topic: str = _param(
+        "",
+        "sensor_msgs/NavSatFix input topic, fixes become x/y priors in a local ENU map_frame "
+        "(x east, y north); '' = off",
+        read_only=True,
+    )
+    gps_datum: tuple[float, ...] = _param(
+        (),
+        "map origin [latitude_deg, longitude_deg, altitude_m] (WGS-84); [] = the first "
+        "accepted fix",
+        min=-_BIG,
+        max=_BIG,
+        read_only=True,
+        item_type=float,
+        lengths=(0, 3),
+    )
+    gps_lever_arm_xy: tuple[float, ...] = _param(
+        (0.0, 0.0),
+        "GNSS antenna position [x, y] in base_frame (m); the prior is on the base",
+        min=-1000.0,
+        max=1000.0,
+        item_type=float,
+        lengths=(2,),
+    )
+    gps_default_sigma_m: float = _param(
+        5.0,
+        "x/y sigma of a fix with position_covariance_type UNKNOWN or an unusable covariance (m)",
+        min=1e-6,
+        max=_BIG,
+    )
+    gps_max_sigma_m: float = _param(
+        0.0,
+        "drop a fix whose largest horizontal sigma exceeds this (m); 0 = keep every fix",
+        min=0.0,
+        max=_BIG,
+    )
+
     # ------------------------------------------------------------------ process
     gil_switch_interval_sec: float = _param(
         0.0005,
@@ -230,6 +282,14 @@ class NodeConfig(_Parameters):
         max=0.1,
         read_only=True,
     )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.gps_datum and (abs(self.gps_datum[0]) > 90.0 or abs(self.gps_datum[1]) > 180.0):
+            raise ConfigError(
+                f"parameter 'gps_datum' = {list(self.gps_datum)!r} is out of range: latitude "
+                "must be in [-90, 90] and longitude in [-180, 180] degrees"
+            )
 
 
 @dataclass(frozen=True)
@@ -559,6 +619,10 @@ def _check_frames(map_frame: str, odom_frame: str, base_frame: str) -> None:
 
 def _range_text(f: dataclasses.Field) -> str:
     meta = f.metadata
+    if meta["item_type"] is not None:
+        lengths = " or ".join(str(n) for n in meta["lengths"] or ()) or "any number of"
+        bounds = f" in [{meta['min']}, {meta['max']}]" if meta["min"] is not None else ""
+        return f"a list of {lengths} {meta['item_type'].__name__}s{bounds}"
     if meta["choices"]:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
     if meta["min"] is not None or meta["max"] is not None:
@@ -569,6 +633,8 @@ def _range_text(f: dataclasses.Field) -> str:
 def _coerce(f: dataclasses.Field, value: Any) -> Any:
     """Value converted to the field's type (int -> float allowed), else ConfigError."""
     kind = type(f.default)
+    if kind is tuple:
+        return _coerce_array(f, value)
     if kind is bool:
         if isinstance(value, bool):
             return value
@@ -585,10 +651,37 @@ def _coerce(f: dataclasses.Field, value: Any) -> Any:
     raise ConfigError(f"parameter '{f.name}' = {value!r} is invalid: expected {_range_text(f)}")
 
 
+def _coerce_array(f: dataclasses.Field, value: Any) -> tuple:
+    """An array parameter's value (list, tuple or rclpy's array.array) as a tuple."""
+    item = f.metadata["item_type"]
+    if not isinstance(value, (str, bytes, dict)) and hasattr(value, "__iter__"):
+        items = list(value)
+        if item is float and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in items
+        ):
+            return tuple(float(v) for v in items)
+        if item is str and all(isinstance(v, str) for v in items):
+            return tuple(items)
+    raise ConfigError(f"parameter '{f.name}' = {value!r} is invalid: expected {_range_text(f)}")
+
+
 def _check_value(f: dataclasses.Field, value: Any) -> None:
     """Raise ConfigError when ``value`` breaks the field's type, range or choices."""
     _coerce(f, value)
     meta = f.metadata
+    if isinstance(value, tuple):
+        lengths = meta["lengths"]
+        numbers = [v for v in value if isinstance(v, float)]
+        if (
+            (lengths is not None and len(value) not in lengths)
+            or not all(math.isfinite(v) for v in numbers)
+            or (meta["min"] is not None and any(v < meta["min"] for v in numbers))
+            or (meta["max"] is not None and any(v > meta["max"] for v in numbers))
+        ):
+            raise ConfigError(
+                f"parameter '{f.name}' = {list(value)!r} is out of range: expected {_range_text(f)}"
+            )
+        return
     bad = False
     if isinstance(value, float) and not math.isfinite(value):
         bad = True

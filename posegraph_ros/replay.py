@@ -46,6 +46,7 @@ from posegraph_ros import (  # noqa: F401  (solver: imported before timing)
 )
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config, ConfigError
+from posegraph_ros.gnss_input import GnssInput
 from posegraph_ros.graph import PoseGraph
 from posegraph_ros.progress import ProgressBar
 from posegraph_ros.replay_outputs import OutputBag
@@ -63,13 +64,15 @@ ODOMETRY = "odometry"
 LOOP_CLOSURE = "loop_closure"
 POSE_PRIOR = "pose_prior"
 GROUND_TRUTH = "ground_truth"
-ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH)
+GPS_FIX = "gps_fix"
+ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH, GPS_FIX)
 INPUT_ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR)  # the graph's inputs (also its kind names)
 ROLE_TYPES: dict[str, tuple[str, ...]] = {
     ODOMETRY: (bags.ODOMETRY,),
     LOOP_CLOSURE: (bags.ODOMETRY,),
     POSE_PRIOR: (bags.POSE_WITH_COVARIANCE_STAMPED,),
     GROUND_TRUTH: (bags.ODOMETRY, bags.POSE_WITH_COVARIANCE_STAMPED),
+    GPS_FIX: (bags.NAVSATFIX,),
 }
 
 TRAJECTORY_FILE = "trajectory.tum"
@@ -211,6 +214,7 @@ class ReplayResult:
     output_counts: dict[str, int]
     warnings: list[str]
     read_error: str | None = None
+    gnss: GnssInput | None = None  # the fix intake (counts, datum) when gps_topic is set
 
     def unaccepted_inputs(self) -> list[str]:
         """Input roles whose topic had messages of which none was accepted."""
@@ -253,6 +257,7 @@ class _Replayer:
         self._summary = summary
         self.backend = Backend(self._cfg.backend_part(), _LOG)
         self.backend.odometry_log = full_rate.OdometryLog()  # for trajectory_full.tum
+        self.gnss = GnssInput(self._cfg, _LOG) if options.topics.get(GPS_FIX) else None
         self.stats = InputStats()
         self.solves: list[SolveEntry] = []
         self.warnings: list[str] = []
@@ -383,6 +388,9 @@ class _Replayer:
                     self._out.echo_rejected(msg, t)
             elif role == POSE_PRIOR:
                 ingest.add_pose_prior_msg(self.backend, msg)
+            elif role == GPS_FIX:
+                assert self.gnss is not None
+                self.gnss.add_msg(self.backend, msg)
             else:
                 self._gt_msgs.append(msg)
         except ma.AdapterError as exc:
@@ -447,6 +455,7 @@ class _Replayer:
             output_counts=dict(self._out.counts) if self._out is not None else {},
             warnings=self.warnings,
             read_error=self.read_error,
+            gnss=self.gnss,
         )
 
     def _ground_truth_arrays(self) -> tuple[IntArray, FloatArray]:
@@ -694,6 +703,7 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
         LOOP_CLOSURE: absolute_topic(args.loop_topic or config.loop_closure_topic),
         POSE_PRIOR: absolute_topic(args.prior_topic or config.pose_prior_topic),
         GROUND_TRUTH: absolute_topic(args.gt_topic) if args.gt_topic else None,
+        GPS_FIX: absolute_topic(config.gps_topic) if config.gps_topic.strip() else None,
     }
     out = Path(args.out) if args.out else Path("replay_out") / _bag_name(bag)
     return ReplayOptions(

@@ -148,6 +148,32 @@ def _input_report(result: ReplayResult, kind: str, role: str) -> dict[str, Any]:
     }
 
 
+def _gps_report(result: ReplayResult) -> dict[str, Any]:
+    """``{"gps_fix": ...}`` when fixes were replayed (``gps_topic`` set), else empty.
+
+    ``to_prior``: fixes passed to the back end as x/y priors (their fate is in
+    ``pose_prior``); ``rejected``: fixes dropped before, by reason.
+    """
+    from posegraph_ros import replay as rp
+
+    if result.gnss is None:
+        return {}
+    rejected = dict(result.stats.decode_rejected.get(rp.GPS_FIX, {}))
+    for reason, n in result.backend.diagnostics()["rejected"].get(rp.GPS_FIX, {}).items():
+        rejected[reason] = rejected.get(reason, 0) + n
+    datum = result.gnss.converter.datum
+    return {
+        "gps_fix": {
+            "seen": result.stats.seen.get(rp.GPS_FIX, 0),
+            "to_prior": result.gnss.counts["to_backend"],
+            "rejected": dict(sorted(rejected.items())),
+            "rejected_total": sum(rejected.values()),
+            "covariance_default": result.gnss.counts["covariance_default"],
+            "datum": None if datum is None else [datum.lat_deg, datum.lon_deg, datum.alt_m],
+        }
+    }
+
+
 def _solve_report(result: ReplayResult) -> dict[str, Any]:
     entries = result.solves
     times = [s.time_s for s in entries]
@@ -258,6 +284,7 @@ def build_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]
                 "queued_at_end": diag["loop_queue"],
             },
             "pose_prior": _input_report(result, POSE_PRIOR, rp.POSE_PRIOR),
+            **_gps_report(result),
             "ground_truth": {
                 "seen": stats.seen.get(rp.GROUND_TRUTH, 0),
                 "valid": int(result.gt_stamps_ns.size),

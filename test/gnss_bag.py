@@ -101,7 +101,7 @@ def write_gnss_bag(
         seed,
         step_m=1.0,
         rate_hz=2.0,
-        odom_sigma_xyt=(0.02, 0.02, 0.02),
+        odom_sigma_xyt=(0.03, 0.03, 0.04),
         loop_probability=0.0,
     )
     truth = se2.compose(
