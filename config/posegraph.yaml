@@ -27,6 +27,17 @@ posegraph_node:
     transform_publish_period: 0.05
     # the map->odom timer stamps each transform this far after now (future-dated, so lookups at fresh sensor stamps do not extrapolate) (s)
     transform_timeout: 0.1
+    # sensor_msgs/NavSatFix input topic, fixes become x/y priors in a local ENU map_frame (x east, y north); '' = off
+    gps_topic: ""
+    # map origin [latitude_deg, longitude_deg, altitude_m] (WGS-84); unset ([]) = the first accepted fix.
+    # An empty list cannot be written in a ROS parameter file (its type is unknown): set it, e.g.
+    # gps_datum: [47.3769, 8.5417, 408.0]
+    # GNSS antenna position [x, y] in base_frame (m); the prior is on the base
+    gps_lever_arm_xy: [0.0, 0.0]
+    # x/y sigma of a fix with position_covariance_type UNKNOWN or an unusable covariance (m)
+    gps_default_sigma_m: 5.0
+    # drop a fix whose largest horizontal sigma exceeds this (m); 0 = keep every fix
+    gps_max_sigma_m: 0.0
     # drop a pose whose roll or pitch exceeds this (rad): the robot is not planar
     max_tilt_rad: 0.3
     # a quaternion with | |q| - 1 | up to this is normalized, beyond it dropped

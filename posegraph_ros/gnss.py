@@ -55,7 +55,8 @@ WGS84_F = 1.0 / 298.257223563
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 
 # Rejection reasons (counted by the back end under kind ``gps_fix``).
-NO_FIX = "no_fix"
+NO_FIX = "no_fix"  # status.status == -1 (STATUS_NO_FIX)
+STATUS_UNKNOWN = "status_unknown"  # status.status < -1 (Jazzy's STATUS_UNKNOWN = -2, the default)
 NONFINITE_FIX = "nonfinite_fix"
 FIX_OUT_OF_RANGE = "fix_out_of_range"
 NONFINITE_COVARIANCE = "nonfinite_covariance"
@@ -295,8 +296,17 @@ def fix_problems(batch: FixBatch) -> list[tuple[int, str, str]]:
     in_range = (np.abs(batch.lat_deg) <= 90.0) & (np.abs(batch.lon_deg) <= 180.0)
     for k in np.flatnonzero((batch.status < 0) | ~finite | ~in_range):
         lat, lon, alt = coords[k]
-        if batch.status[k] < 0:
-            out.append((int(k), NO_FIX, f"status {int(batch.status[k])} (no fix) at {lat}, {lon}"))
+        if batch.status[k] == -1:
+            out.append((int(k), NO_FIX, f"status -1 (STATUS_NO_FIX) at {lat}, {lon}"))
+        elif batch.status[k] < 0:
+            out.append(
+                (
+                    int(k),
+                    STATUS_UNKNOWN,
+                    f"status {int(batch.status[k])} (STATUS_UNKNOWN, the message default: "
+                    f"the GNSS driver did not set it) at {lat}, {lon}",
+                )
+            )
         elif not finite[k]:
             out.append((int(k), NONFINITE_FIX, f"latitude/longitude/altitude {lat}, {lon}, {alt}"))
         else:

@@ -51,8 +51,11 @@ class GnssInput:
             ``covariance_default`` (the default sigma replaced the fix's).
     """
 
-    def __init__(self, config: Any, logger: logging.Logger) -> None:
-        """Converter from the Config's ``gps_*`` parameters; messages go to ``logger``."""
+    def __init__(self, config: Any, logger: logging.Logger | Any) -> None:
+        """Converter from the Config's ``gps_*`` parameters; messages go to ``logger``.
+
+        ``logger``: a ``logging.Logger`` or the node's rclpy logger (``info``, ``warning``).
+        """
         self.converter = gnss.GnssConverter(gnss_params(config))
         self.counts: Counter[str] = Counter()
         self._log = logger

@@ -47,11 +47,13 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.service import Service
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
+from sensor_msgs.msg import NavSatFix
 from std_srvs.srv import SetBool, Trigger
 
 from posegraph_ros import ingest
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import NODE_NAME, Config, ConfigError
+from posegraph_ros.gnss_input import GnssInput
 from posegraph_ros.node_map_services import SERVICES as MAP_SERVICES
 from posegraph_ros.node_map_services import MapServices
 from posegraph_ros.node_outputs import NodeOutputs
@@ -114,6 +116,8 @@ class PoseGraphNode(LifecycleNode):
         self._config = config_from_node(self)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
+        # The fix intake (holds a first-fix datum), made at configure when gps_topic is set.
+        self._gnss: GnssInput | None = None
         self._ingest_group = MutuallyExclusiveCallbackGroup()
         self._solve_group = MutuallyExclusiveCallbackGroup()
         # The /tf timer is not held up by an odometry burst or a solve.
@@ -149,6 +153,8 @@ class PoseGraphNode(LifecycleNode):
         try:
             self._config = config_from_node(self)
             self._apply_switch_interval()
+            gps_on = bool(self._config.gps_topic.strip())
+            self._gnss = GnssInput(self._config, self.get_logger()) if gps_on else None
             # The back end gets its part of the parameters; topics, QoS, /tf and the
             # switch interval are the node's.
             backend = Backend(self._config.backend_part(), logger=self.get_logger())
@@ -319,6 +325,17 @@ class PoseGraphNode(LifecycleNode):
             callback_group=self._ingest_group,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
         )
+        if self._gnss is not None:
+            # Best effort matches reliable and best-effort publishers (GNSS drivers use both).
+            self.create_subscription(
+                NavSatFix,
+                cfg.gps_topic,
+                self._guarded("gps_fix", self._on_gps_fix),
+                QoSProfile(
+                    depth=cfg.loop_closure_qos_depth, reliability=ReliabilityPolicy.BEST_EFFORT
+                ),
+                callback_group=self._ingest_group,
+            )
 
     def _stamped_qos(self) -> QoSProfile:
         """QoS of the closure and prior subscriptions (a new profile each: overrides edit it)."""
@@ -557,6 +574,11 @@ class PoseGraphNode(LifecycleNode):
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:
         ingest.add_pose_prior_msg(self.backend, msg)
+        self.session.after_input(self._now_ns(), odometry=False)
+
+    def _on_gps_fix(self, msg: NavSatFix) -> None:
+        assert self._gnss is not None
+        self._gnss.add_msg(self.backend, msg)
         self.session.after_input(self._now_ns(), odometry=False)
 
     def _on_live_timer(self) -> None:

@@ -17,6 +17,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -42,11 +43,28 @@ def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
     return descriptor
 
 
+def _declared_value(spec: ParamSpec) -> Any:
+    """The value (or, for an empty array, the type) a parameter is declared with.
+
+    rclpy types a parameter from its default; an empty list would become a byte
+    array, so an array parameter with an empty default is declared by type
+    only (left unset until a file or the command line sets it).
+    """
+    if spec.item_type is None:
+        return spec.default
+    if spec.default:
+        return list(spec.default)
+    return Parameter.Type.DOUBLE_ARRAY if spec.item_type is float else Parameter.Type.STRING_ARRAY
+
+
 def declare_config_parameters(node: Node) -> None:
     """Declare every Config field as a parameter (overrides from the command line apply)."""
     node.declare_parameters(
         "",
-        [(spec.name, spec.default, descriptor_for(spec)) for spec in Config.parameter_specs()],
+        [
+            (spec.name, _declared_value(spec), descriptor_for(spec))
+            for spec in Config.parameter_specs()
+        ],
     )
 
 
@@ -56,7 +74,12 @@ def config_from_node(node: Node) -> Config:
     Raises:
         ConfigError: a value is invalid (the message names it).
     """
-    values = {name: node.get_parameter(name).value for name in CONFIG_NAMES}
+    values = {}
+    for name in CONFIG_NAMES:
+        try:
+            values[name] = node.get_parameter(name).value
+        except ParameterUninitializedException:  # an unset array: the Config default
+            continue
     return Config.from_dict(values)
 
 
@@ -68,7 +91,8 @@ def check_parameter_changes(current: dict[str, Any], params: Iterable[Parameter]
             their defaults).
         params: the parameters being set.
     """
-    changes = {p.name: p.value for p in params if p.name in CONFIG_NAMES}
+    # None: an array declared by type only (no value yet) keeps its Config default.
+    changes = {p.name: p.value for p in params if p.name in CONFIG_NAMES and p.value is not None}
     if not changes:
         return ""
     try:

@@ -98,11 +98,22 @@ def test_direct_construction_validates_too():
 
 
 def test_defaults_yaml_matches_dataclass_and_writes_floats_as_floats():
-    doc = yaml.safe_load(DEFAULTS_YAML.read_text())
+    text = DEFAULTS_YAML.read_text()
+    doc = yaml.safe_load(text)
     params = doc["posegraph_node"]["ros__parameters"]
     defaults = Config().to_dict()
-    assert set(params) == set(defaults)
+    # An array parameter whose default is empty cannot be written (rcl cannot type []):
+    # the file shows it as a commented example instead.
+    unset = {name for name, value in defaults.items() if value == ()}
+    assert unset == {"gps_datum"}
+    for name in unset:
+        assert f"    # {name}: [" in text, name
+    assert set(params) == set(defaults) - unset
     for name, value in params.items():
+        if isinstance(defaults[name], tuple):
+            assert list(defaults[name]) == value, name
+            assert all(type(v) is float for v in value), name
+            continue
         # rclpy fixes the type from the file: an int where a float is expected breaks it.
         assert type(value) is type(defaults[name]), name
         assert value == defaults[name], name

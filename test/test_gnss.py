@@ -216,6 +216,7 @@ def test_first_fix_datum_and_status_nan_rejections() -> None:
         fix(),  # the datum
         fix(lat=47.0 + 1e-4),
         fix(cov=[float("nan")] * 9, ctype=3),
+        fix(status=-2),  # Jazzy's STATUS_UNKNOWN, the default of an unset status
     ]
     out = conv.convert(gnss.stack_fixes(fixes))
     assert out.accepted.tolist() == [4, 5]
@@ -225,8 +226,10 @@ def test_first_fix_datum_and_status_nan_rejections() -> None:
         2: gnss.NONFINITE_FIX,
         3: gnss.FIX_OUT_OF_RANGE,
         6: gnss.NONFINITE_COVARIANCE,
+        7: gnss.STATUS_UNKNOWN,
     }
     assert "status -1" in out.details[0]
+    assert "did not set it" in out.details[-1]
     assert conv.datum is not None and conv.datum.lat_deg == 47.0
     np.testing.assert_allclose(out.xy[0], [0.0, 0.0], atol=1e-9)
     assert out.xy[1, 1] == pytest.approx(11.12, abs=0.01)  # 1e-4 deg of latitude

@@ -589,3 +589,44 @@ def test_a_failing_service_answers_with_the_error(env, monkeypatch) -> None:
     assert not response.success and "injected fault" in response.message
     assert node.diagnostics()["callback_errors"] == {"reset": 1}
     assert driver.trigger("optimize").success  # still serving
+
+
+def test_gps_fixes_become_position_priors(env) -> None:
+    """gps_topic set: fixes about gps_datum become x/y priors; a no-fix is counted, not used."""
+    from sensor_msgs.msg import NavSatFix
+
+    datum = [47.0, 8.0, 400.0]
+    node = make_node(env, **EVERY_MESSAGE_A_KEYFRAME, gps_topic="gps/fix", gps_datum=datum)
+    assert node.config.gps_datum == tuple(datum)
+    assert list(node.get_parameter("gps_lever_arm_xy").value) == [0.0, 0.0]
+    drive = Driver(env)
+    fixes = drive.node.create_publisher(NavSatFix, "gps/fix", 10)
+    assert env.spin_until(lambda: fixes.get_subscription_count() > 0)
+    stamps, _, odom = square_run(4)
+    drive.send_odometry(stamps, odom)
+    assert env.spin_until(lambda: node.backend.num_poses == 4)
+    fix = NavSatFix()
+    fix.header.stamp.sec, fix.header.stamp.nanosec = divmod(int(stamps[2]), 1_000_000_000)
+    fix.header.frame_id = "gps"
+    fix.status.status = NavSatFix().status.STATUS_FIX  # Jazzy's default is STATUS_UNKNOWN (-2)
+    fix.latitude, fix.longitude, fix.altitude = 47.0 + 1e-4, 8.0, 400.0  # 11.1 m north
+    fix.position_covariance = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 4.0]
+    fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
+    fixes.publish(fix)
+    assert env.spin_until(lambda: node.backend.diagnostics()["prior_factors"] == 2)
+    fix.status.status = -1
+    fixes.publish(fix)
+    assert env.spin_until(
+        lambda: node.diagnostics()["rejected"].get("gps_fix", {}).get("no_fix") == 1
+    )
+    graph = node.backend.graph_snapshot()
+    prior = np.flatnonzero(graph.factor_kind == FactorKind.PRIOR)[-1]
+    np.testing.assert_allclose(graph.factor_z_xyt[prior, :2], [0.0, 11.12], atol=0.01)
+    np.testing.assert_allclose(graph.factor_info[prior], np.diag([1.0, 1.0, 0.0]), atol=1e-6)
+
+
+def test_gps_datum_unset_and_bad(env) -> None:
+    node = make_node(env)
+    assert node.config.gps_datum == () and node.config.gps_topic == ""
+    with pytest.raises(ParameterException):
+        make_node(env, gps_datum=[95.0, 8.0, 0.0])
