@@ -21,6 +21,9 @@ posegraph_node:
     odom_frame: "odom"
     # robot body frame, the odometry's child_frame_id; '' = the first odometry message's
     base_frame: "base_link"
+    # static frames pose priors may be stated in besides map_frame: entries 'FRAME X Y YAW', the pose of FRAME in map_frame (m, m, rad).
+    # Unset ([]) = priors only in map_frame; an empty list cannot be written in a ROS parameter file. Example:
+    # prior_frames: ["gps 0.0 0.0 0.0"]
     # publish map->odom on /tf when tf2_msgs is available
     publish_tf: true
     # period of the map->odom timer on /tf, on the node clock (s); 0 = /tf only after updates, stamped with the newest odometry

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros import backend_maps as maps
-from posegraph_ros import input_frames, persistence, validation
+from posegraph_ros import input_frames, persistence, prior_frames, validation
 from posegraph_ros import keyframes as kf
 from posegraph_ros.association import (
     CLOCK_JUMP_IGNORED,
@@ -427,6 +427,8 @@ class Backend:
             why = validation.quaternion_problem(quaternion_xyzw, self._config)
         if not why[0] and frame_id is not None:
             why = validation.prior_frame_problem(frame_id, self._config)
+            if why[0]:
+                pose_xyt, cov_xyt, why = self._prior_to_map(frame_id, pose_xyt, cov_xyt, why)
         status = self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
         if status.reason == WRONG_FRAME and why[0] == WRONG_FRAME:
             seen = input_frames.prior_mismatch(frame_id, self._config)
@@ -437,6 +439,33 @@ class Backend:
                     lambda n: input_frames.prior_advice(seen, n, WRONG_FRAME),
                 )
         return status
+
+    def _prior_to_map(
+        self, frame_id: Any, pose_xyt: Any, cov_xyt: Any, why: tuple[str, str]
+    ) -> tuple[Any, Any, tuple[str, str]]:
+        """A prior not in ``map_frame``: moved by its ``prior_frames`` entry, else refused.
+
+        The refusal names the parameters that would take it (``prior_frames``).
+        """
+        cfg = self._config
+        t_map = None
+        if isinstance(frame_id, str):
+            t_map = prior_frames.lookup(frame_id, cfg.prior_frames, cfg.map_frame)
+        if t_map is None:
+            name = str(frame_id).strip()
+            hint = (
+                f"; publish priors in '{cfg.map_frame}' (map_frame) or give the static pose of "
+                f"that frame in prior_frames, e.g. prior_frames: ['{name} X Y YAW']"
+            )
+            return pose_xyt, cov_xyt, (why[0], why[1] + hint)
+        pose, _ = as_pose(pose_xyt)
+        if pose is None:
+            return pose_xyt, cov_xyt, ("", "")  # the usual pose checks reject it
+        cov = None if cov_xyt is None else np.asarray(cov_xyt, dtype=np.float64)
+        if cov is not None and cov.shape != (3, 3):
+            return pose, cov_xyt, ("", "")  # rejected by the covariance check
+        moved, moved_cov = prior_frames.to_map(pose, cov, t_map)
+        return moved, moved_cov, ("", "")
 
     # ================================================== unreadable messages
     def refuse(self, kind: str, reason: str, detail: str) -> Status:

@@ -20,6 +20,8 @@ from typing import Any, Self
 
 import yaml
 
+from posegraph_ros.prior_frames import parse_prior_frames
+
 NODE_NAME = "posegraph_node"
 
 # Parameters every rclpy node may carry; a parameter file may set them for our node.
@@ -304,6 +306,13 @@ class BackendConfig(_Parameters):
         "robot body frame, the odometry's child_frame_id; '' = the first odometry message's",
         read_only=True,
     )
+    prior_frames: tuple[str, ...] = _param(
+        (),
+        "static frames pose priors may be stated in besides map_frame: entries "
+        "'FRAME X Y YAW', the pose of FRAME in map_frame (m, m, rad)",
+        read_only=True,
+        item_type=str,
+    )
 
     # ------------------------------------------------------------ input checks
     max_tilt_rad: float = _param(
@@ -530,6 +539,10 @@ class BackendConfig(_Parameters):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_frames(self.map_frame, self.odom_frame, self.base_frame)
+        try:
+            parse_prior_frames(self.prior_frames, self.map_frame)
+        except ValueError as exc:
+            raise ConfigError(f"parameter 'prior_frames': {exc}") from None
 
 
 @dataclass(frozen=True)

@@ -114,7 +114,8 @@ def prior_advice(mismatch: Mismatch, received: int, reason: str) -> str:
         fix = (
             f"set map_frame:={mismatch.seen} if '{mismatch.seen}' is your fixed world frame "
             "(the Path, ~/pose and the map->odom transform are then published in it), "
-            f"else transform the priors into '{mismatch.configured}' before sending them"
+            f"else transform the priors into '{mismatch.configured}' before sending them or "
+            f"give that frame's static pose: prior_frames:=['{mismatch.seen} X Y YAW']"
         )
     return f"{head}{fix} ({_counted(reason)})"
 

@@ -105,7 +105,7 @@ def test_defaults_yaml_matches_dataclass_and_writes_floats_as_floats():
     # An array parameter whose default is empty cannot be written (rcl cannot type []):
     # the file shows it as a commented example instead.
     unset = {name for name, value in defaults.items() if value == ()}
-    assert unset == {"gps_datum"}
+    assert unset == {"gps_datum", "prior_frames"}
     for name in unset:
         assert f"    # {name}: [" in text, name
     assert set(params) == set(defaults) - unset
