@@ -370,6 +370,14 @@ def summary_text(report: dict[str, Any], out_dir: Path) -> str:
         f"final chi2 {_fmt(report['final_chi2'], '.6g')} after {solves['count']} solves "
         f"(median {_fmt(solves['time_s']['median'] * 1e3 if solves['count'] else None, '.1f')} ms)",
     ]
+    gps = inputs.get("gps_fix")
+    if gps is not None:
+        dropped = ", ".join(f"{k} {v}" for k, v in gps["rejected"].items()) or "none"
+        lines.append(
+            f"gps fixes: {gps['seen']} seen, {gps['to_prior']} passed as x/y priors "
+            f"(pose_prior accepted {inputs['pose_prior']['accepted']}), "
+            f"{gps['rejected_total']} dropped ({dropped})"
+        )
     m = report["metrics"]
     if m is not None:
         lines.append(

@@ -90,9 +90,13 @@ def test_first_fix_datum_puts_the_origin_at_the_first_fix(gnss_bag, tmp_path):
     assert _rmse(shifted, truth) < FIX_SIGMA_M
 
 
-def test_bad_fixes_are_dropped_with_a_reason_count(gnss_bag, tmp_path, caplog):
+def test_bad_fixes_are_dropped_with_a_reason_count(gnss_bag, tmp_path, caplog, capsys):
     caplog.set_level(logging.WARNING)
     report, _, _ = _replay(gnss_bag, tmp_path / "bad", GPS)
+    assert (
+        "gps fixes: 120 seen, 118 passed as x/y priors (pose_prior accepted 118), "
+        "2 dropped (no_fix 1, nonfinite_fix 1)"
+    ) in capsys.readouterr().out
     fixes = report["inputs"]["gps_fix"]
     assert fixes["seen"] == 120
     assert fixes["rejected"] == {"no_fix": 1, "nonfinite_fix": 1}
