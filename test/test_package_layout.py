@@ -42,6 +42,7 @@ MODULE_KEYS = {
     "rosbags": "python3-rosbags-pip",
     "rosgraph_msgs": "rosgraph_msgs",
     "scipy": "python3-scipy",
+    "sensor_msgs": "sensor_msgs",
     "std_msgs": "std_msgs",
     "std_srvs": "std_srvs",
     "tf2_msgs": "tf2_msgs",
