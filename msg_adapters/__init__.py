@@ -50,6 +50,7 @@ from msg_adapters.marker_cdr import (
     encode_pose_graph_markers_cdr,
     segments_xy,
 )
+from msg_adapters.navsatfix import GnssFix, navsatfix_from_msg
 from msg_adapters.outputs import (
     MARKER_ACCEPTED,
     MARKER_ODOMETRY,
@@ -77,6 +78,7 @@ __all__ = [
     "NS_PER_SEC",
     "REFUSAL_REASONS",
     "AdapterError",
+    "GnssFix",
     "LoopClosure",
     "OdometrySample",
     "PoseArrays",
@@ -101,6 +103,7 @@ __all__ = [
     "loop_closure_to_msg",
     "make",
     "make_header",
+    "navsatfix_from_msg",
     "normalize_frame_id",
     "ns_to_sec_nanosec",
     "odometry_arrays",

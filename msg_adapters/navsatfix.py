@@ -26,7 +26,7 @@ COVARIANCE_TYPE_DIAGONAL_KNOWN = 2
 COVARIANCE_TYPE_KNOWN = 3
 
 
-class NavSatFix(NamedTuple):
+class GnssFix(NamedTuple):
     """One fix as received.
 
     Attributes:
@@ -49,7 +49,7 @@ class NavSatFix(NamedTuple):
     status: int
 
 
-def navsatfix_from_msg(msg: Any) -> NavSatFix:
+def navsatfix_from_msg(msg: Any) -> GnssFix:
     """Values of a ``sensor_msgs/NavSatFix`` (rclpy or rosbags).
 
     Raises:
@@ -62,7 +62,7 @@ def navsatfix_from_msg(msg: Any) -> NavSatFix:
             raise AdapterError(
                 f"position_covariance has {cov.size} entries, expected 9", "malformed_cdr"
             )
-        return NavSatFix(
+        return GnssFix(
             stamp_ns=stamp_to_ns(msg.header.stamp),
             frame_id=str(msg.header.frame_id),
             latitude_deg=float(msg.latitude),

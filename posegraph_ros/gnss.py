@@ -43,7 +43,7 @@ from msg_adapters.navsatfix import (
     COVARIANCE_TYPE_APPROXIMATED,
     COVARIANCE_TYPE_DIAGONAL_KNOWN,
     COVARIANCE_TYPE_KNOWN,
-    NavSatFix,
+    GnssFix,
 )
 
 FloatArray = NDArray[np.float64]
@@ -158,7 +158,7 @@ class FixBatch(NamedTuple):
     status: IntArray
 
 
-def stack_fixes(fixes: Sequence[NavSatFix]) -> FixBatch:
+def stack_fixes(fixes: Sequence[GnssFix]) -> FixBatch:
     """Fixes (``msg_adapters.navsatfix_from_msg`` values) as one :class:`FixBatch`."""
     n = len(fixes)
     cov = np.empty((n, 3, 3))

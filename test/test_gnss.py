@@ -10,7 +10,7 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from msg_adapters.conversions import AdapterError
-from msg_adapters.navsatfix import NavSatFix, navsatfix_from_msg
+from msg_adapters.navsatfix import GnssFix, navsatfix_from_msg
 from posegraph_ros import gnss
 
 A = 6378137.0
@@ -201,9 +201,9 @@ def fix(
     ctype: int = 2,
     status: int = 0,
     stamp: int = 1_000_000_000,
-) -> NavSatFix:
+) -> GnssFix:
     c = np.diag([4.0, 9.0, 16.0]) if cov is None else np.asarray(cov, float).reshape(3, 3)
-    return NavSatFix(stamp, "gps", lat, lon, alt, c, ctype, status)
+    return GnssFix(stamp, "gps", lat, lon, alt, c, ctype, status)
 
 
 def test_first_fix_datum_and_status_nan_rejections() -> None:
