@@ -259,6 +259,7 @@ class NodeConfig(_Parameters):
         "GNSS antenna position [x, y] in base_frame (m); the prior is on the base",
         min=-1000.0,
         max=1000.0,
+        read_only=True,
         item_type=float,
         lengths=(2,),
     )
@@ -267,12 +268,14 @@ class NodeConfig(_Parameters):
         "x/y sigma of a fix with position_covariance_type UNKNOWN or an unusable covariance (m)",
         min=1e-6,
         max=_BIG,
+        read_only=True,
     )
     gps_max_sigma_m: float = _param(
         0.0,
         "drop a fix whose largest horizontal sigma exceeds this (m); 0 = keep every fix",
         min=0.0,
         max=_BIG,
+        read_only=True,
     )
 
     # ------------------------------------------------------------------ process

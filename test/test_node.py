@@ -628,5 +628,8 @@ def test_gps_fixes_become_position_priors(env) -> None:
 def test_gps_datum_unset_and_bad(env) -> None:
     node = make_node(env)
     assert node.config.gps_datum == () and node.config.gps_topic == ""
+    # Read at start-up only (the fix converter is built once).
+    (result,) = node.set_parameters([Parameter("gps_lever_arm_xy", value=[1.0, 0.0])])
+    assert not result.successful
     with pytest.raises(ParameterException):
         make_node(env, gps_datum=[95.0, 8.0, 0.0])
