@@ -168,8 +168,10 @@ class _Parameters:
         return cls.from_dict(merged)
 
     def to_dict(self) -> dict[str, Any]:
-        """``{name: value}`` of every parameter."""
-        return dataclasses.asdict(self)
+        """``{name: value}`` of every parameter; arrays as lists (as JSON and YAML hold them)."""
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
 
     def replace(self, **changes: Any) -> Self:
         """Validated copy with some parameters changed."""

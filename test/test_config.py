@@ -104,14 +104,14 @@ def test_defaults_yaml_matches_dataclass_and_writes_floats_as_floats():
     defaults = Config().to_dict()
     # An array parameter whose default is empty cannot be written (rcl cannot type []):
     # the file shows it as a commented example instead.
-    unset = {name for name, value in defaults.items() if value == ()}
+    unset = {name for name, value in defaults.items() if value == []}
     assert unset == {"gps_datum", "prior_frames"}
     for name in unset:
         assert f"    # {name}: [" in text, name
     assert set(params) == set(defaults) - unset
     for name, value in params.items():
-        if isinstance(defaults[name], tuple):
-            assert list(defaults[name]) == value, name
+        if isinstance(defaults[name], list):
+            assert defaults[name] == value, name
             assert all(type(v) is float for v in value), name
             continue
         # rclpy fixes the type from the file: an int where a float is expected breaks it.
