@@ -335,6 +335,7 @@ class PoseGraphNode(LifecycleNode):
                     depth=cfg.loop_closure_qos_depth, reliability=ReliabilityPolicy.BEST_EFFORT
                 ),
                 callback_group=self._ingest_group,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies(),
             )
 
     def _stamped_qos(self) -> QoSProfile:
