@@ -5,8 +5,10 @@ posegraph_node:
   ros__parameters:
     # odometry input topic (nav_msgs/Odometry)
     odom_topic: "odom"
-    # loop-closure input topic (nav_msgs/Odometry, wire convention in the README)
+    # loop-closure input topic (posegraph_msgs/LoopClosure)
     loop_closure_topic: "loop_closures"
+    # loop-closure input topic in the nav_msgs/Odometry convention of the README
+    loop_closure_odom_topic: "loop_closures_odom"
     # absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)
     pose_prior_topic: "pose_priors"
     # history depth of the odometry subscription (a burst beyond it is lost)

@@ -32,7 +32,11 @@ from msg_adapters.decoders import (
     read_pose_prior,
     read_typed_loop_closure,
 )
-from msg_adapters.definitions import LOOP_CLOSURE, register_posegraph_types
+from msg_adapters.definitions import (
+    LOOP_CLOSURE,
+    LOOP_CLOSURE_DECISION,
+    register_posegraph_types,
+)
 from msg_adapters.inputs import (
     LoopClosure,
     OdometrySample,
@@ -44,7 +48,12 @@ from msg_adapters.inputs import (
     parse_stamp_id,
     pose_prior_from_msg,
 )
-from msg_adapters.loop_closure_msg import loop_closure_from_typed_msg, typed_loop_closure_msg
+from msg_adapters.loop_closure_msg import (
+    loop_closure_decision_msg,
+    loop_closure_from_typed_msg,
+    refused_loop_closure_decision_msg,
+    typed_loop_closure_msg,
+)
 from msg_adapters.marker_cdr import (
     encode_graph_markers_cdr,
     encode_pose_graph_markers_cdr,
@@ -71,6 +80,7 @@ from msg_adapters.outputs import (
 
 __all__ = [
     "LOOP_CLOSURE",
+    "LOOP_CLOSURE_DECISION",
     "MARKER_ACCEPTED",
     "MARKER_ODOMETRY",
     "MARKER_POSES",
@@ -98,6 +108,7 @@ __all__ = [
     "field_class",
     "fill_pose",
     "flatten_values",
+    "loop_closure_decision_msg",
     "loop_closure_from_msg",
     "loop_closure_from_typed_msg",
     "loop_closure_to_msg",
@@ -124,6 +135,7 @@ __all__ = [
     "read_odometry_cdr",
     "read_pose_prior",
     "read_typed_loop_closure",
+    "refused_loop_closure_decision_msg",
     "register_posegraph_types",
     "segments_xy",
     "set_rosbags_typestore",

@@ -106,15 +106,22 @@ def read_loop_closure(msg: Any) -> LoopClosure | Refused:
 
 
 def read_typed_loop_closure(msg: Any) -> LoopClosure | Refused:
-    """``posegraph_msgs/LoopClosure`` -> its values, or why not."""
+    """``posegraph_msgs/LoopClosure`` (rclpy or rosbags) -> its values, or why not.
+
+    Refused with the reasons of :func:`read_loop_closure`: equal stamps are a
+    ``self_loop``, a newer stamp_i ``stamp_order``, NaN ``nonfinite_pose`` or
+    ``nonfinite_covariance``, a zero quaternion ``zero_quaternion``.
+    """
     try:
         return loop_closure_from_typed_msg(msg)
     except _FIELD_ERRORS as exc:
         refused = _refused(exc)
-        if refused.reason == "stamp_order" and stamp_to_ns(msg.stamp_i) == stamp_to_ns(
-            msg.stamp_j
-        ):
-            return refused._replace(reason=SELF_LOOP)
+        if refused.reason == "stamp_order":
+            try:
+                if stamp_to_ns(msg.stamp_i) == stamp_to_ns(msg.stamp_j):
+                    return refused._replace(reason=SELF_LOOP)
+            except _FIELD_ERRORS:
+                pass
         return refused
 
 

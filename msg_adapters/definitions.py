@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 LOOP_CLOSURE = "posegraph_msgs/msg/LoopClosure"
+LOOP_CLOSURE_DECISION = "posegraph_msgs/msg/LoopClosureDecision"
 
 LOOP_CLOSURE_MSG = """\
 # A loop closure: the pose of state j measured in the frame of state i.
@@ -48,8 +49,31 @@ float64 score
 string source
 """
 
-# Type name -> ``.msg`` text of every message of posegraph_msgs.
-MESSAGE_DEFINITIONS: dict[str, str] = {LOOP_CLOSURE: LOOP_CLOSURE_MSG}
+LOOP_CLOSURE_DECISION_MSG = """\
+# The back end's decision on one loop closure, as published on
+# ~/loop_closures/accepted (accepted true) and ~/loop_closures/rejected.
+
+# The closure as the back end saw it: stamps, pose, score and source as
+# received; the covariance as used (the configured default when the input
+# stated none; as received when it was rejected before that). A closure that
+# could not be read has a zero stamp_i (and, in the nav_msgs/Odometry
+# convention, stamp_j taken from header.stamp and the pose as received).
+LoopClosure loop_closure
+
+# True when the closure is a factor of the graph.
+bool accepted
+
+# "ok" when accepted, else why it was rejected: the same word as the
+# diagnostics counter rejected.loop_closure.<reason> (for example chi2_gate,
+# queue_timeout, before_first_pose, malformed_id, stamp_order).
+string reason
+"""
+
+# Type name -> ``.msg`` text of every message of posegraph_msgs (dependencies first).
+MESSAGE_DEFINITIONS: dict[str, str] = {
+    LOOP_CLOSURE: LOOP_CLOSURE_MSG,
+    LOOP_CLOSURE_DECISION: LOOP_CLOSURE_DECISION_MSG,
+}
 
 
 def register_posegraph_types(typestore: Any) -> None:

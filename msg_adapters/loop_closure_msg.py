@@ -1,5 +1,8 @@
 """``posegraph_msgs/LoopClosure`` <-> plain values (rclpy and rosbags messages alike).
 
+Also the ``posegraph_msgs/LoopClosureDecision`` of the echo topics (a closure,
+accepted or not, and the reason).
+
 The typed message carries the two stamps as ``builtin_interfaces/Time``, the
 pose of j in i's frame with its 6x6 covariance, an optional score and a source
 name; decoding applies the same checks as the ``nav_msgs/Odometry`` convention
@@ -12,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from msg_adapters.construct import field_class, make
@@ -111,3 +115,84 @@ def typed_loop_closure_msg(
         score=0.0 if score is None else float(score),
         source=str(source),
     )
+
+
+def loop_closure_decision_msg(
+    decision_cls: type,
+    stamp_i_ns: int,
+    stamp_j_ns: int,
+    z_xyt: ArrayLike,
+    cov_xyt: ArrayLike | None,
+    accepted: bool,
+    reason: str,
+    score: float | None = None,
+    source: str = "",
+) -> Any:
+    """Build a ``posegraph_msgs/LoopClosureDecision`` (the echo of a decided closure).
+
+    Args:
+        decision_cls: the LoopClosureDecision class (rclpy, or rosbags as for
+            :func:`typed_loop_closure_msg`).
+        stamp_i_ns: stamp of state i; one outside ``builtin_interfaces/Time``
+            (a stamp id of 19 digits) is written as 0.
+        stamp_j_ns: stamp of state j, likewise.
+        z_xyt: ``(3,)`` pose of j in i's frame (may be NaN: it was not a pose).
+        cov_xyt: ``(3, 3)`` covariance, None for all zeros.
+        accepted: True when the closure became a factor.
+        reason: ``"ok"`` or the rejection reason (the diagnostics vocabulary).
+        score: as received (None: ``has_score`` false).
+        source: as received.
+    """
+    stamps = [s if _fits_time(s) else 0 for s in (stamp_i_ns, stamp_j_ns)]
+    closure = typed_loop_closure_msg(
+        field_class(decision_cls, "loop_closure"), *stamps, z_xyt, cov_xyt, score, source
+    )
+    return make(decision_cls, loop_closure=closure, accepted=bool(accepted), reason=str(reason))
+
+
+def refused_loop_closure_decision_msg(decision_cls: type, msg: Any, reason: str) -> Any:
+    """The rejected echo of a closure that could not be read, from the message as received.
+
+    A ``posegraph_msgs/LoopClosure`` is carried unchanged. For the
+    ``nav_msgs/Odometry`` convention (its stamp ids were unreadable):
+    ``stamp_i`` 0, ``stamp_j`` the header stamp, the pose and covariance as
+    received (``Odometry.pose`` is a ``geometry_msgs/PoseWithCovariance`` too),
+    no score, empty source.
+    """
+    closure_cls = field_class(decision_cls, "loop_closure")
+    if hasattr(msg, "stamp_i"):
+        closure = msg
+    else:
+        time_cls = field_class(closure_cls, "stamp_i")
+        stamp = msg.header.stamp
+        pose_cov_cls = field_class(closure_cls, "pose")
+        pose_cls = field_class(pose_cov_cls, "pose")
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        # Copied field by field: the received objects may be of another class family.
+        pose = make(
+            pose_cov_cls,
+            pose=make(
+                pose_cls,
+                position=make(field_class(pose_cls, "position"), x=p.x, y=p.y, z=p.z),
+                orientation=make(field_class(pose_cls, "orientation"), x=q.x, y=q.y, z=q.z, w=q.w),
+            ),
+            covariance=np.asarray(msg.pose.covariance, dtype=np.float64).reshape(36),
+        )
+        closure = make(
+            closure_cls,
+            stamp_i=make(time_cls, sec=0, nanosec=0),
+            stamp_j=make(time_cls, sec=int(stamp.sec), nanosec=int(stamp.nanosec)),
+            pose=pose,
+            has_score=False,
+            score=0.0,
+            source="",
+        )
+    return make(decision_cls, loop_closure=closure, accepted=False, reason=str(reason))
+
+
+def _fits_time(stamp_ns: int) -> bool:
+    try:
+        ns_to_sec_nanosec(stamp_ns)
+    except ValueError:
+        return False
+    return True

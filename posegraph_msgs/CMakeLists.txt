@@ -8,6 +8,7 @@ find_package(geometry_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LoopClosure.msg"
+  "msg/LoopClosureDecision.msg"
   "srv/AddLoopClosure.srv"
   "srv/LoadGraph.srv"
   "srv/SaveGraph.srv"

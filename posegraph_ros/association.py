@@ -142,6 +142,8 @@ class PendingInput:
         z_xyt: ``(3,)`` measurement.
         cov_xyt: ``(3, 3)`` covariance, None for the configured default.
         queued_at_ns: stamp-time reference when it was queued.
+        score: the front end's confidence as received (None: not given).
+        source: what produced it, as received (carried to the echo, not used).
     """
 
     kind: str
@@ -150,6 +152,8 @@ class PendingInput:
     z_xyt: FloatArray
     cov_xyt: FloatArray | None
     queued_at_ns: int
+    score: float | None = None
+    source: str = ""
 
     @property
     def needed_stamp_ns(self) -> int:
@@ -165,6 +169,8 @@ class PendingInput:
             "z_xyt": self.z_xyt.tolist(),
             "cov_xyt": None if self.cov_xyt is None else self.cov_xyt.tolist(),
             "queued_at_ns": self.queued_at_ns,
+            "score": self.score,
+            "source": self.source,
         }
 
     @classmethod
@@ -178,6 +184,9 @@ class PendingInput:
             z_xyt=np.asarray(d["z_xyt"], dtype=np.float64).reshape(3),
             cov_xyt=None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
             queued_at_ns=int(d["queued_at_ns"]),
+            # Saves written before typed closures have neither.
+            score=None if d.get("score") is None else float(d["score"]),
+            source=str(d.get("source", "")),
         )
 
 
@@ -246,6 +255,8 @@ class LoopEvent:
         z_xyt: ``(3,)`` measurement as received.
         cov_xyt: ``(3, 3)`` covariance as used (None: rejected before the default applied).
         reason: ``"ok"`` or the rejection reason.
+        score: the front end's confidence as received (None: not given).
+        source: what produced the input, as received.
     """
 
     kind: str
@@ -255,6 +266,8 @@ class LoopEvent:
     z_xyt: FloatArray
     cov_xyt: FloatArray | None
     reason: str
+    score: float | None = None
+    source: str = ""
 
 
 @dataclass

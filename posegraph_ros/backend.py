@@ -383,6 +383,8 @@ class Backend:
         cov_xyt: Any | None = None,
         *,
         quaternion_xyzw: Any | None = None,
+        score: float | None = None,
+        source: str = "",
     ) -> Status:
         """Ingest a relative measurement between the states at two stamps.
 
@@ -394,6 +396,8 @@ class Backend:
             cov_xyt: ``(3, 3)`` covariance in frame i; None, all-zero or a
                 non-positive diagonal means the configured default.
             quaternion_xyzw: ``(4,)`` orientation of the message, checked when given.
+            score: the front end's confidence; carried to the decision event only.
+            source: what produced the closure; carried to the decision event only.
 
         Returns:
             Status: accepted, ``queued`` (odometry does not cover the stamps
@@ -402,7 +406,9 @@ class Backend:
         why = ("", "")
         if quaternion_xyzw is not None:
             why = validation.quaternion_problem(quaternion_xyzw, self._config)
-        return self._add_stamped(LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, why)
+        return self._add_stamped(
+            LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, why, score, source
+        )
 
     def add_pose_prior(
         self,
@@ -499,10 +505,14 @@ class Backend:
         z_xyt: Any,
         cov_xyt: Any,
         problem: tuple[str, str] = ("", ""),
+        score: float | None = None,
+        source: str = "",
     ) -> Status:
         """Validate a loop closure or prior, then apply, queue or reject it (``StampedInputs``)."""
         with self._lock:
-            return self._inputs.add(kind, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, problem)
+            return self._inputs.add(
+                kind, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, problem, score, source
+            )
 
     def expire_queue(self, now_ns: int) -> int:
         """Drop queued inputs that waited longer than ``loop_queue_timeout_sec``.

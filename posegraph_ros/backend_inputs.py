@@ -178,12 +178,16 @@ class StampedInputs:
         z_xyt: Any,
         cov_xyt: Any,
         problem: tuple[str, str] = ("", ""),
+        score: float | None = None,
+        source: str = "",
     ) -> Status:
         """Validate a loop closure or prior, then apply, queue or reject it.
 
         ``problem`` is ``(reason, detail)`` of a check the caller already ran
         on the message (quaternion, frame); a non-empty reason rejects it.
+        ``score`` and ``source`` are carried to the decision event unchanged.
         """
+        tag = (score, source)
         si, sj = as_stamp(stamp_i_ns), as_stamp(stamp_j_ns)
         # Rejections are echoed by their stamps: 0 stands for an unusable one.
         raw_stamps = (si if si is not None else 0, sj if sj is not None else 0)
@@ -191,31 +195,35 @@ class StampedInputs:
         if si is None or sj is None:
             bad = stamp_i_ns if si is None else stamp_j_ns
             detail = f"stamps {stamp_i_ns!r}, {stamp_j_ns!r}"
-            return self._reject(kind, stamp_reason(bad), detail, raw_stamps)
+            return self._reject(kind, stamp_reason(bad), detail, raw_stamps, tag=tag)
         z, why = as_pose(z_xyt)
         if z is None:
-            return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps)
+            return self._reject(kind, why, f"measurement {z_xyt!r}", raw_stamps, tag=tag)
         if problem[0]:
-            return self._reject(kind, problem[0], f"{problem[1]} ({si}->{sj})", raw_stamps, z)
+            detail = f"{problem[1]} ({si}->{sj})"
+            return self._reject(kind, problem[0], detail, raw_stamps, z, tag=tag)
         floor = self.config.min_covariance_eigenvalue
         if kind == LOOP_CLOSURE:
             cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
         else:  # a prior may leave axes unknown (prior_axes)
             cov, why, adjusted = prior_axes.check_prior_covariance(cov_xyt, floor)
         if why:
-            return self._reject(kind, why, f"covariance of {kind} {si}->{sj}", raw_stamps, z)
+            detail = f"covariance of {kind} {si}->{sj}"
+            return self._reject(kind, why, detail, raw_stamps, z, tag=tag)
         if adjusted:
             self._ledger.note_adjusted(kind, adjusted, sj)
         if cov is None:
             cov = self._default_covariance(kind)
         if kind == LOOP_CLOSURE and abs(si - sj) <= self.config.stamp_tolerance_sec * 1e9:
-            return self._reject(kind, SELF_LOOP, f"stamps {si} and {sj}", raw_stamps, z, cov)
+            detail = f"stamps {si} and {sj}"
+            return self._reject(kind, SELF_LOOP, detail, raw_stamps, z, cov, tag)
         seen = self.seen.get((kind, si, sj))
         if seen is not None and np.array_equal(seen, z):
-            return self._reject(kind, DUPLICATE, f"{si}->{sj} seen already", raw_stamps, z, cov)
+            detail = f"{si}->{sj} seen already"
+            return self._reject(kind, DUPLICATE, detail, raw_stamps, z, cov, tag)
         # Before any odometry there is no stamp-time "now": wait from the stamp itself.
         queued_at = self.time_ref_ns() or max(si, sj)
-        return self._apply(PendingInput(kind, si, sj, z, cov, queued_at))
+        return self._apply(PendingInput(kind, si, sj, z, cov, queued_at, score, source))
 
     def _default_covariance(self, kind: str) -> FloatArray:
         """``(3, 3)`` configured covariance of a loop closure or prior stated without one."""
@@ -240,11 +248,12 @@ class StampedInputs:
         stamps: tuple[int, int],
         z_xyt: FloatArray | None = None,
         cov_xyt: FloatArray | None = None,
+        tag: tuple[float | None, str] = (None, ""),
     ) -> Status:
-        """Count, log (throttled), echo and record a rejected input."""
+        """Count, log (throttled), echo and record a rejected input (``tag``: score, source)."""
         status = self._ledger.reject(kind, reason, detail)
         z = np.full(3, np.nan) if z_xyt is None else z_xyt
-        event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason)
+        event = LoopEvent(kind, False, stamps[0], stamps[1], z, cov_xyt, reason, *tag)
         self._ledger.events.append(event)
         odom_i, odom_j = self._trajectory.odom_at(stamps[0]), self._trajectory.odom_at(stamps[1])
         self.rejected_log.add(event, odom_i, odom_j)
@@ -254,13 +263,14 @@ class StampedInputs:
     def _apply(self, item: PendingInput) -> Status:
         """Resolve the stamps of a valid input; add its factor, queue it, or reject it."""
         kind, si, sj, z, cov = item.kind, item.stamp_i_ns, item.stamp_j_ns, item.z_xyt, item.cov_xyt
-        stamps = (si, sj)
+        stamps, tag = (si, sj), (item.score, item.source)
         trajectory = self._trajectory
         loc_i = trajectory.locate(si)
         loc_j = trajectory.locate(sj) if kind == LOOP_CLOSURE else loc_i
         for loc in (loc_i, loc_j):
             if loc.kind == "reject":
-                return self._reject(kind, loc.reason, f"stamp {loc.stamp_ns}", stamps, z, cov)
+                detail = f"stamp {loc.stamp_ns}"
+                return self._reject(kind, loc.reason, detail, stamps, z, cov, tag)
         if "pending" in (loc_i.kind, loc_j.kind):
             return self._enqueue(item)
         if trajectory.map.frozen and all(
@@ -273,7 +283,8 @@ class StampedInputs:
             and loc_i.kind == loc_j.kind == "pose"
             and loc_i.index == loc_j.index
         ):
-            return self._reject(kind, SELF_LOOP, f"{si} and {sj} are one keyframe", stamps, z, cov)
+            detail = f"{si} and {sj} are one keyframe"
+            return self._reject(kind, SELF_LOOP, detail, stamps, z, cov, tag)
         if kind == LOOP_CLOSURE:
             info = kf.information_from_covariance(cov, z[2])
         else:
@@ -284,7 +295,8 @@ class StampedInputs:
                 trajectory.graph, trajectory.chain, loc_i, loc_j, z, info
             )
             if not chi2 <= gate:  # NaN fails too
-                return self._reject(kind, CHI2_GATE, f"chi2 {chi2:.3g} > {gate}", stamps, z, cov)
+                detail = f"chi2 {chi2:.3g} > {gate}"
+                return self._reject(kind, CHI2_GATE, detail, stamps, z, cov, tag)
         i = trajectory.materialize(loc_i)
         if kind == LOOP_CLOSURE:
             # The chain may have changed when i was inserted: resolve j again.
@@ -302,23 +314,22 @@ class StampedInputs:
         self._touch()
         self.seen[(kind, si, sj)] = z
         self._ledger.counts.accepted[kind] += 1
-        self._ledger.events.append(LoopEvent(kind, True, si, sj, z, cov, OK))
+        self._ledger.events.append(LoopEvent(kind, True, si, sj, z, cov, OK, *tag))
         return Status(True, OK)
 
     # ============================================================= queue
     def _enqueue(self, item: PendingInput) -> Status:
         """Queue an input whose stamps odometry has not reached yet."""
         kind, z, cov = item.kind, item.z_xyt, item.cov_xyt
-        stamps = (item.stamp_i_ns, item.stamp_j_ns)
+        stamps, tag = (item.stamp_i_ns, item.stamp_j_ns), (item.score, item.source)
         now = self.time_ref_ns()
         timeout_ns = self.config.loop_queue_timeout_sec * 1e9
         if now > 0 and item.needed_stamp_ns - now > timeout_ns:
             ahead = (item.needed_stamp_ns - now) / 1e9
-            return self._reject(
-                kind, FUTURE_STAMP, f"{ahead:.3f} s ahead of odometry", stamps, z, cov
-            )
+            detail = f"{ahead:.3f} s ahead of odometry"
+            return self._reject(kind, FUTURE_STAMP, detail, stamps, z, cov, tag)
         if not self.queue.push(item):
-            return self._reject(kind, QUEUE_FULL, "waiting queue is full", stamps, z, cov)
+            return self._reject(kind, QUEUE_FULL, "waiting queue is full", stamps, z, cov, tag)
         self.seen[(kind, *stamps)] = z
         return Status(False, QUEUED)
 
@@ -350,5 +361,6 @@ class StampedInputs:
                 (item.stamp_i_ns, item.stamp_j_ns),
                 item.z_xyt,
                 item.cov_xyt,
+                (item.score, item.source),
             )
         return len(expired)

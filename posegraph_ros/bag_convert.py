@@ -64,12 +64,15 @@ def convert_g2o(
     rate_hz: float = 10.0,
     start_ns: int = DEFAULT_START_NS,
     loop_delay_ns: int = LOOP_DELAY_NS,
+    typed: bool = False,
 ) -> bags.GraphStreams:
     """Write a g2o graph as an odometry stream plus loop closures.
 
     Pose k is stamped ``start_ns + k / rate_hz``; its odometry pose is the
     chain of sequential edges from (0, 0, 0) and its covariance that of edge
     k-1 -> k in frame k-1 (``T Omega^-1 T^T``, ``T = blockdiag(R(dth), 1)``).
+    ``typed`` writes the closures as ``posegraph_msgs/LoopClosure`` (default:
+    the ``nav_msgs/Odometry`` convention).
     """
     graph = read_graph(graph_path).graph
     period_ns = round(1e9 / rate_hz)
@@ -80,7 +83,9 @@ def convert_g2o(
     writer = bags.BagWriter(out)
     writer.set_custom_data("posegraph_ros.source", graph_path.name)
     with writer:
-        bags.write_streams(writer, bags.graph_stream_list(streams, loop_delay_ns=loop_delay_ns))
+        bags.write_streams(
+            writer, bags.graph_stream_list(streams, loop_delay_ns=loop_delay_ns, typed=typed)
+        )
     return streams
 
 
@@ -243,11 +248,13 @@ def convert_turtlebot(
     min_gap_sec: float = 20.0,
     max_distance_m: float = 1.0,
     nearest_only: bool = True,
+    typed: bool = False,
 ) -> Revisits:
     """The TurtleBot's odometry and AMCL, plus loop closures and ground truth from AMCL.
 
     A closure is logged ``LOOP_DELAY_NS`` after both its AMCL pose j and the
-    first odometry message at or after stamp j are in the bag.
+    first odometry message at or after stamp j are in the bag; ``typed`` as
+    in :func:`convert_g2o`.
     """
     raw = _read_raw_with_stamps(src, ["/odom", "/amcl_pose"])
     amcl = bags.read_pose_stream(src, "/amcl_pose")
@@ -275,6 +282,7 @@ def convert_turtlebot(
             revisits.z_xyt,
             revisits.covs_xyt,
             log_times_ns=loop_logs,
+            typed=typed,
         ),
         bags.odometry_stream("/ground_truth", stamps, poses, covs, frame_id="map"),
     ]
@@ -290,12 +298,13 @@ def convert_simulation(
     seed: int = 0,
     false_fraction: float = 0.1,
     rate_hz: float = 10.0,
+    typed: bool = False,
 ) -> Any:
     """Simulate (``simulate_manhattan``) and write the bag; returns the simulation."""
     from posegraph_ros.simulate import simulate_manhattan
 
     sim = simulate_manhattan(poses, seed, false_fraction=false_fraction, rate_hz=rate_hz)
-    bags.write_simulation_bag(sim, out)
+    bags.write_simulation_bag(sim, out, typed=typed)
     return sim
 
 
@@ -414,7 +423,8 @@ def record_live(out: Path, options: LiveOptions = LiveOptions()) -> dict[str, An
         sim = simulate_manhattan(
             opts.poses, opts.seed, false_fraction=opts.false_fraction, rate_hz=opts.rate_hz
         )
-        sim_bag = bags.write_simulation_bag(sim, Path(tmp) / "simulation")
+        # Typed closures, on the node's primary loop-closure topic.
+        sim_bag = bags.write_simulation_bag(sim, Path(tmp) / "simulation", typed=True)
         logs = {name: open(Path(tmp) / f"{name}.log", "w+") for name in ("node", "record")}
         node_cmd = [py, "-m", "posegraph_ros.node", "--ros-args", "--params-file"]
         node_cmd += [str(REPO_ROOT / "config" / "posegraph.yaml")]
@@ -471,7 +481,8 @@ def check_bag(
     Args:
         bag: the bag.
         odom_topic: odometry topic.
-        loop_topic: loop-closure topic.
+        loop_topic: loop-closure topic (``posegraph_msgs/LoopClosure`` or the
+            ``nav_msgs/Odometry`` convention, told apart by message type).
         gt_topic: ground-truth topic (ATE when present).
         params: parameter overrides, ``{name: text}``, converted to each field's type.
         params_file: ROS 2 parameter file applied before ``params``.
@@ -501,6 +512,8 @@ def check_bag(
         # The node's intake: the same decoding and the same checks (frames, quaternion, tilt).
         if is_odometry:
             status = ingest.add_odometry_msg(backend, item.msg)
+        elif item.msgtype == bags.LOOP_CLOSURE:
+            status = ingest.add_typed_loop_closure_msg(backend, item.msg)
         else:
             status = ingest.add_loop_closure_msg(backend, item.msg)
         undecodable += not status.decoded
@@ -815,12 +828,21 @@ def _parser() -> argparse.ArgumentParser:
         r = sub.add_parser(name, help=f"convert the {name} bag")
         r.add_argument("src", type=Path)
         r.add_argument("out", type=Path)
+        if name == "turtlebot":
+            turtlebot = r
     s = sub.add_parser("simulate", help="a simulated bag")
     s.add_argument("out", type=Path)
     s.add_argument("--poses", type=int, default=500)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--false-fraction", type=float, default=0.1)
     s.add_argument("--rate", type=float, default=10.0)
+    for command in (g, turtlebot, s):
+        command.add_argument(
+            "--typed-closures",
+            action="store_true",
+            help="write /loop_closures as posegraph_msgs/LoopClosure (default: the "
+            "nav_msgs/Odometry convention, as the bundled bags)",
+        )
     lv = sub.add_parser("live", help="record the simulator -> node live over DDS (subprocesses)")
     lv.add_argument("out", type=Path)
     live_defaults = LiveOptions()
@@ -883,11 +905,17 @@ def main(argv: list[str] | None = None) -> int:
                     _live_body(options, result["simulation"]),
                 )
         elif args.command == "g2o":
-            convert_g2o(args.graph, args.out, rate_hz=args.rate, start_ns=args.start_ns)
+            convert_g2o(
+                args.graph,
+                args.out,
+                rate_hz=args.rate,
+                start_ns=args.start_ns,
+                typed=args.typed_closures,
+            )
         elif args.command == "jackal":
             convert_jackal(args.src, args.out)
         elif args.command == "turtlebot":
-            convert_turtlebot(args.src, args.out)
+            convert_turtlebot(args.src, args.out, typed=args.typed_closures)
         elif args.command == "ardrone":
             convert_ardrone(args.src, args.out)
         elif args.command == "simulate":
@@ -897,6 +925,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 false_fraction=args.false_fraction,
                 rate_hz=args.rate,
+                typed=args.typed_closures,
             )
     except (OSError, ValueError) as err:
         print(f"bag_convert: {err}", file=sys.stderr)

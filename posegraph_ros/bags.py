@@ -64,21 +64,23 @@ MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK = "rosgraph_msgs/msg/Clock"
 LOOP_CLOSURE = ma.LOOP_CLOSURE
+LOOP_CLOSURE_DECISION = ma.LOOP_CLOSURE_DECISION
 
 NODE_NAMESPACE = "/posegraph_node"
 
 # Inputs and outputs of the node, with their types: the recorder's default.
 NODE_TOPIC_TYPES: dict[str, str] = {
     "/odom": ODOMETRY,
-    "/loop_closures": ODOMETRY,
+    "/loop_closures": LOOP_CLOSURE,
+    "/loop_closures_odom": ODOMETRY,
     "/pose_priors": POSE_WITH_COVARIANCE_STAMPED,
     "/ground_truth": ODOMETRY,
     f"{NODE_NAMESPACE}/path": PATH,
     f"{NODE_NAMESPACE}/pose": POSE_WITH_COVARIANCE_STAMPED,
     f"{NODE_NAMESPACE}/map_to_odom": TRANSFORM_STAMPED,
     f"{NODE_NAMESPACE}/graph_markers": MARKER_ARRAY,
-    f"{NODE_NAMESPACE}/loop_closures/accepted": ODOMETRY,
-    f"{NODE_NAMESPACE}/loop_closures/rejected": ODOMETRY,
+    f"{NODE_NAMESPACE}/loop_closures/accepted": LOOP_CLOSURE_DECISION,
+    f"{NODE_NAMESPACE}/loop_closures/rejected": LOOP_CLOSURE_DECISION,
     "/tf": TF_MESSAGE,
     "/diagnostics": DIAGNOSTIC_ARRAY,
 }
@@ -740,8 +742,13 @@ def loop_closure_stream(
     covs_xyt: ArrayLike | None = None,
     *,
     log_times_ns: ArrayLike | None = None,
+    typed: bool = False,
 ) -> Stream:
-    """A stream of loop closures (Odometry convention); log times default to ``stamps_j_ns``."""
+    """A stream of loop closures; log times default to ``stamps_j_ns``.
+
+    ``typed``: ``posegraph_msgs/LoopClosure`` messages (no score, empty source)
+    instead of the ``nav_msgs/Odometry`` convention.
+    """
     stamps_i = np.asarray(stamps_i_ns, dtype=np.int64)
     stamps_j = np.asarray(stamps_j_ns, dtype=np.int64)
     z = np.asarray(z_xyt, dtype=np.float64).reshape(-1, 3)
@@ -750,9 +757,10 @@ def loop_closure_stream(
 
     def build(k: int) -> Any:
         cov = None if covs is None else covs[k]
-        return loop_closure_msg(int(stamps_i[k]), int(stamps_j[k]), z[k], cov)
+        return make(int(stamps_i[k]), int(stamps_j[k]), z[k], cov)
 
-    return Stream(topic, ODOMETRY, logs, build)
+    make = typed_loop_closure_msg if typed else loop_closure_msg
+    return Stream(topic, LOOP_CLOSURE if typed else ODOMETRY, logs, build)
 
 
 def write_odometry(writer: BagWriter, topic: str, *args: Any, **kwargs: Any) -> int:
@@ -775,11 +783,13 @@ def graph_stream_list(
     odom_topic: str = "/odom",
     loop_topic: str = "/loop_closures",
     loop_delay_ns: int = 1_000_000,
+    typed: bool = False,
 ) -> list[Stream]:
     """Odometry and loop-closure streams of a cut graph.
 
     A closure is logged ``loop_delay_ns`` after the odometry of its newer
-    state, as a front end would publish it once that state exists.
+    state, as a front end would publish it once that state exists; ``typed``
+    as in :func:`loop_closure_stream`.
     """
     s = streams
     return [
@@ -791,6 +801,7 @@ def graph_stream_list(
             s.loop_z_xyt,
             s.loop_covs_xyt,
             log_times_ns=s.loop_stamps_j_ns + int(loop_delay_ns),
+            typed=typed,
         ),
     ]
 
@@ -826,13 +837,15 @@ def write_simulation_bag(
     *,
     loop_delay_ns: int = 1_000_000,
     compress: bool = True,
+    typed: bool = False,
 ) -> Path:
     """Write a simulation (``posegraph_ros.simulate.Simulation``) as a bag.
 
     Topics: ``/odom`` (noisy odometry integrated from (0, 0, 0), frame
     ``odom`` -> ``base_link``, covariance of each step in the previous frame),
-    ``/loop_closures`` (true and false, Odometry convention, logged
-    ``loop_delay_ns`` after the newer pose) and ``/ground_truth``
+    ``/loop_closures`` (true and false, Odometry convention or, with
+    ``typed``, ``posegraph_msgs/LoopClosure``, logged ``loop_delay_ns`` after
+    the newer pose) and ``/ground_truth``
     (``nav_msgs/Odometry``, frame ``map`` -> ``base_link``, covariance zero).
     ``metadata.yaml`` custom_data holds the simulation parameters and the
     stamp pairs of the false closures (``posegraph_ros.*`` keys).
@@ -846,6 +859,7 @@ def write_simulation_bag(
             keeps every true closure and the first ``round(f * true)`` false ones.
         loop_delay_ns: log-time delay of a closure after its newer pose.
         compress: zstd chunk compression.
+        typed: write the closures as ``posegraph_msgs/LoopClosure``.
 
     Returns:
         The bag directory.
@@ -877,7 +891,7 @@ def write_simulation_bag(
         write_streams(
             writer,
             [
-                *graph_stream_list(streams, loop_delay_ns=loop_delay_ns),
+                *graph_stream_list(streams, loop_delay_ns=loop_delay_ns, typed=typed),
                 odometry_stream("/ground_truth", stamps, sim.poses_gt_xyt, frame_id="map"),
             ],
         )

@@ -186,7 +186,12 @@ class NodeConfig(_Parameters):
     odom_topic: str = _param("odom", "odometry input topic (nav_msgs/Odometry)", read_only=True)
     loop_closure_topic: str = _param(
         "loop_closures",
-        "loop-closure input topic (nav_msgs/Odometry, wire convention in the README)",
+        "loop-closure input topic (posegraph_msgs/LoopClosure)",
+        read_only=True,
+    )
+    loop_closure_odom_topic: str = _param(
+        "loop_closures_odom",
+        "loop-closure input topic in the nav_msgs/Odometry convention of the README",
         read_only=True,
     )
     pose_prior_topic: str = _param(

@@ -45,9 +45,17 @@ def _add_odometry(backend: Backend, sample: ma.OdometrySample | ma.Refused) -> S
     )
 
 
+def add_typed_loop_closure_msg(backend: Backend, msg: Any) -> Status:
+    """Feed a ``posegraph_msgs/LoopClosure`` (topic, ``~/add_loop_closure`` or bag)."""
+    return _add_loop_closure(backend, ma.read_typed_loop_closure(msg))
+
+
 def add_loop_closure_msg(backend: Backend, msg: Any) -> Status:
     """Feed a loop closure in the ``nav_msgs/Odometry`` wire convention (DESIGN.md)."""
-    closure = ma.read_loop_closure(msg)
+    return _add_loop_closure(backend, ma.read_loop_closure(msg))
+
+
+def _add_loop_closure(backend: Backend, closure: ma.LoopClosure | ma.Refused) -> Status:
     if isinstance(closure, ma.Refused):
         return backend.refuse(LOOP_CLOSURE, closure.reason, closure.detail)
     return backend.add_loop_closure(
@@ -56,20 +64,8 @@ def add_loop_closure_msg(backend: Backend, msg: Any) -> Status:
         closure.z_xyt,
         closure.cov_block_xyt,
         quaternion_xyzw=closure.quaternion_xyzw,
-    )
-
-
-def add_typed_loop_closure_msg(backend: Backend, msg: Any) -> Status:
-    """Feed a ``posegraph_msgs/LoopClosure`` (the ``~/add_loop_closure`` service's)."""
-    closure = ma.read_typed_loop_closure(msg)
-    if isinstance(closure, ma.Refused):
-        return backend.refuse(LOOP_CLOSURE, closure.reason, closure.detail)
-    return backend.add_loop_closure(
-        closure.stamp_i_ns,
-        closure.stamp_j_ns,
-        closure.z_xyt,
-        closure.cov_block_xyt,
-        quaternion_xyzw=closure.quaternion_xyzw,
+        score=closure.score,
+        source=closure.source,
     )
 
 

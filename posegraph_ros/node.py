@@ -50,8 +50,9 @@ from rclpy.timer import Timer
 from sensor_msgs.msg import NavSatFix
 from std_srvs.srv import SetBool, Trigger
 
+from posegraph_msgs.msg import LoopClosure
 from posegraph_ros import ingest
-from posegraph_ros.backend import Backend
+from posegraph_ros.backend import Backend, Status
 from posegraph_ros.config import NODE_NAME, Config, ConfigError
 from posegraph_ros.gnss_input import GnssInput
 from posegraph_ros.node_map_services import SERVICES as MAP_SERVICES
@@ -310,9 +311,18 @@ class PoseGraphNode(LifecycleNode):
             raw=True,  # decoded by msg_adapters.read_odometry_cdr, 5x cheaper
         )
         self.create_subscription(
-            Odometry,
+            LoopClosure,
             cfg.loop_closure_topic,
             self._guarded("loop_closure", self._on_loop_closure),
+            self._stamped_qos(),
+            callback_group=self._ingest_group,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        )
+        # The nav_msgs/Odometry convention, for front ends without posegraph_msgs.
+        self.create_subscription(
+            Odometry,
+            cfg.loop_closure_odom_topic,
+            self._guarded("loop_closure_odom", self._on_loop_closure_odom),
             self._stamped_qos(),
             callback_group=self._ingest_group,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
@@ -566,11 +576,19 @@ class PoseGraphNode(LifecycleNode):
             ingest.add_odometry_cdr(backend, pending)
         self.session.after_input(self._now_ns(), odometry=True)
 
-    def _on_loop_closure(self, msg: Odometry) -> None:
+    def _on_loop_closure(self, msg: LoopClosure) -> None:
+        status = ingest.add_typed_loop_closure_msg(self.backend, msg)
+        self._after_loop_closure(msg, status)
+
+    def _on_loop_closure_odom(self, msg: Odometry) -> None:
         status = ingest.add_loop_closure_msg(self.backend, msg)
+        self._after_loop_closure(msg, status)
+
+    def _after_loop_closure(self, msg: LoopClosure | Odometry, status: Status) -> None:
         now_ns = self._now_ns()
         if not status.decoded:
-            self._outputs.echo_rejected(msg, now_ns)  # no stamps to rebuild it from: as received
+            # No values to rebuild it from: echoed as received, with the reason.
+            self._outputs.echo_rejected(msg, now_ns, status.reason)
         self.session.after_input(now_ns, odometry=False)
 
     def _on_pose_prior(self, msg: PoseWithCovarianceStamped) -> None:

@@ -14,13 +14,14 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
-from nav_msgs.msg import Odometry, Path
+from nav_msgs.msg import Path
 from numpy.typing import NDArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosureDecision
 from posegraph_ros.association import LOOP_CLOSURE, LoopEvent
 from posegraph_ros.backend_outputs import Estimate
 from posegraph_ros.config import Config
@@ -58,8 +59,12 @@ class NodeOutputs:
         self.pose = node.create_publisher(PoseWithCovarianceStamped, "~/pose", LATCHED_QOS)
         self.map_to_odom = node.create_publisher(TransformStamped, "~/map_to_odom", LATCHED_QOS)
         self.markers = node.create_publisher(MarkerArray, "~/graph_markers", LATCHED_QOS)
-        self.accepted = node.create_publisher(Odometry, "~/loop_closures/accepted", ECHO_QOS)
-        self.rejected = node.create_publisher(Odometry, "~/loop_closures/rejected", ECHO_QOS)
+        self.accepted = node.create_publisher(
+            LoopClosureDecision, "~/loop_closures/accepted", ECHO_QOS
+        )
+        self.rejected = node.create_publisher(
+            LoopClosureDecision, "~/loop_closures/rejected", ECHO_QOS
+        )
         self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         self._path_version = -1
         # /tf on the node's timer (``publish_tf_at``) or, with period 0, after each update.
@@ -153,18 +158,26 @@ class NodeOutputs:
 
     # --------------------------------------------------------------- echoes
     def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
-        """Echo decided loop closures in the input convention (priors are only counted)."""
+        """Echo decided loop closures as ``LoopClosureDecision`` (priors are only counted)."""
         for event in events:
-            if event.kind != LOOP_CLOSURE:
-                continue
-            msg = ma.loop_closure_to_msg(
-                Odometry, event.stamp_i_ns, event.stamp_j_ns, event.z_xyt, event.cov_xyt
-            )
-            (self.accepted if event.accepted else self.rejected).publish(msg)
+            if event.kind == LOOP_CLOSURE:
+                msg = ma.loop_closure_decision_msg(
+                    LoopClosureDecision,
+                    event.stamp_i_ns,
+                    event.stamp_j_ns,
+                    event.z_xyt,
+                    event.cov_xyt,
+                    event.accepted,
+                    event.reason,
+                    event.score,
+                    event.source,
+                )
+                (self.accepted if event.accepted else self.rejected).publish(msg)
 
-    def echo_rejected(self, msg: Odometry, now_ns: int) -> None:
-        """Echo a closure the adapter refused (malformed ids) exactly as received."""
-        self.rejected.publish(msg)
+    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
+        """Echo a closure the adapters refused (either convention) with the reason."""
+        echo = ma.refused_loop_closure_decision_msg(LoopClosureDecision, msg, reason)
+        self.rejected.publish(echo)
 
     # ---------------------------------------------------------- diagnostics
     def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:

@@ -67,9 +67,17 @@ GROUND_TRUTH = "ground_truth"
 GPS_FIX = "gps_fix"
 ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR, GROUND_TRUTH, GPS_FIX)
 INPUT_ROLES = (ODOMETRY, LOOP_CLOSURE, POSE_PRIOR)  # the graph's inputs (also its kind names)
+# The topic of the nav_msgs/Odometry-convention closures (loop_closure_odom_topic):
+# a second topic of the loop-closure role, so its closures count as loop closures.
+LOOP_CLOSURE_ODOM = "loop_closure_odom"
+TOPIC_ROLES = {**{role: role for role in ROLES}, LOOP_CLOSURE_ODOM: LOOP_CLOSURE}
+# Closures are read by their message type on either topic (the bundled bags carry the
+# Odometry convention on /loop_closures).
+CLOSURE_TYPES = (bags.LOOP_CLOSURE, bags.ODOMETRY)
 ROLE_TYPES: dict[str, tuple[str, ...]] = {
     ODOMETRY: (bags.ODOMETRY,),
-    LOOP_CLOSURE: (bags.ODOMETRY,),
+    LOOP_CLOSURE: CLOSURE_TYPES,
+    LOOP_CLOSURE_ODOM: CLOSURE_TYPES,
     POSE_PRIOR: (bags.POSE_WITH_COVARIANCE_STAMPED,),
     GROUND_TRUTH: (bags.ODOMETRY, bags.POSE_WITH_COVARIANCE_STAMPED),
     GPS_FIX: (bags.NAVSATFIX,),
@@ -104,7 +112,8 @@ class ReplayOptions:
         out_dir: output directory (created).
         config: back-end parameters.
         params_file: the parameter files ``config`` came from (", "-joined), for the report.
-        topics: ``{role: absolute topic or None}`` for the roles in ``ROLES``.
+        topics: ``{role: absolute topic or None}`` for the roles in ``ROLES`` and
+            ``LOOP_CLOSURE_ODOM`` (the Odometry-convention closure topic).
         duration_sec: replay only this much bag time from the start; None = all.
         output_bag: write ``output_bag/``.
         markers: write ``graph_markers`` into the output bag.
@@ -267,9 +276,9 @@ class _Replayer:
         self.read_error: str | None = None
         # One topic may serve several roles (e.g. odometry also used as ground truth).
         self._roles: dict[str, list[str]] = {}
-        for role in ROLES:
-            topic = options.topics.get(role)
-            if topic:
+        for key, role in TOPIC_ROLES.items():
+            topic = options.topics.get(key)
+            if topic and role not in self._roles.get(topic, []):
                 self._roles.setdefault(topic, []).append(role)
 
     # ------------------------------------------------------------ driving
@@ -382,10 +391,14 @@ class _Replayer:
             # The same intake as the live node's (msg_adapters, then the back end's
             # checks of frames, quaternion, tilt, covariance): live and offline agree on bad data.
             elif role == LOOP_CLOSURE:
-                status = ingest.add_loop_closure_msg(self.backend, msg)
+                # By message type, on either closure topic: typed or the Odometry convention.
+                if getattr(msg, "__msgtype__", "") == bags.LOOP_CLOSURE:
+                    status = ingest.add_typed_loop_closure_msg(self.backend, msg)
+                else:
+                    status = ingest.add_loop_closure_msg(self.backend, msg)
                 # As the node does: a closure the back end could not decode is echoed as received.
                 if not status.decoded and self._out is not None:
-                    self._out.echo_rejected(msg, t)
+                    self._out.echo_rejected(msg, t, status.reason)
             elif role == POSE_PRIOR:
                 ingest.add_pose_prior_msg(self.backend, msg)
             elif role == GPS_FIX:
@@ -428,7 +441,7 @@ class _Replayer:
                 "further ones of this kind are only counted"
             )
         if role == LOOP_CLOSURE and self._out is not None and exc.code != "wrong_type":
-            self._out.echo_rejected(msg, t)
+            self._out.echo_rejected(msg, t, exc.code)
 
     # ------------------------------------------------------------ result
     def _result(self, count: int, first_log: int, last_log: int, wall: float) -> ReplayResult:
@@ -623,7 +636,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output directory (default: ./replay_out/<bag name>)")
     p.add_argument("--odom-topic", help="odometry topic (default: the odom_topic parameter)")
     p.add_argument(
-        "--loop-topic", help="loop-closure topic (default: the loop_closure_topic parameter)"
+        "--loop-topic",
+        help="loop-closure topic, posegraph_msgs/LoopClosure or the nav_msgs/Odometry "
+        "convention (default: the loop_closure_topic parameter)",
+    )
+    p.add_argument(
+        "--loop-odom-topic",
+        help="second loop-closure topic, either type (default: the loop_closure_odom_topic "
+        "parameter)",
     )
     p.add_argument(
         "--prior-topic", help="pose-prior topic (default: the pose_prior_topic parameter)"
@@ -701,6 +721,7 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
     topics: dict[str, str | None] = {
         ODOMETRY: absolute_topic(args.odom_topic or config.odom_topic),
         LOOP_CLOSURE: absolute_topic(args.loop_topic or config.loop_closure_topic),
+        LOOP_CLOSURE_ODOM: absolute_topic(args.loop_odom_topic or config.loop_closure_odom_topic),
         POSE_PRIOR: absolute_topic(args.prior_topic or config.pose_prior_topic),
         GROUND_TRUTH: absolute_topic(args.gt_topic) if args.gt_topic else None,
         GPS_FIX: absolute_topic(config.gps_topic) if config.gps_topic.strip() else None,

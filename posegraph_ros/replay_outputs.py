@@ -44,8 +44,8 @@ OUTPUT_TOPIC_TYPES: dict[str, str] = {
     MAP_TO_ODOM_TOPIC: bags.TRANSFORM_STAMPED,
     TF_TOPIC: bags.TF_MESSAGE,
     MARKERS_TOPIC: bags.MARKER_ARRAY,
-    ACCEPTED_TOPIC: bags.ODOMETRY,
-    REJECTED_TOPIC: bags.ODOMETRY,
+    ACCEPTED_TOPIC: bags.LOOP_CLOSURE_DECISION,
+    REJECTED_TOPIC: bags.LOOP_CLOSURE_DECISION,
     DIAGNOSTICS_TOPIC: bags.DIAGNOSTIC_ARRAY,
 }
 
@@ -174,16 +174,27 @@ class OutputBag:
 
     # --------------------------------------------------------------- echoes
     def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
-        """Echo decided loop closures in the input convention (priors are only counted)."""
-        odometry_cls = _TYPES[bags.ODOMETRY]
+        """Echo decided loop closures as ``LoopClosureDecision`` (priors are only counted)."""
+        decision_cls = _TYPES[bags.LOOP_CLOSURE_DECISION]
         for event in events:
             if event.kind != LOOP_CLOSURE:
                 continue
-            msg = ma.loop_closure_to_msg(
-                odometry_cls, event.stamp_i_ns, event.stamp_j_ns, event.z_xyt, event.cov_xyt
+            msg = ma.loop_closure_decision_msg(
+                decision_cls,
+                event.stamp_i_ns,
+                event.stamp_j_ns,
+                event.z_xyt,
+                event.cov_xyt,
+                event.accepted,
+                event.reason,
+                event.score,
+                event.source,
             )
             self._write(ACCEPTED_TOPIC if event.accepted else REJECTED_TOPIC, now_ns, msg)
 
-    def echo_rejected(self, msg: Any, now_ns: int) -> None:
-        """Echo a closure the adapter refused (malformed ids) exactly as received."""
-        self._write(REJECTED_TOPIC, now_ns, msg)
+    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
+        """Echo a closure the adapters refused (either convention) with the reason."""
+        decision_cls = _TYPES[bags.LOOP_CLOSURE_DECISION]
+        self._write(
+            REJECTED_TOPIC, now_ns, ma.refused_loop_closure_decision_msg(decision_cls, msg, reason)
+        )

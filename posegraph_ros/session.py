@@ -58,8 +58,8 @@ class Outputs(Protocol):
     def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
         """Echo decided loop closures (priors are only counted)."""
 
-    def echo_rejected(self, msg: Any, now_ns: int) -> None:
-        """Echo a closure the adapters refused, exactly as received."""
+    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
+        """Echo a closure the adapters refused (``reason``), as received."""
 
     def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:
         """One diagnostic status of the given key/values (``paused`` among them)."""
@@ -86,7 +86,7 @@ class NullOutputs:
     def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
         """Nothing."""
 
-    def echo_rejected(self, msg: Any, now_ns: int) -> None:
+    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
         """Nothing."""
 
     def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:

@@ -47,6 +47,7 @@ def test_recorded_hashes_equal_an_independent_computation():
     assert RECORD["tf2_msgs/msg/TFMessage"] == store.hash_rihs01("tf2_msgs/msg/TFMessage")
     ma.register_posegraph_types(store)
     assert RECORD[ma.LOOP_CLOSURE] == store.hash_rihs01(ma.LOOP_CLOSURE)
+    assert RECORD[ma.LOOP_CLOSURE_DECISION] == store.hash_rihs01(ma.LOOP_CLOSURE_DECISION)
     services = {f"posegraph_msgs/srv/{p.stem}" for p in (MSGS / "srv").glob("*.srv")}
     assert services <= set(RECORD)
 

@@ -17,6 +17,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosure, LoopClosureDecision
 from posegraph_ros import se2
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
@@ -52,14 +53,15 @@ class Driver:
         node = env.node("driver")
         self.node = node
         self.odom = node.create_publisher(Odometry, "odom", 100)
-        self.loops = node.create_publisher(Odometry, "loop_closures", 100)
+        self.loops = node.create_publisher(LoopClosure, "loop_closures", 100)
+        self.odom_loops = node.create_publisher(Odometry, "loop_closures_odom", 100)
         self.priors = node.create_publisher(PoseWithCovarianceStamped, "pose_priors", 100)
         self.path = Inbox(node, Path, "posegraph_node/path", LATCHED)
         self.pose = Inbox(node, PoseWithCovarianceStamped, "posegraph_node/pose", LATCHED)
         self.map_to_odom = Inbox(node, TransformStamped, "posegraph_node/map_to_odom", LATCHED)
         self.markers = Inbox(node, MarkerArray, "posegraph_node/graph_markers", LATCHED)
-        self.accepted = Inbox(node, Odometry, "posegraph_node/loop_closures/accepted")
-        self.rejected = Inbox(node, Odometry, "posegraph_node/loop_closures/rejected")
+        self.accepted = Inbox(node, LoopClosureDecision, "posegraph_node/loop_closures/accepted")
+        self.rejected = Inbox(node, LoopClosureDecision, "posegraph_node/loop_closures/rejected")
         self.diagnostics = Inbox(node, DiagnosticArray, "/diagnostics")
         self.clients = {
             name: node.create_client(Trigger, f"posegraph_node/{name}")
@@ -70,6 +72,7 @@ class Driver:
             lambda: (
                 self.odom.get_subscription_count() > 0
                 and self.loops.get_subscription_count() > 0
+                and self.odom_loops.get_subscription_count() > 0
                 and self.markers.subscription.get_publisher_count() > 0
             )
         ), "node topics not matched"
@@ -84,8 +87,19 @@ class Driver:
         for stamp, pose in zip(stamps_ns, poses_xyt, strict=True):
             self.odom.publish(odometry(int(stamp), pose))
 
-    def send_loop(self, stamp_i, stamp_j, z_xyt, cov=LOOP_COV) -> None:
-        self.loops.publish(ma.loop_closure_to_msg(Odometry, stamp_i, stamp_j, z_xyt, cov))
+    def send_loop(self, stamp_i, stamp_j, z_xyt, cov=LOOP_COV, score=None, source="") -> None:
+        """A typed closure on ``loop_closures``."""
+        msg = ma.typed_loop_closure_msg(LoopClosure, stamp_i, stamp_j, z_xyt, cov, score, source)
+        self.loops.publish(msg)
+
+    def send_odom_loop(self, stamp_i, stamp_j, z_xyt, cov=LOOP_COV) -> None:
+        """A closure in the nav_msgs/Odometry convention on ``loop_closures_odom``."""
+        self.odom_loops.publish(ma.loop_closure_to_msg(Odometry, stamp_i, stamp_j, z_xyt, cov))
+
+
+def echoed(decision: LoopClosureDecision) -> ma.LoopClosure:
+    """The values of the closure an echo carries."""
+    return ma.loop_closure_from_typed_msg(decision.loop_closure)
 
 
 def square_run(n: int = 24, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -241,7 +255,7 @@ def test_loop_closure_between_keyframes_is_interpolated(env) -> None:
     stamp_j = int(stamps[25])
     drive.send_loop(stamp_i, stamp_j, [2.2, 0.0, 0.0])
     assert env.spin_until(lambda: len(drive.accepted) == 1)
-    echo = ma.loop_closure_from_msg(drive.accepted.last)
+    echo = echoed(drive.accepted.last)
     assert (echo.stamp_i_ns, echo.stamp_j_ns) == (stamp_i, stamp_j)
     graph = node.backend.graph_snapshot()
     assert graph.num_poses == keyframes_before + 2
@@ -269,7 +283,7 @@ def test_loop_closure_ahead_of_odometry_waits_then_applies(env) -> None:
     assert env.spin_until(lambda: len(drive.accepted) == 1)
     diag = node.backend.diagnostics()
     assert diag["loop_queue"] == 0 and diag["loop_factors"] == 1
-    echo = ma.loop_closure_from_msg(drive.accepted.last)
+    echo = echoed(drive.accepted.last)
     assert (echo.stamp_i_ns, echo.stamp_j_ns) == (int(stamps[1]), int(stamps[10]))
 
 
@@ -282,6 +296,7 @@ def test_subscription_depths_follow_parameters(env) -> None:
     }
     assert depths["odom"] == 1234
     assert depths["loop_closures"] == depths["pose_priors"] == 4321
+    assert depths["loop_closures_odom"] == 4321
 
 
 def test_queued_closure_expires_on_the_timer_without_odometry(env) -> None:
@@ -304,8 +319,9 @@ def test_queued_closure_expires_on_the_timer_without_odometry(env) -> None:
     assert d["loop_queue"] == 0 and d["loop_factors"] == 0
     assert d["rejected"]["loop_closure"] == {"queue_timeout": 1}
     assert node.backend.latest_odometry_stamp_ns == int(stamps[5])  # no odometry since
-    echo = ma.loop_closure_from_msg(drive.rejected.last)
+    echo = echoed(drive.rejected.last)
     assert (echo.stamp_i_ns, echo.stamp_j_ns) == (int(stamps[1]), int(stamps[9]))
+    assert drive.rejected.last.reason == "queue_timeout" and not drive.rejected.last.accepted
 
 
 def diagnostic_values(msg: DiagnosticArray) -> dict[str, str]:
@@ -320,12 +336,18 @@ def test_malformed_and_early_closures_are_rejected_echoed_and_counted(env) -> No
     assert env.spin_until(lambda: node.backend.num_poses == 6)
     drive.send_loop(int(stamps[0]), int(stamps[3]), [1.0, 0.0, 0.0])  # before the first pose
     assert env.spin_until(lambda: len(drive.rejected) == 1)
+    assert drive.rejected.last.reason == "before_first_pose"
     bad = ma.loop_closure_to_msg(Odometry, int(stamps[1]), int(stamps[4]), [1.0, 0.0, 0.0])
     bad.header.frame_id = "odom"  # a frame name, not a stamp
-    drive.loops.publish(bad)
+    drive.odom_loops.publish(bad)
     assert env.spin_until(lambda: len(drive.rejected) == 2)
-    echoed = drive.rejected.messages[-1]
-    assert echoed.header.frame_id == "odom" and echoed.child_frame_id == bad.child_frame_id
+    # Typed, with the reason: no stamp i (unreadable), stamp j and the pose as received.
+    refused = drive.rejected.messages[-1]
+    assert (refused.accepted, refused.reason) == (False, "malformed_id")
+    closure = refused.loop_closure
+    assert (closure.stamp_i.sec, closure.stamp_i.nanosec) == (0, 0)
+    assert ma.stamp_to_ns(closure.stamp_j) == int(stamps[4])
+    np.testing.assert_array_equal(ma.pose_msg_to_xyt(closure.pose.pose), [1.0, 0.0, 0.0])
     assert node.backend.diagnostics()["loop_factors"] == 0
 
     def counted() -> bool:

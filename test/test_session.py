@@ -32,7 +32,7 @@ class RecordingOutputs:
     def publish_loop_events(self, events, now_ns):
         self.calls.append(("events", now_ns, events))
 
-    def echo_rejected(self, msg, now_ns):
+    def echo_rejected(self, msg, now_ns, reason):
         self.calls.append(("echo", now_ns, msg))
 
     def publish_diagnostics(self, values, now_ns):
