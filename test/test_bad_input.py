@@ -410,7 +410,8 @@ def ros_node():
         driver = env.node("driver")
         pubs = {
             "odometry": driver.create_publisher(Odometry, "odom", 100),
-            "loop_closure": driver.create_publisher(Odometry, "loop_closures", 100),
+            # The Odometry-convention cases: on the node's topic for that convention.
+            "loop_closure": driver.create_publisher(Odometry, "loop_closures_odom", 100),
             "pose_prior": driver.create_publisher(PoseWithCovarianceStamped, "pose_priors", 100),
         }
         assert env.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()))

@@ -82,7 +82,6 @@ def test_typed_closures_rejected_with_the_reason_echoed(env) -> None:
     backwards = ma.typed_loop_closure_msg(
         LoopClosure, int(stamps[8]), int(stamps[3]), [1.0, 0.0, 0.0], source="backwards"
     )
-    backwards.stamp_i, backwards.stamp_j = backwards.stamp_j, backwards.stamp_i
     drive.loops.publish(backwards)
     assert env.spin_until(lambda: len(drive.rejected) == 3)
 

@@ -478,6 +478,7 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
     from std_srvs.srv import Trigger
 
     import msg_adapters as ma
+    from posegraph_msgs.msg import LoopClosure
 
     save = tmp_path / "run.g2o"
     params = {**PROCESS_PARAMS, "save_path": str(save)}
@@ -488,12 +489,14 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
     domain = next_domain_id()
 
     def loop_msg(i: int, j: int, z: np.ndarray):
-        return ma.loop_closure_to_msg(Odometry, int(stamps[i]), int(stamps[j]), z, LOOP_COV)
+        return ma.typed_loop_closure_msg(
+            LoopClosure, int(stamps[i]), int(stamps[j]), z, LOOP_COV, source="test"
+        )
 
     with RosEnv(domain_id=domain) as env:
         driver = env.node("driver")
         odom_pub = driver.create_publisher(Odometry, "/odom", 100)
-        loop_pub = driver.create_publisher(Odometry, "/loop_closures", 100)
+        loop_pub = driver.create_publisher(LoopClosure, "/loop_closures", 100)
         path_inbox = Inbox(driver, PathMsg, "/posegraph_node/path", LATCHED)
         diagnostics = Inbox(driver, DiagnosticArray, "/diagnostics")
 

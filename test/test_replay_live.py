@@ -92,8 +92,12 @@ def test_played_bag_into_live_node_ends_at_the_offline_replay(tmp_path):
         path_inbox = Inbox(helper, PathMsg, "/posegraph_node/path", LATCHED, raw=True)
         optimize = helper.create_client(Trigger, "/posegraph_node/optimize")
         env.spin_in_background()
-        wait_for = {"/odom": 1, "/loop_closures": 1, "/clock": 1}
-        player = BagPlayer(helper, bag, PlayOptions(rate=0.0, clock=True, wait_for=wait_for))
+        # The bundled bags carry the Odometry convention on /loop_closures; the node
+        # takes that convention on loop_closure_odom_topic (a user remaps the same way).
+        remaps = {"/loop_closures": "/loop_closures_odom"}
+        wait_for = {"/odom": 1, "/loop_closures_odom": 1, "/clock": 1}
+        options = PlayOptions(rate=0.0, clock=True, remaps=remaps, wait_for=wait_for)
+        player = BagPlayer(helper, bag, options)
         assert player.wait_for_subscribers(), "node did not subscribe"
         played = player.play()
         assert played.published == {
