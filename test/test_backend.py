@@ -355,6 +355,49 @@ def test_queued_closure_times_out_in_stamp_time():
     assert [e.reason for e in b.pop_loop_events()] == ["queue_timeout"]
 
 
+def test_score_and_source_reach_every_decision_event_unchanged():
+    b = make(loop_queue_timeout_sec=2.0)
+    poses = square_odometry(200)
+    feed(b, poses[:40])
+    z = np.array([0.0, 0.1, 0.0])
+    assert b.add_loop_closure(stamp(5), stamp(30), z, score=0.9, source="direct")
+    assert b.add_loop_closure(stamp(6), stamp(45), z, score=0.8, source="queued").queued
+    assert b.add_loop_closure(stamp(7), stamp(58), z, source="expires").queued
+    assert not b.add_loop_closure(stamp(-9), stamp(8), z, score=-1.0, source="early")
+    feed(b, poses[40:50], first=40)  # covers stamp 45; stamp 58 never arrives in time
+    tick(b, stamp(49 + 21))
+    events = {e.source: (e.accepted, e.reason, e.score) for e in b.pop_loop_events()}
+    assert events == {
+        "direct": (True, "ok", 0.9),
+        "queued": (True, "ok", 0.8),
+        "expires": (False, "queue_timeout", None),
+        "early": (False, "before_first_pose", -1.0),
+    }
+
+
+def test_queued_score_and_source_survive_a_save(tmp_path):
+    b = make()
+    feed(b, square_odometry(40))
+    assert b.add_loop_closure(stamp(5), stamp(60), np.zeros(3), score=0.5, source="s").queued
+    b.save(tmp_path / "g.g2o")
+    loaded = make(load_path=str(tmp_path / "g.g2o"))
+    assert loaded.resume_from_load_path()
+    feed(loaded, square_odometry(80)[40:], first=40)
+    [event] = loaded.pop_loop_events()
+    assert (event.accepted, event.score, event.source) == (True, 0.5, "s")
+
+
+def test_pending_input_of_an_older_save_has_no_score_or_source():
+    from posegraph_ros.association import PendingInput
+
+    item = PendingInput("loop_closure", 1, 2, np.zeros(3), None, 3, 0.5, "src")
+    record = item.to_dict()
+    again = PendingInput.from_dict(record)
+    assert (again.score, again.source) == (0.5, "src")
+    older = {k: v for k, v in record.items() if k not in ("score", "source")}
+    assert (PendingInput.from_dict(older).score, PendingInput.from_dict(older).source) == (None, "")
+
+
 def test_expire_queue_drops_a_waiting_closure_without_odometry():
     b = make(loop_queue_timeout_sec=2.0)
     feed(b, square_odometry(20))

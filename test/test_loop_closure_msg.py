@@ -182,3 +182,97 @@ def test_bag_stores_typed_closures_readable_without_our_code(tmp_path):
     assert [m.source for m in decoded] == ["sim"] * 3
     assert [m.pose.pose.position.x for m in decoded] == [0.0, 1.0, 2.0]
     assert bags.bag_summary(path).topics["/loop_closures"].msgtype == ma.LOOP_CLOSURE
+
+
+# ------------------------------------------------------- reader and echoes
+@pytest.mark.parametrize(
+    ("stamps", "mutate", "reason"),
+    [
+        ((500, 500), None, "self_loop"),
+        ((600, 500), None, "stamp_order"),
+        ((1, 2), "nan_x", "nonfinite_pose"),
+        ((1, 2), "inf_cov", "nonfinite_covariance"),
+        ((1, 2), "zero_q", "zero_quaternion"),
+    ],
+)
+def test_read_typed_loop_closure_refuses_in_the_back_ends_words(cls, stamps, mutate, reason):
+    msg = ma.typed_loop_closure_msg(cls, *stamps, [1.0, 0.0, 0.0], COV)
+    if mutate == "nan_x":
+        msg.pose.pose.position.x = float("nan")
+    elif mutate == "inf_cov":
+        cov = np.array(msg.pose.covariance, dtype=np.float64)
+        cov[0] = np.inf
+        msg.pose.covariance = cov
+    elif mutate == "zero_q":
+        q = msg.pose.pose.orientation
+        q.x = q.y = q.z = q.w = 0.0
+    refused = ma.read_typed_loop_closure(msg)
+    assert isinstance(refused, ma.Refused) and refused.reason == reason
+
+
+def test_read_typed_loop_closure_keeps_score_source_and_the_raw_block(cls):
+    msg = ma.typed_loop_closure_msg(cls, 10, 20, [1.0, 2.0, 0.5], COV, 0.25, "manual")
+    closure = ma.read_typed_loop_closure(msg)
+    assert isinstance(closure, ma.LoopClosure)
+    assert (closure.stamp_i_ns, closure.stamp_j_ns, closure.score, closure.source) == (
+        10,
+        20,
+        0.25,
+        "manual",
+    )
+    np.testing.assert_array_equal(closure.cov_block_xyt, COV)
+    assert closure.quaternion_xyzw is not None
+
+
+def _decision_classes() -> dict[str, type]:
+    from posegraph_msgs.msg import LoopClosureDecision
+
+    return {"rclpy": LoopClosureDecision, "rosbags": STORE.types[ma.LOOP_CLOSURE_DECISION]}
+
+
+@pytest.mark.parametrize("family", ["rclpy", "rosbags"])
+def test_decision_carries_the_closure_and_the_reason(family):
+    decision_cls = _decision_classes()[family]
+    msg = ma.loop_closure_decision_msg(
+        decision_cls, 10, 20, [1.0, 2.0, 0.5], COV, False, "chi2_gate", 0.5, "scan_matcher"
+    )
+    assert (msg.accepted, msg.reason) == (False, "chi2_gate")
+    closure = ma.loop_closure_from_typed_msg(msg.loop_closure)
+    assert (closure.stamp_i_ns, closure.stamp_j_ns, closure.score, closure.source) == (
+        10,
+        20,
+        0.5,
+        "scan_matcher",
+    )
+    np.testing.assert_allclose(closure.cov_xyt, COV)
+    # A 19-digit stamp id fits no builtin_interfaces/Time: written as 0, not raised.
+    far = ma.loop_closure_decision_msg(
+        decision_cls, 10**19 - 1, 20, [np.nan] * 3, None, False, "before_first_pose"
+    )
+    assert (far.loop_closure.stamp_i.sec, far.loop_closure.stamp_i.nanosec) == (0, 0)
+    assert ma.stamp_to_ns(far.loop_closure.stamp_j) == 20
+
+
+@pytest.mark.parametrize("family", ["rclpy", "rosbags"])
+def test_refused_echo_of_either_convention(family):
+    decision_cls = _decision_classes()[family]
+    closure_cls = _classes()[family]
+    typed = ma.typed_loop_closure_msg(closure_cls, 30, 20, [1.0, 0.0, 0.0], source="x")
+    echo = ma.refused_loop_closure_decision_msg(decision_cls, typed, "stamp_order")
+    assert (echo.accepted, echo.reason) == (False, "stamp_order")
+    assert echo.loop_closure is typed  # unchanged
+
+    if family == "rclpy":
+        from nav_msgs.msg import Odometry
+
+        odom_cls: type = Odometry
+    else:
+        odom_cls = bags.TYPESTORE.types[bags.ODOMETRY]
+    odom = ma.loop_closure_to_msg(odom_cls, 5 * ma.NS_PER_SEC, 7 * ma.NS_PER_SEC, [1.0, 2.0, 0.3])
+    odom.header.frame_id = "odom"  # unreadable stamp id
+    echo = ma.refused_loop_closure_decision_msg(decision_cls, odom, "malformed_id")
+    assert echo.reason == "malformed_id"
+    assert (echo.loop_closure.stamp_i.sec, echo.loop_closure.stamp_i.nanosec) == (0, 0)
+    assert ma.stamp_to_ns(echo.loop_closure.stamp_j) == 7 * ma.NS_PER_SEC
+    np.testing.assert_allclose(ma.pose_msg_to_xyt(echo.loop_closure.pose.pose), [1.0, 2.0, 0.3])
+    assert not echo.loop_closure.has_score and echo.loop_closure.source == ""
