@@ -4,7 +4,8 @@
   <name>posegraph_msgs</name>
   <version>0.1.0</version>
   <description>
-    Interfaces of posegraph_ros: the typed loop closure (LoopClosure.msg) and the
+    Interfaces of posegraph_ros: the typed loop closure (LoopClosure.msg), its
+    echo (LoopClosureDecision.msg) and the
     services to save and load a graph at run time, add a loop closure, and switch
     between mapping and localization.
   </description>

@@ -474,6 +474,47 @@ def test_typed_loop_closures_are_recorded_and_played(tmp_path, context):
         assert_messages_match(deserialize_message(data, LoopClosure), msg, where=f"closure {k}")
 
 
+def test_default_topics_record_both_closure_conventions(tmp_path, context):
+    """Known before any publisher: typed on /loop_closures, Odometry on /loop_closures_odom."""
+    import msg_adapters as ma
+    from posegraph_msgs.msg import LoopClosure
+    from posegraph_ros.record import DEFAULT_TOPICS, KNOWN_TOPIC_TYPES
+
+    assert {"/loop_closures", "/loop_closures_odom"} <= set(DEFAULT_TOPICS)
+    assert KNOWN_TOPIC_TYPES["/loop_closures"] == bags.LOOP_CLOSURE
+    assert KNOWN_TOPIC_TYPES["/loop_closures_odom"] == bags.ODOMETRY
+    echo = "/posegraph_node/loop_closures/rejected"
+    assert KNOWN_TOPIC_TYPES[echo] == bags.LOOP_CLOSURE_DECISION
+    rec_node = Node("recorder", context=context)
+    out = tmp_path / "defaults"
+    recorder = BagRecorder(rec_node, bags.BagWriter(out).open(), list(DEFAULT_TOPICS))
+    talker = Node("talker", context=context)
+    typed_pub = talker.create_publisher(LoopClosure, "/loop_closures", RELIABLE)
+    odom_pub = talker.create_publisher(Odometry, "/loop_closures_odom", RELIABLE)
+    spinner = Spinner(context, rec_node)
+    try:
+        assert _wait_until(
+            lambda: typed_pub.get_subscription_count() == odom_pub.get_subscription_count() == 1
+        )
+        typed_pub.publish(ma.typed_loop_closure_msg(LoopClosure, T0_NS, T0_NS + 5, [1, 0, 0]))
+        odom_pub.publish(ma.loop_closure_to_msg(Odometry, T0_NS + 1, T0_NS + 6, [2, 0, 0]))
+        assert _wait_until(
+            lambda: recorder.counts.get("/loop_closures") == 1
+            and recorder.counts.get("/loop_closures_odom") == 1
+        )
+    finally:
+        spinner.stop()
+        recorder.close()
+        rec_node.destroy_node()
+        talker.destroy_node()
+    topics = bags.bag_summary(out).topics
+    assert topics["/loop_closures"].msgtype == bags.LOOP_CLOSURE
+    assert topics["/loop_closures_odom"].msgtype == bags.ODOMETRY
+    got = {m.topic: m.msg for m in bags.read_messages(out)}
+    assert ma.read_typed_loop_closure(got["/loop_closures"]).stamp_i_ns == T0_NS
+    assert ma.read_loop_closure(got["/loop_closures_odom"]).stamp_i_ns == T0_NS + 1
+
+
 # ------------------------------------------------------ command lines
 def _cli(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args, "--ros-args", "-r", "__node:=cli_under_test"]
