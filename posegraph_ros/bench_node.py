@@ -43,6 +43,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosure
 from posegraph_ros import keyframes, se2
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
@@ -368,7 +369,7 @@ def bench_loop_latency(num_poses: int, live_seconds: float, seed: int) -> dict[s
         )
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         odom_pub = live.driver.create_publisher(Odometry, "odom", qos)
-        loop_pub = live.driver.create_publisher(Odometry, "loop_closures", qos)
+        loop_pub = live.driver.create_publisher(LoopClosure, "loop_closures", qos)
         live.wait_for(
             lambda: odom_pub.get_subscription_count() > 0 and loop_pub.get_subscription_count() > 0,
             10.0,
@@ -381,8 +382,8 @@ def bench_loop_latency(num_poses: int, live_seconds: float, seed: int) -> dict[s
             time.sleep(max(0.0, target - time.monotonic()))
             odom_pub.publish(payload)
             for c in stream.loops_ending_in(k, k + 1):
-                msg = ma.loop_closure_to_msg(
-                    Odometry,
+                msg = ma.typed_loop_closure_msg(
+                    LoopClosure,
                     int(stream.stamps_ns[stream.loop_i[c]]),
                     int(stream.stamps_ns[stream.loop_j[c]]),
                     stream.loop_z_xyt[c],

@@ -42,6 +42,7 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosure
 from posegraph_ros.bench_node import odometry_cdr_batch, poll_until, spin_in_background
 from posegraph_ros.node import EXECUTOR_THREADS, PoseGraphNode, wait_for_callbacks
 
@@ -321,7 +322,7 @@ def _drive(
     }
     reliable = QoSProfile(depth=caps["odom_qos_depth"], reliability=ReliabilityPolicy.RELIABLE)
     odom_pub = driver.create_publisher(Odometry, "odom", reliable)
-    loop_pub = driver.create_publisher(Odometry, "loop_closures", reliable)
+    loop_pub = driver.create_publisher(LoopClosure, "loop_closures", reliable)
     clock_pub = driver.create_publisher(Clock, "/clock", QoSProfile(depth=10))
     harness.subscribe_path()
     up = harness.wait_for(
@@ -368,9 +369,9 @@ def _drive(
     return result
 
 
-def _closure_msg(stream: SoakStream, c: int) -> Odometry:
-    return ma.loop_closure_to_msg(
-        Odometry,
+def _closure_msg(stream: SoakStream, c: int) -> LoopClosure:
+    return ma.typed_loop_closure_msg(
+        LoopClosure,
         int(stream.stamps_ns[stream.loop_i[c]]),
         int(stream.stamps_ns[stream.loop_j[c]]),
         stream.loop_z_xyt[c],
