@@ -499,8 +499,10 @@ def test_default_topics_record_both_closure_conventions(tmp_path, context):
         typed_pub.publish(ma.typed_loop_closure_msg(LoopClosure, T0_NS, T0_NS + 5, [1, 0, 0]))
         odom_pub.publish(ma.loop_closure_to_msg(Odometry, T0_NS + 1, T0_NS + 6, [2, 0, 0]))
         assert _wait_until(
-            lambda: recorder.counts.get("/loop_closures") == 1
-            and recorder.counts.get("/loop_closures_odom") == 1
+            lambda: (
+                recorder.counts.get("/loop_closures") == 1
+                and recorder.counts.get("/loop_closures_odom") == 1
+            )
         )
     finally:
         spinner.stop()
