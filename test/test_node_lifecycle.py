@@ -25,6 +25,7 @@ from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, star
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosure
 from posegraph_ros.node import PoseGraphNode
 from posegraph_ros.node_outputs import tf2_msgs_available
 
@@ -304,7 +305,7 @@ def test_best_effort_closures_connect_through_a_qos_override(env) -> None:
     helper = env.node("front_end")
     incompatible: list = []
     closures = helper.create_publisher(
-        Odometry,
+        LoopClosure,
         "loop_closures",
         best_effort,
         event_callbacks=PublisherEventCallbacks(incompatible_qos=incompatible.append),
@@ -328,13 +329,13 @@ def test_best_effort_closures_connect_through_a_qos_override(env) -> None:
     assert env.spin_until(lambda: node.backend.num_poses == 10)
     z = np.array([0.9, 0.0, 0.0])
     closures.publish(
-        ma.loop_closure_to_msg(
-            Odometry, T0_NS, T0_NS + 9 * STEP_NS, z, np.diag([0.01, 0.01, 0.001])
+        ma.typed_loop_closure_msg(
+            LoopClosure, T0_NS, T0_NS + 9 * STEP_NS, z, np.diag([0.01, 0.01, 0.001])
         )
     )
     assert env.spin_until(lambda: node.backend.diagnostics()["loop_factors"] == 1)
     # Every subscription carries override parameters (priors and odometry too).
-    for topic in ("odom", "pose_priors"):
+    for topic in ("odom", "pose_priors", "loop_closures_odom"):
         name = f"qos_overrides.{env.namespace}/{topic}.subscription.reliability"
         assert node.has_parameter(name), name
 
