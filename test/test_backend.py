@@ -1,16 +1,18 @@
 """Backend: keyframes, covariance modes, stamp association, queue, solves, outputs."""
 
 import itertools
+import math
 import threading
 import weakref
 
 import numpy as np
 import pytest
+import se2_reference as ref
 
 from posegraph_ros import se2
 from posegraph_ros.backend import Backend
 from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.session import Session
 from posegraph_ros.solver import Solver, SolverOptions, chi2
 
@@ -503,24 +505,84 @@ def test_optimize_returns_none_when_nothing_changed():
     assert not b.changed and not b.wants_immediate_solve
     assert b.optimize() is None
     # New odometry that is not a keyframe changes nothing in the graph either.
-    b.add_odometry(stamp(80), square_odometry(81)[80])
-    assert b.optimize() is None or b.changed is False
+    poses_before = b.num_poses
+    status = b.add_odometry(stamp(80), square_odometry(81)[80])
+    assert status.accepted and not status.keyframe
+    assert b.num_poses == poses_before and not b.changed
+    assert b.optimize() is None
+    assert b.diagnostics()["solves"] == 1
 
 
-def test_path_equals_batch_optimum_of_same_graph():
-    b, _poses = loop_backend()
+def reference_keyframe_graph(cfg: Config, stamps, poses, loops) -> tuple[list[int], PoseGraph]:
+    """The README's keyframe graph built from the raw messages, with its own simple code.
+
+    Keyframe when the straight-line translation or |yaw| since the last one
+    reaches the thresholds; motion-scaled covariance of each step from the path
+    length d and rotation r summed over its messages, in the older keyframe's
+    frame (information (T^T Sigma T)^-1); the first keyframe gets the gauge prior;
+    loops ``(message i, message j, z)`` must land on keyframes.
+    """
+    keyframes = [0]
+    for k in range(1, len(poses)):
+        rel = ref.between(poses[keyframes[-1]], poses[k])
+        if math.hypot(rel[0], rel[1]) >= cfg.min_translation_m:
+            keyframes.append(k)
+        elif abs(rel[2]) >= cfg.min_rotation_rad:
+            keyframes.append(k)
+    graph = PoseGraph()
+    graph.add_poses(poses[keyframes], np.asarray(stamps)[keyframes])
+    prior_var = [cfg.first_pose_prior_sigma_xy_m**2] * 2 + [cfg.first_pose_prior_sigma_yaw_rad**2]
+    graph.add_prior(0, poses[0], ref.information(np.diag(prior_var), poses[0, 2]))
+    for n, (a, b) in enumerate(itertools.pairwise(keyframes)):
+        steps = [ref.between(poses[k - 1], poses[k]) for k in range(a + 1, b + 1)]
+        d = sum(math.hypot(st[0], st[1]) for st in steps)
+        r = sum(abs(st[2]) for st in steps)
+        var_xy = (
+            cfg.motion_sigma_xy_floor_m**2
+            + (cfg.motion_sigma_xy_per_m * d) ** 2
+            + (cfg.motion_sigma_xy_per_rad * r) ** 2
+        )
+        var_yaw = (
+            cfg.motion_sigma_yaw_floor_rad**2
+            + (cfg.motion_sigma_yaw_per_m * d) ** 2
+            + (cfg.motion_sigma_yaw_per_rad * r) ** 2
+        )
+        z = ref.between(poses[a], poses[b])
+        info = ref.information(np.diag([var_xy, var_xy, var_yaw]), z[2])
+        graph.add_factor(n, n + 1, z, info, FactorKind.ODOMETRY)
+    loop_cov = np.diag([cfg.loop_sigma_x_m**2, cfg.loop_sigma_y_m**2, cfg.loop_sigma_yaw_rad**2])
+    for i, j, z in loops:
+        graph.add_factor(
+            keyframes.index(i), keyframes.index(j), z, ref.information(loop_cov, z[2]),
+            FactorKind.LOOP,
+        )
+    return keyframes, graph
+
+
+def test_path_equals_batch_optimum_of_an_independently_built_graph():
+    b = make()  # default motion_scaled covariances, 0.5 m / 0.5 rad keyframes
+    poses = square_odometry(80)
+    keyframes, _ = reference_keyframe_graph(b.config, [stamp(k) for k in range(80)], poses, [])
+    # Closures between keyframes with the drift-free relative poses: first to last,
+    # and across the second side of the square.
+    true = square_odometry(80, drift=(0.0, 0.0, 0.0))
+    pairs = [(0, keyframes[-1]), (next(k for k in keyframes if k >= 20), keyframes[-8])]
+    loops = [(i, j, se2.between(true[i], true[j])) for i, j in pairs]
+    feed(b, poses)
+    for i, j, z in loops:
+        assert b.add_loop_closure(stamp(i), stamp(j), z).accepted
     assert b.optimize().success
-    graph = b.graph_snapshot()
-    # Batch: same factors, initialized from raw odometry, solved to convergence.
-    odom = b.odom_poses()
-    graph.set_poses(odom)
+    _, graph = reference_keyframe_graph(b.config, [stamp(k) for k in range(80)], poses, loops)
+    assert b.num_poses == graph.num_poses and b.num_factors == graph.num_factors
     batch = Solver(SolverOptions(rel_chi2_tol=1e-12, step_tol=1e-12)).solve(graph)
+    assert batch.success
     stamps, path = b.path()
-    order = np.argsort(graph.stamps_ns)
-    np.testing.assert_array_equal(stamps[: len(order)], graph.stamps_ns[order])
-    np.testing.assert_allclose(path[: len(order)], batch.poses_xyt[order], atol=1e-6)
+    np.testing.assert_array_equal(stamps[: len(keyframes)], [stamp(k) for k in keyframes])
+    np.testing.assert_allclose(path[: len(keyframes), :2], batch.poses_xyt[:, :2], atol=1e-6)
+    yaw = se2.wrap_angle(path[: len(keyframes), 2] - batch.poses_xyt[:, 2])
+    assert np.abs(yaw).max() < 1e-6
     # The loops pulled the path away from the drifting odometry.
-    assert np.abs(path[: len(order)] - odom[order]).max() > 0.05
+    assert np.abs(path[: len(keyframes)] - poses[keyframes]).max() > 0.05
 
 
 def test_map_to_odom_maps_latest_odometry_to_latest_path_pose():
