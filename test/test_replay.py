@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import se2_reference as ref
 import yaml
 from conftest import REPO_ROOT
 from mcap.reader import make_reader
@@ -25,7 +26,8 @@ from rosbags.highlevel import AnyReader
 import msg_adapters as ma
 from msg_adapters import encode_graph_markers_cdr
 from posegraph_ros import bags, g2o, metrics, replay, se2, solver, trajectory_io
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.config import Config
+from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.progress import ProgressBar
 from posegraph_ros.replay_outputs import (
     ACCEPTED_TOPIC,
@@ -234,21 +236,75 @@ def test_ardrone_velocity_only_odometry_is_reported_not_fatal(tmp_path, capsys):
     assert paths and all(len(p.poses) == 0 for p in paths)
 
 
+def intel_graph_from_raw_messages(bag: Path, duration_sec: float) -> tuple[PoseGraph, np.ndarray]:
+    """The graph the replay should build from the bag's first ``duration_sec``, built here.
+
+    Decoded with rosbags alone (no posegraph_ros reader): every odometry
+    message is a pose; message k's covariance (rows/columns 0, 1, 5) is the
+    motion k-1 -> k in frame k-1 (bags/README convention); a closure names
+    its states' stamps in ``header.frame_id`` / ``child_frame_id``; information
+    is (T^T Sigma T)^-1; the first pose gets the default gauge prior.
+    """
+    cfg = Config()
+    stamps, poses, covs, loops = [], [], [], []
+    with AnyReader([bag]) as reader:
+        stop = reader.start_time + round(duration_sec * 1e9)
+        for conn, log_ns, data in reader.messages():
+            if log_ns > stop:
+                break
+            msg = reader.deserialize(data, conn.msgtype)
+            q = msg.pose.pose.orientation
+            xyt = [
+                msg.pose.pose.position.x,
+                msg.pose.pose.position.y,
+                ref.yaw_of_quaternion(q.x, q.y, q.z, q.w),
+            ]
+            cov = np.asarray(msg.pose.covariance).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
+            if conn.topic == "/odom":
+                stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+                poses.append(xyt)
+                covs.append(cov)
+            else:
+                header_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+                j_ns = int(msg.child_frame_id or header_ns)
+                loops.append((int(msg.header.frame_id), j_ns, np.array(xyt), cov))
+    poses = np.array(poses)
+    index = {t: k for k, t in enumerate(stamps)}
+    graph = PoseGraph()
+    graph.add_poses(poses, np.array(stamps, np.int64))
+    prior_var = [cfg.first_pose_prior_sigma_xy_m**2] * 2 + [cfg.first_pose_prior_sigma_yaw_rad**2]
+    graph.add_prior(0, poses[0], ref.information(np.diag(prior_var), poses[0, 2]))
+    for k in range(1, len(poses)):
+        z = ref.between(poses[k - 1], poses[k])
+        graph.add_factor(k - 1, k, z, ref.information(covs[k], z[2]), FactorKind.ODOMETRY)
+    for i_ns, j_ns, z, cov in loops:
+        graph.add_factor(index[i_ns], index[j_ns], z, ref.information(cov, z[2]), FactorKind.LOOP)
+    return graph, poses
+
+
 @pytest.mark.reproducibility
 @needs_bag("intel")
-def test_final_chi2_is_the_batch_optimum_of_the_written_graph(intel_cut):
-    out, report, _ = intel_cut
-    data = g2o.read_graph(out / "graph.g2o")
-    graph = data.graph
-    assert graph.num_poses == report["graph"]["poses"]
-    # Every message a keyframe: one pose per odometry message in the cut.
-    assert graph.num_poses == report["inputs"]["odometry"]["seen"]
-    assert report["inputs"]["loop_closure"]["accepted"] == report["inputs"]["loop_closure"]["seen"]
-    written = solver.chi2(graph)
-    assert written == pytest.approx(report["final_chi2"], rel=1e-12)
-    result = solver.Solver().solve(graph)
-    assert result.success
-    assert result.final_chi2 >= written * (1 - 1e-6)
+def test_final_estimate_is_the_batch_optimum_of_a_graph_built_from_the_bag(tmp_path):
+    # 32 s: the intel closures start at 27 s of bag time.
+    params = write_params(tmp_path / "params.yaml", EVERY_MESSAGE)
+    out = tmp_path / "out"
+    args = ("--params", str(params), "--duration", "32", "--no-plot")
+    report = run_replay(BAGS / "intel", out, *args)
+    graph, odometry = intel_graph_from_raw_messages(BAGS / "intel", 32.0)
+    assert report["graph"]["poses"] == graph.num_poses
+    assert report["inputs"]["loop_closure"]["accepted"] >= 20
+    assert report["graph"]["loop_factors"] == int(np.sum(graph.factor_kind == FactorKind.LOOP))
+    batch = solver.Solver(
+        solver.SolverOptions(max_iterations=200, rel_chi2_tol=1e-15, step_tol=1e-13)
+    ).solve(graph)
+    assert batch.success
+    assert report["final_chi2"] == pytest.approx(batch.final_chi2, rel=1e-6)
+    stamps, optimized = trajectory_io.read_tum_xyt(out / "trajectory.tum")
+    np.testing.assert_array_equal(stamps, graph.stamps_ns)
+    np.testing.assert_allclose(optimized[:, :2], batch.poses_xyt[:, :2], rtol=0, atol=1e-6)
+    assert yaw_diff(optimized[:, 2], batch.poses_xyt[:, 2]).max() < 1e-6
+    # The closures moved the estimate: a graph without them would not pass.
+    assert np.abs(batch.poses_xyt[:, :2] - odometry[:, :2]).max() > 0.05
 
 
 @pytest.mark.reproducibility
