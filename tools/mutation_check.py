@@ -1,0 +1,384 @@
+"""Planted-bug check of the test suite: do the tests catch these mutants?
+
+Each mutant is one textual edit of a core module (a sign, a missing term, a
+wrong frame, a dropped check) that a correct test suite must reject. For every
+mutant the script copies nothing new: it applies the edit to a temporary copy
+of the repository made once at start, runs the test files that cover the
+module there (``pytest -x``, the copy's sources first on the path), records
+whether a test failed ("killed") or all passed ("survived"), and restores the
+file. It prints the survival rate and the survivors. Not part of ``make test``.
+
+    .venv/bin/python tools/mutation_check.py            # all mutants (~10-20 min on 2 cores)
+    .venv/bin/python tools/mutation_check.py --list     # what would run
+    .venv/bin/python tools/mutation_check.py --only replay.no_immediate_solve
+
+Exit code 0 when every mutant was killed, 1 when some survived, 2 when the
+unmutated copy fails its tests (the check means nothing then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+# Copied into the temporary repository (the venv is used from where it is).
+COPIED = ("posegraph_ros", "msg_adapters", "test", "bags", "config", "tools", "setup.cfg")
+TIMEOUT_SEC = 900.0
+
+# Test selections (pytest arguments, relative to the repository root).
+SE2 = ("test/test_se2.py", "test/test_solver.py", "test/test_split_covariance.py")
+SOLVER = ("test/test_solver.py", "test/test_reference_optima.py", "test/test_robust.py")
+BACKEND = (
+    "test/test_split_covariance.py",
+    "test/test_latest_pose.py",
+    "test/test_backend.py",
+    "test/test_backend_units.py",
+    "test/test_bad_input.py",
+    "test/test_backend_safety.py",
+    "test/test_time_handling.py",
+    "test/test_log_throttle.py",
+)
+GATING = ("test/test_backend.py", "test/test_robust.py")
+REPLAY = (
+    "test/test_replay_triggers.py",
+    "test/test_replay_ground_truth.py",
+    "test/test_replay.py",
+    "-k",
+    "not full_replay",
+)
+NODE = ("test/test_node_promises.py", "test/test_node.py")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    """One planted bug: replace ``old`` (must occur exactly once) by ``new`` in ``path``."""
+
+    name: str
+    path: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+MUTANTS: tuple[Mutant, ...] = (
+    # ---------------------------------------------------------------- se2
+    Mutant(
+        "se2.compose_y_sign",
+        "posegraph_ros/se2.py",
+        "out[:, 1] = a_arr[:, 1] + s * b_arr[:, 0] + c * b_arr[:, 1]",
+        "out[:, 1] = a_arr[:, 1] - s * b_arr[:, 0] + c * b_arr[:, 1]",
+        SE2,
+    ),
+    Mutant(
+        "se2.between_y_sign",
+        "posegraph_ros/se2.py",
+        "out[:, 1] = -s * dx + c * dy",
+        "out[:, 1] = s * dx + c * dy",
+        SE2,
+    ),
+    Mutant(
+        "se2.wrap_keeps_minus_pi",
+        "posegraph_ros/se2.py",
+        "return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)",
+        "return wrapped",
+        SE2,
+    ),
+    Mutant(
+        "se2.jacobian_lever_arm_sign",
+        "posegraph_ros/se2.py",
+        "ji[:, 0, 2] = cz * ty - sz * tx",
+        "ji[:, 0, 2] = cz * ty + sz * tx",
+        SE2,
+    ),
+    Mutant(
+        "se2.interpolate_long_arc",
+        "posegraph_ros/se2.py",
+        "out[:, 2] = wrap_angle(a_arr[:, 2] + alpha * wrap_angle(b_arr[:, 2] - a_arr[:, 2]))",
+        "out[:, 2] = wrap_angle(a_arr[:, 2] + alpha * (b_arr[:, 2] - a_arr[:, 2]))",
+        SE2,
+    ),
+    # ------------------------------------------------------------- solver
+    Mutant(
+        "solver.hessian_lever_arm_sign",
+        "posegraph_ros/solver.py",
+        "    h[20] += a * q0\n",
+        "    h[20] -= a * q0\n",
+        SOLVER,
+    ),
+    Mutant(
+        "solver.gradient_angle_sign",
+        "posegraph_ros/solver.py",
+        "    g[2] -= v2\n",
+        "    g[2] += v2\n",
+        SOLVER,
+    ),
+    Mutant(
+        "solver.huber_weight_of_chi2",
+        "posegraph_ros/solver.py",
+        "weights = np.where(inside, 1.0, scale / np.maximum(r, 1e-300))",
+        "weights = np.where(inside, 1.0, scale / np.maximum(s, 1e-300))",
+        SOLVER,
+    ),
+    Mutant(
+        "solver.cauchy_weight_scale",
+        "posegraph_ros/solver.py",
+        "return 1.0 / (1.0 + s / c2), c2 * np.log1p(s / c2)",
+        "return 1.0 / (1.0 + s / scale), c2 * np.log1p(s / c2)",
+        SOLVER,
+    ),
+    # ---------------------------------------------------------- keyframes
+    Mutant(
+        "keyframes.split_unrotated",
+        "posegraph_ros/keyframes.py",
+        "cov_pb = (1.0 - fraction) * reframe_covariance(cov_ab, float(z_ap[2]))",
+        "cov_pb = (1.0 - fraction) * cov_ab",
+        BACKEND,
+    ),
+    Mutant(
+        "keyframes.compound_lever_arm_sign",
+        "posegraph_ros/keyframes.py",
+        "[1.0, 0.0, -lever_y, c, -s, 0.0],",
+        "[1.0, 0.0, lever_y, c, -s, 0.0],",
+        BACKEND,
+    ),
+    Mutant(
+        "keyframes.split_fraction_without_rotation",
+        "posegraph_ros/keyframes.py",
+        "(travel_p[0] - travel_a[0]) + _METRES_PER_RADIAN * (travel_p[1] - travel_a[1])",
+        "(travel_p[0] - travel_a[0]) + 0.0 * (travel_p[1] - travel_a[1])",
+        BACKEND,
+    ),
+    Mutant(
+        "keyframes.keyframe_on_left_turns_only",
+        "posegraph_ros/keyframes.py",
+        "abs(rel_xyt[2]) >= min_r - _THRESHOLD_SLACK",
+        "rel_xyt[2] >= min_r - _THRESHOLD_SLACK",
+        BACKEND,
+    ),
+    Mutant(
+        "keyframes.motion_yaw_per_rad_coefficient",
+        "posegraph_ros/keyframes.py",
+        "+ (config.motion_sigma_yaw_per_rad * rotation_rad) ** 2",
+        "+ (config.motion_sigma_yaw_per_m * rotation_rad) ** 2",
+        BACKEND,
+    ),
+    Mutant(
+        "keyframes.information_frame_transposed",
+        "posegraph_ros/keyframes.py",
+        "info = np.linalg.inv(t.T @ cov_xyt @ t)",
+        "info = np.linalg.inv(t @ cov_xyt @ t.T)",
+        BACKEND,
+    ),
+    # ------------------------------------------------------- back end
+    Mutant(
+        "latest_pose.uncompounded",
+        "posegraph_ros/backend_outputs.py",
+        "    return stamp, se2.compose(tail_map, rel), cov\n",
+        "    return stamp, se2.compose(tail_map, rel), tail_cov.copy()\n",
+        BACKEND,
+    ),
+    Mutant(
+        "outputs.map_to_odom_order",
+        "posegraph_ros/backend_outputs.py",
+        "return se2.compose(poses_xyt[tail], se2.inverse(odom_xyt[tail]))",
+        "return se2.compose(se2.inverse(odom_xyt[tail]), poses_xyt[tail])",
+        BACKEND,
+    ),
+    Mutant(
+        "odometry.step_composed_from_the_new_pose",
+        "posegraph_ros/backend_odometry.py",
+        "so_far = kf.between_scalar(tail_odom_xyt, prev_odom_xyt)",
+        "so_far = kf.between_scalar(tail_odom_xyt, pose_xyt)",
+        BACKEND,
+    ),
+    Mutant(
+        "stamps.split_fraction_swapped",
+        "posegraph_ros/backend_stamps.py",
+        "cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, fraction)",
+        "cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, 1.0 - fraction)",
+        BACKEND,
+    ),
+    Mutant(
+        "odom_buffer.interpolation_reversed",
+        "posegraph_ros/odom_buffer.py",
+        "alpha = (stamp_ns - t0) / (t1 - t0)",
+        "alpha = (t1 - stamp_ns) / (t1 - t0)",
+        BACKEND,
+    ),
+    Mutant(
+        "odom_buffer.signed_rotation_travel",
+        "posegraph_ros/odom_buffer.py",
+        "self.total_rotation_rad += abs(dyaw)",
+        "self.total_rotation_rad += dyaw",
+        BACKEND,
+    ),
+    Mutant(
+        "backend.settles_unconverged",
+        "posegraph_ros/backend.py",
+        "if not problem and converged:",
+        "if not problem:",
+        BACKEND,
+    ),
+    Mutant(
+        "backend.immediate_solve_ignores_config",
+        "posegraph_ros/backend.py",
+        "return self._config.optimize_on_loop_closure and self._inputs.loop_since_solve",
+        "return self._inputs.loop_since_solve",
+        (*BACKEND, "test/test_replay_triggers.py"),
+    ),
+    Mutant(
+        "ledger.throttle_never_rearms",
+        "posegraph_ros/backend_inputs.py",
+        "if now - last >= self.throttle_sec:",
+        "if last == -math.inf:",
+        BACKEND,
+    ),
+    # ------------------------------------------------------------ gating
+    Mutant(
+        "gating.no_cross_covariance",
+        "posegraph_ros/gating.py",
+        "            both_free = (slot[ends[a]] >= 0) & (slot[ends[b]] >= 0)\n",
+        "            if a != b:\n                continue\n"
+        "            both_free = (slot[ends[a]] >= 0) & (slot[ends[b]] >= 0)\n",
+        GATING,
+    ),
+    Mutant(
+        "gating.no_pose_uncertainty",
+        "posegraph_ros/gating.py",
+        "total = np.linalg.inv(info_xyt[k]) + cov_poses[k]",
+        "total = np.linalg.inv(info_xyt[k])",
+        GATING,
+    ),
+    # ------------------------------------------------------------ replay
+    Mutant(
+        "replay.no_immediate_solve",
+        "posegraph_ros/replay.py",
+        "        if self.backend.wants_immediate_solve:\n"
+        '            self._solve("loop_closure", t)\n',
+        "        pass\n",
+        REPLAY,
+    ),
+    # -------------------------------------------------------------- node
+    Mutant(
+        "node.pause_allows_closure_solve",
+        "posegraph_ros/node.py",
+        "        if self._backend.wants_immediate_solve and not self._paused:\n",
+        "        if self._backend.wants_immediate_solve:\n",
+        NODE,
+    ),
+    Mutant(
+        "node.no_live_throttle",
+        "posegraph_ros/node.py",
+        "live_due = now - self._last_live_publish >= LIVE_PUBLISH_PERIOD_SEC",
+        "live_due = True",
+        NODE,
+    ),
+    Mutant(
+        "node.no_trailing_publish",
+        "posegraph_ros/node.py",
+        '        """Publish what the throttle held back (the last messages of a burst)."""\n',
+        '        """Publish what the throttle held back (the last messages of a burst)."""\n'
+        "        return\n",
+        NODE,
+    ),
+    Mutant(
+        "node_outputs.path_without_subscribers",
+        "posegraph_ros/node_outputs.py",
+        "        if self.path.get_subscription_count() > 0:\n",
+        "        if True:\n",
+        NODE,
+    ),
+)
+
+
+def copy_repository(dest: Path) -> None:
+    """The files the tests need, without the venv, build outputs or git."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "replay_out")
+    for name in COPIED:
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, dest / name, ignore=ignore)
+        elif src.exists():
+            shutil.copy2(src, dest / name)
+
+
+def run_tests(root: Path, tests: tuple[str, ...]) -> tuple[bool, float, str]:
+    """``(passed, seconds, last output line)`` of pytest on ``tests`` in ``root``."""
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
+    env = {**os.environ, "PYTHONPATH": str(root), "PYTHONDONTWRITEBYTECODE": "1"}
+    started = time.monotonic()
+    try:
+        proc = subprocess.run(
+            cmd, cwd=root, env=env, capture_output=True, text=True, timeout=TIMEOUT_SEC
+        )
+    except subprocess.TimeoutExpired:
+        return False, time.monotonic() - started, f"timeout after {TIMEOUT_SEC:.0f} s"
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    return proc.returncode == 0, time.monotonic() - started, lines[-1] if lines else ""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the mutants; print one line each, then the survival rate and the survivors."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutants")
+    parser.add_argument("--list", action="store_true", help="list the mutants and exit")
+    parser.add_argument("--skip-baseline", action="store_true", help="trust the unmutated run")
+    args = parser.parse_args(argv)
+    mutants = [m for m in MUTANTS if not args.only or m.name in args.only]
+    if args.only and len(mutants) != len(args.only):
+        unknown = set(args.only) - {m.name for m in mutants}
+        parser.error(f"unknown mutant(s): {', '.join(sorted(unknown))}")
+    if args.list:
+        for m in mutants:
+            print(f"{m.name:45s} {m.path}  tests: {' '.join(m.tests)}")
+        return 0
+
+    with tempfile.TemporaryDirectory(prefix="posegraph-mutants-") as tmp:
+        root = Path(tmp)
+        copy_repository(root)
+        for m in mutants:  # every edit must apply to the current sources
+            count = (root / m.path).read_text().count(m.old)
+            if count != 1:
+                print(f"mutant {m.name}: pattern found {count} times in {m.path}", file=sys.stderr)
+                return 2
+        if not args.skip_baseline:
+            selections = sorted({m.tests for m in mutants})
+            for tests in selections:
+                ok, secs, last = run_tests(root, tests)
+                print(f"baseline {' '.join(tests)}: {'pass' if ok else 'FAIL'} ({secs:.0f} s)")
+                if not ok:
+                    print(f"  {last}", file=sys.stderr)
+                    return 2
+        survivors: list[Mutant] = []
+        for n, m in enumerate(mutants, 1):
+            path = root / m.path
+            original = path.read_text()
+            path.write_text(original.replace(m.old, m.new))
+            try:
+                passed, secs, last = run_tests(root, m.tests)
+            finally:
+                path.write_text(original)
+            verdict = "SURVIVED" if passed else "killed"
+            print(f"[{n:2d}/{len(mutants)}] {m.name:45s} {verdict:8s} {secs:5.0f} s  {last}")
+            if passed:
+                survivors.append(m)
+    rate = len(survivors) / len(mutants)
+    print(
+        f"\n{len(mutants) - len(survivors)} of {len(mutants)} mutants killed; "
+        f"survival rate {rate:.1%}"
+    )
+    for m in survivors:
+        print(f"  survivor: {m.name} ({m.path}: {m.old.strip()!r} -> {m.new.strip()!r})")
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
