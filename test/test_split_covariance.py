@@ -142,3 +142,55 @@ def test_inserted_pose_splits_the_factor_by_motion_with_p_to_b_in_frame_p(insert
     jac = ref.numerical_jacobian(lambda zz: ref.compose(z_ap, zz), z_pb)
     np.testing.assert_allclose(jac @ cov_pb @ jac.T, (1 - fraction) * cov_ab, rtol=0, atol=1e-10)
     assert abs(z_ap[2]) > 0.1  # the path turned between a and p
+
+
+def test_early_keyframe_takes_its_share_of_the_open_segment_and_the_rest_moves_to_its_frame():
+    """Message mode: a closure state after the newest keyframe but before the latest message.
+
+    The new keyframe p takes its motion fraction of the open segment's covariance
+    (tail -> latest, frame tail); the rest stays open in frame p, so the latest
+    pose's covariance is p's compounded with it.
+    """
+    from test_latest_pose import config, message_covariances, odometry, reference_latest
+
+    cfg = config("message")
+    backend = Backend(cfg)
+    poses, covs = odometry(14), message_covariances(14)
+    keyframes = []
+    for k, pose in enumerate(poses):
+        if backend.add_odometry(T0 + k * DT, pose, covs[k] if k else None).keyframe:
+            keyframes.append(k)
+    assert keyframes == [0, 5, 10]
+    tail, p, latest = 10, 12, 13
+    z_closure = ref.between(poses[5], poses[p])
+    assert backend.add_loop_closure(T0 + 5 * DT, T0 + p * DT, z_closure).accepted
+
+    # The open segment tail -> latest, compounded from the messages (frame tail).
+    open_pose, open_cov = np.zeros(3), np.zeros((3, 3))
+    for k in range(tail + 1, latest + 1):
+        open_pose, open_cov = ref.compound(
+            open_pose, open_cov, ref.between(poses[k - 1], poses[k]), covs[k]
+        )
+    steps = [ref.between(poses[k - 1], poses[k]) for k in range(tail + 1, latest + 1)]
+    motion = [math.hypot(s[0], s[1]) + abs(s[2]) for s in steps]
+    fraction = sum(motion[: p - tail]) / sum(motion)
+
+    graph = backend.graph_snapshot()
+    index = {int(t): k for k, t in enumerate(graph.stamps_ns)}
+    f_tp = factor_between(graph, index[T0 + tail * DT], index[T0 + p * DT])
+    z_tp = graph.factor_z_xyt[f_tp]
+    scale = np.abs(open_cov).max()
+    cov_tp = ref.covariance(graph.factor_info[f_tp], z_tp[2])
+    np.testing.assert_allclose(cov_tp, fraction * open_cov, rtol=0, atol=1e-8 * scale)
+
+    # Expected latest covariance: p's (propagated) compounded with the rest, whose
+    # image in the tail's frame is (1 - fraction) of the open segment's.
+    z_pl = ref.between(poses[p], poses[latest])
+    jac = ref.numerical_jacobian(lambda zz: ref.compose(z_tp, zz), z_pl)
+    rest = np.linalg.solve(jac, np.linalg.solve(jac, (1 - fraction) * open_cov).T).T
+    tail_pose, tail_cov = reference_latest(cfg, poses, covs, [0, 5], tail)
+    p_pose, p_cov = ref.compound(tail_pose, tail_cov, z_tp, fraction * open_cov)
+    want_pose, want_cov = ref.compound(p_pose, p_cov, z_pl, rest)
+    _, pose, cov = backend.latest_pose()
+    np.testing.assert_allclose(pose, want_pose, atol=1e-9)
+    np.testing.assert_allclose(cov, want_cov, rtol=0, atol=1e-8 * np.abs(want_cov).max())
