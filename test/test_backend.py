@@ -90,11 +90,12 @@ def test_translation_threshold_makes_keyframes():
     assert list(stamps[:-1]) == [stamp(k) for k in keyframes]
 
 
-def test_rotation_threshold_makes_keyframes():
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["left", "right"])
+def test_rotation_threshold_makes_keyframes(direction):
     b = make(min_translation_m=0.0, min_rotation_rad=0.3)
-    poses = np.column_stack([np.zeros(10), np.zeros(10), 0.1 * np.arange(10)])
+    poses = np.column_stack([np.zeros(10), np.zeros(10), direction * 0.1 * np.arange(10)])
     keyframes = [k for k, s in enumerate(feed(b, poses)) if s.keyframe]
-    # 0.1 rad per message: 0.3 rad reached after 3 messages.
+    # 0.1 rad per message either way (README: |yaw|): 0.3 rad reached after 3 messages.
     assert keyframes == [0, 3, 6, 9]
 
 
