@@ -24,6 +24,18 @@ def test_buffer_interpolates_exact_stamp_and_travel():
     assert buf.lookup(99) is None and buf.lookup(301) is None
 
 
+def test_buffer_interpolates_by_the_time_fraction_off_centre():
+    buf = OdomBuffer(max_count=10)
+    buf.append(1_000, np.array([0.0, 0.0, 0.0]))
+    buf.append(2_000, np.array([4.0, -2.0, 0.8]))
+    # A quarter of the way in time: a quarter of the translation and of the turn.
+    pose, travel = buf.lookup(1_250)
+    np.testing.assert_allclose(pose, [1.0, -0.5, 0.2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(travel, [0.25 * math.hypot(4.0, 2.0), 0.2], rtol=0, atol=1e-12)
+    pose, _ = buf.lookup(1_900)
+    np.testing.assert_allclose(pose, [3.6, -1.8, 0.72], rtol=0, atol=1e-12)
+
+
 def test_buffer_heading_interpolates_along_short_arc():
     buf = OdomBuffer(max_count=10)
     buf.append(0 + 1, np.array([0.0, 0.0, math.pi - 0.1]))
