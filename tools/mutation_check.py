@@ -19,6 +19,7 @@ unmutated copy fails its tests (the check means nothing then).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -241,6 +242,34 @@ MUTANTS: tuple[Mutant, ...] = (
         "if last == -math.inf:",
         BACKEND,
     ),
+    Mutant(
+        "solve.keeps_a_chi2_raising_result",
+        "posegraph_ros/backend_solve.py",
+        "if math.isfinite(initial) and final > initial + 1e-9 * max(1.0, abs(initial)):",
+        "if False:",
+        BACKEND,
+    ),
+    Mutant(
+        "solve.new_poses_left_at_odometry",
+        "posegraph_ros/backend_solve.py",
+        "poses_xyt[targets] = se2.compose(poses_xyt[anchors], rel)",
+        "poses_xyt[targets] = odom_xyt[targets]",
+        BACKEND,
+    ),
+    Mutant(
+        "validation.pitch_not_checked",
+        "posegraph_ros/validation.py",
+        "if abs(roll) > limit or abs(pitch) > limit:",
+        "if abs(roll) > limit:",
+        BACKEND,
+    ),
+    Mutant(
+        "initialization.chordal_rotation_sign",
+        "posegraph_ros/initialization.py",
+        "eye, -se2.rot2(z[:, 2]), kappa,",
+        "eye, -se2.rot2(-z[:, 2]), kappa,",
+        ("test/test_initialization.py", "test/test_reference_optima.py"),
+    ),
     # ------------------------------------------------------------ gating
     Mutant(
         "gating.no_cross_covariance",
@@ -299,8 +328,12 @@ MUTANTS: tuple[Mutant, ...] = (
 )
 
 
-def copy_repository(dest: Path) -> None:
-    """The files the tests need, without the venv, build outputs or git."""
+def copy_repository(dest: Path, tests_from: str | None = None) -> None:
+    """The files the tests need, without the venv, build outputs or git.
+
+    ``tests_from``: take ``test/`` from this git revision instead (to compare
+    an older suite against the same mutants).
+    """
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "replay_out")
     for name in COPIED:
         src = REPO / name
@@ -308,6 +341,19 @@ def copy_repository(dest: Path) -> None:
             shutil.copytree(src, dest / name, ignore=ignore)
         elif src.exists():
             shutil.copy2(src, dest / name)
+    if tests_from:
+        shutil.rmtree(dest / "test")
+        archive = subprocess.run(
+            ["git", "-C", str(REPO), "archive", tests_from, "test"],
+            check=True,
+            capture_output=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+
+
+def existing(root: Path, tests: tuple[str, ...]) -> tuple[str, ...]:
+    """``tests`` without the test files ``root`` does not have (an older suite)."""
+    return tuple(t for t in tests if not t.endswith(".py") or (root / t).exists())
 
 
 def run_tests(root: Path, tests: tuple[str, ...]) -> tuple[bool, float, str]:
@@ -331,6 +377,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutants")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     parser.add_argument("--skip-baseline", action="store_true", help="trust the unmutated run")
+    parser.add_argument(
+        "--tests-from", metavar="REV", help="use test/ of this git revision (e.g. main)"
+    )
     args = parser.parse_args(argv)
     mutants = [m for m in MUTANTS if not args.only or m.name in args.only]
     if args.only and len(mutants) != len(args.only):
@@ -343,14 +392,17 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="posegraph-mutants-") as tmp:
         root = Path(tmp)
-        copy_repository(root)
+        copy_repository(root, args.tests_from)
+        mutants = [dataclasses.replace(m, tests=existing(root, m.tests)) for m in mutants]
         for m in mutants:  # every edit must apply to the current sources
             count = (root / m.path).read_text().count(m.old)
             if count != 1:
                 print(f"mutant {m.name}: pattern found {count} times in {m.path}", file=sys.stderr)
                 return 2
         if not args.skip_baseline:
-            selections = sorted({m.tests for m in mutants})
+            selections = sorted(
+                {m.tests for m in mutants if any(t.endswith(".py") for t in m.tests)}
+            )
             for tests in selections:
                 ok, secs, last = run_tests(root, tests)
                 print(f"baseline {' '.join(tests)}: {'pass' if ok else 'FAIL'} ({secs:.0f} s)")
@@ -363,7 +415,10 @@ def main(argv: list[str] | None = None) -> int:
             original = path.read_text()
             path.write_text(original.replace(m.old, m.new))
             try:
-                passed, secs, last = run_tests(root, m.tests)
+                if any(t.endswith(".py") for t in m.tests):
+                    passed, secs, last = run_tests(root, m.tests)
+                else:  # an older suite without any of the covering files
+                    passed, secs, last = True, 0.0, "no test file"
             finally:
                 path.write_text(original)
             verdict = "SURVIVED" if passed else "killed"
