@@ -270,6 +270,42 @@ MUTANTS: tuple[Mutant, ...] = (
         "eye, -se2.rot2(-z[:, 2]), kappa,",
         ("test/test_initialization.py", "test/test_reference_optima.py"),
     ),
+    # Written without looking at the tests first (the others were, partly).
+    Mutant(
+        "association.only_x_range_checked",
+        "posegraph_ros/association.py",
+        "if abs(pose[0]) > MAX_COORDINATE_M or abs(pose[1]) > MAX_COORDINATE_M:",
+        "if abs(pose[0]) > MAX_COORDINATE_M:",
+        BACKEND,
+    ),
+    Mutant(
+        "association.queue_one_over_size",
+        "posegraph_ros/association.py",
+        "if len(self._items) >= self.max_size:",
+        "if len(self._items) > self.max_size:",
+        BACKEND,
+    ),
+    Mutant(
+        "association.queue_timeout_doubled",
+        "posegraph_ros/association.py",
+        "return self._pop(lambda it: now_ns - it.queued_at_ns > timeout_ns)",
+        "return self._pop(lambda it: now_ns - it.queued_at_ns > 2 * timeout_ns)",
+        BACKEND,
+    ),
+    Mutant(
+        "inputs.self_loop_only_at_equal_stamps",
+        "posegraph_ros/backend_inputs.py",
+        "if kind == LOOP_CLOSURE and abs(si - sj) <= self.config.stamp_tolerance_sec * 1e9:",
+        "if kind == LOOP_CLOSURE and si == sj:",
+        BACKEND,
+    ),
+    Mutant(
+        "inputs.no_future_stamp_check",
+        "posegraph_ros/backend_inputs.py",
+        "if now > 0 and item.needed_stamp_ns - now > timeout_ns:",
+        "if False:",
+        BACKEND,
+    ),
     # ------------------------------------------------------------ gating
     Mutant(
         "gating.no_cross_covariance",
