@@ -439,6 +439,21 @@ def test_self_loop_onto_one_keyframe_and_duplicate_rejected():
     assert b.add_loop_closure(stamp(4), stamp(50), z + 0.01).accepted
 
 
+def test_self_loop_of_two_stamps_within_tolerance_away_from_keyframes_rejected():
+    b = make(stamp_tolerance_sec=0.01)
+    feed(b, square_odometry(60))
+    keyframe_stamps = b.graph_snapshot().stamps_ns
+    middle = stamp(2.5)  # 50 ms from its odometry neighbours
+    assert np.abs(keyframe_stamps - middle).min() > 10_000_000  # no keyframe within tolerance
+    before = graph_state(b)
+    # 4 ms apart: one state within stamp_tolerance_sec, not a relative measurement.
+    status = b.add_loop_closure(middle - 2_000_000, middle + 2_000_000, [0.01, 0.0, 0.0])
+    assert status.reason == "self_loop"
+    assert_graph_unchanged(before, b)
+    # 20 ms apart, beyond the tolerance: two states (both interpolated), accepted.
+    assert b.add_loop_closure(middle - 10_000_000, middle + 10_000_000, [0.02, 0.0, 0.0]).accepted
+
+
 def test_closure_older_than_odometry_buffer_located_between_keyframes():
     b = make(odom_buffer_size=10)
     feed(b, square_odometry(60))
