@@ -179,24 +179,28 @@ def test_pause_suppresses_the_solve_after_a_closure_and_still_publishes(env) -> 
 
 # --------------------------------------------------------- publish throttle
 class SteadyClock:
-    """The node's ``time`` module with a monotonic clock the test advances."""
+    """The node's ``time`` module with a steady clock the test advances (ns)."""
 
     def __init__(self) -> None:
-        self.now = 0.0
-        self.module = types.SimpleNamespace(monotonic=lambda: self.now, sleep=time.sleep)
+        self.now_ns = 0
+        self.module = types.SimpleNamespace(
+            monotonic_ns=lambda: self.now_ns,
+            monotonic=lambda: self.now_ns / 1e9,
+            sleep=time.sleep,
+        )
 
 
 def test_live_publish_at_most_every_period_and_the_trailing_publish(env, monkeypatch) -> None:
     clock = SteadyClock()
-    monkeypatch.setattr(node_module, "time", clock.module)
+    monkeypatch.setattr(node_module, "time", clock.module)  # the node takes its steady clock
     node = make_node(env, optimize_period_sec=1000.0, optimize_on_loop_closure=False)
     node._live_timer.cancel()  # the trailing edge is held until the counts are taken
     published: list[int] = []
     real_publish = node._outputs.publish_estimate
 
-    def counting_publish(backend) -> None:
-        published.append(backend.latest_odometry_stamp_ns)
-        real_publish(backend)
+    def counting_publish(estimate, now_ns) -> None:
+        published.append(None if estimate.latest is None else estimate.latest[0])
+        real_publish(estimate, now_ns)
 
     monkeypatch.setattr(node._outputs, "publish_estimate", counting_publish)
     drive = Driver(env)
@@ -208,13 +212,13 @@ def test_live_publish_at_most_every_period_and_the_trailing_publish(env, monkeyp
     drive.barrier(paused=False)
     assert len(published) == 1
     # One period later the next message goes out at once...
-    clock.now += LIVE_PUBLISH_PERIOD_SEC
+    clock.now_ns += round(LIVE_PUBLISH_PERIOD_SEC * 1e9)
     drive.send(stamps[10:11], odom[10:11])
     assert env.spin_until(lambda: node.backend.latest_odometry_stamp_ns == stamps[10], TIMEOUT)
     drive.barrier(paused=False)
     assert published[1:] == [stamps[10]]
     # ... half a period after that it is held back.
-    clock.now += LIVE_PUBLISH_PERIOD_SEC / 2
+    clock.now_ns += round(LIVE_PUBLISH_PERIOD_SEC * 1e9) // 2
     drive.send(stamps[11:13], odom[11:13])
     assert env.spin_until(lambda: node.backend.latest_odometry_stamp_ns == stamps[12], TIMEOUT)
     drive.barrier(paused=False)

@@ -50,23 +50,38 @@ BACKEND = (
 GATING = ("test/test_backend.py", "test/test_robust.py")
 REPLAY = (
     "test/test_replay_triggers.py",
+    "test/test_session.py",
     "test/test_replay_ground_truth.py",
     "test/test_replay.py",
     "-k",
     "not full_replay",
 )
-NODE = ("test/test_node_promises.py", "test/test_node.py")
+NODE = ("test/test_node_promises.py", "test/test_session.py", "test/test_node.py")
 
 
 @dataclass(frozen=True)
 class Mutant:
-    """One planted bug: replace ``old`` (must occur exactly once) by ``new`` in ``path``."""
+    """One planted bug: replace ``old`` (must occur exactly once) by ``new`` in ``path``.
+
+    ``more``: further ``(old, new)`` edits of the same file belonging to the same bug.
+    """
 
     name: str
     path: str
     old: str
     new: str
     tests: tuple[str, ...]
+    more: tuple[tuple[str, str], ...] = ()
+
+    def edits(self) -> tuple[tuple[str, str], ...]:
+        """Every ``(old, new)`` pair of the mutant."""
+        return ((self.old, self.new), *self.more)
+
+    def apply(self, text: str) -> str:
+        """``text`` with every edit made."""
+        for old, new in self.edits():
+            text = text.replace(old, new)
+        return text
 
 
 MUTANTS: tuple[Mutant, ...] = (
@@ -224,7 +239,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "backend.settles_unconverged",
         "posegraph_ros/backend.py",
-        "if not problem and converged:",
+        "if not problem and result.reason in _CONVERGED_REASONS:",
         "if not problem:",
         BACKEND,
     ),
@@ -324,34 +339,38 @@ MUTANTS: tuple[Mutant, ...] = (
     ),
     # ------------------------------------------------------------ replay
     Mutant(
-        "replay.no_immediate_solve",
-        "posegraph_ros/replay.py",
-        "        if self.backend.wants_immediate_solve:\n"
-        '            self._solve("loop_closure", t)\n',
-        "        pass\n",
+        "session.no_immediate_solve_in_replay",
+        "posegraph_ros/session.py",
+        '            else:\n                self.solve("loop_closure", now_ns)\n',
+        "            else:\n                pass\n",
         REPLAY,
     ),
     # -------------------------------------------------------------- node
     Mutant(
-        "node.pause_allows_closure_solve",
-        "posegraph_ros/node.py",
-        "        if self._backend.wants_immediate_solve and not self._paused:\n",
-        "        if self._backend.wants_immediate_solve:\n",
+        "session.pause_allows_closure_solve",
+        "posegraph_ros/session.py",
+        "        if self.backend.wants_immediate_solve and not self.paused:\n",
+        "        if self.backend.wants_immediate_solve:\n",
         NODE,
+        more=(
+            (
+                "if self.paused or not self.backend.wants_immediate_solve:",
+                "if not self.backend.wants_immediate_solve:",
+            ),
+        ),
     ),
     Mutant(
-        "node.no_live_throttle",
-        "posegraph_ros/node.py",
-        "live_due = now - self._last_live_publish >= LIVE_PUBLISH_PERIOD_SEC",
+        "session.no_live_throttle",
+        "posegraph_ros/session.py",
+        "live_due = last is None or steady_ns - last >= self._live_period_ns",
         "live_due = True",
         NODE,
     ),
     Mutant(
         "node.no_trailing_publish",
         "posegraph_ros/node.py",
-        '        """Publish what the throttle held back (the last messages of a burst)."""\n',
-        '        """Publish what the throttle held back (the last messages of a burst)."""\n'
-        "        return\n",
+        "        self._session.flush(self._now_ns())\n",
+        "        pass\n",
         NODE,
     ),
     Mutant(
@@ -431,10 +450,14 @@ def main(argv: list[str] | None = None) -> int:
         copy_repository(root, args.tests_from)
         mutants = [dataclasses.replace(m, tests=existing(root, m.tests)) for m in mutants]
         for m in mutants:  # every edit must apply to the current sources
-            count = (root / m.path).read_text().count(m.old)
-            if count != 1:
-                print(f"mutant {m.name}: pattern found {count} times in {m.path}", file=sys.stderr)
-                return 2
+            text = (root / m.path).read_text()
+            for old, _ in m.edits():
+                if text.count(old) != 1:
+                    print(
+                        f"mutant {m.name}: pattern found {text.count(old)} times in {m.path}",
+                        file=sys.stderr,
+                    )
+                    return 2
         if not args.skip_baseline:
             selections = sorted(
                 {m.tests for m in mutants if any(t.endswith(".py") for t in m.tests)}
@@ -449,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         for n, m in enumerate(mutants, 1):
             path = root / m.path
             original = path.read_text()
-            path.write_text(original.replace(m.old, m.new))
+            path.write_text(m.apply(original))
             try:
                 if any(t.endswith(".py") for t in m.tests):
                     passed, secs, last = run_tests(root, m.tests)
