@@ -27,6 +27,7 @@ import pytest
 import se2_reference as ref
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
+from rclpy.clock import ClockType
 from rclpy.parameter import Parameter
 from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry, path_arrays
 from std_srvs.srv import SetBool, Trigger
@@ -190,11 +191,24 @@ class SteadyClock:
         )
 
 
+def live_timer(node: PoseGraphNode):
+    """The node's trailing-edge timer: the one on the steady clock at the live-publish period."""
+    found = [
+        t
+        for t in node.timers
+        if t.clock.clock_type == ClockType.STEADY_TIME
+        and t.timer_period_ns == round(LIVE_PUBLISH_PERIOD_SEC * 1e9)
+    ]
+    assert len(found) == 1, found
+    return found[0]
+
+
 def test_live_publish_at_most_every_period_and_the_trailing_publish(env, monkeypatch) -> None:
     clock = SteadyClock()
     monkeypatch.setattr(node_module, "time", clock.module)  # the node takes its steady clock
     node = make_node(env, optimize_period_sec=1000.0, optimize_on_loop_closure=False)
-    node._live_timer.cancel()  # the trailing edge is held until the counts are taken
+    trailing = live_timer(node)
+    trailing.cancel()  # the trailing edge is held until the counts are taken
     published: list[int] = []
     real_publish = node._outputs.publish_estimate
 
@@ -226,7 +240,7 @@ def test_live_publish_at_most_every_period_and_the_trailing_publish(env, monkeyp
     assert pose_stamp(drive.pose) != stamps[12]
 
     # The trailing publish sends the last message of the burst.
-    node._live_timer.reset()
+    trailing.reset()
     assert env.spin_until(lambda: pose_stamp(drive.pose) == stamps[12], TIMEOUT)
     assert env.spin_until(
         lambda: drive.path.last is not None and path_arrays(drive.path.last)[0][-1] == stamps[12],
