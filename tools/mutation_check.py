@@ -369,7 +369,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "node.no_trailing_publish",
         "posegraph_ros/node.py",
-        "        self._session.flush(self._now_ns())\n",
+        "        self.session.flush(self._now_ns())\n",
         "        pass\n",
         NODE,
     ),
