@@ -19,7 +19,7 @@ import se2_reference as ref
 import yaml
 from rosbags.highlevel import AnyReader
 
-from posegraph_ros import bags, replay
+from posegraph_ros import bags, replay, solver
 from posegraph_ros.config import Config
 from posegraph_ros.graph import FactorKind, PoseGraph
 from posegraph_ros.replay_outputs import ACCEPTED_TOPIC, PATH_TOPIC
@@ -73,8 +73,8 @@ def write_bag(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
     return odom, z, closure_log
 
 
-def batch_optimum(odom: np.ndarray, z_loop: np.ndarray, cfg: Config) -> np.ndarray:
-    """The graph of the first ``len(odom)`` messages and the closure, solved to convergence."""
+def reference_graph(odom: np.ndarray, z_loop: np.ndarray, cfg: Config) -> PoseGraph:
+    """The graph of the first ``len(odom)`` messages and the closure, built here."""
     graph = PoseGraph()
     graph.add_poses(odom, T0 + DT * np.arange(len(odom), dtype=np.int64))
     prior = np.diag(
@@ -88,15 +88,22 @@ def batch_optimum(odom: np.ndarray, z_loop: np.ndarray, cfg: Config) -> np.ndarr
     graph.add_factor(
         CLOSURE_FROM, CLOSURE_TO, z_loop, ref.information(LOOP_COV, z_loop[2]), FactorKind.LOOP
     )
+    return graph
+
+
+def batch_optimum(odom: np.ndarray, z_loop: np.ndarray, cfg: Config) -> np.ndarray:
+    """:func:`reference_graph` solved to convergence by the batch Solver."""
     options = SolverOptions(max_iterations=200, rel_chi2_tol=1e-15, step_tol=1e-13)
-    return Solver(options).solve(graph).poses_xyt
+    return Solver(options).solve(reference_graph(odom, z_loop, cfg)).poses_xyt
 
 
-def run(tmp_path: Path, on_closure: bool) -> tuple[dict, Path, np.ndarray, np.ndarray, int]:
+def run(
+    tmp_path: Path, on_closure: bool, **extra
+) -> tuple[dict, Path, np.ndarray, np.ndarray, int]:
     bag = tmp_path / "bag"
     odom, z, closure_log = write_bag(bag)
     params = tmp_path / "params.yaml"
-    values = {**PARAMS, "optimize_on_loop_closure": on_closure}
+    values = {**PARAMS, "optimize_on_loop_closure": on_closure, **extra}
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": values}}))
     out = tmp_path / "out"
     argv = [str(bag), "--out", str(out), "--params", str(params), "--no-plot", "--progress", "off"]
@@ -136,8 +143,9 @@ def path_xyt(msg) -> tuple[np.ndarray, np.ndarray]:
     return stamps, poses
 
 
-def test_accepted_closure_is_solved_at_once_and_its_estimate_published(tmp_path):
-    report, out, odom, z, closure_log = run(tmp_path, on_closure=True)
+@pytest.mark.parametrize("solver_mode", ["batch", "incremental"])
+def test_accepted_closure_is_solved_at_once_and_its_estimate_published(tmp_path, solver_mode):
+    report, out, odom, z, closure_log = run(tmp_path, on_closure=True, solver_mode=solver_mode)
     solves = report["solves"]["per_solve"]
     assert [(s["trigger"], s["log_time_ns"]) for s in solves] == [
         ("loop_closure", closure_log),
@@ -152,12 +160,19 @@ def test_accepted_closure_is_solved_at_once_and_its_estimate_published(tmp_path)
     assert paths, "no Path published after the immediate solve"
     stamps, poses = path_xyt(paths[-1])
     assert stamps.tolist() == (T0 + DT * np.arange(CLOSURE_TO + 1)).tolist()
-    want = batch_optimum(odom[: CLOSURE_TO + 1], z, Config.from_dict(PARAMS))
-    np.testing.assert_allclose(poses[:, :2], want[:, :2], rtol=0, atol=1e-6)
-    yaw_err = np.abs(np.angle(np.exp(1j * (poses[:, 2] - want[:, 2]))))
-    assert yaw_err.max() < 1e-6
+    cfg = Config.from_dict(PARAMS)
+    want = batch_optimum(odom[: CLOSURE_TO + 1], z, cfg)
+    if solver_mode == "batch":  # README: the batch optimum of the same graph to 1e-6
+        np.testing.assert_allclose(poses[:, :2], want[:, :2], rtol=0, atol=1e-6)
+        yaw_err = np.abs(np.angle(np.exp(1j * (poses[:, 2] - want[:, 2]))))
+        assert yaw_err.max() < 1e-6
+    else:  # README: an incremental tick is within 0.1 % chi2 of that graph's optimum
+        graph = reference_graph(odom[: CLOSURE_TO + 1], z, cfg)
+        best = solver.chi2(graph, want)
+        assert best <= solver.chi2(graph, poses) <= 1.001 * best
     # The closure moved the estimate well away from the drifting odometry.
     assert np.abs(want[:, :2] - odom[: CLOSURE_TO + 1, :2]).max() > 0.1
+    assert np.abs(poses[:, :2] - odom[: CLOSURE_TO + 1, :2]).max() > 0.1
 
 
 def test_without_optimize_on_loop_closure_only_the_final_solve_runs(tmp_path):
