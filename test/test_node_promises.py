@@ -34,6 +34,7 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
+from posegraph_msgs.msg import LoopClosureDecision
 from posegraph_ros import node as node_module
 from posegraph_ros.node import LIVE_PUBLISH_PERIOD_SEC, PoseGraphNode
 
@@ -70,9 +71,12 @@ class Driver:
         self.env = env
         self.node = env.node("driver")
         self.odom = self.node.create_publisher(Odometry, "odom", 100)
-        self.loops = self.node.create_publisher(Odometry, "loop_closures", 100)
+        # The nav_msgs/Odometry closure convention has its own topic (typed ones: loop_closures).
+        self.loops = self.node.create_publisher(Odometry, "loop_closures_odom", 100)
         self.pose = Inbox(self.node, PoseWithCovarianceStamped, "posegraph_node/pose", LATCHED)
-        self.accepted = Inbox(self.node, Odometry, "posegraph_node/loop_closures/accepted")
+        self.accepted = Inbox(
+            self.node, LoopClosureDecision, "posegraph_node/loop_closures/accepted"
+        )
         self.path = Inbox(self.node, Path, "posegraph_node/path", LATCHED) if path else None
         self.pause_client = self.node.create_client(SetBool, "posegraph_node/pause")
         self.optimize_client = self.node.create_client(Trigger, "posegraph_node/optimize")
