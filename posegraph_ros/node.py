@@ -482,7 +482,10 @@ class PoseGraphNode(LifecycleNode):
             try:
                 return callback(*args)
             except Exception:  # see the docstring: nothing may stop the node
-                self._note_callback_error(name)
+                # A publish racing the context's shutdown (SIGINT/SIGTERM) is the
+                # end of the run, not a callback error.
+                if self.context.ok():
+                    self._note_callback_error(name)
                 return None
             finally:
                 self._leave_callback()
