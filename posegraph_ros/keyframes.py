@@ -1,6 +1,6 @@
 """Keyframe policy and the covariance models of odometry factors.
 
-Conventions (DESIGN.md): a covariance of a relative measurement Z is given in
+Conventions (README, "Odometry covariance"): a covariance of a relative measurement Z is given in
 the frame of its older state i, as the additive covariance of Z's
 ``[x, y, theta]``. The g2o residual's translation is ``R(theta_z)^T`` times the
 translation error, so the factor's information is

@@ -1,6 +1,6 @@
 """Sparse Gauss-Newton with a Levenberg-Marquardt safeguard over a PoseGraph.
 
-Residual of a relative factor (DESIGN.md): ``e = t2v(Z^-1 Xi^-1 Xj)``; a prior
+Residual of a relative factor (the g2o one): ``e = t2v(Z^-1 Xi^-1 Xj)``; a prior
 is the same residual from a fixed "world" pose at the origin, ``t2v(Z^-1 X)``.
 Poses are updated additively (``x + dx``), as g2o's VertexSE2, and the
 Jacobians below are exact for that retraction; the free headings are wrapped

@@ -2,7 +2,7 @@
 
 Poses are ``[x, y, theta]``; a covariance of a pose or of a relative
 measurement is that of additive perturbations of its three numbers (the
-convention of DESIGN.md and of ``se2.retract``). First-order propagation uses
+convention of ``se2.retract``). First-order propagation uses
 central-difference Jacobians of the plain composition formula, so it shares
 nothing with the analytic Jacobians of the code under test.
 """

@@ -120,7 +120,7 @@ def square_run(n: int = 24, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.n
 
 
 def frame_i_information(cov: np.ndarray, z_theta: float) -> np.ndarray:
-    """DESIGN.md: Omega = (T^T Sigma T)^-1 with T = blockdiag(R(theta_z), 1)."""
+    """The covariance-frame rule: Omega = (T^T Sigma T)^-1 with T = blockdiag(R(theta_z), 1)."""
     t = np.eye(3)
     t[:2, :2] = se2.rot2(np.array([z_theta]))[0]
     return np.linalg.inv(t.T @ cov @ t)

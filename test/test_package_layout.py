@@ -188,9 +188,19 @@ def test_both_python_packages_are_documented():
 
 
 def test_no_reference_to_a_missing_design_document():
-    for path in ("README.md", "config/posegraph.yaml"):
-        if not (REPO / "DESIGN.md").exists():
-            assert "DESIGN.md" not in (REPO / path).read_text(), path
+    """No tracked text file (bag READMEs, sources, tests) cites a file not in the repo."""
+    if (REPO / "DESIGN.md").exists():
+        return
+    listed = subprocess.run(
+        ["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=False
+    )
+    if listed.returncode != 0:  # not a git checkout (an sdist): the two user-facing files
+        paths = ["README.md", "config/posegraph.yaml"]
+    else:
+        paths = [p for p in listed.stdout.split() if p.endswith((".md", ".py", ".yaml", ".txt"))]
+    this_file = Path(__file__).relative_to(REPO).as_posix()
+    citing = [p for p in paths if p != this_file and "DESIGN.md" in (REPO / p).read_text()]
+    assert not citing
 
 
 def test_core_and_adapters_import_no_rclpy():
