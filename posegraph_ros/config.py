@@ -302,6 +302,17 @@ class NodeConfig(_Parameters):
                 f"parameter 'gps_datum' = {list(self.gps_datum)!r} is out of range: latitude "
                 "must be in [-90, 90] and longitude in [-180, 180] degrees"
             )
+        # One topic cannot carry two message types: rcl refuses the second subscription.
+        typed, odom = (
+            t.strip().lstrip("/") for t in (self.loop_closure_topic, self.loop_closure_odom_topic)
+        )
+        if typed == odom:
+            raise ConfigError(
+                f"parameters 'loop_closure_topic' and 'loop_closure_odom_topic' both name "
+                f"{self.loop_closure_topic!r}: one topic has one message type. For a front end "
+                "that publishes nav_msgs/Odometry closures on it, move the typed input away, "
+                f"e.g. loop_closure_topic:=loop_closures_typed loop_closure_odom_topic:={odom}"
+            )
 
 
 @dataclass(frozen=True)

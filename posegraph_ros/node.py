@@ -111,9 +111,11 @@ class PoseGraphNode(LifecycleNode):
         """
         super().__init__(NODE_NAME, **kwargs)
         self._config = Config()
+        self._declaring = True
         # Registered before declaring, so start-up overrides pass the same checks.
         self.add_on_set_parameters_callback(self._on_set_parameters)
         declare_config_parameters(self)
+        self._declaring = False
         self._config = config_from_node(self)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._callback_errors: dict[str, int] = {}  # per callback name (see _guarded)
@@ -538,7 +540,15 @@ class PoseGraphNode(LifecycleNode):
     # ========================================================== parameters
     def _on_set_parameters(self, params: list[Parameter]) -> Any:
         """Refuse values that do not make a valid Config (the reason names the parameter)."""
-        reason = check_parameter_changes(self._config.to_dict(), params)
+        current = self._config.to_dict()
+        if self._declaring:
+            # rclpy declares one parameter at a time: checks between parameters (frames,
+            # closure topics) must see the start-up overrides of the others, not defaults.
+            overrides = self._parameter_overrides  # rclpy has no public getter
+            current.update(
+                {n: p.value for n, p in overrides.items() if n in current and p.value is not None}
+            )
+        reason = check_parameter_changes(current, params)
         return set_parameters_result(reason)
 
     def _on_parameters_set(self, params: list[Parameter]) -> None:

@@ -161,3 +161,14 @@ def test_replace_and_to_dict_round_trip():
     assert Config.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError):
         cfg.replace(loop_queue_size=0)
+
+
+def test_one_topic_for_both_closure_conventions_is_refused_with_the_way_out():
+    # rcl refuses a second subscription of another type on one topic; the node's
+    # activation would fail with "invalid allocator" instead of a message.
+    with pytest.raises(ConfigError, match=r"loop_closure_topic.*loop_closure_odom_topic"):
+        Config.from_dict({"loop_closure_odom_topic": "/loop_closures"})
+    advised = Config.from_dict(
+        {"loop_closure_topic": "loop_closures_typed", "loop_closure_odom_topic": "loop_closures"}
+    )
+    assert advised.loop_closure_odom_topic == "loop_closures"

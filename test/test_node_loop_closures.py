@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rclpy.exceptions import ParameterException
 from rclpy_helpers import RosEnv, path_arrays
 from test_node import (
     EVERY_MESSAGE_A_KEYFRAME,
@@ -128,3 +129,24 @@ def test_both_conventions_at_once_reach_the_batch_optimum(env) -> None:
 
     assert env.spin_until(path_optimal, 10.0)
     assert np.abs(expected - odom).max() > 0.05  # the closures moved the estimate
+
+
+def test_odometry_closures_on_loop_closures_with_the_typed_input_moved(env) -> None:
+    """The README's advice for an old front end publishing Odometry closures on loop_closures.
+
+    Parameters are declared one at a time; the check that the two closure topics
+    differ must see both start-up values (in either order), not one of them and a default.
+    """
+    with pytest.raises(ParameterException, match="loop_closure_odom_topic"):
+        make_node(env, loop_closure_odom_topic="loop_closures")
+    node = make_node(
+        env, loop_closure_odom_topic="loop_closures", loop_closure_topic="loop_closures_typed"
+    )
+    assert node.config.loop_closure_topic == "loop_closures_typed"
+    assert node.config.loop_closure_odom_topic == "loop_closures"
+
+
+def test_frames_checked_against_each_others_start_up_values(env) -> None:
+    """map_frame is declared before odom_frame: odom_frame:=map is valid with map_frame:=world."""
+    other = make_node(env, map_frame="world", odom_frame="map", base_frame="base_footprint")
+    assert (other.config.map_frame, other.config.odom_frame) == ("world", "map")
