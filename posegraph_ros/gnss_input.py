@@ -47,7 +47,8 @@ class GnssInput:
 
     Attributes:
         converter: the fix converter (holds the datum).
-        counts: ``seen``, ``to_backend`` (became a prior call) and
+        counts: ``seen``, ``to_backend`` (became a prior call), ``taken``
+            (that prior accepted or queued by the back end) and
             ``covariance_default`` (the default sigma replaced the fix's).
     """
 
@@ -97,9 +98,12 @@ class GnssInput:
                 "gps_default_sigma_m used"
             )
         self.counts["to_backend"] += 1
-        return backend.add_pose_prior(
+        status = backend.add_pose_prior(
             int(out.stamps_ns[0]), out.prior_poses()[0], out.prior_covariances()[0]
         )
+        if status.accepted or status.queued:
+            self.counts["taken"] += 1  # in the graph, or waiting for odometry to cover it
+        return status
 
     def _warn(self, text: str) -> None:
         now = time.monotonic()

@@ -228,7 +228,11 @@ class ReplayResult:
     def unaccepted_inputs(self) -> list[str]:
         """Input roles whose topic had messages of which none was accepted."""
         accepted = self.backend.diagnostics()["accepted"]
-        return [r for r in INPUT_ROLES if self.stats.seen[r] and not accepted.get(r, 0)]
+        roles = [r for r in INPUT_ROLES if self.stats.seen[r] and not accepted.get(r, 0)]
+        # Fixes become priors: the fix topic counts as unaccepted when none was taken in.
+        if self.gnss is not None and self.gnss.counts["seen"] and not self.gnss.counts["taken"]:
+            roles.append(GPS_FIX)
+        return roles
 
     @property
     def stamps_ns(self) -> IntArray:

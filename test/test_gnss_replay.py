@@ -111,3 +111,15 @@ def test_gps_topic_off_by_default(gnss_bag, tmp_path):
     report, _, _ = _replay(gnss_bag, tmp_path / "off", {})
     assert "gps_fix" not in report["inputs"]
     assert report["graph"]["prior_factors"] == 1  # only the first-pose prior
+
+
+def test_replay_exits_3_when_no_fix_was_taken_in(gnss_bag, tmp_path, capsys):
+    """A fix topic with messages of which none became a prior is an input entirely rejected."""
+    path = tmp_path / "strict.yaml"
+    strict = {**GPS, "gps_max_sigma_m": 0.01}  # every fix of the bag is 0.4 m wide
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": strict}}))
+    args = [str(gnss_bag.path), "--out", str(tmp_path / "out"), "--progress", "off", "--no-plot"]
+    code = replay.main([*args, "--no-output-bag", "--params", str(path)])
+    assert code == replay.EXIT_NOTHING_ACCEPTED
+    assert "/gps/fix (gps_fix)" in capsys.readouterr().err
+    # The same bag with the fixes taken in exits 0 (see _replay): the code is about the fixes.
