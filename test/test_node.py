@@ -209,6 +209,9 @@ def test_path_markers_and_map_to_odom_match_batch_optimum(env) -> None:
             and len(drive.path.last.poses) == len(stamps) + 1
             and drive.map_to_odom.last is not None
             and ma.stamp_to_ns(drive.map_to_odom.last.header.stamp) == next_stamp
+            # ~/pose is its own publisher: its message may arrive after the others.
+            and drive.pose.last is not None
+            and ma.stamp_to_ns(drive.pose.last.header.stamp) == next_stamp
         )
     )
     tf = drive.map_to_odom.last
