@@ -28,11 +28,12 @@ import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 import msg_adapters as ma
-from posegraph_ros.node import NodeExecutor, wait_for_callbacks
+from posegraph_ros.node import NodeExecutor, PoseGraphNode, wait_for_callbacks
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FASTDDS_PROFILE = REPO_ROOT / "tools" / "fastdds_profile.xml"
@@ -272,3 +273,12 @@ def path_arrays(path_msg: Any) -> tuple[np.ndarray, np.ndarray]:
     stamps = np.array([ma.stamp_to_ns(p.header.stamp) for p in path_msg.poses], dtype=np.int64)
     poses = np.array([ma.pose_msg_to_xyt(p.pose) for p in path_msg.poses]).reshape(-1, 3)
     return stamps, poses
+
+
+def make_node(env: RosEnv, **params: Any) -> PoseGraphNode:
+    """A PoseGraphNode in ``env``'s context and namespace with ``params`` as start-up overrides."""
+    overrides = [Parameter(name, value=value) for name, value in params.items()]
+    node = PoseGraphNode(
+        context=env.context, namespace=env.namespace, parameter_overrides=overrides
+    )
+    return env.add(node)

@@ -12,7 +12,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
-from rclpy_helpers import LATCHED, REPO_ROOT, Inbox, RosEnv, odometry, path_arrays
+from rclpy_helpers import LATCHED, REPO_ROOT, Inbox, RosEnv, make_node, odometry, path_arrays
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -35,14 +35,6 @@ LOOP_COV = np.diag([0.01, 0.01, 0.001])
 def env():
     with RosEnv() as ros:
         yield ros
-
-
-def make_node(env: RosEnv, **params) -> PoseGraphNode:
-    overrides = [Parameter(name, value=value) for name, value in params.items()]
-    node = PoseGraphNode(
-        context=env.context, namespace=env.namespace, parameter_overrides=overrides
-    )
-    return env.add(node)
 
 
 class Driver:

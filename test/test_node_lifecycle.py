@@ -19,9 +19,16 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from nav_msgs.msg import Odometry, Path
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import TransitionCallbackReturn
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy_helpers import LATCHED, Inbox, RosEnv, next_domain_id, odometry, start_node_process
+from rclpy_helpers import (
+    LATCHED,
+    Inbox,
+    RosEnv,
+    make_node,
+    next_domain_id,
+    odometry,
+    start_node_process,
+)
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
@@ -51,14 +58,6 @@ ACTING_SERVICES = (
 def env():
     with RosEnv() as ros:
         yield ros
-
-
-def make_node(env: RosEnv, **params) -> PoseGraphNode:
-    overrides = [Parameter(name, value=value) for name, value in params.items()]
-    node = PoseGraphNode(
-        context=env.context, namespace=env.namespace, parameter_overrides=overrides
-    )
-    return env.add(node)
 
 
 class Manager:

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rclpy.parameter import Parameter
-from rclpy_helpers import RosEnv
+from rclpy_helpers import RosEnv, make_node
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
@@ -23,14 +22,6 @@ STEP_NS = 100_000_000
 def env():
     with RosEnv() as ros:
         yield ros
-
-
-def make_node(env: RosEnv, **params) -> PoseGraphNode:
-    overrides = [Parameter(name, value=value) for name, value in params.items()]
-    node = PoseGraphNode(
-        context=env.context, namespace=env.namespace, parameter_overrides=overrides
-    )
-    return env.add(node)
 
 
 def drive_line(node: PoseGraphNode, n: int = 40, first: int = 0) -> None:

@@ -28,8 +28,7 @@ import se2_reference as ref
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import ClockType
-from rclpy.parameter import Parameter
-from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry, path_arrays
+from rclpy_helpers import LATCHED, Inbox, RosEnv, make_node, odometry, path_arrays
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -54,14 +53,6 @@ EVERY_MESSAGE_A_KEYFRAME = {
 def env():
     with RosEnv() as ros:
         yield ros
-
-
-def make_node(env: RosEnv, **params) -> PoseGraphNode:
-    overrides = [Parameter(name, value=value) for name, value in params.items()]
-    node = PoseGraphNode(
-        context=env.context, namespace=env.namespace, parameter_overrides=overrides
-    )
-    return env.add(node)
 
 
 class Driver:
