@@ -10,15 +10,15 @@ PACKAGE = "posegraph_ros"
 # One entry point per command-line tool. The underscore name of the node is the
 # executable `ros2 run posegraph_ros posegraph_node` looks for in lib/posegraph_ros.
 CONSOLE_SCRIPTS = [
-    "posegraph-optimize = posegraph_ros.optimize_cli:main",
-    "posegraph-bench = posegraph_ros.bench:main",
-    "posegraph-bench-online = posegraph_ros.bench_online:main",
-    "posegraph-simulate = posegraph_ros.simulate:main",
-    "posegraph-node = posegraph_ros.node:main",
-    "posegraph_node = posegraph_ros.node:main",
-    "posegraph-replay = posegraph_ros.replay:main",
-    "posegraph-record = posegraph_ros.record:main",
-    "posegraph-play = posegraph_ros.play:main",
+    "posegraph-optimize = posegraph_ros.offline.optimize_cli:main",
+    "posegraph-bench = posegraph_ros.bench.solver:main",
+    "posegraph-bench-online = posegraph_ros.bench.online:main",
+    "posegraph-simulate = posegraph_ros.offline.simulate:main",
+    "posegraph-node = posegraph_ros.ros.node:main",
+    "posegraph_node = posegraph_ros.ros.node:main",
+    "posegraph-replay = posegraph_ros.offline.replay:main",
+    "posegraph-record = posegraph_ros.ros.record:main",
+    "posegraph-play = posegraph_ros.ros.play:main",
 ]
 
 setup(

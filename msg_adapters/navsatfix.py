@@ -3,7 +3,7 @@
 Duck-typed on field names, so rclpy and rosbags messages both work. Only the
 shape of the message is checked here (fields present, nine covariance
 entries); whether a fix is usable (status, NaN, covariance type) is decided by
-``posegraph_ros.gnss``, which counts each reason.
+``posegraph_ros.backend.gnss``, which counts each reason.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The truth is a Manhattan random walk placed in a local ENU frame about a datum
 with its start far from the origin and turned (so odometry's frame is not the
 map's). Fixes are the truth's antenna positions (a lever arm ahead of the
 base) plus Gaussian noise, converted to WGS-84 by an iterative ECEF inverse
-(independent of ``posegraph_ros.gnss``, which goes the other way).
+(independent of ``posegraph_ros.backend.gnss``, which goes the other way).
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from posegraph_ros import bags, se2
-from posegraph_ros.simulate import simulate_manhattan
+from posegraph_ros.core import se2
+from posegraph_ros.offline import bags
+from posegraph_ros.offline.simulate import simulate_manhattan
 
 A = 6378137.0
 F = 1.0 / 298.257223563

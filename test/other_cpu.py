@@ -49,7 +49,7 @@ def openblas_cores() -> dict[str, str]:
     import numpy.linalg  # noqa: F401  (loads numpy's OpenBLAS)
     import scipy.linalg  # noqa: F401  (loads scipy's)
 
-    from posegraph_ros.linear import _loaded_openblas_paths
+    from posegraph_ros.core.linear import _loaded_openblas_paths
 
     cores = {}
     for path in _loaded_openblas_paths():

@@ -33,7 +33,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 import msg_adapters as ma
-from posegraph_ros.node import NodeExecutor, PoseGraphNode, wait_for_callbacks
+from posegraph_ros.ros.node import NodeExecutor, PoseGraphNode, wait_for_callbacks
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FASTDDS_PROFILE = REPO_ROOT / "tools" / "fastdds_profile.xml"
@@ -44,7 +44,7 @@ def node_command() -> list[str]:
     """The console script when installed, else the same ``main()`` run as a module."""
     if NODE_SCRIPT.exists():
         return [str(NODE_SCRIPT)]
-    return [sys.executable, "-m", "posegraph_ros.node"]
+    return [sys.executable, "-m", "posegraph_ros.ros.node"]
 
 
 def start_node_process(

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import se2_reference as ref
 
-from posegraph_ros import se2
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.session import Session
-from posegraph_ros.solver import Solver, SolverOptions, chi2
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions, chi2
+from posegraph_ros.driver.session import Session
 
 _SESSIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -391,7 +391,7 @@ def test_queued_score_and_source_survive_a_save(tmp_path):
 
 
 def test_pending_input_of_an_older_save_has_no_score_or_source():
-    from posegraph_ros.association import PendingInput
+    from posegraph_ros.backend.status import PendingInput
 
     item = PendingInput("loop_closure", 1, 2, np.zeros(3), None, 3, 0.5, "src")
     record = item.to_dict()
@@ -612,7 +612,10 @@ def reference_keyframe_graph(cfg: Config, stamps, poses, loops) -> tuple[list[in
     loop_cov = np.diag([cfg.loop_sigma_x_m**2, cfg.loop_sigma_y_m**2, cfg.loop_sigma_yaw_rad**2])
     for i, j, z in loops:
         graph.add_factor(
-            keyframes.index(i), keyframes.index(j), z, ref.information(loop_cov, z[2]),
+            keyframes.index(i),
+            keyframes.index(j),
+            z,
+            ref.information(loop_cov, z[2]),
             FactorKind.LOOP,
         )
     return keyframes, graph
@@ -889,7 +892,7 @@ def test_closure_given_newer_to_older_is_kept_as_given():
 
 
 def test_chi2_gate_rejects_a_false_closure_and_keeps_true_ones():
-    from posegraph_ros.gating import chi2_threshold
+    from posegraph_ros.core.gating import chi2_threshold
 
     poses = square_odometry(80)
     cov = np.diag([0.01, 0.01, 0.001])

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from test_backend import graph_state, loop_backend, make, square_odometry, stamp
 
-from posegraph_ros import backend_maps, marginals, se2
-from posegraph_ros import keyframes as kf
-from posegraph_ros.backend import Backend, PersistenceError
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import maps as backend_maps
+from posegraph_ros.backend.backend import Backend, PersistenceError
+from posegraph_ros.core import marginals, se2
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions
 
 RADIUS = 5.0
 STEP = 0.1

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from test_backend import loop_backend, make, square_odometry, stamp, tick
 
-from posegraph_ros import g2o
-from posegraph_ros.backend import Backend, PersistenceError
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend.backend import Backend, PersistenceError
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import g2o
+from posegraph_ros.core.graph import FactorKind
 
 
 def saved_backend(tmp_path):
@@ -116,7 +116,7 @@ def test_failed_write_leaves_previous_save_intact(tmp_path, monkeypatch):
     def broken(*_args, **_kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr("posegraph_ros.persistence.json.dumps", broken)
+    monkeypatch.setattr("posegraph_ros.backend.persistence.json.dumps", broken)
     with pytest.raises(OSError):
         b.save(path)
     assert (tmp_path / "run.g2o.json").read_bytes() == before

@@ -18,7 +18,7 @@ from test_backend import loop_backend
 from test_bad_input import graph_arrays
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.solver import chi2
+from posegraph_ros.core.solver import chi2
 
 SOLVE_TIMEOUT_SEC = 60.0  # generous: "no hang" on a loaded 2-core machine
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from posegraph_ros import keyframes as kf
-from posegraph_ros import se2
-from posegraph_ros.odom_buffer import OdomBuffer
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend.odom_buffer import OdomBuffer
+from posegraph_ros.core import se2
 
 
 def test_buffer_interpolates_exact_stamp_and_travel():

@@ -25,11 +25,11 @@ from rosbags.typesys import Stores, get_typestore
 from test_backend import square_odometry, stamp, tick
 
 import msg_adapters as ma
-from posegraph_ros import ingest
-from posegraph_ros import keyframes as kf
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core.graph import FactorKind
+from posegraph_ros.driver import ingest
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 FLAVOURS = ("rclpy", "rosbags")
@@ -397,7 +397,7 @@ def ros_node():
     from rclpy.parameter import Parameter
     from rclpy_helpers import RosEnv
 
-    from posegraph_ros.node import PoseGraphNode
+    from posegraph_ros.ros.node import PoseGraphNode
 
     params = {**BASE, "covariance_mode": "message", "optimize_period_sec": 1000.0}
     with RosEnv() as env:

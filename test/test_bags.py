@@ -10,7 +10,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from posegraph_ros import bags, se2
+from posegraph_ros.core import se2
+from posegraph_ros.offline import bags
 
 GRAPHS_DIR = Path(__file__).resolve().parent / "data" / "graphs"
 
@@ -262,7 +263,7 @@ def _decode_graph(path: Path, stamps: np.ndarray):
 
 
 def test_intel_graph_round_trips_through_a_bag(tmp_path, graphs_dir):
-    from posegraph_ros.g2o import odometry_chain, read_graph
+    from posegraph_ros.core.g2o import odometry_chain, read_graph
 
     graph = read_graph(graphs_dir / "intel.g2o").graph
     stamps = T0_NS + PERIOD_NS * np.arange(graph.num_poses, dtype=np.int64)
@@ -316,7 +317,7 @@ def test_broken_chain_is_refused():
 def test_simulation_bag(tmp_path):
     import json
 
-    from posegraph_ros.simulate import simulate_manhattan
+    from posegraph_ros.offline.simulate import simulate_manhattan
 
     sim = simulate_manhattan(300, seed=1, false_fraction=0.5)
     n_false = int(sim.is_false.sum())
@@ -386,7 +387,7 @@ REGEN_ABS_TOL = 1e-9
 
 def _regenerate(name: str, out: Path) -> None:
     """The bag as ``bag_convert all`` makes it (same functions, same arguments)."""
-    from posegraph_ros.bag_convert import convert_g2o, convert_simulation
+    from posegraph_ros.offline.bag_convert import convert_g2o, convert_simulation
 
     if name == "simulated":
         convert_simulation(out)
@@ -419,9 +420,9 @@ def test_bundled_bag_is_reproducible(tmp_path, name):
 
 @pytest.mark.reproducibility
 def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
-    from posegraph_ros.bag_convert import check_bag
-    from posegraph_ros.g2o import read_graph
-    from posegraph_ros.solver import Solver, factor_chi2
+    from posegraph_ros.core.g2o import read_graph
+    from posegraph_ros.core.solver import Solver, factor_chi2
+    from posegraph_ros.offline.bag_convert import check_bag
 
     params = {
         "min_translation_m": "0",
@@ -443,7 +444,7 @@ def test_intel_bag_through_the_back_end_gives_the_batch_optimum(graphs_dir):
 
 @pytest.mark.reproducibility
 def test_zero_pose_ardrone_bag_is_dropped_without_crashing():
-    from posegraph_ros.bag_convert import check_bag
+    from posegraph_ros.offline.bag_convert import check_bag
 
     result = check_bag(BAGS_DIR / "ardrone", odom_topic="/ardrone/odometry/raw")
     assert result["poses"] == 0
@@ -451,7 +452,7 @@ def test_zero_pose_ardrone_bag_is_dropped_without_crashing():
 
 
 def test_find_revisits_pairs_and_covariance():
-    from posegraph_ros.bag_convert import find_revisits, relative_pose_covariance
+    from posegraph_ros.offline.bag_convert import find_revisits, relative_pose_covariance
 
     s = 1_000_000_000
     stamps = np.array([0, 5, 25, 30, 50], dtype=np.int64) * s
@@ -496,7 +497,7 @@ def test_find_revisits_pairs_and_covariance():
 
 
 def test_raw_copy_keeps_bytes_and_retimes_to_stamps(tmp_path):
-    from posegraph_ros.bag_convert import convert_jackal
+    from posegraph_ros.offline.bag_convert import convert_jackal
 
     src = tmp_path / "src"
     stamps = np.array([50, 10, 30], dtype=np.int64) * 1_000_000
@@ -518,7 +519,7 @@ def test_raw_copy_keeps_bytes_and_retimes_to_stamps(tmp_path):
 
 @pytest.mark.reproducibility
 def test_live_bag_inputs_replayed_offline_give_the_recorded_path():
-    from posegraph_ros.bag_convert import check_bag
+    from posegraph_ros.offline.bag_convert import check_bag
 
     bag = BAGS_DIR / "live_sim"
     repo = BAGS_DIR.parent
@@ -585,7 +586,7 @@ def test_bag_messages_serialize_like_the_nodes_rclpy_messages() -> None:
 
 def test_check_runs_the_nodes_frame_and_quaternion_checks(tmp_path):
     """``bag_convert check`` drops what the node drops: frames and quaternions are checked."""
-    from posegraph_ros.bag_convert import check_bag
+    from posegraph_ros.offline.bag_convert import check_bag
 
     bag = tmp_path / "frames"
     with bags.BagWriter(bag) as writer:

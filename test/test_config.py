@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from posegraph_ros.config import Config, ConfigError
+from posegraph_ros.backend.config import Config, ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULTS_YAML = REPO / "config" / "posegraph.yaml"

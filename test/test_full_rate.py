@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT
 
-from posegraph_ros import bags, full_rate, metrics, replay, se2, trajectory_io
-from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
+from posegraph_ros.backend import Backend, full_rate
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
+from posegraph_ros.offline import bags, metrics, replay, trajectory_io
 
 BAGS = REPO_ROOT / "bags"
 

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from posegraph_ros import se2
-from posegraph_ros.g2o import G2OFormatError, odometry_chain, read_graph, write_g2o
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.core import se2
+from posegraph_ros.core.g2o import G2OFormatError, odometry_chain, read_graph, write_g2o
+from posegraph_ros.core.graph import FactorKind
 
 DATA = Path(__file__).parent / "data"
 

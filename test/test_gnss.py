@@ -1,4 +1,4 @@
-"""posegraph_ros.gnss: WGS-84 geodetic -> ENU against independent formulations, fix checks."""
+"""posegraph_ros.backend.gnss: WGS-84 geodetic -> ENU against independent formulations, fix checks."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from msg_adapters.conversions import AdapterError
 from msg_adapters.navsatfix import GnssFix, navsatfix_from_msg
-from posegraph_ros import gnss
+from posegraph_ros.backend import gnss
 
 A = 6378137.0
 F = 1.0 / 298.257223563

@@ -18,7 +18,9 @@ import pytest
 import yaml
 from gnss_bag import DATUM, GnssBag, write_gnss_bag
 
-from posegraph_ros import gnss, metrics, replay, se2, trajectory_io
+from posegraph_ros.backend import gnss
+from posegraph_ros.core import se2
+from posegraph_ros.offline import metrics, replay, trajectory_io
 
 FIX_SIGMA_M = 0.4  # the bag's fix noise per axis
 

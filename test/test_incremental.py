@@ -7,13 +7,13 @@ import logging
 import numpy as np
 import pytest
 
-from posegraph_ros import linear, marginals
-from posegraph_ros.bench import load_dataset
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.incremental import IncrementalOptions, IncrementalSolver
-from posegraph_ros.online_stream import stream_ticks
-from posegraph_ros.simulate import simulate_manhattan
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.bench.solver import load_dataset
+from posegraph_ros.core import linear, marginals
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.incremental import IncrementalOptions, IncrementalSolver
+from posegraph_ros.core.solver import Solver, SolverOptions
+from posegraph_ros.offline.online_stream import stream_ticks
+from posegraph_ros.offline.simulate import simulate_manhattan
 
 EXACT = SolverOptions(rel_chi2_tol=1e-10, max_iterations=100)
 TICK_BOUND = 1e-3  # every tick within 0.1 % chi2 of that tick's optimum
@@ -110,7 +110,7 @@ def test_bad_update_falls_back_to_batch_with_a_warning(monkeypatch, caplog):
         raise linear.NotPositiveDefiniteError("injected")
 
     monkeypatch.setattr(solver, "_reduced_step", not_positive_definite)
-    with caplog.at_level(logging.WARNING, logger="posegraph_ros.incremental"):
+    with caplog.at_level(logging.WARNING, logger="posegraph_ros.core.incremental"):
         result = solver.solve(graph, graph.poses_xyt.copy())
     assert solver.fallbacks == 1
     assert any("batch solve of the whole graph" in r.getMessage() for r in caplog.records)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from posegraph_ros import se2
 from posegraph_ros.backend import Backend
-from posegraph_ros.bench_online import feed, stream_from_graph
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
-from posegraph_ros.incremental import IncrementalSolver
-from posegraph_ros.simulate import simulate_manhattan
-from posegraph_ros.solver import Solver, SolverOptions, chi2
+from posegraph_ros.backend.config import Config
+from posegraph_ros.bench.online import feed, stream_from_graph
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind
+from posegraph_ros.core.incremental import IncrementalSolver
+from posegraph_ros.core.solver import Solver, SolverOptions, chi2
+from posegraph_ros.offline.simulate import simulate_manhattan
 
 EVERY_MESSAGE = {
     "min_translation_m": 0.0,
@@ -127,7 +127,7 @@ def test_fallbacks_are_counted_in_the_diagnostics(monkeypatch):
 
 @pytest.mark.parametrize("kernel", ["dcs", "cauchy"])
 def test_gate_and_robust_kernels_work_with_incremental_ticks(kernel):
-    from posegraph_ros.gating import chi2_threshold
+    from posegraph_ros.core.gating import chi2_threshold
 
     stream = _stream(300, seed=4)
     b = _backend(loop_chi2_gate=chi2_threshold(0.999), robust_kernel=kernel, robust_scale=2.0)

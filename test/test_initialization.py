@@ -7,16 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posegraph_ros import g2o, se2, solver
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.initialization import (
+from posegraph_ros.core import g2o, se2, solver
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.initialization import (
     DEFAULT_INIT,
     INIT_METHODS,
     init_chordal,
     init_incremental,
     initialize,
 )
-from posegraph_ros.solver import DisconnectedGraphError
+from posegraph_ros.core.solver import DisconnectedGraphError
 
 DATA_DIR = Path(__file__).parent / "data"
 
@@ -139,7 +139,7 @@ def test_incremental_on_mit_reaches_best_minimum():
 
 
 def test_rotation_precision_is_marginal_heading_precision():
-    from posegraph_ros.initialization import _rotation_precision
+    from posegraph_ros.core.initialization import _rotation_precision
 
     rng = np.random.default_rng(5)
     a = rng.normal(size=(10, 3, 3))
@@ -150,7 +150,7 @@ def test_rotation_precision_is_marginal_heading_precision():
 
 
 def test_chordal_singular_system_is_a_clear_error():
-    from posegraph_ros.solver import SolverError
+    from posegraph_ros.core.solver import SolverError
 
     graph = PoseGraph()
     graph.add_poses(np.zeros((3, 3)))

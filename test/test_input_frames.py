@@ -20,10 +20,11 @@ from rclpy.parameter import Parameter
 from rclpy_helpers import RosEnv
 
 import msg_adapters as ma
-from posegraph_ros import bags, ingest, replay
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import BackendConfig, Config, ConfigError
-from posegraph_ros.node import PoseGraphNode
+from posegraph_ros.backend.config import BackendConfig, Config, ConfigError
+from posegraph_ros.driver import ingest
+from posegraph_ros.offline import bags, replay
+from posegraph_ros.ros.node import PoseGraphNode
 
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 T0 = 1_700_000_000_000_000_000
@@ -234,7 +235,7 @@ def test_replay_turtlebot_frames_exit_3_then_advised_setting_succeeds(tmp_path, 
     assert "no message accepted on /odom (odometry)" in captured.err
     (err,) = errors(caplog)
     assert "base_frame:=base_footprint" in err and err in report["warnings"]
-    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert quoted_in_readme(f"ERROR posegraph_ros.offline.replay: {err}")
     assert all(quoted_in_readme(line) for line in lines.values())
     code, report = run(bag, tmp_path / "fixed", "-p", "base_frame:=base_footprint")
     assert code == replay.EXIT_OK
@@ -251,7 +252,7 @@ def test_replay_wheel_odometry_frame_exit_3_then_advised_setting_succeeds(tmp_pa
     printed = capsys.readouterr().out
     assert code == 3
     (err,) = errors(caplog)
-    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert quoted_in_readme(f"ERROR posegraph_ros.offline.replay: {err}")
     assert summary_lines(printed)["odometry"].endswith(f"(wrong_frame {N})")
     assert any("set odom_frame:=wheel_odometry" in w for w in report["warnings"])
     code, report = run(bag, tmp_path / "fixed", "-p", "odom_frame:=wheel_odometry")
@@ -265,7 +266,7 @@ def test_replay_prior_in_gps_frame_exit_3_then_advised_setting_succeeds(tmp_path
     captured = capsys.readouterr()
     assert code == 3
     (err,) = errors(caplog)
-    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert quoted_in_readme(f"ERROR posegraph_ros.offline.replay: {err}")
     lines = summary_lines(captured.out)
     assert quoted_in_readme(lines["pose priors"])
     assert lines["pose priors"] == "pose priors: 3 seen, 0 accepted, 3 rejected (wrong_frame 3)"
@@ -290,7 +291,7 @@ def test_readme_quotes_the_warnings_of_position_only_priors_far_from_the_origin(
     with caplog.at_level(logging.WARNING):
         code, report = run(bag, tmp_path / "out")
     assert code == 0 and report["inputs"]["pose_prior"]["accepted"] == 3
-    logged = [f"WARNING posegraph_ros.replay: {r.getMessage()}" for r in caplog.records]
+    logged = [f"WARNING posegraph_ros.offline.replay: {r.getMessage()}" for r in caplog.records]
     assert sum(quoted_in_readme(line) for line in logged) == 2, logged
 
 
@@ -311,7 +312,7 @@ def test_replay_closures_with_frame_names_exit_3_with_the_wire_convention(tmp_pa
         lines["loop closures"] == "loop closures: 2 seen, 0 accepted, 2 rejected (malformed_id 2)"
     )
     (err,) = errors(caplog)
-    assert quoted_in_readme(f"ERROR posegraph_ros.replay: {err}")
+    assert quoted_in_readme(f"ERROR posegraph_ros.offline.replay: {err}")
     assert quoted_in_readme(lines["loop closures"])
     assert report["inputs"]["loop_closure"]["rejected"] == {"malformed_id": 2}
 

@@ -18,7 +18,7 @@ import pytest
 import se2_reference as ref
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
+from posegraph_ros.backend.config import Config
 
 T0 = 1_700_000_000_000_000_000
 DT = 100_000_000

@@ -21,7 +21,7 @@ import pytest
 import yaml
 from lifecycle_msgs.msg import Transition
 
-from posegraph_ros import config
+from posegraph_ros.backend import config
 
 REPO = Path(__file__).resolve().parent.parent
 LAUNCH_FILE = REPO / "launch" / "posegraph.launch.py"
@@ -310,7 +310,7 @@ def test_launch_and_rviz_files_are_installed_to_share():
 
 
 def test_rviz_config_shows_the_node_outputs_in_map():
-    from posegraph_ros import bags
+    from posegraph_ros.offline import bags
 
     doc = yaml.safe_load(RVIZ_FILE.read_text())
     manager = doc["Visualization Manager"]

@@ -15,9 +15,9 @@ import types
 import numpy as np
 import pytest
 
-from posegraph_ros import backend_inputs
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
+from posegraph_ros.backend import inputs as backend_inputs
+from posegraph_ros.backend.config import Config
 
 T0 = 1_700_000_000_000_000_000
 LOGGER = "posegraph_ros.test_log_throttle"

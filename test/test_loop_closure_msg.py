@@ -12,7 +12,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
 
 import msg_adapters as ma
-from posegraph_ros import bags
+from posegraph_ros.offline import bags
 
 MAX_STAMP_NS = (2**31 - 1) * ma.NS_PER_SEC  # builtin_interfaces/Time has int32 seconds
 COV = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.002], [0.0, 0.002, 0.01]])

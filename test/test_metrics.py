@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posegraph_ros import metrics, se2
-from posegraph_ros import trajectory_io as tio
+from posegraph_ros.core import se2
+from posegraph_ros.offline import metrics
+from posegraph_ros.offline import trajectory_io as tio
 
 # Reference values computed on other machines (run again by test/other_cpu.py).
 pytestmark = pytest.mark.reproducibility

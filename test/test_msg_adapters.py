@@ -518,7 +518,7 @@ def test_decode_odometry_cdr_validates_like_messages() -> None:
 
 def test_refusal_reasons_are_the_back_ends_reasons() -> None:
     """Every reason a reader gives is one the back end counts under (one vocabulary)."""
-    from posegraph_ros import association
+    from posegraph_ros.backend import status as association
 
     reasons = {v for k, v in vars(association).items() if k.isupper() and isinstance(v, str)}
     assert set(ma.REFUSAL_REASONS.values()) <= reasons

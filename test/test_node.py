@@ -18,13 +18,13 @@ from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure, LoopClosureDecision
-from posegraph_ros import se2
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.node import PoseGraphNode
-from posegraph_ros.node_outputs import tf2_msgs_available
-from posegraph_ros.persistence import sidecar_path
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.backend.config import Config
+from posegraph_ros.backend.persistence import sidecar_path
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions
+from posegraph_ros.ros.node import PoseGraphNode
+from posegraph_ros.ros.node_outputs import tf2_msgs_available
 
 T0_NS = 1_700_000_000_000_000_000
 STEP_NS = 100_000_000
@@ -573,7 +573,7 @@ def test_a_failing_callback_is_logged_and_counted_and_the_node_goes_on(env, monk
     node = make_node(env, min_translation_m=0.0, min_rotation_rad=0.0)
     driver = Driver(env)
     stamps, _, odom = square_run(12)
-    from posegraph_ros import ingest
+    from posegraph_ros.driver import ingest
 
     real = ingest.add_odometry_cdr
     calls = {"n": 0}

@@ -13,8 +13,8 @@ from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
-from posegraph_ros import se2
-from posegraph_ros.node import PoseGraphNode
+from posegraph_ros.core import se2
+from posegraph_ros.ros.node import PoseGraphNode
 
 N_GRAPH = 10_000
 N_DURING = 3_000

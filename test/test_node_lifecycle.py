@@ -33,8 +33,8 @@ from std_srvs.srv import Trigger
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
-from posegraph_ros.node import PoseGraphNode
-from posegraph_ros.node_outputs import tf2_msgs_available
+from posegraph_ros.ros.node import PoseGraphNode
+from posegraph_ros.ros.node_outputs import tf2_msgs_available
 
 T0_NS = 1_700_000_000_000_000_000
 STEP_NS = 100_000_000

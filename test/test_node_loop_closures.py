@@ -23,7 +23,7 @@ from test_node import (
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
-from posegraph_ros import se2
+from posegraph_ros.core import se2
 
 
 @pytest.fixture

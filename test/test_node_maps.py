@@ -9,10 +9,10 @@ from rclpy_helpers import RosEnv, make_node
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
 from posegraph_msgs.srv import AddLoopClosure, LoadGraph, SaveGraph, SetMode
-from posegraph_ros import se2
-from posegraph_ros.graph import FactorKind
-from posegraph_ros.node import PoseGraphNode
-from posegraph_ros.persistence import sidecar_path
+from posegraph_ros.backend.persistence import sidecar_path
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind
+from posegraph_ros.ros.node import PoseGraphNode
 
 T0_NS = 1_700_000_000_000_000_000
 STEP_NS = 100_000_000

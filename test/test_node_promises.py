@@ -34,8 +34,8 @@ from visualization_msgs.msg import MarkerArray
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosureDecision
-from posegraph_ros import node as node_module
-from posegraph_ros.node import LIVE_PUBLISH_PERIOD_SEC, PoseGraphNode
+from posegraph_ros.ros import node as node_module
+from posegraph_ros.ros.node import LIVE_PUBLISH_PERIOD_SEC, PoseGraphNode
 
 T0_NS = 1_700_000_000_000_000_000
 STEP_NS = 100_000_000

@@ -8,9 +8,10 @@ closures does not move it (median).
 import numpy as np
 import pytest
 
-from posegraph_ros import keyframes as kf
-from posegraph_ros import noise_scale, se2
-from posegraph_ros.graph import FactorKind, PoseGraph
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import noise_scale
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind, PoseGraph
 
 DECLARED = np.diag([0.02**2, 0.02**2, 0.01**2])  # per step, frame of the older pose
 LOOP_COV = np.diag([0.01**2, 0.01**2, 0.002**2])

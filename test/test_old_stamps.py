@@ -8,12 +8,13 @@ does. Only stamps before the first keyframe (or in an odometry gap) are refused.
 
 import numpy as np
 import pytest
+import se2_lie
 
-from posegraph_ros import keyframes as kf
-from posegraph_ros import se2, se2_lie
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind
 
 T0 = 1_700_000_000_000_000_000
 HZ = 10

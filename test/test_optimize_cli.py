@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posegraph_ros import g2o, solver
-from posegraph_ros.initialization import INIT_METHODS
-from posegraph_ros.optimize_cli import main
+from posegraph_ros.core import g2o, solver
+from posegraph_ros.core.initialization import INIT_METHODS
+from posegraph_ros.offline.optimize_cli import main
 
 DATA_DIR = Path(__file__).parent / "data"
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -107,7 +107,7 @@ def test_module_entry_point_runs():
         [
             sys.executable,
             "-m",
-            "posegraph_ros.optimize_cli",
+            "posegraph_ros.offline.optimize_cli",
             str(DATA_DIR / "w100.graph"),
             "--json",
         ],
@@ -122,7 +122,7 @@ def test_module_entry_point_runs():
 
 
 def test_bench_quick_smoke(tmp_path, capsys):
-    from posegraph_ros import bench
+    from posegraph_ros.bench import solver as bench
 
     out = tmp_path / "bench.json"
     argv = [
@@ -146,6 +146,6 @@ def test_bench_quick_smoke(tmp_path, capsys):
 
 
 def test_bench_finds_graphs():
-    from posegraph_ros import bench
+    from posegraph_ros.bench import solver as bench
 
     assert (bench.find_graphs_dir() / "intel.g2o").exists()

@@ -301,7 +301,7 @@ def _module_path(name: str) -> Path | None:
 
 def _core_closure() -> dict[str, Path]:
     """The back end and the session with everything they import from the package, recursively."""
-    todo = ["posegraph_ros.backend", "posegraph_ros.session"]
+    todo = ["posegraph_ros.backend", "posegraph_ros.driver.session"]
     seen: dict[str, Path] = {}
     while todo:
         name = todo.pop()
@@ -322,9 +322,11 @@ def test_core_imports_no_ros_and_no_message_adapters():
     """
     closure = _core_closure()
     # The closure is found, not listed: it reaches the solver and the input checks.
-    assert {"posegraph_ros.solver", "posegraph_ros.validation", "posegraph_ros.graph"} <= set(
-        closure
-    )
+    assert {
+        "posegraph_ros.core.solver",
+        "posegraph_ros.backend.checks",
+        "posegraph_ros.core.graph",
+    } <= set(closure)
     offenders = {
         name: sorted(bad)
         for name, path in closure.items()

@@ -22,9 +22,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_backend import square_odometry, stamp, tick
 
-from posegraph_ros import persistence, se2
-from posegraph_ros.backend import Backend, PersistenceError
-from posegraph_ros.config import Config
+from posegraph_ros.backend import persistence
+from posegraph_ros.backend.backend import Backend, PersistenceError
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
 
 STREAM_CONFIG = {
     "min_translation_m": 0.3,
@@ -586,7 +587,7 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
 
 def _uninterrupted_path(stamps, odom, loops) -> np.ndarray:
     """The Path of one uninterrupted back end fed the same data, solved to convergence."""
-    from posegraph_ros.solver import Solver, SolverOptions
+    from posegraph_ros.core.solver import Solver, SolverOptions
 
     config = Config.from_dict(
         {k: v for k, v in PROCESS_PARAMS.items() if k not in ("autosave_period_sec",)}

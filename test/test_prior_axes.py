@@ -10,12 +10,13 @@ import math
 
 import numpy as np
 import pytest
+import se2_lie
 
-from posegraph_ros import prior_axes, se2, se2_lie
-from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.backend import Backend, prior_axes
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind
+from posegraph_ros.core.solver import Solver, SolverOptions
 
 T0 = 1_700_000_000_000_000_000
 HZ = 10
@@ -182,7 +183,7 @@ def test_yaw_unknown_prior_message_keeps_its_position():
     from rosbags.typesys import Stores, get_typestore
 
     import msg_adapters as ma
-    from posegraph_ros import ingest
+    from posegraph_ros.driver import ingest
 
     cls = get_typestore(Stores.ROS2_JAZZY).types["geometry_msgs/msg/PoseWithCovarianceStamped"]
     b = Backend(Config())

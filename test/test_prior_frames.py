@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config, ConfigError
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend.config import Config, ConfigError
+from posegraph_ros.core.graph import FactorKind
 
 T0 = 1_700_000_000_000_000_000
 STEP = 100_000_000

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from posegraph_ros.config import Config
+from posegraph_ros.backend.config import Config
 
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 

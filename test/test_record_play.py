@@ -28,9 +28,9 @@ from rclpy_helpers import next_domain_id
 from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
-from posegraph_ros import bags
-from posegraph_ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_for, replay_qos
-from posegraph_ros.record import BagRecorder, adapted_qos, bag_qos
+from posegraph_ros.offline import bags
+from posegraph_ros.ros.play import BagPlayer, PlayOptions, parse_remaps, parse_wait_for, replay_qos
+from posegraph_ros.ros.record import BagRecorder, adapted_qos, bag_qos
 
 REPO = Path(__file__).resolve().parent.parent
 T0_NS = 1_700_000_000_000_000_000
@@ -478,7 +478,7 @@ def test_default_topics_record_both_closure_conventions(tmp_path, context):
     """Known before any publisher: typed on /loop_closures, Odometry on /loop_closures_odom."""
     import msg_adapters as ma
     from posegraph_msgs.msg import LoopClosure
-    from posegraph_ros.record import DEFAULT_TOPICS, KNOWN_TOPIC_TYPES
+    from posegraph_ros.ros.record import DEFAULT_TOPICS, KNOWN_TOPIC_TYPES
 
     assert {"/loop_closures", "/loop_closures_odom"} <= set(DEFAULT_TOPICS)
     assert KNOWN_TOPIC_TYPES["/loop_closures"] == bags.LOOP_CLOSURE
@@ -532,7 +532,7 @@ def _env() -> dict[str, str]:
 def test_record_cli_stops_cleanly_on_sigint(tmp_path):
     out = tmp_path / "rec"
     proc = subprocess.Popen(
-        _cli("posegraph_ros.record", str(out)),
+        _cli("posegraph_ros.ros.record", str(out)),
         cwd=REPO,
         env=_env(),
         stdout=subprocess.PIPE,
@@ -555,7 +555,7 @@ def test_record_cli_stops_cleanly_on_sigint(tmp_path):
 def test_play_cli_plays_a_bag_and_exits_zero(tmp_path):
     bag = _write_bag(tmp_path / "bag", n=8)
     proc = subprocess.run(
-        _cli("posegraph_ros.play", str(bag), "--rate", "max", "--wait-subscribers", "0"),
+        _cli("posegraph_ros.ros.play", str(bag), "--rate", "max", "--wait-subscribers", "0"),
         cwd=REPO,
         env=_env(),
         capture_output=True,
@@ -568,7 +568,7 @@ def test_play_cli_plays_a_bag_and_exits_zero(tmp_path):
 
 def test_play_cli_refuses_a_missing_bag(tmp_path):
     proc = subprocess.run(
-        _cli("posegraph_ros.play", str(tmp_path / "nope")),
+        _cli("posegraph_ros.ros.play", str(tmp_path / "nope")),
         cwd=REPO,
         env=_env(),
         capture_output=True,

@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import se2_lie
 
-from posegraph_ros import g2o, se2, se2_lie, solver
-from posegraph_ros.initialization import DEFAULT_INIT, initialize
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.core import g2o, se2, solver
+from posegraph_ros.core.initialization import DEFAULT_INIT, initialize
+from posegraph_ros.core.solver import Solver, SolverOptions
 
 # Reference values computed on other machines (run again by test/other_cpu.py).
 pytestmark = pytest.mark.reproducibility

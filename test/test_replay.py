@@ -25,11 +25,12 @@ from rosbags.highlevel import AnyReader
 
 import msg_adapters as ma
 from msg_adapters import encode_graph_markers_cdr
-from posegraph_ros import bags, g2o, metrics, replay, se2, solver, trajectory_io
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.progress import ProgressBar
-from posegraph_ros.replay_outputs import (
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import g2o, se2, solver
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.offline import bags, metrics, replay, trajectory_io
+from posegraph_ros.offline.progress import ProgressBar
+from posegraph_ros.offline.replay_outputs import (
     ACCEPTED_TOPIC,
     DIAGNOSTICS_TOPIC,
     MAP_TO_ODOM_TOPIC,
@@ -611,7 +612,14 @@ def test_usage_error_exits_2():
 def test_console_entry_point_runs_with_quiet_progress(tmp_path):
     bag = _bad_input_bag(tmp_path / "b")
     ok = subprocess.run(
-        [sys.executable, "-m", "posegraph_ros.replay", str(bag), "--out", str(tmp_path / "o")],
+        [
+            sys.executable,
+            "-m",
+            "posegraph_ros.offline.replay",
+            str(bag),
+            "--out",
+            str(tmp_path / "o"),
+        ],
         capture_output=True,
         text=True,
         cwd=REPO_ROOT,

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import se2_reference as ref
 
-from posegraph_ros import bags, replay
+from posegraph_ros.offline import bags, replay
 
 T0 = 1_700_000_000_000_000_000
 DT = 100_000_000

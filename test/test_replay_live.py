@@ -1,7 +1,7 @@
 """Live equals offline: a bag played over DDS into the running node (sim time) ends where
 ``posegraph-replay`` of the same bag ends.
 
-The player (``posegraph_ros.play.BagPlayer``, as fast as the node acknowledges,
+The player (``posegraph_ros.ros.play.BagPlayer``, as fast as the node acknowledges,
 with ``/clock``) feeds the in-process ``PoseGraphNode`` (``use_sim_time``); at
 the end one ``~/optimize`` call stands for the replay's final solve.
 
@@ -32,9 +32,10 @@ from rclpy.parameter import Parameter
 from rclpy_helpers import LATCHED, Inbox, RosEnv, path_arrays
 from std_srvs.srv import Trigger
 
-from posegraph_ros import bags, replay, se2, trajectory_io
-from posegraph_ros.node import PoseGraphNode
-from posegraph_ros.play import BagPlayer, PlayOptions
+from posegraph_ros.core import se2
+from posegraph_ros.offline import bags, replay, trajectory_io
+from posegraph_ros.ros.node import PoseGraphNode
+from posegraph_ros.ros.play import BagPlayer, PlayOptions
 
 SOURCE = REPO_ROOT / "bags" / "intel"
 CUT_SEC = 30.0

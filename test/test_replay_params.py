@@ -9,8 +9,8 @@ import pytest
 import yaml
 from conftest import REPO_ROOT
 
-from posegraph_ros import replay
-from posegraph_ros.config import Config, ConfigError
+from posegraph_ros.backend.config import Config, ConfigError
+from posegraph_ros.offline import replay
 
 BAGS = REPO_ROOT / "bags"
 ROBUST = REPO_ROOT / "config" / "robust.yaml"

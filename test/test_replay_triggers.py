@@ -19,11 +19,12 @@ import se2_reference as ref
 import yaml
 from rosbags.highlevel import AnyReader
 
-from posegraph_ros import bags, replay, solver
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.replay_outputs import ACCEPTED_TOPIC, PATH_TOPIC
-from posegraph_ros.solver import Solver, SolverOptions
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import solver
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions
+from posegraph_ros.offline import bags, replay
+from posegraph_ros.offline.replay_outputs import ACCEPTED_TOPIC, PATH_TOPIC
 
 T0 = 1_700_000_000_000_000_000
 DT = 100_000_000

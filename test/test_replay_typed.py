@@ -16,9 +16,9 @@ import pytest
 from conftest import REPO_ROOT
 
 import msg_adapters as ma
-from posegraph_ros import bag_convert, bags, replay, trajectory_io
-from posegraph_ros.g2o import read_graph
-from posegraph_ros.replay_outputs import ACCEPTED_TOPIC, REJECTED_TOPIC
+from posegraph_ros.core.g2o import read_graph
+from posegraph_ros.offline import bag_convert, bags, replay, trajectory_io
+from posegraph_ros.offline.replay_outputs import ACCEPTED_TOPIC, REJECTED_TOPIC
 
 GRAPH = REPO_ROOT / "test" / "data" / "m3500_first200.g2o"
 EVERY_MESSAGE = [

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from posegraph_ros import bench_robust, gating, se2
-from posegraph_ros.g2o import compose_chain
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.simulate import simulate_manhattan
-from posegraph_ros.solver import Solver, SolverOptions, robust_weights
+from posegraph_ros.bench import robust as bench_robust
+from posegraph_ros.core import gating, se2
+from posegraph_ros.core.g2o import compose_chain
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions, robust_weights
+from posegraph_ros.offline.simulate import simulate_manhattan
 
 # The robust scale the benchmark recommends for each kernel.
 SCALES = bench_robust.DEFAULT_SCALES

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from posegraph_ros.config import Config
-from posegraph_ros.replay import main as replay_main
+from posegraph_ros.backend.config import Config
+from posegraph_ros.offline.replay import main as replay_main
 
 REPO = Path(__file__).resolve().parent.parent
 BAG = REPO / "bags" / "simulated"

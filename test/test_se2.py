@@ -5,8 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import se2_lie
 
-from posegraph_ros import se2, se2_lie
+from posegraph_ros.core import se2
 
 # Reference values computed on other machines (run again by test/other_cpu.py).
 pytestmark = pytest.mark.reproducibility

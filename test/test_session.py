@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 from test_backend import make, square_odometry, stamp
 
-from posegraph_ros import se2
-from posegraph_ros.session import Session
+from posegraph_ros.core import se2
+from posegraph_ros.driver.session import Session
 
 SEC = 1_000_000_000
 

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from posegraph_ros import se2
-from posegraph_ros.g2o import read_graph
-from posegraph_ros.graph import FactorKind
-from posegraph_ros.simulate import main, read_ground_truth, simulate_manhattan
+from posegraph_ros.core import se2
+from posegraph_ros.core.g2o import read_graph
+from posegraph_ros.core.graph import FactorKind
+from posegraph_ros.offline.simulate import main, read_ground_truth, simulate_manhattan
 
 
 def _arrays(sim):
@@ -149,7 +149,7 @@ def test_cli_rejects_bad_parameters(tmp_path, capsys):
 
 
 def test_cli_bag_output_matches_the_graph(tmp_path):
-    from posegraph_ros.bags import read_messages
+    from posegraph_ros.offline.bags import read_messages
 
     out = tmp_path / "sim.g2o"
     bag = tmp_path / "sim_bag"

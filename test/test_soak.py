@@ -1,6 +1,6 @@
 """Soak: 10 sim minutes at 10x into the live node; nothing lost, it keeps up, memory bounded.
 
-The in-process node runs on ``use_sim_time``; ``posegraph_ros.bench_soak``
+The in-process node runs on ``use_sim_time``; ``posegraph_ros.bench.soak``
 drives it with ``/clock`` at 10x wall time, 100 Hz odometry of laps around a
 rectangle and 1 Hz loop closures to the state one lap back (60,000 odometry
 messages, 573 closures: the first lap has nothing to close against).
@@ -14,8 +14,8 @@ import os
 import pytest
 from rclpy_helpers import next_domain_id
 
-from posegraph_ros import bench_soak
-from posegraph_ros.bench_soak import ODOM_RATE_HZ, SoakResult
+from posegraph_ros.bench import soak as bench_soak
+from posegraph_ros.bench.soak import ODOM_RATE_HZ, SoakResult
 
 SIM_SEC = 600.0
 SPEEDUP = 10.0

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from posegraph_ros import g2o, linear, se2, solver
-from posegraph_ros.graph import FactorKind, PoseGraph
-from posegraph_ros.solver import DisconnectedGraphError, Solver, SolverOptions
+from posegraph_ros.core import g2o, linear, se2, solver
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import DisconnectedGraphError, Solver, SolverOptions
 
 RNG_SEED = 7
 GRAPHS_DIR = Path(__file__).parent / "data" / "graphs"
@@ -263,7 +263,7 @@ def test_no_prior_anchors_pose0_and_warns_once(caplog):
     graph.add_factors(np.arange(4), np.arange(1, 5), z, np.tile(np.eye(3), (4, 1, 1)))
     graph.add_factor(0, 4, se2.between(truth[0], truth[4]), np.eye(3))
     s = Solver()
-    with caplog.at_level(logging.WARNING, logger="posegraph_ros.solver"):
+    with caplog.at_level(logging.WARNING, logger="posegraph_ros.core.solver"):
         first = s.solve(graph)
         s.solve(graph)
     assert first.anchored_pose0
@@ -630,7 +630,7 @@ def test_chord_step_saves_a_factorization_without_changing_the_answer(intel):
 # 2e-5 relative off here; rebuilding it at the result: equal to round-off.
 @pytest.mark.parametrize(("relinearize", "rtol"), [(True, 1e-9), (False, 1e-4)])
 def test_pose_marginal_equals_the_reference_built_from_se2_jacobians(kernel, relinearize, rtol):
-    from posegraph_ros import marginals
+    from posegraph_ros.core import marginals
 
     graph = _mixed_graph()
     # The back end's stopping tolerance.
@@ -648,7 +648,7 @@ def test_pose_marginal_equals_the_reference_built_from_se2_jacobians(kernel, rel
 
 
 def test_pose_marginal_without_convergence_is_taken_at_the_result():
-    from posegraph_ros import marginals
+    from posegraph_ros.core import marginals
 
     graph = _mixed_graph()
     solver_ = Solver(SolverOptions(max_iterations=1))

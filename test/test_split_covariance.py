@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import se2_reference as ref
 
-from posegraph_ros import keyframes as kf
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core.graph import FactorKind
 
 T0 = 1_700_000_000_000_000_000
 DT = 100_000_000

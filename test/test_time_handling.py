@@ -9,11 +9,11 @@ import pytest
 from test_backend import square_odometry, stamp, tick
 from test_bad_input import graph_arrays
 
-from posegraph_ros import keyframes as kf
-from posegraph_ros import se2
 from posegraph_ros.backend import Backend
-from posegraph_ros.config import Config
-from posegraph_ros.graph import FactorKind
+from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend.config import Config
+from posegraph_ros.core import se2
+from posegraph_ros.core.graph import FactorKind
 
 BASE = {"min_translation_m": 0.5, "min_rotation_rad": 0.5, "stamp_tolerance_sec": 0.001}
 

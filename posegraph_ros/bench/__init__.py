@@ -1,0 +1,1 @@
+"""Benchmarks: the solver, the node, online, replay, robust kernels, the soak run."""

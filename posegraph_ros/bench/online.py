@@ -1,0 +1,397 @@
+"""Online benchmark: a graph streamed tick by tick through the back end, against iSAM2.
+
+Each graph is turned into the messages a robot would send (one odometry pose
+per graph pose, every one a keyframe, covariances from the graph's
+information; loop closures by stamp) and fed ``--poses-per-tick`` poses at a
+time into a :class:`~posegraph_ros.backend.Backend`, whose timer solve
+(``optimize(skip_if_settled=True)``) runs after each batch, as the node's
+timer would. GTSAM 4.3.0 ``ISAM2`` (default parameters; QR factorization where
+its default Cholesky reports an indeterminate system) gets the same new poses
+(at the back end's starting values) and factors in one ``update()`` per tick,
+in the same process, interleaved. Printed per graph: total solve time of both
+and the ratio, median and max per tick (all ticks and the last 10 % of the
+stream), chi2 at sampled ticks against the batch optimum of that tick's
+graph, final chi2 and peak RSS (each graph in its own process).
+
+Run: ``posegraph-bench-online`` or ``python -m posegraph_ros.bench_online``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from posegraph_ros.backend import Backend, keyframes
+from posegraph_ros.backend.config import Config
+from posegraph_ros.bench.solver import find_graphs_dir, load_average
+from posegraph_ros.core import g2o, se2
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.solver import Solver, SolverOptions, chi2
+
+try:  # optional: the opponent
+    import gtsam
+except ImportError:  # pragma: no cover - depends on the environment
+    gtsam = None
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+DATASETS = ("m3500", "intel", "mit", "csail")
+SIMULATED = {"sim10k": 10_000, "sim100k": 100_000}
+GTSAM_PRIOR_INFORMATION = 1e6
+RATE_HZ = 10.0  # keyframe stamps 0.1 s apart
+START_NS = 1_700_000_000_000_000_000
+
+
+@dataclass
+class Stream:
+    """A graph as messages: odometry per pose, closures by the newer pose."""
+
+    name: str
+    stamps_ns: IntArray
+    odom_xyt: FloatArray  # (N, 3) integrated odometry
+    step_cov: FloatArray  # (N, 3, 3) covariance of the step into pose k (k >= 1)
+    loop_i: IntArray
+    loop_j: IntArray
+    loop_z: FloatArray
+    loop_cov: FloatArray
+
+
+def stream_from_graph(name: str, graph: PoseGraph) -> Stream:
+    """Messages of a graph whose odometry factors link every pose to the next.
+
+    Raises:
+        ValueError: some pose has no odometry factor from its predecessor.
+    """
+    n = graph.num_poses
+    odom = (graph.factor_kind == FactorKind.ODOMETRY) & (graph.factor_j == graph.factor_i + 1)
+    steps = np.full(n, -1, dtype=np.int64)
+    steps[graph.factor_j[odom]] = np.flatnonzero(odom)
+    if (steps[1:] < 0).any():
+        raise ValueError(
+            f"{name}: pose {int(np.flatnonzero(steps[1:] < 0)[0]) + 1} has no odometry"
+        )
+    z = graph.factor_z_xyt
+    info = graph.factor_info
+    odom_xyt = np.zeros((n, 3))
+    step_cov = np.zeros((n, 3, 3))
+    for k in range(1, n):
+        f = steps[k]
+        odom_xyt[k] = se2.compose(odom_xyt[k - 1][None], z[f][None])[0]
+        step_cov[k] = keyframes.covariance_from_information(info[f], z[f, 2])
+    loops = np.flatnonzero(~odom & (graph.factor_kind != FactorKind.PRIOR))
+    older = np.minimum(graph.factor_i[loops], graph.factor_j[loops])
+    newer = np.maximum(graph.factor_i[loops], graph.factor_j[loops])
+    flip = graph.factor_i[loops] > graph.factor_j[loops]
+    lz = z[loops].copy()
+    lz[flip] = se2.inverse(lz[flip])
+    linfo = info[loops]
+    lcov = np.stack(
+        [keyframes.covariance_from_information(linfo[k], lz[k, 2]) for k in range(loops.shape[0])]
+    ).reshape(-1, 3, 3)
+    order = np.argsort(newer, kind="stable")
+    return Stream(
+        name=name,
+        stamps_ns=START_NS + np.arange(n, dtype=np.int64) * round(1e9 / RATE_HZ),
+        odom_xyt=odom_xyt,
+        step_cov=step_cov,
+        loop_i=older[order],
+        loop_j=newer[order],
+        loop_z=lz[order],
+        loop_cov=lcov[order],
+    )
+
+
+def load_stream(name: str) -> Stream:
+    """A shared dataset by name or a simulated Manhattan stream (``sim10k``, ``sim100k``)."""
+    if name in SIMULATED:
+        from posegraph_ros.offline.simulate import simulate_manhattan
+
+        return stream_from_graph(name, simulate_manhattan(SIMULATED[name], seed=0).to_graph())
+    return stream_from_graph(name, g2o.read_graph(find_graphs_dir() / f"{name}.g2o").graph)
+
+
+def feed(backend: Backend, stream: Stream, lo: int, hi: int) -> None:
+    """Poses ``[lo, hi)`` and the closures ending there into the back end."""
+    for k in range(lo, hi):
+        cov = stream.step_cov[k] if k else None
+        backend.add_odometry(int(stream.stamps_ns[k]), stream.odom_xyt[k], cov)
+    first, last = np.searchsorted(stream.loop_j, [lo, hi])
+    for c in range(int(first), int(last)):
+        backend.add_loop_closure(
+            int(stream.stamps_ns[stream.loop_i[c]]),
+            int(stream.stamps_ns[stream.loop_j[c]]),
+            stream.loop_z[c],
+            stream.loop_cov[c],
+        )
+
+
+class Isam2Feed:
+    """GTSAM ISAM2 fed the back end's new poses and factors, one update per tick."""
+
+    def __init__(self, factorization: str) -> None:
+        params = gtsam.ISAM2Params()
+        if factorization == "QR":
+            params.setFactorization("QR")
+        self.factorization = factorization
+        self.isam = gtsam.ISAM2(params)
+        self.n_poses = 0
+        self.n_factors = 0
+
+    def update(self, graph: PoseGraph) -> float:
+        """Add what is new in ``graph`` and run one update; returns its wall time (s)."""
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for k in range(self.n_poses, graph.num_poses):
+            values.insert(k, gtsam.Pose2(*graph.poses_xyt[k]))
+        if self.n_poses == 0 and graph.num_poses:
+            noise = gtsam.noiseModel.Gaussian.Information(np.eye(3) * GTSAM_PRIOR_INFORMATION)
+            factors.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*graph.poses_xyt[0]), noise))
+        for f in range(self.n_factors, graph.num_factors):
+            i, j = int(graph.factor_i[f]), int(graph.factor_j[f])
+            noise = gtsam.noiseModel.Gaussian.Information(graph.factor_info[f])
+            factors.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*graph.factor_z_xyt[f]), noise))
+        self.n_poses, self.n_factors = graph.num_poses, graph.num_factors
+        start = time.perf_counter()
+        self.isam.update(factors, values)
+        return time.perf_counter() - start
+
+    def estimate(self, n: int) -> FloatArray:
+        """``(n, 3)`` current iSAM2 estimate."""
+        est = self.isam.calculateEstimate()
+        return np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(k) for k in range(n))])
+
+
+def _stats_ms(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"median_ms": float("nan"), "max_ms": float("nan")}
+    return {"median_ms": 1e3 * statistics.median(values), "max_ms": 1e3 * max(values)}
+
+
+def run_graph(
+    name: str, per_tick: int, samples: int, factorization: str | None, mode: str = "incremental"
+) -> dict[str, Any]:
+    """Stream one graph through the back end (and iSAM2); the summary as a dict."""
+    stream = load_stream(name)
+    n = stream.stamps_ns.shape[0]
+    config = Config.from_dict(
+        {
+            "min_translation_m": 0.0,
+            "min_rotation_rad": 0.0,
+            "optimize_on_loop_closure": False,
+            "covariance_mode": "message",
+            "solver_mode": mode,
+        }
+    )
+    backend = Backend(config)
+    isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None else None
+    reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
+    ticks = list(range(0, n, per_tick))
+    sample_at = set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
+    ours_t: list[float] = []
+    theirs_t: list[float] = []
+    gaps_ours: list[float] = []
+    gaps_isam: list[float] = []
+    for t_index, lo in enumerate(ticks):
+        hi = min(n, lo + per_tick)
+        feed(backend, stream, lo, hi)
+        start = time.perf_counter()
+        backend.optimize(skip_if_settled=True)
+        ours_t.append(time.perf_counter() - start)
+        if isam is not None or t_index in sample_at:
+            graph = backend.graph_snapshot()  # untimed
+        if isam is not None:
+            theirs_t.append(isam.update(graph))
+        if t_index in sample_at and graph.num_factors:
+            optimum = reference.solve(graph, graph.poses_xyt.copy()).final_chi2
+            ours_chi2 = chi2(graph)
+            floor = max(optimum, 1e-3)  # the first ticks' chi2 is near 0
+            gaps_ours.append((ours_chi2 - optimum) / floor)
+            if isam is not None:
+                isam_chi2 = chi2(graph, isam.estimate(graph.num_poses))
+                gaps_isam.append((isam_chi2 - optimum) / floor)
+    final = backend.graph_snapshot()
+    backend.optimize()  # the exact final solve
+    exact = backend.graph_snapshot()
+    tail = max(1, len(ours_t) // 10)
+    solver = backend._get_solver()
+    out: dict[str, Any] = {
+        "graph": name if mode == "incremental" else f"{name} ({mode})",
+        "poses": n,
+        "factors": final.num_factors,
+        "ticks": len(ours_t),
+        "ours_total_s": sum(ours_t),
+        "ours_ticks": _stats_ms(ours_t),
+        "ours_last10": _stats_ms(ours_t[-tail:]),
+        "ours_final_chi2": chi2(final),
+        "exact_final_chi2": chi2(exact),
+        "ours_worst_gap": max(gaps_ours) if gaps_ours else float("nan"),
+        "ours_gaps": gaps_ours,
+        "rebuilds": getattr(solver, "rebuilds", None),
+        "fallbacks": getattr(solver, "fallbacks", None),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+    if isam is not None:
+        out.update(
+            {
+                "isam_factorization": isam.factorization,
+                "isam_total_s": sum(theirs_t),
+                "isam_ticks": _stats_ms(theirs_t),
+                "isam_last10": _stats_ms(theirs_t[-tail:]),
+                "isam_final_chi2": chi2(final, isam.estimate(final.num_poses)),
+                "isam_worst_gap": max(gaps_isam) if gaps_isam else float("nan"),
+                "ratio": sum(ours_t) / max(sum(theirs_t), 1e-12),
+            }
+        )
+    return out
+
+
+def _child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
+    """One graph; with GTSAM's Cholesky first, QR when that reports an indeterminate system."""
+    try:
+        return run_graph(name, per_tick, samples, None, mode)
+    except RuntimeError as err:
+        text = str(err)
+        if gtsam is None or ("ndeterminant" not in text and "ndeterminate" not in text):
+            raise
+        record = run_graph(name, per_tick, samples, "QR", mode)
+        record["isam_cholesky_error"] = str(err).splitlines()[0][:120]
+        return record
+
+
+def _run_in_child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
+    """:func:`_child` in a fresh interpreter, so that its peak RSS is its own."""
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "posegraph_ros.bench.online",
+            "--child",
+            name,
+            "--poses-per-tick",
+            str(per_tick),
+            "--samples",
+            str(samples),
+            "--solver-mode",
+            mode,
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
+    if proc.returncode != 0:
+        return {"graph": name, "error": proc.stderr.strip()[-800:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _ticks_cell(all_ticks: dict[str, float], last: dict[str, float]) -> str:
+    return (
+        f"{all_ticks['median_ms']:.1f} / {all_ticks['max_ms']:.0f} ms "
+        f"({last['median_ms']:.1f} / {last['max_ms']:.0f})"
+    )
+
+
+def format_row(r: dict[str, Any]) -> str:
+    """One table row (``–`` in the iSAM2 cells when GTSAM did not run)."""
+    if "error" in r:
+        return f"| {r['graph']} | failed: {r['error'][-200:]} |" + " |" * 9
+    isam = "isam_total_s" in r
+    note = f" ({r['isam_factorization']})" if isam and r["isam_factorization"] != "CHOLESKY" else ""
+    cells = [
+        r["graph"],
+        f"{r['poses']} / {r['factors']}",
+        f"{r['ours_total_s']:.2f} s",
+        f"{r['isam_total_s']:.2f} s{note}" if isam else "–",
+        f"{r['ratio']:.2f}×" if isam else "–",
+        _ticks_cell(r["ours_ticks"], r["ours_last10"]),
+        _ticks_cell(r["isam_ticks"], r["isam_last10"]) if isam else "–",
+        f"{100 * r['ours_worst_gap']:.3f} % / "
+        + (f"{100 * r['isam_worst_gap']:.3f} %" if isam else "–"),
+        f"{r['ours_final_chi2']:.3f} ({r['exact_final_chi2']:.3f}) / "
+        + (f"{r['isam_final_chi2']:.3f}" if isam else "–"),
+        "–" if r["rebuilds"] is None else f"{r['rebuilds']} / {r['fallbacks']}",
+        f"{r['peak_rss_mb']:.0f} MB",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def format_rows(records: list[dict[str, Any]]) -> str:
+    """The table of the README: one row per graph."""
+    head = (
+        "| graph | poses / factors | ours total | iSAM2 total | ratio | ours median / max "
+        "tick (last 10 %) | iSAM2 median / max tick (last 10 %) | worst sampled chi2 gap "
+        "ours / iSAM2 | final chi2 ours (exact) / iSAM2 | rebuilds / fallbacks | peak RSS |"
+    )
+    return "\n".join([head, "|" + "---|" * 11, *(format_row(r) for r in records)])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    parser = argparse.ArgumentParser(
+        prog="posegraph-bench-online",
+        description="Stream graphs tick by tick through the back end and GTSAM's iSAM2.",
+    )
+    parser.add_argument(
+        "--graphs",
+        default=",".join([*DATASETS, *SIMULATED]),
+        help="comma-separated: m3500, intel, mit, csail, sim10k, sim100k (default: all)",
+    )
+    parser.add_argument("--poses-per-tick", type=int, default=10, help="poses per timer tick")
+    parser.add_argument(
+        "--samples", type=int, default=20, help="ticks whose chi2 is compared with the optimum"
+    )
+    parser.add_argument(
+        "--solver-mode",
+        choices=("incremental", "batch"),
+        default="incremental",
+        help="the back end's solver_mode (batch: today's whole-graph solve per tick)",
+    )
+    parser.add_argument("--json", type=Path, help="also write the records here")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the graphs, each in its own process; print the records and the table."""
+    args = build_parser().parse_args(argv)
+    if args.poses_per_tick < 1:
+        print("--poses-per-tick must be >= 1", file=sys.stderr)
+        return 2
+    if args.child:
+        print(json.dumps(_child(args.child, args.poses_per_tick, args.samples, args.solver_mode)))
+        return 0
+    names = [g.strip() for g in args.graphs.split(",") if g.strip()]
+    unknown = [g for g in names if g not in DATASETS and g not in SIMULATED]
+    if unknown:
+        print(f"unknown graphs {unknown}; choose from {[*DATASETS, *SIMULATED]}", file=sys.stderr)
+        return 2
+    print(f"load before: {load_average()}")
+    if gtsam is None:
+        print("gtsam is not installed: iSAM2 columns skipped (pip install gtsam==4.3.0)")
+    records = []
+    for name in names:
+        record = _run_in_child(name, args.poses_per_tick, args.samples, args.solver_mode)
+        records.append(record)
+        print(json.dumps({k: v for k, v in record.items() if k != "ours_gaps"}), flush=True)
+    print(format_rows(records))
+    print(f"load after: {load_average()}")
+    if args.json:
+        args.json.write_text(json.dumps(records, indent=1))
+    return 0 if all("error" not in r for r in records) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""PoseGraph: growable structure-of-arrays storage of poses, stamps and factors.
+
+Poses and factors live in preallocated numpy arrays that double in capacity
+when full, so appends are amortized O(1) and the solver reads contiguous
+views. No Python object exists per pose or per factor.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from posegraph_ros.core import se2
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+_INITIAL_CAPACITY = 64
+
+
+class FactorKind(IntEnum):
+    """What a factor measures; stored per factor as int8."""
+
+    ODOMETRY = 0
+    LOOP = 1
+    PRIOR = 2
+
+
+def _grow(arr: np.ndarray, needed: int) -> np.ndarray:
+    """Return ``arr`` with capacity at least ``needed`` rows (doubling)."""
+    if needed <= arr.shape[0]:
+        return arr
+    capacity = max(needed, 2 * arr.shape[0], _INITIAL_CAPACITY)
+    out = np.zeros((capacity, *arr.shape[1:]), dtype=arr.dtype)
+    out[: arr.shape[0]] = arr
+    return out
+
+
+class PoseGraph:
+    """Poses ``[x, y, theta]`` with int64 stamps, and relative or unary factors.
+
+    A factor row is ``(i, j, z_xyt, info, kind)``: for a relative factor, ``z``
+    is the pose of j in the frame of i and ``info`` the 3x3 information of the
+    g2o residual ``t2v(Z^-1 Xi^-1 Xj)``; for a prior (``kind == PRIOR``) ``j ==
+    i`` and ``z`` is the absolute pose. ``structure_version`` changes whenever
+    poses or factors are added or removed, so the solver knows when its cached
+    sparsity pattern is stale; value changes do not touch it.
+    """
+
+    def __init__(self) -> None:
+        self._n_poses = 0
+        self._n_factors = 0
+        self._poses = np.zeros((0, 3))
+        self._stamps = np.zeros(0, dtype=np.int64)
+        self._fixed = np.zeros(0, dtype=bool)
+        self._fi = np.zeros(0, dtype=np.int64)
+        self._fj = np.zeros(0, dtype=np.int64)
+        self._z = np.zeros((0, 3))
+        self._info = np.zeros((0, 3, 3))
+        self._kind = np.zeros(0, dtype=np.int8)
+        self.structure_version = 0
+
+    # ----------------------------------------------------------------- sizes
+    @property
+    def num_poses(self) -> int:
+        """Number of poses."""
+        return self._n_poses
+
+    @property
+    def num_factors(self) -> int:
+        """Number of factors (relative and priors)."""
+        return self._n_factors
+
+    def __len__(self) -> int:
+        return self._n_poses
+
+    # ----------------------------------------------------------------- views
+    @property
+    def poses_xyt(self) -> FloatArray:
+        """``(N, 3)`` view of the current pose estimates."""
+        return self._poses[: self._n_poses]
+
+    @property
+    def stamps_ns(self) -> IntArray:
+        """``(N,)`` int64 view of pose stamps in nanoseconds (0 when unknown)."""
+        return self._stamps[: self._n_poses]
+
+    @property
+    def fixed(self) -> NDArray[np.bool_]:
+        """``(N,)`` view: True for poses the solver holds constant."""
+        return self._fixed[: self._n_poses]
+
+    @property
+    def factor_i(self) -> IntArray:
+        """``(M,)`` index of the older pose of each factor."""
+        return self._fi[: self._n_factors]
+
+    @property
+    def factor_j(self) -> IntArray:
+        """``(M,)`` index of the newer pose (equals ``factor_i`` for priors)."""
+        return self._fj[: self._n_factors]
+
+    @property
+    def factor_z_xyt(self) -> FloatArray:
+        """``(M, 3)`` measurements."""
+        return self._z[: self._n_factors]
+
+    @property
+    def factor_info(self) -> FloatArray:
+        """``(M, 3, 3)`` information matrices."""
+        return self._info[: self._n_factors]
+
+    @property
+    def factor_kind(self) -> NDArray[np.int8]:
+        """``(M,)`` FactorKind codes."""
+        return self._kind[: self._n_factors]
+
+    # --------------------------------------------------------------- appends
+    def add_poses(self, poses_xyt: ArrayLike, stamps_ns: ArrayLike | None = None) -> IntArray:
+        """Append poses.
+
+        Args:
+            poses_xyt: ``(K, 3)`` initial estimates.
+            stamps_ns: ``(K,)`` int64 stamps in ns; zeros when omitted.
+
+        Returns:
+            ``(K,)`` indices of the new poses.
+        """
+        poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
+        k = poses.shape[0]
+        stamps = np.zeros(k, np.int64) if stamps_ns is None else np.asarray(stamps_ns, np.int64)
+        stamps = stamps.reshape(k)
+        start, end = self._n_poses, self._n_poses + k
+        self._poses = _grow(self._poses, end)
+        self._stamps = _grow(self._stamps, end)
+        self._fixed = _grow(self._fixed, end)
+        self._poses[start:end] = poses
+        self._poses[start:end, 2] = se2.wrap_angle(poses[:, 2])
+        self._stamps[start:end] = stamps
+        self._fixed[start:end] = False
+        self._n_poses = end
+        self.structure_version += 1
+        return np.arange(start, end, dtype=np.int64)
+
+    def add_pose(self, pose_xyt: ArrayLike, stamp_ns: int = 0) -> int:
+        """Append one pose and return its index."""
+        return int(self.add_poses(np.reshape(pose_xyt, (1, 3)), [stamp_ns])[0])
+
+    def add_factors(
+        self,
+        i: ArrayLike,
+        j: ArrayLike,
+        z_xyt: ArrayLike,
+        info: ArrayLike,
+        kind: int | ArrayLike = FactorKind.LOOP,
+    ) -> IntArray:
+        """Append factors.
+
+        Args:
+            i: ``(K,)`` older pose indices.
+            j: ``(K,)`` newer pose indices (``j == i`` for priors).
+            z_xyt: ``(K, 3)`` measurements.
+            info: ``(K, 3, 3)`` information matrices (symmetric positive definite).
+            kind: one FactorKind for all, or ``(K,)`` codes.
+
+        Returns:
+            ``(K,)`` indices of the new factors.
+
+        Raises:
+            IndexError: a pose index is out of range.
+        """
+        i_arr = np.asarray(i, dtype=np.int64).reshape(-1)
+        j_arr = np.asarray(j, dtype=np.int64).reshape(-1)
+        k = i_arr.shape[0]
+        z = np.asarray(z_xyt, dtype=np.float64).reshape(k, 3)
+        info_arr = np.asarray(info, dtype=np.float64).reshape(k, 3, 3)
+        kinds = np.broadcast_to(np.asarray(kind, dtype=np.int8), (k,))
+        if k and (
+            min(i_arr.min(), j_arr.min()) < 0 or max(i_arr.max(), j_arr.max()) >= self._n_poses
+        ):
+            raise IndexError(f"factor pose index out of range [0, {self._n_poses})")
+        start, end = self._n_factors, self._n_factors + k
+        for name in ("_fi", "_fj", "_z", "_info", "_kind"):
+            setattr(self, name, _grow(getattr(self, name), end))
+        self._fi[start:end] = i_arr
+        self._fj[start:end] = j_arr
+        self._z[start:end] = z
+        self._info[start:end] = info_arr
+        self._kind[start:end] = kinds
+        self._n_factors = end
+        self.structure_version += 1
+        return np.arange(start, end, dtype=np.int64)
+
+    def add_factor(
+        self, i: int, j: int, z_xyt: ArrayLike, info: ArrayLike, kind: int = FactorKind.LOOP
+    ) -> int:
+        """Append one relative factor and return its index."""
+        return int(
+            self.add_factors(
+                [i], [j], np.reshape(z_xyt, (1, 3)), np.reshape(info, (1, 3, 3)), kind
+            )[0]
+        )
+
+    def add_prior(self, i: int, z_xyt: ArrayLike, info: ArrayLike) -> int:
+        """Append a unary prior on pose ``i`` and return its factor index."""
+        return self.add_factor(i, i, z_xyt, info, FactorKind.PRIOR)
+
+    # ------------------------------------------------------------- mutations
+    def set_poses(self, poses_xyt: ArrayLike) -> None:
+        """Overwrite all pose estimates (shape ``(N, 3)``); structure unchanged."""
+        poses = np.asarray(poses_xyt, dtype=np.float64).reshape(self._n_poses, 3)
+        self._poses[: self._n_poses] = poses
+
+    def set_fixed(self, indices: ArrayLike, fixed: bool = True) -> None:
+        """Mark poses as held constant by the solver (or release them)."""
+        self._fixed[np.asarray(indices, dtype=np.int64)] = fixed
+        self.structure_version += 1
+
+    def remove_factors(self, keep_mask: ArrayLike) -> None:
+        """Keep only the factors where ``keep_mask`` (``(M,)`` bool) is True."""
+        keep = np.asarray(keep_mask, dtype=bool).reshape(self._n_factors)
+        for name in ("_fi", "_fj", "_z", "_info", "_kind"):
+            arr = getattr(self, name)
+            kept = arr[: self._n_factors][keep]
+            arr[: kept.shape[0]] = kept
+        self._n_factors = int(keep.sum())
+        self.structure_version += 1
+
+    def remove_poses(self, keep_mask: ArrayLike) -> tuple[IntArray, NDArray[np.bool_]]:
+        """Keep the poses where ``keep_mask`` (``(N,)`` bool) is True, and the factors between them.
+
+        Factors touching a removed pose are removed; kept poses and factors
+        keep their order and are renumbered.
+
+        Returns:
+            ``(new_index (N,), factor_kept (M,))``: the new index of every old
+            pose (-1 when removed) and which old factors were kept.
+        """
+        keep = np.asarray(keep_mask, dtype=bool).reshape(self._n_poses)
+        new_index = np.where(keep, np.cumsum(keep) - 1, -1).astype(np.int64)
+        factor_kept = keep[self.factor_i] & keep[self.factor_j]
+        self.remove_factors(factor_kept)
+        m = self._n_factors
+        self._fi[:m] = new_index[self._fi[:m]]
+        self._fj[:m] = new_index[self._fj[:m]]
+        for name in ("_poses", "_stamps", "_fixed"):
+            arr = getattr(self, name)
+            kept = arr[: self._n_poses][keep]
+            arr[: kept.shape[0]] = kept
+        self._n_poses = int(keep.sum())
+        self.structure_version += 1
+        return new_index, factor_kept
+
+    # ---------------------------------------------------------------- copies
+    def copy(self) -> PoseGraph:
+        """Deep copy trimmed to size (a snapshot the solver can work on)."""
+        out = PoseGraph()
+        out.add_poses(self.poses_xyt.copy(), self.stamps_ns.copy())
+        out._fixed[: self._n_poses] = self.fixed
+        out.add_factors(
+            self.factor_i, self.factor_j, self.factor_z_xyt, self.factor_info, self.factor_kind
+        )
+        out.structure_version = self.structure_version
+        return out
+
+    def relative_mask(self) -> NDArray[np.bool_]:
+        """``(M,)`` True for relative (non-prior) factors."""
+        return self.factor_kind != FactorKind.PRIOR

@@ -1,0 +1,97 @@
+"""Per-factor 3x3 blocks for a subset of factors, for the incremental solver.
+
+The batch solver computes ``J^T Omega J`` and ``J^T Omega e`` of every factor
+as rows of flat arrays (:mod:`posegraph_ros.core.solver`). The incremental solver
+needs them only for the few factors it relinearizes in a tick, as dense
+``(K, 3, 3)`` blocks to scatter into its small reduced system; this module
+runs the solver's vectorized kernels on such a subset and reshapes them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from posegraph_ros.core import solver as batch
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+# Value row k of the solver's block kernel holds pattern row _VALUE_ROW_ORDER[k]:
+# pattern rows 0-5 Hii lower, 6-11 Hjj lower, 12-20 Hij row-major.
+_PATTERN_ROW_OF_VALUE = np.asarray(batch._VALUE_ROW_ORDER)
+_LOWER = batch._LOWER_3X3
+_FULL = batch._FULL_3X3
+
+
+@dataclass
+class SubsetLinearization:
+    """Blocks of ``K`` factors at one set of poses.
+
+    Attributes:
+        hii: ``(K, 3, 3)`` ``Ji^T W Ji`` (W: information times robust weight).
+        hjj: ``(K, 3, 3)`` ``Jj^T W Jj``.
+        hij: ``(K, 3, 3)`` ``Ji^T W Jj``.
+        gi: ``(K, 3)`` ``Ji^T W e``.
+        gj: ``(K, 3)`` ``Jj^T W e``.
+        weights: ``(K,)`` robust weights (1 without a kernel or for non-loop factors).
+    """
+
+    hii: FloatArray
+    hjj: FloatArray
+    hij: FloatArray
+    gi: FloatArray
+    gj: FloatArray
+    weights: FloatArray
+
+
+def subset_measurements(meas: batch._Measurements, idx: IntArray) -> batch._Measurements:
+    """The measurement columns of factors ``idx`` (``(K,)`` indices)."""
+    return batch._Measurements(
+        meas.z2[idx], meas.zr0[idx], meas.zr1[idx], meas.neg_zr0[idx], meas.omega6[:, idx]
+    )
+
+
+def linearize_subset(
+    fi_ext: IntArray,
+    fj: IntArray,
+    loop_mask: BoolArray,
+    meas: batch._Measurements,
+    poses_ext: FloatArray,
+    options: batch.SolverOptions,
+) -> SubsetLinearization:
+    """Blocks and gradients of ``K`` factors at ``poses_ext``.
+
+    Args:
+        fi_ext: ``(K,)`` first pose of each factor, the world row ``N`` for priors.
+        fj: ``(K,)`` second pose.
+        loop_mask: ``(K,)`` True for loop factors (the robust kernel applies).
+        meas: their measurements (:func:`subset_measurements`).
+        poses_ext: ``(N + 1, 3)`` poses, world origin last.
+        options: kernel settings.
+
+    Returns:
+        The blocks.
+    """
+    k = fi_ext.shape[0]
+    st = SimpleNamespace(fi=fi_ext, fj=fj, loop_mask=loop_mask)
+    lin = batch._evaluate(st, meas, poses_ext, options)  # type: ignore[arg-type]
+    lin.ensure_blocks()
+    assert lin.h_values is not None and lin.g_values is not None
+    rows = np.empty((batch._N_BLOCK_VALUES, k))
+    rows[_PATTERN_ROW_OF_VALUE] = lin.h_values
+    hii = np.empty((k, 3, 3))
+    hjj = np.empty((k, 3, 3))
+    for n, (r, c) in enumerate(_LOWER):
+        hii[:, r, c] = hii[:, c, r] = rows[n]
+        hjj[:, r, c] = hjj[:, c, r] = rows[6 + n]
+    hij = np.empty((k, 3, 3))
+    for n, (a, c) in enumerate(_FULL):
+        hij[:, a, c] = rows[12 + n]
+    g = lin.g_values
+    weights = np.ones(k) if lin.weights is None else lin.weights
+    return SubsetLinearization(hii, hjj, hij, g[0:3].T.copy(), g[3:6].T.copy(), weights)

@@ -1,0 +1,1 @@
+"""The one driver of a Backend (whole messages in, no rclpy): session and intake."""

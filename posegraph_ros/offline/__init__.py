@@ -1,0 +1,1 @@
+"""Replay, reports, plots, metrics, bags and the command-line tools without DDS."""
