@@ -1,4 +1,4 @@
-"""posegraph_ros.backend.gnss: WGS-84 geodetic -> ENU against independent formulations, fix checks."""
+"""backend.gnss: WGS-84 geodetic -> ENU against independent formulations, fix checks."""
 
 from __future__ import annotations
 

@@ -415,7 +415,6 @@ def record_live(out: Path, options: LiveOptions = LiveOptions()) -> dict[str, An
     import time
 
     from posegraph_ros.offline.simulate import simulate_manhattan
-    from posegraph_ros.ros.record import DEFAULT_TOPICS
 
     opts = options
     env = _live_env(opts.domain_id)
@@ -431,7 +430,10 @@ def record_live(out: Path, options: LiveOptions = LiveOptions()) -> dict[str, An
         node_cmd += [str(REPO_ROOT / "config" / "posegraph.yaml")]
         for param in opts.node_params:
             node_cmd += ["-p", param]
-        record_cmd = [py, "-m", "posegraph_ros.ros.record", str(out), "--topics", *DEFAULT_TOPICS]
+        # the recorder's default topics (ros.record.DEFAULT_TOPICS), named here without importing
+        # the ros wing from offline
+        topics = tuple(bags.NODE_TOPIC_TYPES)
+        record_cmd = [py, "-m", "posegraph_ros.ros.record", str(out), "--topics", *topics]
         record_cmd += ["/clock", "--ros-args", "-p", "use_sim_time:=true"]
         play_cmd = [py, "-m", "posegraph_ros.ros.play", str(sim_bag), "--clock"]
         play_cmd += ["--rate", str(opts.play_rate), "--wait-subscribers", "60", "--wait-for"]
@@ -903,8 +905,8 @@ def main(argv: list[str] | None = None) -> int:
                 write_readme(
                     args.out,
                     "live_sim: simulator -> posegraph_node -> posegraph-record, live over DDS",
-                    "`posegraph_ros.offline.simulate` published by `posegraph-play --clock`, the node "
-                    "running, `posegraph-record` capturing (three processes)",
+                    "`posegraph_ros.offline.simulate` published by `posegraph-play --clock`, "
+                    "the node running, `posegraph-record` capturing (three processes)",
                     _command_text(["live", str(args.out), "--readme"]),
                     _live_body(options, result["simulation"]),
                 )
