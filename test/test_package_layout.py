@@ -51,8 +51,25 @@ MODULE_KEYS = {
 }
 # Imported only by `posegraph-bench` behind the optional [bench] extra (pip), not a ROS dependency.
 OPTIONAL_MODULES = {"gtsam"}
-# Modules allowed to import rclpy: the node and the tools that talk DDS.
-DDS_MODULES = {"node", "record", "play", "bench_node", "bench_soak"}
+# The wings of the package, lowest first: a module imports only from its own wing and the ones
+# before it (bench -> ros -> offline -> driver -> backend -> core).
+WINGS = ("core", "backend", "driver", "offline", "ros", "bench")
+# Wings that may import rclpy (the node and the tools that talk DDS) and msg_adapters.
+DDS_WINGS = {"ros", "bench"}
+ADAPTER_WINGS = {"driver", "offline", "ros", "bench"}
+# Old flat module paths kept as `python -m posegraph_ros.<name>` entry points (README, Makefile).
+# Known breaks of the wing rule, to go (the test fails when one is mended, so it is struck here):
+# backend/gnss.py takes msg_adapters.navsatfix's GnssFix and covariance-type codes (issue 10
+# step 2: the back end takes plain values; the value type moves out of msg_adapters).
+KNOWN_OFFENCES = {"posegraph_ros.backend.gnss": ["msg_adapters"]}
+ENTRY_SHIMS = {
+    "bag_convert",
+    "bench_node",
+    "bench_online",
+    "bench_replay",
+    "bench_robust",
+    "bench_soak",
+}
 
 
 def _colcon() -> Path:
@@ -160,7 +177,7 @@ def test_every_dependency_key_resolves_with_rosdep(package_xml):
 
 def test_every_imported_module_is_declared():
     files = [
-        *REPO.glob("posegraph_ros/*.py"),
+        *REPO.glob("posegraph_ros/**/*.py"),
         *REPO.glob("msg_adapters/*.py"),
         *REPO.glob("launch/*.py"),
     ]
@@ -203,14 +220,167 @@ def test_no_reference_to_a_missing_design_document():
     assert not citing
 
 
-def test_core_and_adapters_import_no_rclpy():
-    files = list((REPO / "posegraph_ros").glob("*.py")) + list((REPO / "msg_adapters").glob("*.py"))
-    offenders = [
-        f.name
-        for f in files
-        if f.stem not in DDS_MODULES and not f.stem.startswith("node_") and "rclpy" in _imports(f)
+def test_only_the_ros_and_bench_wings_import_rclpy():
+    files = [
+        *(f for f in (REPO / "posegraph_ros").rglob("*.py") if _wing(f) not in DDS_WINGS),
+        *(REPO / "msg_adapters").glob("*.py"),
     ]
-    assert offenders == [], f"rclpy imported outside the node and DDS tools: {offenders}"
+    offenders = [str(f.relative_to(REPO)) for f in files if "rclpy" in _imports(f)]
+    assert offenders == [], f"rclpy imported outside ros/ and bench/: {offenders}"
+
+
+def _wing(path: Path) -> str | None:
+    """The wing a package file is in (None: the package's top level)."""
+    parts = path.relative_to(REPO / "posegraph_ros").parts
+    return parts[0] if len(parts) > 1 else None
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(REPO).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def _wing_files() -> list[Path]:
+    return sorted((REPO / "posegraph_ros").rglob("*.py"))
+
+
+def test_every_module_is_in_a_wing():
+    """At the top level only ``__init__`` and the 4-line ``python -m`` entry points."""
+    top = {f.stem for f in (REPO / "posegraph_ros").glob("*.py")} - {"__init__"}
+    assert top == ENTRY_SHIMS, f"modules outside the wings: {sorted(top - ENTRY_SHIMS)}"
+    folders = {p.name for p in (REPO / "posegraph_ros").iterdir() if p.is_dir()} - {"__pycache__"}
+    assert folders == set(WINGS), f"folders that are not wings: {sorted(folders - set(WINGS))}"
+    for name in ENTRY_SHIMS:
+        path = REPO / "posegraph_ros" / f"{name}.py"
+        targets = _package_imports(path)
+        assert len(targets) <= 2 and len(path.read_text().splitlines()) <= 6, path
+        (target,) = {t.rsplit(".", 1)[0] if t.endswith(".main") else t for t in targets}
+        assert target.split(".")[1] in WINGS and (REPO / _module_path(target)).is_file(), target
+
+
+def _wing_offences(files: list[Path]) -> dict[str, list[str]]:
+    """Per module, the imports that break the rules of its wing (see WINGS)."""
+    offences: dict[str, list[str]] = {}
+    for f in files:
+        wing = _wing(f)
+        if wing is None:
+            continue
+        rank = WINGS.index(wing)
+        bad = [
+            name
+            for name in sorted(_package_imports(f))
+            if ((target := name.split(".")[1]) in WINGS and WINGS.index(target) > rank)
+            or (target not in WINGS and target != "__version__")
+        ]
+        tops = _imports(f)
+        if wing not in ADAPTER_WINGS and "msg_adapters" in tops:
+            bad.append("msg_adapters")
+        if wing in ("core", "backend"):
+            bad += sorted(t for t in tops if t.endswith("_msgs") or t == "rclpy")
+        if bad:
+            offences[_module_name(f)] = bad
+    return offences
+
+
+def test_wings_import_downward_only():
+    """bench -> ros -> offline -> driver -> backend -> core, by every import (in functions too).
+
+    core and backend import no rclpy, no ``*_msgs`` package and no ``msg_adapters``; only
+    driver, offline, ros and bench use ``msg_adapters``; nothing imports the old flat paths.
+    """
+    files = _wing_files()
+    assert {_wing(f) for f in files} >= set(WINGS)
+    assert _wing_offences(files) == KNOWN_OFFENCES
+
+
+def test_the_wing_rule_catches_an_upward_import(tmp_path, monkeypatch):
+    """The check itself: a core module importing the back end, rclpy or msg_adapters is named."""
+    core = tmp_path / "posegraph_ros" / "core"
+    core.mkdir(parents=True)
+    bad = core / "bad.py"
+    bad.write_text(
+        "import rclpy\nimport msg_adapters\nfrom posegraph_ros.backend import keyframes\n"
+    )
+    monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
+    assert _wing_offences([bad]) == {
+        "posegraph_ros.core.bad": [
+            "posegraph_ros.backend",
+            "posegraph_ros.backend.keyframes",
+            "msg_adapters",
+            "rclpy",
+        ]
+    }
+
+
+def test_msg_adapters_import_nothing_of_the_package():
+    offenders = [
+        f.name for f in (REPO / "msg_adapters").glob("*.py") if "posegraph_ros" in _imports(f)
+    ]
+    assert offenders == []
+
+
+def _runtime_nodes(tree: ast.AST) -> list[ast.AST]:
+    """Every node except those under ``if TYPE_CHECKING:`` (imports for annotations only)."""
+    out: list[ast.AST] = []
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        out.append(node)
+        for child in ast.iter_child_nodes(node):
+            test = getattr(child, "test", None)
+            if (
+                isinstance(child, ast.If)
+                and isinstance(test, ast.Name)
+                and test.id == "TYPE_CHECKING"
+            ):
+                todo.extend(child.orelse)
+                continue
+            todo.append(child)
+    return out
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the package modules it imports when it runs (in functions too).
+
+    ``from pkg import name`` counts as the submodule ``pkg.name`` when there is one, else as
+    ``pkg`` itself (its ``__init__``, which may import more). Imports under ``TYPE_CHECKING``
+    do not run and are left out.
+    """
+    graph: dict[str, set[str]] = {}
+    for f in _wing_files():
+        deps = set()
+        for node in _runtime_nodes(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                for alias in node.names:
+                    sub = f"{node.module}.{alias.name}"
+                    deps.add(sub if _module_path(sub) else node.module)
+        own = _module_name(f)
+        graph[own] = {d for d in deps if d.startswith("posegraph_ros") and _module_path(d)} - {own}
+    return graph
+
+
+def test_no_import_cycle():
+    """No module imports itself back through others when it runs (in functions too)."""
+    graph = _import_graph()
+    cycles = []
+    state: dict[str, int] = {}
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        for dep in sorted(graph.get(node, ())):
+            if state.get(dep) == 1:
+                cycles.append(" -> ".join([*stack[stack.index(dep) :], dep]))
+            elif dep not in state:
+                visit(dep, [*stack, dep])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [node])
+    assert cycles == []
 
 
 def test_colcon_builds_the_interfaces_with_the_package(tmp_path):
@@ -295,8 +465,12 @@ def _package_imports(path: Path) -> set[str]:
 
 
 def _module_path(name: str) -> Path | None:
-    path = REPO.joinpath(*name.split(".")).with_suffix(".py")
-    return path if path.exists() else None
+    """The file of a package module (a subpackage's ``__init__.py``), None if not one."""
+    base = REPO.joinpath(*name.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.exists():
+            return path
+    return None
 
 
 def _core_closure() -> dict[str, Path]:
