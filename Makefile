@@ -18,8 +18,10 @@ $(DEPS_STAMP): requirements.txt constraints.txt requirements-gen.txt tools/inter
 	touch $@
 
 # The package is installed non-editable (so share/ data lands) every time:
-# the sources may have changed since the last install.
+# the sources may have changed since the last install. build/ goes first: setuptools
+# would otherwise ship modules since moved or deleted (still in build/lib) in the wheel.
 install: $(DEPS_STAMP)
+	rm -rf build
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
 
 # Replays the bundled TurtleBot bag (real Nav2 run, loop closures from AMCL revisits) through
