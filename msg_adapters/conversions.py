@@ -13,6 +13,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+# The bound below which a quaternion has no heading is the core's, so both checks agree.
+from posegraph_ros.core.se2 import MIN_QUATERNION_NORM
+
 FloatArray = NDArray[np.float64]
 
 NS_PER_SEC = 1_000_000_000
@@ -22,9 +25,6 @@ PLANAR_COV_INDICES = (0, 1, 5)
 _PLANAR_FLAT = np.array([6 * r + c for r in PLANAR_COV_INDICES for c in PLANAR_COV_INDICES])
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
-
-# Below this norm a quaternion carries no orientation (an all-zero message).
-_MIN_QUATERNION_NORM = 1e-6
 
 
 class AdapterError(ValueError):
@@ -120,7 +120,7 @@ def quaternion_msg_to_yaw(q: Any) -> float:
     norm_sq = x * x + y * y + z * z + w * w
     if not math.isfinite(norm_sq):
         raise AdapterError("orientation is not finite", "non_finite")
-    if norm_sq < _MIN_QUATERNION_NORM**2:
+    if norm_sq < MIN_QUATERNION_NORM**2:
         raise AdapterError("orientation quaternion is zero", "zero_quaternion")
     # atan2 is scale invariant, so a non-unit quaternion still gives its heading.
     return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_backend import graph_state, loop_backend, make, square_odometry, stamp
 
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import maps as backend_maps
 from posegraph_ros.backend.backend import Backend, PersistenceError
 from posegraph_ros.core import marginals, se2
@@ -275,7 +275,7 @@ def test_window_prior_is_the_marginal_of_the_dropped_chain():
     cov_a, cov_b = np.diag([0.01, 0.04, 0.002]), np.diag([0.09, 0.01, 0.005])
     for i, j, cov in ((0, 1, cov_a), (1, 2, cov_b), (0, 1, 2 * cov_a)):
         z = se2.between(g.poses_xyt[i], g.poses_xyt[j])
-        g.add_factor(i, j, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY)
+        g.add_factor(i, j, z, cv.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY)
     expected = marginals.pose_marginal(g, g.poses_xyt, 2)
     z, info = backend_maps.window_prior(g, np.array([1]), 2)
     prior = PoseGraph()

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend.odom_buffer import OdomBuffer
 from posegraph_ros.core import se2
@@ -64,8 +65,8 @@ def test_buffer_bounded_by_count_and_age_across_compaction():
 def test_information_and_covariance_are_inverse_and_rotate_translation():
     cov = np.array([[0.09, 0.01, 0.002], [0.01, 0.0004, 0.0001], [0.002, 0.0001, 0.0009]])
     theta = 1.1
-    info = kf.information_from_covariance(cov, theta)
-    np.testing.assert_allclose(kf.covariance_from_information(info, theta), cov, rtol=1e-10)
+    info = cv.information_from_covariance(cov, theta)
+    np.testing.assert_allclose(cv.covariance_from_information(info, theta), cov, rtol=1e-10)
     r = np.eye(3)
     r[:2, :2] = se2.rot2(theta)
     np.testing.assert_allclose(np.linalg.inv(info), r.T @ cov @ r, rtol=1e-10)
@@ -84,32 +85,32 @@ def test_compound_covariance_matches_numeric_jacobians():
         ja[:, k] = (se2.compose(a + d, b) - se2.compose(a - d, b)) / (2 * eps)
         jb[:, k] = (se2.compose(a, b + d) - se2.compose(a, b - d)) / (2 * eps)
     expected = ja @ cov_a @ ja.T + jb @ cov_b @ jb.T
-    np.testing.assert_allclose(kf.compound_covariance(a, cov_a, b, cov_b), expected, rtol=1e-6)
+    np.testing.assert_allclose(cv.compound_covariance(a, cov_a, b, cov_b), expected, rtol=1e-6)
 
 
 def test_sanitize_covariance_policy():
     floor = 1e-9
-    assert kf.sanitize_covariance(None, floor) == (None, "")
-    assert kf.sanitize_covariance(np.zeros((3, 3)), floor) == (None, "")
-    assert kf.sanitize_covariance(np.diag([1.0, -1.0, 1.0]), floor) == (None, "")
-    assert kf.sanitize_covariance(np.eye(2), floor)[1] == "malformed_covariance"
-    assert kf.sanitize_covariance("nonsense", floor)[1] == "malformed_covariance"
+    assert cv.sanitize_covariance(None, floor) == (None, "")
+    assert cv.sanitize_covariance(np.zeros((3, 3)), floor) == (None, "")
+    assert cv.sanitize_covariance(np.diag([1.0, -1.0, 1.0]), floor) == (None, "")
+    assert cv.sanitize_covariance(np.eye(2), floor)[1] == "malformed_covariance"
+    assert cv.sanitize_covariance("nonsense", floor)[1] == "malformed_covariance"
     bad = np.eye(3)
     bad[1, 2] = np.inf
-    assert kf.sanitize_covariance(bad, floor)[1] == "nonfinite_covariance"
+    assert cv.sanitize_covariance(bad, floor)[1] == "nonfinite_covariance"
     asym = np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    cov, why = kf.sanitize_covariance(asym, floor)
+    cov, why = cv.sanitize_covariance(asym, floor)
     assert why == "" and np.array_equal(cov, cov.T) and cov[0, 1] == pytest.approx(0.1)
     # Indefinite (positive diagonal): eigenvalues raised to the floor.
     indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    cov, why = kf.sanitize_covariance(indefinite, floor)
+    cov, why = cv.sanitize_covariance(indefinite, floor)
     assert why == "" and np.linalg.eigvalsh(cov).min() >= floor * (1 - 1e-6)
     # Tiny but positive definite: also floored, so the information stays bounded.
     tiny = np.diag([1e-15, 1.0, 1.0])
-    cov, _ = kf.sanitize_covariance(tiny, floor)
+    cov, _ = cv.sanitize_covariance(tiny, floor)
     assert np.linalg.eigvalsh(cov).min() == pytest.approx(floor)
     good = np.diag([0.1, 0.2, 0.3])
-    np.testing.assert_array_equal(kf.sanitize_covariance(good, floor)[0], good)
+    np.testing.assert_array_equal(cv.sanitize_covariance(good, floor)[0], good)
 
 
 def test_split_fraction_by_motion_then_time():
@@ -122,9 +123,9 @@ def test_split_fraction_by_motion_then_time():
 
 def test_wrap_scalar_matches_vectorized_wrap():
     angles = np.concatenate([np.linspace(-20, 20, 2001), [math.pi, -math.pi, 3 * math.pi]])
-    scalar = np.array([kf.wrap_scalar(float(a)) for a in angles])
+    scalar = np.array([se2.wrap_scalar(float(a)) for a in angles])
     np.testing.assert_allclose(scalar, se2.wrap_angle(angles), atol=1e-12)
-    assert kf.wrap_scalar(0.2) == 0.2  # in range: bit-exact
+    assert se2.wrap_scalar(0.2) == 0.2  # in range: bit-exact
 
 
 def test_keyframe_chain_insert_keeps_order():

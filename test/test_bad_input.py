@@ -26,7 +26,7 @@ from test_backend import square_odometry, stamp, tick
 
 import msg_adapters as ma
 from posegraph_ros.backend import Backend
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core.graph import FactorKind
 from posegraph_ros.driver import ingest
@@ -376,7 +376,7 @@ def test_loop_covariance_policy_default_or_floor_is_applied_and_counted(
     else:
         used = _expected_floor(cov, floor)
         assert np.linalg.eigvalsh(used).min() == pytest.approx(floor)
-    t = kf.rotation_block(z[2])
+    t = cv.rotation_block(z[2])
     expected_info = np.linalg.inv(t.T @ used @ t)
     # Round-off of the 3x3 inverse: relative to the matrix's scale, not entry by entry.
     np.testing.assert_allclose(info, expected_info, rtol=1e-9, atol=1e-12 * expected_info.max())

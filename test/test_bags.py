@@ -10,6 +10,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 from posegraph_ros.offline import bags
 
@@ -209,20 +210,20 @@ def test_frame_i_covariance_weighs_the_g2o_residual_like_the_frame_i_noise():
     rng = np.random.default_rng(3)
     z = np.column_stack([rng.uniform(-3, 3, (50, 2)), rng.uniform(-np.pi, np.pi, 50)])
     info = np.linalg.inv(_random_covs(rng, 50))
-    cov_i = bags.residual_info_to_frame_i_covariance(z, info)
+    cov_i = cv.covariance_from_information(info, z[:, 2])
     d = rng.normal(size=(50, 3)) * 1e-6
     e = se2.edge_error(np.zeros((50, 3)), z + d, z)
     chi2_residual = np.einsum("ni,nij,nj->n", e, info, e)
     chi2_frame_i = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov_i), d)
     np.testing.assert_allclose(chi2_residual, chi2_frame_i, rtol=1e-4)
-    back = bags.frame_i_covariance_to_residual_info(z, cov_i)
+    back = cv.information_from_covariance(cov_i, z[:, 2])
     np.testing.assert_allclose(back, info, rtol=1e-9, atol=1e-9 * np.abs(info).max())
 
 
 def test_isotropic_covariance_is_unchanged_by_the_frame_rotation():
     z = np.array([[1.0, 2.0, 1.2]])
     info = np.diag([4.0, 4.0, 9.0])[None]
-    cov = bags.residual_info_to_frame_i_covariance(z, info)
+    cov = cv.covariance_from_information(info, z[:, 2])
     np.testing.assert_allclose(cov[0], np.diag([0.25, 0.25, 1 / 9]), atol=1e-15)
 
 
@@ -254,11 +255,11 @@ def _decode_graph(path: Path, stamps: np.ndarray):
     poses = np.array([o.pose_xyt for o in odom])
     np.testing.assert_array_equal([o.stamp_ns for o in odom], stamps)
     z_odom = se2.between(poses[:-1], poses[1:])
-    info_odom = bags.frame_i_covariance_to_residual_info(z_odom, [o.cov_xyt for o in odom[1:]])
+    info_odom = cv.information_from_covariance([o.cov_xyt for o in odom[1:]], z_odom[:, 2])
     index = {int(t): k for k, t in enumerate(stamps)}
     loop_ij = np.array([[index[lc.stamp_i_ns], index[lc.stamp_j_ns]] for lc in loops])
     z_loop = np.array([lc.z_xyt for lc in loops])
-    info_loop = bags.frame_i_covariance_to_residual_info(z_loop, [lc.cov_xyt for lc in loops])
+    info_loop = cv.information_from_covariance([lc.cov_xyt for lc in loops], z_loop[:, 2])
     return poses, z_odom, info_odom, loop_ij, z_loop, info_loop
 
 

@@ -8,7 +8,7 @@ closures does not move it (median).
 import numpy as np
 import pytest
 
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import noise_scale
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
@@ -34,7 +34,7 @@ def chain_with_closures(
         z = step + rng.multivariate_normal(np.zeros(3), actual)
         odom[k] = se2.compose(odom[k - 1], z)
         g.add_factor(
-            k - 1, k, z, kf.information_from_covariance(DECLARED, z[2]), FactorKind.ODOMETRY
+            k - 1, k, z, cv.information_from_covariance(DECLARED, z[2]), FactorKind.ODOMETRY
         )
     for m in range(loops):
         i = int(rng.integers(0, n - 60))
@@ -42,7 +42,7 @@ def chain_with_closures(
         z = se2.between(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(3), LOOP_COV)
         if m < false:
             z = z + np.array([2.0, -1.5, 0.8])
-        g.add_factor(i, j, z, kf.information_from_covariance(LOOP_COV, z[2]), FactorKind.LOOP)
+        g.add_factor(i, j, z, cv.information_from_covariance(LOOP_COV, z[2]), FactorKind.LOOP)
     return g, np.arange(n, dtype=np.int64), odom
 
 

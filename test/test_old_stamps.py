@@ -11,7 +11,7 @@ import pytest
 import se2_lie
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind
@@ -77,13 +77,13 @@ def test_closure_400_s_back_is_located_between_the_keyframes_around_it(long_run)
     original = rows0[(g0.factor_i[rows0] == a) & (g0.factor_j[rows0] == b_)]
     assert len(original) == 1
     z_ap, z_pb = g.factor_z_xyt[into[0]], g.factor_z_xyt[out_of[0]]
-    composed = kf.compose_scalar(z_ap, z_pb)
+    composed = se2.compose_scalar(z_ap, z_pb)
     np.testing.assert_allclose(composed, g0.factor_z_xyt[original[0]], atol=1e-12)
     # The covariance is split, not duplicated: the parts add up to the original's.
-    cov_ab = kf.covariance_from_information(g0.factor_info[original[0]], composed[2])
-    cov_ap = kf.covariance_from_information(g.factor_info[into[0]], z_ap[2])
-    cov_pb = kf.covariance_from_information(g.factor_info[out_of[0]], z_pb[2])
-    cov_apb = cov_ap + kf.reframe_covariance(cov_pb, -z_ap[2])
+    cov_ab = cv.covariance_from_information(g0.factor_info[original[0]], composed[2])
+    cov_ap = cv.covariance_from_information(g.factor_info[into[0]], z_ap[2])
+    cov_pb = cv.covariance_from_information(g.factor_info[out_of[0]], z_pb[2])
+    cov_apb = cov_ap + cv.reframe_covariance(cov_pb, -z_ap[2])
     np.testing.assert_allclose(cov_apb, cov_ab, rtol=1e-9, atol=1e-18)
     # The same closure through a buffer that still holds t_old gives the same graph.
     assert full.add_loop_closure(stamp(t_old), stamp(t_new), np.array([1.0, 0.0, 0.1])).accepted

@@ -18,7 +18,7 @@ import pytest
 import se2_reference as ref
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core.graph import FactorKind
 
@@ -45,7 +45,7 @@ def share_in_frame_a(cov_pb: np.ndarray) -> np.ndarray:
 
 
 def test_split_shares_against_a_numerical_jacobian_of_the_composition():
-    cov_ap, cov_pb = kf.split_covariance(COV_AB, Z_AP, FRACTION)
+    cov_ap, cov_pb = cv.split_covariance(COV_AB, Z_AP, FRACTION)
     np.testing.assert_allclose(cov_ap, FRACTION * COV_AB, rtol=0, atol=1e-15)
     # The composition is linear in z_pb's translation and its angle enters only
     # through theta_ap: the central differences are exact to ~1e-10 here.
@@ -55,7 +55,7 @@ def test_split_shares_against_a_numerical_jacobian_of_the_composition():
 
 
 def test_split_p_to_b_share_against_monte_carlo_of_the_composed_motion():
-    _, cov_pb = kf.split_covariance(COV_AB, Z_AP, FRACTION)
+    _, cov_pb = cv.split_covariance(COV_AB, Z_AP, FRACTION)
     rng = np.random.default_rng(7)
     n = 200_000
     noise = rng.multivariate_normal(np.zeros(3), cov_pb, size=n)  # perturbs z_pb in frame p

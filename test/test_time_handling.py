@@ -10,7 +10,7 @@ from test_backend import square_odometry, stamp, tick
 from test_bad_input import graph_arrays
 
 from posegraph_ros.backend import Backend
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind
@@ -135,15 +135,15 @@ def test_gap_is_reported_and_bridged_by_a_weak_factor(caplog):
     g = b.graph_snapshot()
     f = _factor_between(b, stamp(29), stamp(60))
     cfg = b.config
-    weak_cov = kf.fixed_covariance(cfg) + np.diag(
+    weak_cov = cv.fixed_covariance(cfg) + np.diag(
         [cfg.odom_gap_sigma_xy_m**2, cfg.odom_gap_sigma_xy_m**2, cfg.odom_gap_sigma_yaw_rad**2]
     )
-    t = kf.rotation_block(g.factor_z_xyt[f, 2])
+    t = cv.rotation_block(g.factor_z_xyt[f, 2])
     want = np.linalg.inv(t.T @ weak_cov @ t)
     np.testing.assert_allclose(g.factor_info[f], want, rtol=1e-9, atol=1e-12 * want.max())
     # Every other odometry factor has the ordinary information.
     odo = np.flatnonzero(g.factor_kind == FactorKind.ODOMETRY)
-    strong = np.linalg.inv(kf.fixed_covariance(cfg))
+    strong = np.linalg.inv(cv.fixed_covariance(cfg))
     for other in odo[odo != f]:
         assert g.factor_info[other][2, 2] == pytest.approx(strong[2, 2])
     # Connected: the solver succeeds on it.

@@ -152,15 +152,15 @@ MUTANTS: tuple[Mutant, ...] = (
     ),
     # ---------------------------------------------------------- keyframes
     Mutant(
-        "keyframes.split_unrotated",
-        "posegraph_ros/backend/keyframes.py",
+        "covariance.split_unrotated",
+        "posegraph_ros/backend/covariance.py",
         "cov_pb = (1.0 - fraction) * reframe_covariance(cov_ab, float(z_ap[2]))",
         "cov_pb = (1.0 - fraction) * cov_ab",
         BACKEND,
     ),
     Mutant(
-        "keyframes.compound_lever_arm_sign",
-        "posegraph_ros/backend/keyframes.py",
+        "covariance.compound_lever_arm_sign",
+        "posegraph_ros/backend/covariance.py",
         "[1.0, 0.0, -lever_y, c, -s, 0.0],",
         "[1.0, 0.0, lever_y, c, -s, 0.0],",
         BACKEND,
@@ -180,17 +180,17 @@ MUTANTS: tuple[Mutant, ...] = (
         BACKEND,
     ),
     Mutant(
-        "keyframes.motion_yaw_per_rad_coefficient",
-        "posegraph_ros/backend/keyframes.py",
+        "covariance.motion_yaw_per_rad_coefficient",
+        "posegraph_ros/backend/covariance.py",
         "+ (config.motion_sigma_yaw_per_rad * rotation_rad) ** 2",
         "+ (config.motion_sigma_yaw_per_m * rotation_rad) ** 2",
         BACKEND,
     ),
     Mutant(
-        "keyframes.information_frame_transposed",
-        "posegraph_ros/backend/keyframes.py",
-        "info = np.linalg.inv(t.T @ cov_xyt @ t)",
-        "info = np.linalg.inv(t @ cov_xyt @ t.T)",
+        "covariance.information_frame_transposed",
+        "posegraph_ros/backend/covariance.py",
+        "info = np.linalg.inv(np.swapaxes(t, -1, -2) @ cov_xyt @ t)",
+        "info = np.linalg.inv(t @ cov_xyt @ np.swapaxes(t, -1, -2))",
         BACKEND,
     ),
     # ------------------------------------------------------- back end
@@ -211,15 +211,15 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant(
         "odometry.step_composed_from_the_new_pose",
         "posegraph_ros/backend/odometry_covariance.py",
-        "so_far = kf.between_scalar(tail_odom_xyt, prev_odom_xyt)",
-        "so_far = kf.between_scalar(tail_odom_xyt, pose_xyt)",
+        "so_far = se2.between_scalar(tail_odom_xyt, prev_odom_xyt)",
+        "so_far = se2.between_scalar(tail_odom_xyt, pose_xyt)",
         BACKEND,
     ),
     Mutant(
         "stamps.split_fraction_swapped",
         "posegraph_ros/backend/stamps.py",
-        "cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, fraction)",
-        "cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, 1.0 - fraction)",
+        "cov_ap, cov_pb = cv.split_covariance(cov_ab, z_ap, fraction)",
+        "cov_ap, cov_pb = cv.split_covariance(cov_ab, z_ap, 1.0 - fraction)",
         BACKEND,
     ),
     Mutant(

@@ -37,8 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros.backend import checks as validation
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import input_frames, maps, persistence, prior_frames
-from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend.config import BackendConfig
 from posegraph_ros.backend.inputs import Ledger, StampedInputs
 from posegraph_ros.backend.outputs import Estimate, frozen
@@ -295,7 +295,7 @@ class Backend:
             )
         cov, why_cov, adjusted = None, "", ""
         if cfg.covariance_mode == "message":
-            cov, why_cov, adjusted = kf.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
+            cov, why_cov, adjusted = cv.check_covariance(cov_xyt, cfg.min_covariance_eigenvalue)
         with self._lock:
             self._ledger.counts.received[ODOMETRY] += 1
             if stamp is None:
@@ -886,13 +886,13 @@ class Backend:
     def _current_placement(self) -> tuple[FloatArray, FloatArray]:
         """``(pose, cov)`` of the newest odometry in the current estimate (under the lock)."""
         _, pose, cov = self._trajectory.latest_pose()
-        cov, why, _ = kf.check_covariance(cov, self._config.min_covariance_eigenvalue)
+        cov, why, _ = cv.check_covariance(cov, self._config.min_covariance_eigenvalue)
         return pose, (cov if not why and cov is not None else self._default_prior_cov())
 
     def _default_prior_cov(self) -> FloatArray:
         """``(3, 3)`` the ``prior_sigma_*`` covariance (a prior stated without one)."""
         cfg = self._config
-        return kf.sigmas_covariance(
+        return cv.sigmas_covariance(
             cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
         )
 
@@ -907,7 +907,7 @@ class Backend:
         pose, why = as_pose(initial_pose)
         if pose is None:
             raise ValueError(f"initial pose {initial_pose!r} is unusable ({why})")
-        cov, why, _ = kf.check_covariance(initial_cov, self._config.min_covariance_eigenvalue)
+        cov, why, _ = cv.check_covariance(initial_cov, self._config.min_covariance_eigenvalue)
         if why:
             raise ValueError(f"initial pose covariance is unusable ({why})")
         return pose, (self._default_prior_cov() if cov is None else cov)

@@ -37,9 +37,7 @@ from posegraph_ros.backend.status import (
     WRONG_FRAME,
     ZERO_QUATERNION,
 )
-
-# Below this norm a quaternion carries no orientation (as msg_adapters decides).
-MIN_QUATERNION_NORM = 1e-6
+from posegraph_ros.core.se2 import MIN_QUATERNION_NORM
 
 
 def quaternion_problem(quaternion_xyzw: Any, config: BackendConfig) -> tuple[str, str]:

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import odometry_covariance as odometry
 from posegraph_ros.backend import prior_axes
 from posegraph_ros.backend import stamps as backend_stamps
@@ -205,7 +205,7 @@ class StampedInputs:
             return self._reject(kind, problem[0], detail, raw_stamps, z, tag=tag)
         floor = self.config.min_covariance_eigenvalue
         if kind == LOOP_CLOSURE:
-            cov, why, adjusted = kf.check_covariance(cov_xyt, floor)
+            cov, why, adjusted = cv.check_covariance(cov_xyt, floor)
         else:  # a prior may leave axes unknown (prior_axes)
             cov, why, adjusted = prior_axes.check_prior_covariance(cov_xyt, floor)
         if why:
@@ -230,10 +230,10 @@ class StampedInputs:
         """``(3, 3)`` configured covariance of a loop closure or prior stated without one."""
         cfg = self.config
         if kind == LOOP_CLOSURE:
-            return kf.sigmas_covariance(
+            return cv.sigmas_covariance(
                 cfg.loop_sigma_x_m, cfg.loop_sigma_y_m, cfg.loop_sigma_yaw_rad
             )
-        return kf.sigmas_covariance(
+        return cv.sigmas_covariance(
             cfg.prior_sigma_xy_m, cfg.prior_sigma_xy_m, cfg.prior_sigma_yaw_rad
         )
 
@@ -287,7 +287,7 @@ class StampedInputs:
             detail = f"{si} and {sj} are one keyframe"
             return self._reject(kind, SELF_LOOP, detail, stamps, z, cov, tag)
         if kind == LOOP_CLOSURE:
-            info = kf.information_from_covariance(cov, z[2])
+            info = cv.information_from_covariance(cov, z[2])
         else:
             info = prior_axes.prior_information(cov, z[2])
         gate = self.config.loop_chi2_gate

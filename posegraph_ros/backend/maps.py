@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 
@@ -224,7 +224,7 @@ def window_prior(
 
 def prior_information(pose_xyt: FloatArray, cov_xyt: FloatArray) -> FloatArray:
     """``(3, 3)`` information of a prior at ``pose_xyt`` with map-frame covariance ``cov_xyt``."""
-    return kf.information_from_covariance(cov_xyt, float(pose_xyt[2]))
+    return cv.information_from_covariance(cov_xyt, float(pose_xyt[2]))
 
 
 # ====================================================== on a trajectory

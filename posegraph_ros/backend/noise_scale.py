@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 
@@ -67,15 +68,6 @@ def _lever(p_xy: FloatArray) -> FloatArray:
     return out
 
 
-def _rotation_blocks(theta: FloatArray) -> FloatArray:
-    """``(K, 3, 3)`` ``blockdiag(R(theta), 1)``."""
-    c, s = np.cos(theta), np.sin(theta)
-    out = np.zeros((theta.shape[0], 3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
-    out[:, 2, 2] = 1.0
-    return out
-
-
 def closure_disagreements(
     graph: PoseGraph, order: IntArray, odom_xyt: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -109,7 +101,7 @@ def closure_disagreements(
     # Odometry factors in the odom frame: W_k = B_k Sigma_k B_k^T (Sigma_k in frame k).
     chain_odom = odom_xyt[order]
     z_odo = graph.factor_z_xyt[seg_factor]
-    tz_odo = _rotation_blocks(z_odo[:, 2])  # Sigma = T Omega^-1 T^T (keyframes module)
+    tz_odo = cv.rotation_blocks(z_odo[:, 2])  # Sigma = T Omega^-1 T^T (covariance module)
     sigma = tz_odo @ np.linalg.inv(graph.factor_info[seg_factor]) @ tz_odo.transpose(0, 2, 1)
     # The translation and the yaw part of each factor's covariance (cross terms dropped:
     # zero in the fixed and motion_scaled modes) compound separately.
@@ -135,7 +127,7 @@ def _compound(
 
     ``sigma`` ``(K-1, 3, 3)``: covariance of each chain factor in its frame.
     """
-    b = _rotation_blocks(chain_odom[:-1, 2])
+    b = cv.rotation_blocks(chain_odom[:-1, 2])
     w = b @ sigma @ b.transpose(0, 2, 1)
     m = np.eye(3) - _lever(chain_odom[1:, :2])
     zero = np.zeros((1, 3, 3))
@@ -147,8 +139,8 @@ def _compound(
     cov_j = d1 + nj @ d2.transpose(0, 2, 1) + d2 @ nj.transpose(0, 2, 1)
     cov_j = cov_j + nj @ d3 @ nj.transpose(0, 2, 1)
     # Relative pose in frame a, then in the residual's frame (rotation by theta_z).
-    ba = _rotation_blocks(chain_odom[a, 2])
-    tz = _rotation_blocks(z[:, 2])
+    ba = cv.rotation_blocks(chain_odom[a, 2])
+    tz = cv.rotation_blocks(z[:, 2])
     rot = ba @ tz
     return rot.transpose(0, 2, 1) @ cov_j @ rot
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend.config import BackendConfig
 from posegraph_ros.core import se2
 
 FloatArray = NDArray[np.float64]
 
-# How the log names each covariance repair of ``keyframes.check_covariance``.
+# How the log names each covariance repair of ``covariance.check_covariance``.
 ADJUSTMENT_TEXT = {
     "covariance_default": "unknown (all zero or a diagonal entry <= 0): default used",
     "covariance_asymmetric": "not symmetric: its symmetric part used",
@@ -36,7 +37,7 @@ def floor_covariance(cov: FloatArray, floor: float) -> FloatArray:
 
 def first_prior_covariance(cfg: BackendConfig) -> FloatArray:
     """Covariance of the prior on the first keyframe (fixes the gauge)."""
-    return kf.sigmas_covariance(
+    return cv.sigmas_covariance(
         cfg.first_pose_prior_sigma_xy_m,
         cfg.first_pose_prior_sigma_xy_m,
         cfg.first_pose_prior_sigma_yaw_rad,
@@ -60,12 +61,12 @@ def accumulate_step(
     the covariance of tail -> this message in the tail keyframe's frame.
     A message without a usable covariance contributes the motion-scaled one.
     """
-    step = kf.between_scalar(prev_odom_xyt, pose_xyt)
+    step = se2.between_scalar(prev_odom_xyt, pose_xyt)
     if step_cov is None:
         d_travel = travel - prev_travel
-        step_cov = kf.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
-    so_far = kf.between_scalar(tail_odom_xyt, prev_odom_xyt)
-    return kf.compound_covariance(so_far, open_cov, step, step_cov)
+        step_cov = cv.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
+    so_far = se2.between_scalar(tail_odom_xyt, prev_odom_xyt)
+    return cv.compound_covariance(so_far, open_cov, step, step_cov)
 
 
 def segment_covariance(
@@ -91,17 +92,17 @@ def segment_covariance(
         ``(cov in the tail's frame, open_cov left for the segment after it)``.
     """
     if cfg.covariance_mode == "fixed":
-        return kf.fixed_covariance(cfg), open_cov
+        return cv.fixed_covariance(cfg), open_cov
     if cfg.covariance_mode == "motion_scaled":
         d_travel = travel - tail_travel
-        return kf.motion_scaled_covariance(cfg, d_travel[0], d_travel[1]), open_cov
+        return cv.motion_scaled_covariance(cfg, d_travel[0], d_travel[1]), open_cov
     if stamp_ns >= latest_stamp_ns:
         return open_cov, np.zeros((3, 3))
     fraction = kf.split_fraction(
         tail_travel, travel, latest_travel, tail_stamp_ns, stamp_ns, latest_stamp_ns
     )
     z = se2.between(tail_odom_xyt, odom_xyt)
-    return kf.split_covariance(open_cov, z, fraction)
+    return cv.split_covariance(open_cov, z, fraction)
 
 
 def factor_covariance(cfg: BackendConfig, segment_cov: FloatArray, across_gap: bool) -> FloatArray:
@@ -111,7 +112,7 @@ def factor_covariance(cfg: BackendConfig, segment_cov: FloatArray, across_gap: b
         # Accumulated message covariances can be singular (e.g. all-zero yaw).
         cov = floor_covariance(cov, cfg.min_covariance_eigenvalue)
     if across_gap:
-        cov = cov + kf.sigmas_covariance(
+        cov = cov + cv.sigmas_covariance(
             cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_xy_m, cfg.odom_gap_sigma_yaw_rad
         )
     return cov

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend.config import BackendConfig
 from posegraph_ros.backend.status import LOOP_CLOSURE, LoopEdges, RejectedLog
@@ -77,9 +78,9 @@ def open_covariance(
     if cfg.covariance_mode == "message":
         return open_cov.copy()
     if cfg.covariance_mode == "fixed":
-        return kf.fixed_covariance(cfg)
+        return cv.fixed_covariance(cfg)
     d_travel = latest_travel - tail_travel
-    return kf.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
+    return cv.motion_scaled_covariance(cfg, d_travel[0], d_travel[1])
 
 
 def latest_pose(
@@ -111,7 +112,7 @@ def latest_pose(
     stamp = int(latest_stamp_ns)
     if stamp <= chain.tail_stamp_ns:
         return stamp, tail_map, tail_cov.copy()
-    cov = kf.compound_covariance(tail_map, tail_cov, rel, open_cov)
+    cov = cv.compound_covariance(tail_map, tail_cov, rel, open_cov)
     return stamp, se2.compose(tail_map, rel), cov
 
 

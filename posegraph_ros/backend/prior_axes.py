@@ -23,7 +23,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.backend import keyframes as kf
+from posegraph_ros.backend import covariance as cv
 
 FloatArray = NDArray[np.float64]
 
@@ -44,7 +44,7 @@ def known_axes(cov_xyt: FloatArray) -> NDArray[np.bool_]:
 def check_prior_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | None, str, str]:
     """Per-axis check of a prior's ``(3, 3)`` map-frame covariance.
 
-    Returns ``(cov, reject_reason, adjustment)`` as ``keyframes.check_covariance``:
+    Returns ``(cov, reject_reason, adjustment)`` as ``covariance.check_covariance``:
     every axis known, the same result; no axis known, None (the configured
     default) with ``covariance_default``; some known, the known block (checked
     and floored alike) with zero rows/columns on the others and
@@ -63,7 +63,7 @@ def check_prior_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | 
     diag = np.diag(cov)
     known = (diag > 0.0) & (diag < UNKNOWN_VARIANCE)
     if known.all():
-        return kf.check_covariance(cov, floor)
+        return cv.check_covariance(cov, floor)
     if not known.any():
         return None, "", "covariance_default"
     block = 0.5 * (cov + cov.T)[np.ix_(known, known)]
@@ -86,14 +86,14 @@ def prior_information(cov_xyt: FloatArray, z_theta: float) -> FloatArray:
     The residual's translation is in the prior's frame (``R(theta_z)^T`` times
     the map-frame error), so ``Omega = T^T Sigma^+ T`` with ``Sigma^+`` the
     inverse of the known block (zero elsewhere) and ``T = blockdiag(R(theta_z), 1)``;
-    with every axis known this is ``keyframes.information_from_covariance``.
+    with every axis known this is ``covariance.information_from_covariance``.
     """
     known = known_axes(cov_xyt)
     if known.all():
-        return kf.information_from_covariance(cov_xyt, z_theta)
+        return cv.information_from_covariance(cov_xyt, z_theta)
     pinv = np.zeros((3, 3))
     pinv[np.ix_(known, known)] = np.linalg.inv(cov_xyt[np.ix_(known, known)])
-    t = kf.rotation_block(z_theta)
+    t = cv.rotation_block(z_theta)
     info = t.T @ pinv @ t
     return 0.5 * (info + info.T)
 

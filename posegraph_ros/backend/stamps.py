@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend.odom_buffer import OdomBuffer
 from posegraph_ros.backend.status import BEFORE_FIRST_POSE, IN_ODOM_GAP
@@ -74,7 +75,7 @@ def _is_gap_factor(graph: PoseGraph, factor: int, gap_var_xy: float) -> bool:
     isotropic); an ordinary factor reaches that only over hundreds of metres.
     """
     z = graph.factor_z_xyt[factor]
-    cov = kf.covariance_from_information(graph.factor_info[factor], float(z[2]))
+    cov = cv.covariance_from_information(graph.factor_info[factor], float(z[2]))
     return bool(np.linalg.eigvalsh(cov[:2, :2])[0] >= gap_var_xy * (1.0 - 1e-9))
 
 
@@ -204,7 +205,7 @@ def split_odometry_factor(
     """Split factor a->b around the new pose p (already in the graph) at ``loc``.
 
     Factor a->b becomes a->p and a new factor p->b is added; each gets its
-    fraction of a->b's covariance by motion (see ``keyframes.split_covariance``),
+    fraction of a->b's covariance by motion (see ``covariance.split_covariance``),
     so the chain keeps the information it had. ``odom_xyt``/``travel`` must
     already hold p's row.
     """
@@ -213,7 +214,7 @@ def split_odometry_factor(
     b = int(chain.indices[pos])
     factor = int(chain.next_factor[pos - 1])
     z_ab = graph.factor_z_xyt[factor].copy()
-    cov_ab = kf.covariance_from_information(graph.factor_info[factor], z_ab[2])
+    cov_ab = cv.covariance_from_information(graph.factor_info[factor], z_ab[2])
     z_ap = se2.between(odom_xyt[a], loc.odom_xyt)
     z_pb = se2.between(loc.odom_xyt, odom_xyt[b])
     fraction = kf.split_fraction(
@@ -224,13 +225,13 @@ def split_odometry_factor(
         loc.stamp_ns,
         int(graph.stamps_ns[b]),
     )
-    cov_ap, cov_pb = kf.split_covariance(cov_ab, z_ap, fraction)
+    cov_ap, cov_pb = cv.split_covariance(cov_ab, z_ap, fraction)
     # Rewrite a->b in place as a->p (the views are the graph's storage).
     graph.factor_j[factor] = p
     graph.factor_z_xyt[factor] = z_ap
-    graph.factor_info[factor] = kf.information_from_covariance(cov_ap, z_ap[2])
+    graph.factor_info[factor] = cv.information_from_covariance(cov_ap, z_ap[2])
     factor_pb = graph.add_factor(
-        p, b, z_pb, kf.information_from_covariance(cov_pb, z_pb[2]), FactorKind.ODOMETRY
+        p, b, z_pb, cv.information_from_covariance(cov_pb, z_pb[2]), FactorKind.ODOMETRY
     )
     chain.insert(pos, loc.stamp_ns, p, factor_pb)
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.backend.keyframes import wrap_scalar
+from posegraph_ros.core.se2 import wrap_scalar
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

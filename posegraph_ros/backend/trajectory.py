@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import keyframes as kf
 from posegraph_ros.backend import maps, outputs, prior_axes
 from posegraph_ros.backend import odometry_covariance as odometry
@@ -27,7 +28,9 @@ from posegraph_ros.backend.config import BackendConfig
 from posegraph_ros.backend.odom_buffer import OdomBuffer
 from posegraph_ros.backend.solve import place_new_poses
 from posegraph_ros.backend.status import LoopEdges, RejectedLog
+from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.growable import grow_fields
 
 FloatArray = NDArray[np.float64]
 _INITIAL_CAPACITY = 64  # rows of the per-pose arrays before the first doubling
@@ -80,14 +83,7 @@ class Trajectory:
 
     # ====================================================== growable arrays
     def _reserve(self, needed: int) -> None:
-        if needed <= self._odom_xyt.shape[0]:
-            return
-        capacity = max(needed, 2 * self._odom_xyt.shape[0])
-        for name in ("_odom_xyt", "_travel"):
-            old = getattr(self, name)
-            new = np.zeros((capacity, old.shape[1]))
-            new[: old.shape[0]] = old
-            setattr(self, name, new)
+        grow_fields(self, ("_odom_xyt", "_travel"), needed)
 
     def _new_pose(
         self, map_xyt: FloatArray, stamp_ns: int, odom_xyt: FloatArray, travel: FloatArray
@@ -139,7 +135,7 @@ class Trajectory:
                 travel,
                 cov,
             )
-        rel = kf.between_scalar(self._odom_xyt[self.chain.tail_index], pose)
+        rel = se2.between_scalar(self._odom_xyt[self.chain.tail_index], pose)
         elapsed_ns = stamp - self.chain.tail_stamp_ns
         if not across_gap and not kf.is_keyframe_due(self.config, rel, elapsed_ns):
             return False
@@ -171,7 +167,7 @@ class Trajectory:
             map_pose, cov = self.first_prior
             self.first_prior = None
         index = self._new_pose(map_pose, stamp, pose, travel)
-        self.graph.add_prior(index, map_pose, kf.information_from_covariance(cov, map_pose[2]))
+        self.graph.add_prior(index, map_pose, cv.information_from_covariance(cov, map_pose[2]))
         self.chain.append(stamp, index, -1)
         self._tail_cov = cov
         self._open_cov = np.zeros((3, 3))
@@ -185,7 +181,7 @@ class Trajectory:
         ``across_gap`` weakens the factor by the ``odom_gap_sigma_*`` covariance.
         """
         tail = self.chain.tail_index
-        z = kf.between_scalar(self._odom_xyt[tail], odom_xyt)
+        z = se2.between_scalar(self._odom_xyt[tail], odom_xyt)
         segment_cov, self._open_cov = odometry.segment_covariance(
             self.config,
             tail_odom_xyt=self._odom_xyt[tail],
@@ -200,12 +196,12 @@ class Trajectory:
         )
         cov = odometry.factor_covariance(self.config, segment_cov, across_gap)
         tail_map = self.graph.poses_xyt[tail].copy()
-        index = self._new_pose(kf.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
+        index = self._new_pose(se2.compose_scalar(tail_map, z), stamp, odom_xyt, travel)
         factor = self.graph.add_factor(
-            tail, index, z, kf.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY
+            tail, index, z, cv.information_from_covariance(cov, z[2]), FactorKind.ODOMETRY
         )
         self.chain.append(stamp, index, factor)
-        self._tail_cov = kf.compound_covariance(tail_map, self._tail_cov, z, cov)
+        self._tail_cov = cv.compound_covariance(tail_map, self._tail_cov, z, cov)
         # Placed at the tail's estimate composed with z: a zero residual, so an
         # optimal estimate stays optimal (Backend.settled).
         self._touch(extension=True)

@@ -44,7 +44,8 @@ from rclpy.serialization import serialize_message
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
-from posegraph_ros.backend import Backend, keyframes
+from posegraph_ros.backend import Backend
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind
@@ -103,7 +104,7 @@ class Stream:
         z = sim.factor_z_xyt[loops]
         cov = np.stack(
             [
-                keyframes.covariance_from_information(info, zt[2])
+                cv.covariance_from_information(info, zt[2])
                 for info, zt in zip(sim.factor_info[loops], z, strict=True)
             ]
         ).reshape(-1, 3, 3)

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.backend import Backend, keyframes
+from posegraph_ros.backend import Backend
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend.config import Config
 from posegraph_ros.bench.solver import find_graphs_dir, load_average
 from posegraph_ros.core import g2o, se2
@@ -90,7 +91,7 @@ def stream_from_graph(name: str, graph: PoseGraph) -> Stream:
     for k in range(1, n):
         f = steps[k]
         odom_xyt[k] = se2.compose(odom_xyt[k - 1][None], z[f][None])[0]
-        step_cov[k] = keyframes.covariance_from_information(info[f], z[f, 2])
+        step_cov[k] = cv.covariance_from_information(info[f], z[f, 2])
     loops = np.flatnonzero(~odom & (graph.factor_kind != FactorKind.PRIOR))
     older = np.minimum(graph.factor_i[loops], graph.factor_j[loops])
     newer = np.maximum(graph.factor_i[loops], graph.factor_j[loops])
@@ -99,7 +100,7 @@ def stream_from_graph(name: str, graph: PoseGraph) -> Stream:
     lz[flip] = se2.inverse(lz[flip])
     linfo = info[loops]
     lcov = np.stack(
-        [keyframes.covariance_from_information(linfo[k], lz[k, 2]) for k in range(loops.shape[0])]
+        [cv.covariance_from_information(linfo[k], lz[k, 2]) for k in range(loops.shape[0])]
     ).reshape(-1, 3, 3)
     order = np.argsort(newer, kind="stable")
     return Stream(

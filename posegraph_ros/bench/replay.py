@@ -33,6 +33,7 @@ from pathlib import Path
 from posegraph_ros.backend.config import Config
 from posegraph_ros.offline import bags, replay
 from posegraph_ros.offline.simulate import simulate_manhattan
+from posegraph_ros.offline.topics import absolute_topic
 
 REPO_BAGS = Path(__file__).resolve().parents[2] / "bags"
 # Odometry topic of each bundled bag (their READMEs); the others use /odom.
@@ -99,9 +100,9 @@ def _options(bag: Path, out: Path, mode: str) -> replay.ReplayOptions:
         config=config,
         params_file=None,
         topics={
-            replay.ODOMETRY: replay.absolute_topic(odom),
-            replay.LOOP_CLOSURE: replay.absolute_topic(config.loop_closure_topic),
-            replay.POSE_PRIOR: replay.absolute_topic(config.pose_prior_topic),
+            replay.ODOMETRY: absolute_topic(odom),
+            replay.LOOP_CLOSURE: absolute_topic(config.loop_closure_topic),
+            replay.POSE_PRIOR: absolute_topic(config.pose_prior_topic),
             replay.GROUND_TRUTH: gt,
         },
         output_bag=mode == "node",

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from posegraph_ros.core import se2
+from posegraph_ros.core.growable import grow_fields
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -26,16 +27,6 @@ class FactorKind(IntEnum):
     ODOMETRY = 0
     LOOP = 1
     PRIOR = 2
-
-
-def _grow(arr: np.ndarray, needed: int) -> np.ndarray:
-    """Return ``arr`` with capacity at least ``needed`` rows (doubling)."""
-    if needed <= arr.shape[0]:
-        return arr
-    capacity = max(needed, 2 * arr.shape[0], _INITIAL_CAPACITY)
-    out = np.zeros((capacity, *arr.shape[1:]), dtype=arr.dtype)
-    out[: arr.shape[0]] = arr
-    return out
 
 
 class PoseGraph:
@@ -133,9 +124,7 @@ class PoseGraph:
         stamps = np.zeros(k, np.int64) if stamps_ns is None else np.asarray(stamps_ns, np.int64)
         stamps = stamps.reshape(k)
         start, end = self._n_poses, self._n_poses + k
-        self._poses = _grow(self._poses, end)
-        self._stamps = _grow(self._stamps, end)
-        self._fixed = _grow(self._fixed, end)
+        grow_fields(self, ("_poses", "_stamps", "_fixed"), end, _INITIAL_CAPACITY)
         self._poses[start:end] = poses
         self._poses[start:end, 2] = se2.wrap_angle(poses[:, 2])
         self._stamps[start:end] = stamps
@@ -182,8 +171,7 @@ class PoseGraph:
         ):
             raise IndexError(f"factor pose index out of range [0, {self._n_poses})")
         start, end = self._n_factors, self._n_factors + k
-        for name in ("_fi", "_fj", "_z", "_info", "_kind"):
-            setattr(self, name, _grow(getattr(self, name), end))
+        grow_fields(self, ("_fi", "_fj", "_z", "_info", "_kind"), end, _INITIAL_CAPACITY)
         self._fi[start:end] = i_arr
         self._fj[start:end] = j_arr
         self._z[start:end] = z

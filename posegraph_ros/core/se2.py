@@ -2,15 +2,23 @@
 
 A pose is a row ``[x, y, theta]`` (metres, metres, radians), theta wrapped to
 (-pi, pi]. Every function accepts ``(N, 3)`` arrays (or a single ``(3,)`` pose,
-returned with the same rank) and never loops over poses in Python.
+returned with the same rank) and never loops over poses in Python; the
+``*_scalar`` functions at the end are the per-message exceptions (one pose with
+``math``, where small numpy calls would cost more than the arithmetic).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+
+# Below this norm a quaternion carries no heading (an all-zero message); the
+# message decoders and the back end's checks reject it by this one bound.
+MIN_QUATERNION_NORM = 1e-6
 
 
 def wrap_angle(theta: ArrayLike) -> FloatArray:
@@ -256,3 +264,30 @@ def interpolate(a: ArrayLike, b: ArrayLike, alpha: ArrayLike) -> FloatArray:
     out[:, :2] = a_arr[:, :2] + alpha[:, None] * (b_arr[:, :2] - a_arr[:, :2])
     out[:, 2] = wrap_angle(a_arr[:, 2] + alpha * wrap_angle(b_arr[:, 2] - a_arr[:, 2]))
     return _restore(out, a_single)
+
+
+# ------------------------------------------------------- scalar (one pose)
+def wrap_scalar(theta: float) -> float:
+    """One angle wrapped to (-pi, pi]; in-range angles are returned bit-exact."""
+    if -math.pi < theta <= math.pi:
+        return theta
+    wrapped = math.fmod(theta + math.pi, 2.0 * math.pi)
+    if wrapped < 0.0:
+        wrapped += 2.0 * math.pi
+    wrapped -= math.pi
+    return math.pi if wrapped <= -math.pi else wrapped
+
+
+def between_scalar(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a^-1 * b`` of two ``(3,)`` poses with scalar math (per-message hot path)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_scalar(b[2] - a[2])])
+
+
+def compose_scalar(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a * b`` of two ``(3,)`` poses with scalar math (per-keyframe hot path)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array(
+        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_scalar(a[2] + b[2])]
+    )

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from posegraph_ros.core import se2
 from posegraph_ros.core.g2o import read_graph
 from posegraph_ros.offline import bags
+from posegraph_ros.offline.topics import absolute_topic
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -508,12 +509,12 @@ def check_bag(
     backend = Backend(base.replace(**overrides).backend_part())
     session = Session(backend)
     undecodable = 0
-    odom = bags.absolute_topic(odom_topic)
+    odom = absolute_topic(odom_topic)
     last_ns = 0
     for item in bags.read_messages(bag, [odom_topic, loop_topic]):
         last_ns = item.log_time_ns
         session.tick(last_ns)
-        is_odometry = bags.absolute_topic(item.topic) == odom
+        is_odometry = absolute_topic(item.topic) == odom
         # The node's intake: the same decoding and the same checks (frames, quaternion, tilt).
         if is_odometry:
             status = ingest.add_odometry_msg(backend, item.msg)
@@ -537,10 +538,7 @@ def check_bag(
         "chi2": float(solver.factor_chi2(graph)[~prior].sum()) if graph.num_factors else 0.0,
     }
     topics = bags.bag_summary(bag).topics
-    if (
-        any(bags.absolute_topic(t) == bags.absolute_topic(gt_topic) for t in topics)
-        and graph.num_poses > 1
-    ):
+    if any(absolute_topic(t) == absolute_topic(gt_topic) for t in topics) and graph.num_poses > 1:
         gt = bags.read_pose_stream(bag, gt_topic)
         raw = bags.read_pose_stream(bag, odom_topic)
         stamps, path = backend.path()

@@ -42,8 +42,10 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlu
 from rosbags.typesys import Stores, get_typestore
 
 import msg_adapters as ma
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 from posegraph_ros.core.g2o import compose_chain
+from posegraph_ros.offline.topics import absolute_topic
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -224,41 +226,6 @@ def deserialize(data: bytes | memoryview, msgtype: str) -> Any:
 
 
 # ---------------------------------------------------- covariance frames
-def _frame_rotation(z_xyt: FloatArray) -> FloatArray:
-    """``T = blockdiag(R(theta_z), 1)`` per measurement: ``(N, 3)`` -> ``(N, 3, 3)``."""
-    t = np.zeros((z_xyt.shape[0], 3, 3))
-    t[:, :2, :2] = se2.rot2(z_xyt[:, 2])
-    t[:, 2, 2] = 1.0
-    return t
-
-
-def residual_info_to_frame_i_covariance(z_xyt: ArrayLike, info_xyt: ArrayLike) -> FloatArray:
-    """Covariance in frame i of measurements whose g2o residual has information ``info``.
-
-    The inverse of the rule ``Omega = (T^T Sigma_z T)^-1``:
-    ``Sigma_z = T Omega^-1 T^T``, ``T = blockdiag(R(theta_z), 1)``.
-
-    Args:
-        z_xyt: ``(N, 3)`` measurements (pose of j in frame i).
-        info_xyt: ``(N, 3, 3)`` information of ``t2v(Z^-1 Xi^-1 Xj)``.
-
-    Returns:
-        ``(N, 3, 3)`` symmetric covariances.
-    """
-    z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
-    t = _frame_rotation(z)
-    cov = t @ np.linalg.inv(np.asarray(info_xyt, dtype=np.float64)) @ t.transpose(0, 2, 1)
-    return 0.5 * (cov + cov.transpose(0, 2, 1))
-
-
-def frame_i_covariance_to_residual_info(z_xyt: ArrayLike, cov_xyt: ArrayLike) -> FloatArray:
-    """The rule ``Omega = (T^T Sigma_z T)^-1``: ``(N, 3)``, ``(N, 3, 3)`` -> ``(N, 3, 3)``."""
-    z = np.atleast_2d(np.asarray(z_xyt, dtype=np.float64))
-    t = _frame_rotation(z)
-    info = np.linalg.inv(t.transpose(0, 2, 1) @ np.asarray(cov_xyt, dtype=np.float64) @ t)
-    return 0.5 * (info + info.transpose(0, 2, 1))
-
-
 def invert_measurements(z_xyt: ArrayLike, cov_xyt: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Measurements i -> j turned into j -> i, covariances propagated to first order.
 
@@ -477,11 +444,6 @@ def bag_summary(path: str | Path) -> BagSummary:
         )
 
 
-def absolute_topic(topic: str) -> str:
-    """Topic name resolved in the root namespace: ``odom`` and ``/odom`` are one topic."""
-    return topic if topic.startswith("/") else f"/{topic}"
-
-
 def read_messages(
     path: str | Path, topics: Iterable[str] | None = None, *, raw: bool = False
 ) -> Iterator[BagMessage]:
@@ -527,13 +489,6 @@ class PoseStream(NamedTuple):
     child_frame_ids: list[str]
 
 
-def quaternion_yaw(xyzw: ArrayLike) -> FloatArray:
-    """Heading of quaternions ``(N, 4)`` [x, y, z, w] -> ``(N,)`` rad (scale invariant)."""
-    q = np.asarray(xyzw, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
-
-
 def read_pose_stream(path: str | Path, topic: str) -> PoseStream:
     """All planar poses of one pose-carrying topic, in log-time order.
 
@@ -551,7 +506,7 @@ def read_pose_stream(path: str | Path, topic: str) -> PoseStream:
         frames.append(m.header.frame_id)
         children.append(getattr(m, "child_frame_id", ""))
     arr = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
-    poses = np.column_stack([arr[:, 0], arr[:, 1], quaternion_yaw(arr[:, 2:6])])
+    poses = np.column_stack([arr[:, 0], arr[:, 1], ma.quaternion_to_yaw(arr[:, 2:6])])
     return PoseStream(
         np.asarray(stamps, dtype=np.int64),
         np.asarray(logs, dtype=np.int64),
@@ -622,7 +577,7 @@ def graph_streams(
     The first factor between k-1 and k is pose k's odometry; every other
     relative factor becomes a loop closure older -> newer. Information of
     the g2o residual becomes a covariance in the older frame
-    (:func:`residual_info_to_frame_i_covariance`), so a back end that applies
+    (``covariance.covariance_from_information``), so a back end that applies
     The README's rotation recovers the file's information exactly; edges
     stored newer -> older are inverted (covariance to first order).
 
@@ -643,7 +598,7 @@ def graph_streams(
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     fi, fj = np.asarray(factor_i, np.int64), np.asarray(factor_j, np.int64)
     z = np.asarray(factor_z_xyt, dtype=np.float64).reshape(-1, 3)
-    cov = residual_info_to_frame_i_covariance(z, np.asarray(factor_info, np.float64))
+    cov = cv.covariance_from_information(np.asarray(factor_info, np.float64), z[:, 2])
     if np.any(np.diff(stamps) <= 0):
         raise ValueError("pose stamps must be strictly increasing")
     n = stamps.shape[0]

@@ -72,6 +72,7 @@ from posegraph_ros.offline.replay_types import (  # noqa: F401 (replay.X kept)
     ReplayResult,
     SolveEntry,
 )
+from posegraph_ros.offline.topics import absolute_topic
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -86,12 +87,6 @@ class ReplayError(Exception):
 
 class _BagReadError(Exception):
     """The bag failed to read part-way (its outputs hold what came before)."""
-
-
-def absolute_topic(topic: str) -> str:
-    """Topic resolved in the root namespace, as the node resolves its relative names."""
-    topic = topic.strip()
-    return topic if topic.startswith("/") else f"/{topic}"
 
 
 # ============================================================== the loop

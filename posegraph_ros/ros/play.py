@@ -41,6 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 from rosbags.interfaces import Qos, QosDurability, QosReliability
 
 from posegraph_ros.offline import bags
+from posegraph_ros.offline.topics import absolute_topic
 
 CLOCK_TOPIC = "/clock"
 _WAIT_POLL_SEC = 0.05
@@ -95,7 +96,7 @@ def parse_remaps(remaps: Iterable[str]) -> dict[str, str]:
         old, sep, new = entry.partition(":=")
         if not sep or not old.strip() or not new.strip():
             raise ValueError(f"remap {entry!r} is not of the form old:=new")
-        out[bags.absolute_topic(old.strip())] = bags.absolute_topic(new.strip())
+        out[absolute_topic(old)] = absolute_topic(new)
     return out
 
 
@@ -172,10 +173,10 @@ class BagPlayer:
         wanted = (
             None
             if self.options.topics is None
-            else {bags.absolute_topic(t) for t in self.options.topics}
+            else {absolute_topic(t) for t in self.options.topics}
         )
         for topic, info in summary.topics.items():
-            name = bags.absolute_topic(topic)
+            name = absolute_topic(topic)
             if wanted is not None and name not in wanted:
                 continue
             if self.options.clock and name == CLOCK_TOPIC:
@@ -319,7 +320,7 @@ def parse_wait_for(entries: Iterable[str]) -> dict[str, int]:
         value = int(count) if sep else 1
         if value < 1 or not topic.strip():
             raise ValueError(f"--wait-for {entry!r}: expected TOPIC or TOPIC=N with N >= 1")
-        out[bags.absolute_topic(topic.strip())] = value
+        out[absolute_topic(topic)] = value
     return out
 
 

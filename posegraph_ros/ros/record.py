@@ -44,6 +44,7 @@ from rosbags.interfaces import (
 )
 
 from posegraph_ros.offline import bags
+from posegraph_ros.offline.topics import absolute_topic
 from posegraph_ros.ros.play import message_class
 
 DEFAULT_TOPICS: tuple[str, ...] = tuple(bags.NODE_TOPIC_TYPES)
@@ -122,7 +123,7 @@ class BagRecorder:
         """Start watching for ``topics`` (names made absolute)."""
         self.node = node
         self.writer = writer
-        self.topics = sorted({bags.absolute_topic(t) for t in topics})
+        self.topics = sorted({absolute_topic(t) for t in topics})
         self.qos_depth = qos_depth
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, str] = {}
