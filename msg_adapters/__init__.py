@@ -51,6 +51,7 @@ from msg_adapters.inputs import (
 from msg_adapters.loop_closure_msg import (
     loop_closure_decision_msg,
     loop_closure_from_typed_msg,
+    loop_event_decision_msg,
     refused_loop_closure_decision_msg,
     typed_loop_closure_msg,
 )
@@ -112,6 +113,7 @@ __all__ = [
     "loop_closure_from_msg",
     "loop_closure_from_typed_msg",
     "loop_closure_to_msg",
+    "loop_event_decision_msg",
     "make",
     "make_header",
     "navsatfix_from_msg",

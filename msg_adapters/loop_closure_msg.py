@@ -24,12 +24,11 @@ from msg_adapters.conversions import (
     ns_to_sec_nanosec,
     planar_block,
     planar_covariance,
-    planar_to_covariance36,
     pose_msg_to_xyt,
     stamp_to_ns,
 )
 from msg_adapters.inputs import LoopClosure, orientation_xyzw
-from msg_adapters.outputs import fill_pose
+from msg_adapters.outputs import fill_pose_with_covariance
 
 
 def loop_closure_from_typed_msg(msg: Any) -> LoopClosure:
@@ -100,12 +99,7 @@ def typed_loop_closure_msg(
     for stamp_ns in (stamp_i_ns, stamp_j_ns):
         sec, nanosec = ns_to_sec_nanosec(stamp_ns)
         stamps.append(make(time_cls, sec=sec, nanosec=nanosec))
-    pose_cov_cls = field_class(msg_cls, "pose")
-    pose = make(
-        pose_cov_cls,
-        pose=fill_pose(field_class(pose_cov_cls, "pose"), z_xyt),
-        covariance=planar_to_covariance36(cov_xyt),
-    )
+    pose = fill_pose_with_covariance(msg_cls, z_xyt, cov_xyt)
     return make(
         msg_cls,
         stamp_i=stamps[0],
@@ -148,6 +142,28 @@ def loop_closure_decision_msg(
         field_class(decision_cls, "loop_closure"), *stamps, z_xyt, cov_xyt, score, source
     )
     return make(decision_cls, loop_closure=closure, accepted=bool(accepted), reason=str(reason))
+
+
+def loop_event_decision_msg(decision_cls: type, event: Any) -> Any:
+    """:func:`loop_closure_decision_msg` of a decided closure given as one object.
+
+    Args:
+        decision_cls: the LoopClosureDecision class.
+        event: has ``stamp_i_ns``, ``stamp_j_ns``, ``z_xyt``, ``cov_xyt``,
+            ``accepted``, ``reason``, ``score`` and ``source`` (the back end's
+            ``LoopEvent``).
+    """
+    return loop_closure_decision_msg(
+        decision_cls,
+        event.stamp_i_ns,
+        event.stamp_j_ns,
+        event.z_xyt,
+        event.cov_xyt,
+        event.accepted,
+        event.reason,
+        event.score,
+        event.source,
+    )
 
 
 def refused_loop_closure_decision_msg(decision_cls: type, msg: Any, reason: str) -> Any:

@@ -61,6 +61,23 @@ def fill_pose(pose_cls: type, pose_xyt: ArrayLike) -> Any:
     return make(pose_cls, position=position, orientation=orientation)
 
 
+def fill_pose_with_covariance(msg_cls: type, pose_xyt: ArrayLike, cov_xyt: ArrayLike | None) -> Any:
+    """The ``pose`` field (``geometry_msgs/PoseWithCovariance``) of ``msg_cls``.
+
+    Args:
+        msg_cls: a message class with a ``pose`` field of that type (``Odometry``,
+            ``PoseWithCovarianceStamped``, ``LoopClosure``).
+        pose_xyt: ``(3,)`` planar pose.
+        cov_xyt: ``(3, 3)`` covariance at the x, y, yaw entries of the 6x6; None gives all zeros.
+    """
+    pose_cov_cls = field_class(msg_cls, "pose")
+    return make(
+        pose_cov_cls,
+        pose=fill_pose(field_class(pose_cov_cls, "pose"), pose_xyt),
+        covariance=planar_to_covariance36(cov_xyt),
+    )
+
+
 def build_odometry(
     odometry_cls: type,
     stamp_ns: int,
@@ -81,12 +98,7 @@ def build_odometry(
         cov_xyt: ``(3, 3)`` pose covariance (x, y, yaw); None gives all zeros ("unknown").
         twist_xyt: ``(3,)`` body velocity ``(vx m/s, vy m/s, wz rad/s)``; None gives 0.
     """
-    pose_cov_cls = field_class(odometry_cls, "pose")
-    pose = make(
-        pose_cov_cls,
-        pose=fill_pose(field_class(pose_cov_cls, "pose"), pose_xyt),
-        covariance=planar_to_covariance36(cov_xyt),
-    )
+    pose = fill_pose_with_covariance(odometry_cls, pose_xyt, cov_xyt)
     vx, vy, wz = (0.0, 0.0, 0.0) if twist_xyt is None else (float(v) for v in twist_xyt)
     twist_cov_cls = field_class(odometry_cls, "twist")
     twist_cls = field_class(twist_cov_cls, "twist")
@@ -141,12 +153,7 @@ def build_pose_with_covariance(
     Only the x, y, yaw entries of the 6x6 covariance are set (z, roll, pitch
     stay 0, as 2D localizers such as AMCL publish them); None gives all zeros.
     """
-    pose_cov_cls = field_class(msg_cls, "pose")
-    pose = make(
-        pose_cov_cls,
-        pose=fill_pose(field_class(pose_cov_cls, "pose"), pose_xyt),
-        covariance=planar_to_covariance36(cov_xyt),
-    )
+    pose = fill_pose_with_covariance(msg_cls, pose_xyt, cov_xyt)
     return make(
         msg_cls, header=make_header(field_class(msg_cls, "header"), stamp_ns, frame_id), pose=pose
     )

@@ -164,6 +164,17 @@ def sigmas_covariance(sigma_x: float, sigma_y: float, sigma_yaw: float) -> Float
 _ASYMMETRY_RTOL = 1e-6
 
 
+def parse_covariance(cov_xyt: object) -> tuple[FloatArray | None, str]:
+    """``(cov, "")``: a float64 ``(3, 3)`` of an input, else ``(None, "malformed_covariance")``."""
+    try:
+        cov = np.asarray(cov_xyt, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None, "malformed_covariance"
+    if cov.shape != (3, 3):
+        return None, "malformed_covariance"
+    return cov, ""
+
+
 def sanitize_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | None, str]:
     """Check an input covariance (see :func:`check_covariance`).
 
@@ -195,12 +206,9 @@ def check_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | None, 
     """
     if cov_xyt is None:
         return None, "", ""
-    try:
-        cov = np.asarray(cov_xyt, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, "malformed_covariance", ""
-    if cov.shape != (3, 3):
-        return None, "malformed_covariance", ""
+    cov, malformed = parse_covariance(cov_xyt)
+    if cov is None:
+        return None, malformed, ""
     entries = cov.ravel().tolist()  # scalar checks: this runs for every odometry message
     if not all(math.isfinite(v) for v in entries):
         return None, "nonfinite_covariance", ""

@@ -52,12 +52,9 @@ def check_prior_covariance(cov_xyt: object, floor: float) -> tuple[FloatArray | 
     """
     if cov_xyt is None:
         return None, "", ""
-    try:
-        cov = np.asarray(cov_xyt, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, "malformed_covariance", ""
-    if cov.shape != (3, 3):
-        return None, "malformed_covariance", ""
+    cov, malformed = cv.parse_covariance(cov_xyt)
+    if cov is None:
+        return None, malformed, ""
     if not np.all(np.isfinite(cov)):
         return None, "nonfinite_covariance", ""
     diag = np.diag(cov)

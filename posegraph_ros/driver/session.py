@@ -71,26 +71,11 @@ class Outputs(Protocol):
         """True when the Path of ``version`` was held back and is now wanted."""
 
 
-class NullOutputs:
-    """Outputs that go nowhere (a replay without output bag, ``bag_convert check``, tests)."""
+class NullOutputs(Outputs):
+    """Outputs that go nowhere (a replay without output bag, ``bag_convert check``, tests).
 
-    def publish_estimate(self, estimate: Estimate, now_ns: int) -> None:
-        """Nothing."""
-
-    def publish_empty_path(self, now_ns: int) -> None:
-        """Nothing."""
-
-    def publish_markers(self, estimate: Estimate, now_ns: int) -> None:
-        """Nothing."""
-
-    def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
-        """Nothing."""
-
-    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
-        """Nothing."""
-
-    def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:
-        """Nothing."""
+    The publishing methods are the protocol's own, which do nothing.
+    """
 
     def wants_markers(self) -> bool:
         """Never."""

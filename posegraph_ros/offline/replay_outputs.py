@@ -179,17 +179,7 @@ class OutputBag:
         for event in events:
             if event.kind != LOOP_CLOSURE:
                 continue
-            msg = ma.loop_closure_decision_msg(
-                decision_cls,
-                event.stamp_i_ns,
-                event.stamp_j_ns,
-                event.z_xyt,
-                event.cov_xyt,
-                event.accepted,
-                event.reason,
-                event.score,
-                event.source,
-            )
+            msg = ma.loop_event_decision_msg(decision_cls, event)
             self._write(ACCEPTED_TOPIC if event.accepted else REJECTED_TOPIC, now_ns, msg)
 
     def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:

@@ -161,17 +161,7 @@ class NodeOutputs:
         """Echo decided loop closures as ``LoopClosureDecision`` (priors are only counted)."""
         for event in events:
             if event.kind == LOOP_CLOSURE:
-                msg = ma.loop_closure_decision_msg(
-                    LoopClosureDecision,
-                    event.stamp_i_ns,
-                    event.stamp_j_ns,
-                    event.z_xyt,
-                    event.cov_xyt,
-                    event.accepted,
-                    event.reason,
-                    event.score,
-                    event.source,
-                )
+                msg = ma.loop_event_decision_msg(LoopClosureDecision, event)
                 (self.accepted if event.accepted else self.rejected).publish(msg)
 
     def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
