@@ -406,9 +406,10 @@ class Backend:
         why = ("", "")
         if quaternion_xyzw is not None:
             why = validation.quaternion_problem(quaternion_xyzw, self._config)
-        return self._add_stamped(
-            LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, why, score, source
-        )
+        with self._lock:
+            return self._inputs.add(
+                LOOP_CLOSURE, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, why, score, source
+            )
 
     def add_pose_prior(
         self,
@@ -435,7 +436,8 @@ class Backend:
             why = validation.prior_frame_problem(frame_id, self._config)
             if why[0]:
                 pose_xyt, cov_xyt, why = self._prior_to_map(frame_id, pose_xyt, cov_xyt, why)
-        status = self._add_stamped(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
+        with self._lock:
+            status = self._inputs.add(POSE_PRIOR, stamp_ns, stamp_ns, pose_xyt, cov_xyt, why)
         if status.reason == WRONG_FRAME and why[0] == WRONG_FRAME:
             seen = input_frames.prior_mismatch(frame_id, self._config)
             with self._lock:
@@ -496,23 +498,6 @@ class Backend:
                     lambda n: input_frames.closure_id_advice(detail, n, reason),
                 )
         return dataclasses.replace(status, decoded=False)
-
-    def _add_stamped(
-        self,
-        kind: str,
-        stamp_i_ns: Any,
-        stamp_j_ns: Any,
-        z_xyt: Any,
-        cov_xyt: Any,
-        problem: tuple[str, str] = ("", ""),
-        score: float | None = None,
-        source: str = "",
-    ) -> Status:
-        """Validate a loop closure or prior, then apply, queue or reject it (``StampedInputs``)."""
-        with self._lock:
-            return self._inputs.add(
-                kind, stamp_i_ns, stamp_j_ns, z_xyt, cov_xyt, problem, score, source
-            )
 
     def expire_queue(self, now_ns: int) -> int:
         """Drop queued inputs that waited longer than ``loop_queue_timeout_sec``.
