@@ -12,11 +12,13 @@ per-keyframe path) and for ``N`` of them (``(N,)`` ``theta_z``, the bag tools).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from posegraph_ros.backend.config import BackendConfig
+if TYPE_CHECKING:  # only a type here: config imports prior_frames, which uses rotation_block
+    from posegraph_ros.backend.config import BackendConfig
 
 FloatArray = NDArray[np.float64]
 

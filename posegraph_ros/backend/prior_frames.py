@@ -9,11 +9,10 @@ source publishes in). A prior in FRAME is moved into the map as
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
 
+from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 
 FloatArray = NDArray[np.float64]
@@ -72,7 +71,6 @@ def to_map(
     pose = se2.compose(np.asarray(t_map_frame, np.float64), np.asarray(pose_xyt, np.float64))
     if cov_xyt is None:
         return pose, None
-    c, s = math.cos(t_map_frame[2]), math.sin(t_map_frame[2])
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = cv.rotation_block(t_map_frame[2])
     cov = np.asarray(cov_xyt, np.float64)
     return pose, rot @ cov @ rot.T
