@@ -72,6 +72,22 @@ def test_information_and_covariance_are_inverse_and_rotate_translation():
     np.testing.assert_allclose(np.linalg.inv(info), r.T @ cov @ r, rtol=1e-10)
 
 
+def test_frame_rule_over_n_headings_is_the_one_heading_rule_per_row():
+    rng = np.random.default_rng(11)
+    theta = rng.uniform(-np.pi, np.pi, 20)
+    a = rng.normal(size=(20, 3, 3))
+    cov = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    info = cv.information_from_covariance(cov, theta)
+    back = cv.covariance_from_information(info, theta)
+    assert info.shape == back.shape == (20, 3, 3)
+    for k in range(20):
+        np.testing.assert_allclose(
+            info[k], cv.information_from_covariance(cov[k], float(theta[k])), rtol=1e-12
+        )
+        np.testing.assert_allclose(cv.rotation_blocks(theta)[k], cv.rotation_block(theta[k]))
+    np.testing.assert_allclose(back, cov, rtol=1e-9)
+
+
 def test_compound_covariance_matches_numeric_jacobians():
     a = np.array([0.5, -0.2, 0.7])
     b = np.array([1.2, 0.4, -0.3])
