@@ -27,7 +27,7 @@ from test_backend import square_odometry, stamp, tick
 import msg_adapters as ma
 from posegraph_ros.backend import Backend
 from posegraph_ros.backend import covariance as cv
-from posegraph_ros.backend.config import Config
+from posegraph_ros.backend.config import BackendConfig, Config
 from posegraph_ros.core.graph import FactorKind
 from posegraph_ros.driver import ingest
 
@@ -315,6 +315,25 @@ def test_backend_array_api_checks_frames_and_quaternion_when_given(flavour):
     assert graph_arrays(b) == before
     # Without the optional information the existing calls behave as before.
     assert b.add_odometry(NEXT, pose).accepted
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0], ids=["below", "above"])
+def test_decoder_and_back_end_draw_the_zero_quaternion_line_at_one_norm(scale):
+    """msg_adapters and the back end's checks may not import each other: one bound all the same."""
+    from msg_adapters import conversions
+    from posegraph_ros.backend import checks as validation
+
+    assert conversions.MIN_QUATERNION_NORM == validation.MIN_QUATERNION_NORM
+    w = scale * validation.MIN_QUATERNION_NORM
+    q = type("Quaternion", (), {"x": 0.0, "y": 0.0, "z": 0.0, "w": w})()
+    decoder_says_zero = False
+    try:
+        conversions.quaternion_msg_to_yaw(q)
+    except conversions.AdapterError as err:
+        decoder_says_zero = err.code == "zero_quaternion"
+    reason, _ = validation.quaternion_problem((0.0, 0.0, 0.0, w), BackendConfig())
+    assert decoder_says_zero == (scale < 1.0)
+    assert (reason == "zero_quaternion") == (scale < 1.0)
 
 
 # ============================================================ accepted by policy

@@ -37,7 +37,11 @@ from posegraph_ros.backend.status import (
     WRONG_FRAME,
     ZERO_QUATERNION,
 )
-from posegraph_ros.core.se2 import MIN_QUATERNION_NORM
+
+# Below this norm a quaternion carries no orientation. msg_adapters' decoders use the same bound
+# (``msg_adapters.conversions.MIN_QUATERNION_NORM``: neither side may import the other; a test,
+# test_bad_input.py, holds both to one line).
+MIN_QUATERNION_NORM = 1e-6
 
 
 def quaternion_problem(quaternion_xyzw: Any, config: BackendConfig) -> tuple[str, str]:

@@ -16,10 +16,6 @@ from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
-# Below this norm a quaternion carries no heading (an all-zero message); the
-# message decoders and the back end's checks reject it by this one bound.
-MIN_QUATERNION_NORM = 1e-6
-
 
 def wrap_angle(theta: ArrayLike) -> FloatArray:
     """Wrap angles to (-pi, pi].
