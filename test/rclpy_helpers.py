@@ -82,6 +82,10 @@ LATCHED = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
 RELIABLE_100 = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# Default bound of the waits below: it only ends a wait that will never succeed (every
+# wait is for a condition), so it is sized for a 2-core machine shared by several test
+# runs, where a node start-up or a solve can take ten times its unloaded time.
+WAIT_SEC = 30.0
 
 
 # DDS domain ids. Valid ones for ROS 2 with Fast DDS on Linux are 0-101 and 215-232
@@ -163,7 +167,7 @@ class RosEnv:
         """A plain helper node in this test's context and namespace."""
         return self.add(Node(name, context=self.context, namespace=self.namespace))
 
-    def spin_until(self, predicate: Callable[[], bool], timeout_sec: float = 10.0) -> bool:
+    def spin_until(self, predicate: Callable[[], bool], timeout_sec: float = WAIT_SEC) -> bool:
         """Spin (in this thread) until ``predicate()`` holds; False on timeout."""
         deadline = time.monotonic() + timeout_sec
         while time.monotonic() < deadline:
@@ -179,6 +183,18 @@ class RosEnv:
         """Spin for a fixed time."""
         self.spin_until(lambda: False, seconds)
 
+    def settle(self, timeout_sec: float = WAIT_SEC) -> None:
+        """Return once the callbacks already handed to the executor's threads have finished.
+
+        ``spin_until`` returns when its predicate holds, but the executor runs
+        callbacks in a thread pool: the one that made the predicate true (or a
+        solve that an earlier message asked for) may still be running. Reading the
+        node's state after ``settle`` reads what those callbacks left. Only without
+        ``spin_in_background`` (with it, new callbacks keep being dispatched).
+        """
+        assert self._spinner is None, "settle() needs the test thread to be the only spinner"
+        assert wait_for_callbacks(self.executor, timeout_sec), "callbacks still running"
+
     def spin_in_background(self) -> None:
         """Spin in a (non-daemon) thread until ``close``; for publish-heavy tests."""
         self._spinner = threading.Thread(target=self._spin, name="ros-env-spin")
@@ -190,7 +206,7 @@ class RosEnv:
         except Exception:
             pass
 
-    def call(self, client: Any, request: Any, timeout_sec: float = 10.0) -> Any:
+    def call(self, client: Any, request: Any, timeout_sec: float = WAIT_SEC) -> Any:
         """Call a service and spin until the response arrives."""
         assert client.wait_for_service(timeout_sec=timeout_sec), f"{client.srv_name} not up"
         future = client.call_async(request)

@@ -113,6 +113,10 @@ def test_save_as_load_append_with_initial_pose_and_localize(env, tmp_path) -> No
 
     # Saved with an empty filename: save_path, which is empty here.
     assert not clients.save_as("").success
+    # The accepted closure asked the node for a solve, which may still run in an executor
+    # thread: optimize() would then return None at once (one solve at a time) and the
+    # window be read before that solve prunes it. Let it finish first.
+    env.settle()
     mapper.backend.optimize()
     assert mapper.backend.diagnostics()["keyframes"] <= 3
     np.testing.assert_array_equal(
