@@ -12,7 +12,16 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
-from rclpy_helpers import LATCHED, REPO_ROOT, Inbox, RosEnv, make_node, odometry, path_arrays
+from rclpy_helpers import (
+    LATCHED,
+    REPO_ROOT,
+    WAIT_SEC,
+    Inbox,
+    RosEnv,
+    make_node,
+    odometry,
+    path_arrays,
+)
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -65,6 +74,7 @@ class Driver:
                 self.odom.get_subscription_count() > 0
                 and self.loops.get_subscription_count() > 0
                 and self.odom_loops.get_subscription_count() > 0
+                and self.priors.get_subscription_count() > 0
                 and self.markers.subscription.get_publisher_count() > 0
             )
         ), "node topics not matched"
@@ -164,7 +174,7 @@ def test_path_markers_and_map_to_odom_match_batch_optimum(env) -> None:
         last = drive.path.last
         return last is not None and np.allclose(path_arrays(last)[1], expected, atol=1e-6)
 
-    env.spin_until(path_optimal, 5.0)
+    env.spin_until(path_optimal, WAIT_SEC)  # the assertions below say what differs
     path = drive.path.last
     got_stamps, got_poses = path_arrays(path)
     assert path.header.frame_id == "map"
@@ -235,7 +245,15 @@ def test_path_markers_and_map_to_odom_match_batch_optimum(env) -> None:
 
 
 def test_loop_closure_between_keyframes_is_interpolated(env) -> None:
-    node = make_node(env, min_translation_m=1.0, min_rotation_rad=0.0, optimize_period_sec=1000.0)
+    # No solve on the closure: it runs in another executor thread and could move the
+    # inserted pose before the snapshot below reads its interpolated value.
+    node = make_node(
+        env,
+        min_translation_m=1.0,
+        min_rotation_rad=0.0,
+        optimize_period_sec=1000.0,
+        optimize_on_loop_closure=False,
+    )
     drive = Driver(env)
     n = 31  # 0.1 m per message: keyframes every 10 messages
     stamps = T0_NS + STEP_NS * np.arange(n, dtype=np.int64)
@@ -352,7 +370,7 @@ def test_malformed_and_early_closures_are_rejected_echoed_and_counted(env) -> No
             and diagnostic_values(last).get("rejected.loop_closure.malformed_id") == "1"
         )
 
-    assert env.spin_until(counted, 5.0)
+    assert env.spin_until(counted)
     values = diagnostic_values(drive.diagnostics.last)
     assert values["rejected.loop_closure.before_first_pose"] == "1"
     assert values["rejected_total"] == "2"
@@ -524,10 +542,10 @@ def test_sim_time_drives_the_timer_and_a_backwards_jump_resets(env) -> None:
     for sec in (100.5, 101.0, 101.5, 102.0, 102.5):
         set_clock(sec)
         env.spin_for(0.05)
-    assert env.spin_until(lambda: node.backend.diagnostics()["solves"] >= 1, 5.0)
+    assert env.spin_until(lambda: node.backend.diagnostics()["solves"] >= 1)
 
     set_clock(50.0)  # the bag looped
-    assert env.spin_until(lambda: node.backend.num_poses == 0, 5.0)
+    assert env.spin_until(lambda: node.backend.num_poses == 0)
     assert node.backend.diagnostics()["resets"] == 1
     assert env.spin_until(lambda: drive.path.last is not None and not drive.path.last.poses)
 
@@ -545,10 +563,14 @@ def test_tf_carries_map_to_odom(env) -> None:
     stamps, _, odom = square_run(3)
     drive.send_odometry(stamps, odom)
     assert env.spin_until(
-        lambda: any(
-            t.child_frame_id == "odom" and ma.stamp_to_ns(t.header.stamp) == stamps[-1]
-            for m in tf_inbox.messages
-            for t in m.transforms
+        lambda: (
+            any(
+                t.child_frame_id == "odom" and ma.stamp_to_ns(t.header.stamp) == stamps[-1]
+                for m in tf_inbox.messages
+                for t in m.transforms
+            )
+            # ~/map_to_odom is its own publisher: its message may arrive after /tf's.
+            and drive.map_to_odom.last is not None
         )
     )
     transform = drive.map_to_odom.last
@@ -588,6 +610,8 @@ def test_a_failing_callback_is_logged_and_counted_and_the_node_goes_on(env, monk
     for k in range(12):  # one at a time: each message is its own callback
         driver.send_odometry(stamps[k : k + 1], odom[k : k + 1])
         assert env.spin_until(lambda k=k: calls["n"] >= k + 1), f"message {k} not delivered"
+    # calls["n"] counts a callback as it starts: let the last one finish ingesting.
+    env.settle()
     assert node.diagnostics()["callback_errors"] == {"odometry": 1}
     # Everything but the faulty message went in, and the services still answer.
     assert node.backend.diagnostics()["received"]["odometry"] == 11
