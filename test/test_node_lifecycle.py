@@ -22,6 +22,7 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy_helpers import (
     LATCHED,
+    WAIT_SEC,
     Inbox,
     RosEnv,
     make_node,
@@ -40,6 +41,9 @@ T0_NS = 1_700_000_000_000_000_000
 STEP_NS = 100_000_000
 # Every odometry message a keyframe, so counts of poses are counts of messages.
 KEYFRAME_EACH = {"min_translation_m": 0.0, "min_rotation_rad": 0.0, "covariance_mode": "fixed"}
+# Bound of the waits on the node process (start-up, discovery, transitions over DDS):
+# several times their unloaded time on a loaded 2-core machine; it only ends a hang.
+PROCESS_WAIT_SEC = 90.0
 # Topics and services the node creates on activation (relative to its namespace).
 OUTPUT_TOPICS = ("path", "pose", "map_to_odom", "graph_markers")
 ACTING_SERVICES = (
@@ -198,7 +202,7 @@ def test_deactivation_waits_for_a_running_solve(env, monkeypatch) -> None:
     assert env.spin_until(lambda: odom.get_subscription_count() == 1)
     send(env, odom, 0, 3)
     assert env.spin_until(lambda: node.backend.num_poses == 3)
-    assert optimize.wait_for_service(timeout_sec=10.0)
+    assert optimize.wait_for_service(timeout_sec=WAIT_SEC)
 
     entered, release = threading.Event(), threading.Event()
     outputs_after_solve: list[bool] = []
@@ -214,13 +218,13 @@ def test_deactivation_waits_for_a_running_solve(env, monkeypatch) -> None:
     monkeypatch.setattr(node.backend, "optimize", held_optimize)
     env.spin_in_background()
     optimize.call_async(Trigger.Request())
-    assert entered.wait(10.0), "the solve did not start"
+    assert entered.wait(WAIT_SEC), "the solve did not start"
     results: list = []
     deactivator = threading.Thread(target=lambda: results.append(node.trigger_deactivate()))
     deactivator.start()
     assert env.spin_until(lambda: not node._active)  # deactivation began, the solve runs on
     release.set()
-    deactivator.join(30.0)
+    deactivator.join(WAIT_SEC)
     assert results == [TransitionCallbackReturn.SUCCESS]
     assert outputs_after_solve == [True]
     assert node.diagnostics()["callback_errors"] == {}  # nothing published on a destroyed topic
@@ -282,6 +286,10 @@ def test_tf_timer_under_sim_time_is_future_dated_once_per_period(env) -> None:
     # Mid-period clock values: each step crosses exactly one period boundary.
     start_ns = 100 * 10**9 + period_ns // 2
     set_clock(start_ns)
+    # The jump from 0 makes the /tf timer due once, before there is a pose: let that call
+    # finish before the odometry goes in (late, it would find the pose and publish).
+    assert env.spin_until(lambda: node._tf_timer.time_until_next_call() > 0)
+    env.settle()
     send(env, odom, 0, 3)
     assert env.spin_until(lambda: node.backend.num_poses == 3)
     assert env.spin_until(lambda: node._outputs.latest_map_to_odom is not None)
@@ -357,15 +365,17 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
             get = helper.create_client(GetState, "/posegraph_node/get_state")
             odom = helper.create_publisher(Odometry, "/odom", 100)
             path = Inbox(helper, Path, "/posegraph_node/path", LATCHED)
-            assert get.wait_for_service(timeout_sec=20.0), "posegraph-node not discovered"
+            assert get.wait_for_service(timeout_sec=PROCESS_WAIT_SEC), (
+                "posegraph-node not discovered"
+            )
 
             def state() -> str:
-                return env.call(get, GetState.Request()).current_state.label
+                return env.call(get, GetState.Request(), PROCESS_WAIT_SEC).current_state.label
 
             def transition(transition_id: int) -> bool:
                 request = ChangeState.Request()
                 request.transition.id = transition_id
-                return env.call(change, request, 20.0).success
+                return env.call(change, request, PROCESS_WAIT_SEC).success
 
             assert state() == "unconfigured"
             assert transition(Transition.TRANSITION_CONFIGURE)
@@ -381,9 +391,11 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
             streamer.start()
             for cycle in range(8):
                 assert transition(Transition.TRANSITION_ACTIVATE), f"activate {cycle}"
-                assert env.spin_until(lambda: odom.get_subscription_count() == 1, 20.0)
+                assert env.spin_until(lambda: odom.get_subscription_count() == 1, PROCESS_WAIT_SEC)
                 seen = len(path)
-                assert env.spin_until(lambda seen=seen: len(path) > seen + 2, 20.0), cycle
+                assert env.spin_until(lambda seen=seen: len(path) > seen + 2, PROCESS_WAIT_SEC), (
+                    cycle
+                )
                 assert transition(Transition.TRANSITION_DEACTIVATE), f"deactivate {cycle}"
                 assert state() == "inactive"
             assert transition(Transition.TRANSITION_ACTIVATE)

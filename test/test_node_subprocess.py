@@ -14,6 +14,9 @@ from rclpy_helpers import odometry as odometry_msg
 import msg_adapters as ma
 
 PARAMS = REPO_ROOT / "config" / "posegraph.yaml"
+# A process start-up (interpreter, rclpy, DDS discovery) takes ~2 s here unloaded and
+# several times that on a loaded 2-core machine; the bound only ends a hopeless wait.
+PROCESS_WAIT_SEC = 90.0
 
 
 def start_node(domain_id: int, *ros_args: str) -> subprocess.Popen:
@@ -41,7 +44,7 @@ def test_process_publishes_path_over_dds_and_exits_cleanly(sig) -> None:
             driver = env.node("driver")
             odom = driver.create_publisher(type(odometry_msg(1, [0, 0, 0])), "/odom", 100)
             path = Inbox(driver, PathMsg, "/posegraph_node/path", LATCHED)
-            assert env.spin_until(lambda: odom.get_subscription_count() > 0, 20.0), (
+            assert env.spin_until(lambda: odom.get_subscription_count() > 0, PROCESS_WAIT_SEC), (
                 "posegraph-node not discovered"
             )
             n = 30
@@ -55,7 +58,7 @@ def test_process_publishes_path_over_dds_and_exits_cleanly(sig) -> None:
                     ma.stamp_to_ns(last.poses[-1].header.stamp) == stamps[-1]
                 )
 
-            assert env.spin_until(has_latest, 10.0), "no Path with the latest odometry"
+            assert env.spin_until(has_latest, PROCESS_WAIT_SEC), "no Path with the latest odometry"
             msg = path.last
             assert msg.header.frame_id == "map"
             # Defaults: a keyframe every 0.2 m of the 0.1 m steps, plus the latest pose.
