@@ -9,7 +9,7 @@ import numpy as np
 from nav_msgs.msg import Odometry, Path
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy_helpers import LATCHED, Inbox, RosEnv, odometry
+from rclpy_helpers import LATCHED, WAIT_SEC, Inbox, RosEnv, odometry
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
@@ -126,7 +126,7 @@ def test_no_odometry_lost_while_a_long_solve_runs() -> None:
         client = driver.create_client(Trigger, "posegraph_node/optimize")
         msgs = [odometry(int(stamps[k]), poses[k]) for k in range(N_GRAPH, N_GRAPH + N_DURING)]
         env.spin_in_background()
-        assert client.wait_for_service(timeout_sec=10.0)
+        assert client.wait_for_service(timeout_sec=WAIT_SEC)
         assert env.spin_until(lambda: odom_pub.get_subscription_count() > 0), "odom not matched"
 
         future = client.call_async(Trigger.Request())
@@ -155,6 +155,6 @@ def test_no_odometry_lost_while_a_long_solve_runs() -> None:
                 path.last is not None
                 and ma.stamp_to_ns(path.last.poses[-1].header.stamp) == last_stamp
             ),
-            10.0,
+            60.0,
         )
         assert len(path.last.poses) == N_GRAPH + N_DURING

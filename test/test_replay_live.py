@@ -116,7 +116,15 @@ def test_played_bag_into_live_node_ends_at_the_offline_replay(tmp_path):
             )
 
         assert env.spin_until(all_taken, 60.0), backend.diagnostics()["received"]
-        env.call(optimize, Trigger.Request(), timeout_sec=60.0)
+        # A solve the last closure asked for may still run in an executor thread: the
+        # service's solve would then return at once ("nothing new", one solve at a time)
+        # and the graph change after the final version is read. Wait until none is
+        # wanted or running (sim time stands still: no timer solve comes after).
+        assert env.spin_until(
+            lambda: not backend.wants_immediate_solve and not backend._solve_lock.locked(), 60.0
+        ), "the closures' solve did not finish"
+        response = env.call(optimize, Trigger.Request(), timeout_sec=60.0)
+        assert response.success, response.message
         live_diag = backend.diagnostics()
         final_version = backend.graph_version
         final_stamps, final_xyt = backend.path()
