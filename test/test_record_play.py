@@ -36,6 +36,9 @@ REPO = Path(__file__).resolve().parent.parent
 T0_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+# Bound of every wait here: it only ends a wait that will not succeed, sized for a loaded
+# 2-core machine (a process start-up there takes several times its unloaded ~2 s).
+WAIT_SEC = 60.0
 
 
 @pytest.fixture
@@ -63,11 +66,11 @@ class Spinner:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5)
+        self._thread.join(timeout=WAIT_SEC)
         self.executor.shutdown()
 
 
-def _wait_until(predicate: Callable[[], bool], timeout_sec: float = 10.0) -> bool:
+def _wait_until(predicate: Callable[[], bool], timeout_sec: float = WAIT_SEC) -> bool:
     deadline = time.monotonic() + timeout_sec
     while time.monotonic() < deadline:
         if predicate():
@@ -127,7 +130,7 @@ def test_play_delivers_every_message_in_order_as_the_bag_bytes(tmp_path, context
     listener = Listener(context, {"/odom": Odometry, "/loop_closures": Odometry})
     player_node = Node("player", context=context)
     options = PlayOptions(
-        rate=0.0, wait_subscribers_sec=10.0, wait_for={"/odom": 1, "/loop_closures": 1}
+        rate=0.0, wait_subscribers_sec=WAIT_SEC, wait_for={"/odom": 1, "/loop_closures": 1}
     )
     player = BagPlayer(player_node, bag, options)
     spinner = Spinner(context, listener.node)
@@ -158,7 +161,9 @@ def test_play_with_clock_and_remap(tmp_path, context):
         clock=True,
         topics=["odom"],
         remaps=parse_remaps(["odom:=/robot/odom"]),
-        wait_subscribers_sec=10.0,
+        wait_subscribers_sec=WAIT_SEC,
+        # Without wait_for the player waits for its topic publishers only, not /clock's.
+        wait_for={"/robot/odom": 1, "/clock": 1},
     )
     player = BagPlayer(player_node, bag, options)
     spinner = Spinner(context, node)
@@ -459,7 +464,7 @@ def test_typed_loop_closures_are_recorded_and_played(tmp_path, context):
     spinner = Spinner(context, listener.node)
     player_node = Node("player", context=context)
     try:
-        player = BagPlayer(player_node, out, PlayOptions(rate=0.0))
+        player = BagPlayer(player_node, out, PlayOptions(rate=0.0, wait_subscribers_sec=WAIT_SEC))
         assert player.wait_for_subscribers()
         player.play()
         assert _wait_until(lambda: listener.count() == 3)
@@ -540,10 +545,11 @@ def test_record_cli_stops_cleanly_on_sigint(tmp_path):
         text=True,
     )
     try:
-        assert _wait_until(lambda: (out / "metadata.yaml").exists() or out.exists(), 20.0)
-        time.sleep(0.5)
+        # The bag directory is created after the stop handlers are installed: from then
+        # on SIGINT ends the recording cleanly (no pause needed).
+        assert _wait_until(lambda: (out / "metadata.yaml").exists() or out.exists())
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=WAIT_SEC)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -560,7 +566,7 @@ def test_play_cli_plays_a_bag_and_exits_zero(tmp_path):
         env=_env(),
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=2 * WAIT_SEC,
     )
     assert proc.returncode == 0, proc.stderr
     assert "published 15 messages on 3 topics" in proc.stdout
