@@ -463,7 +463,7 @@ def test_node_drops_counts_and_keeps_graph(ros_node, kind, case):
     d0 = node.diagnostics()
     handled0 = _handled(d0, kind)
     pubs[kind].publish(case.build("rclpy"))
-    assert env.spin_until(lambda: _handled(node.diagnostics(), kind) > handled0, 5.0)
+    assert env.spin_until(lambda: _handled(node.diagnostics(), kind) > handled0)
     d = node.diagnostics()
     got = d["rejected"].get(kind, {}).get(case.reason, 0) - d0["rejected"].get(kind, {}).get(
         case.reason, 0
@@ -483,6 +483,9 @@ def test_node_publishes_per_reason_counters_on_diagnostics(ros_node):
     driver = env.nodes[-1]
     inbox = Inbox(driver, DiagnosticArray, "/diagnostics")
     client = driver.create_client(Trigger, "posegraph_node/optimize")
+    # The solve below publishes the one /diagnostics message (no timer solve comes): the
+    # node's publisher must already know the new subscription, or it goes to nobody.
+    assert env.spin_until(lambda: node._outputs.diagnostics.get_subscription_count() > 0)
     pubs["odometry"].publish(odom_msg("rclpy", 0, NEXT_POSE))  # zero stamp: dropped
     later = stamp(1000)
     pubs["odometry"].publish(odom_msg("rclpy", later, NEXT_POSE))
@@ -496,7 +499,7 @@ def test_node_publishes_per_reason_counters_on_diagnostics(ros_node):
                 found.update({kv.key: kv.value for kv in status.values})
         return found
 
-    assert env.spin_until(lambda: "rejected.odometry.zero_stamp" in counters(), 10.0)
+    assert env.spin_until(lambda: "rejected.odometry.zero_stamp" in counters())
     values = counters()
     assert int(values["rejected.odometry.zero_stamp"]) >= 1
     # The gap before the last message is reported there too.

@@ -407,6 +407,9 @@ PROCESS_PARAMS = {
 N_PROCESS = 240
 KILL_AFTER = 150
 SEND_PERIOD_SEC = 0.01
+# Bound of the waits on the node process (start-up, discovery, a solve): several times
+# their unloaded time on a loaded 2-core machine; it only ends a hopeless wait.
+PROCESS_WAIT_SEC = 90.0
 
 
 def _start_node(domain_id: int, params: dict) -> subprocess.Popen:
@@ -459,6 +462,11 @@ def _loop_pairs(record: dict) -> set[tuple[int, int]]:
     }
 
 
+def _reader_gids(node, topic: str) -> set[bytes]:
+    """Endpoint ids of the subscriptions on ``topic`` that ``node``'s participant knows."""
+    return {bytes(info.endpoint_gid) for info in node.get_subscriptions_info_by_topic(topic)}
+
+
 def _stop(proc: subprocess.Popen, sig: int) -> str:
     if proc.poll() is None:
         proc.send_signal(sig)
@@ -506,7 +514,7 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
         try:
             assert env.spin_until(
                 lambda: odom_pub.get_subscription_count() and loop_pub.get_subscription_count(),
-                30.0,
+                PROCESS_WAIT_SEC,
             ), "posegraph-node not discovered"
             for k in range(KILL_AFTER):
                 odom_pub.publish(odometry(int(stamps[k]), odom[k]))
@@ -533,11 +541,12 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
 
         # ---- restart from the save, then the data after the restart point
         path_inbox.messages.clear()  # only the restarted node's paths count from here
+        killed_readers = _reader_gids(driver, "/loop_closures")
         proc = _start_node(domain, {**params, "load_path": str(save)})
         try:
             assert env.spin_until(
                 lambda: path_inbox.last is not None and len(path_inbox.last.poses) == restart + 1,
-                30.0,
+                PROCESS_WAIT_SEC,
             ), "the restarted node did not publish the resumed path"
             # The killed node's reader lingers in discovery until its lease expires, so
             # matching cannot be read off the publisher: repeat the first message until
@@ -552,6 +561,12 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
                 if env.spin_until(has_first, 0.2):
                     break
             assert has_first(), "the restarted node does not receive odometry"
+            # Closures go to another reader of the new node: discovered on its own, so
+            # wait for it (by its id: the killed node's reader may still be listed).
+            assert env.spin_until(
+                lambda: bool(_reader_gids(driver, "/loop_closures") - killed_readers),
+                PROCESS_WAIT_SEC,
+            ), "the restarted node's closure subscription was not discovered"
             if first in loops_at:
                 loop_pub.publish(loop_msg(*loops_at[first]))
             for k in range(first + 1, N_PROCESS):
@@ -562,14 +577,14 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
             client = driver.create_client(Trigger, "/posegraph_node/optimize")
             assert env.spin_until(
                 lambda: path_inbox.last is not None and len(path_inbox.last.poses) == N_PROCESS,
-                20.0,
+                PROCESS_WAIT_SEC,
             )
             # Every closure in the graph before the final solve (the node's /diagnostics
             # counts, not a pause that a loaded machine may outlast).
             assert env.spin_until(
-                lambda: _node_counts(diagnostics) == (N_PROCESS, len(loops)), 30.0
+                lambda: _node_counts(diagnostics) == (N_PROCESS, len(loops)), PROCESS_WAIT_SEC
             ), f"the node's graph holds {_node_counts(diagnostics)} (poses, loop factors)"
-            response = env.call(client, Trigger.Request(), 30.0)
+            response = env.call(client, Trigger.Request(), PROCESS_WAIT_SEC)
             assert response.success, response.message
             expected = _uninterrupted_path(stamps, odom, loops)
 
@@ -577,7 +592,8 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
                 got = path_inbox.last
                 return got is not None and np.allclose(path_arrays(got)[1], expected, atol=1e-6)
 
-            env.spin_until(final_path_matches, 10.0)
+            # Not asserted: the assertions below say what differs.
+            env.spin_until(final_path_matches, PROCESS_WAIT_SEC)
             got_stamps, got_poses = path_arrays(path_inbox.last)
         finally:
             second_out = _stop(proc, signal.SIGINT)
