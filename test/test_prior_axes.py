@@ -194,3 +194,61 @@ def test_yaw_unknown_prior_message_keeps_its_position():
     assert ingest.add_pose_prior_msg(b, msg).accepted
     info = b.graph_snapshot().factor_info[-1]
     np.testing.assert_allclose(info, np.diag([4.0, 4.0, 0.0]), atol=1e-12)
+
+
+def _navsatfix(stamp_ns: int, lat_deg: float, lon_deg: float):
+    """A sensor_msgs/NavSatFix with a fix and a 0.5 m diagonal covariance."""
+    from sensor_msgs.msg import NavSatFix
+
+    msg = NavSatFix()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+    msg.header.frame_id = "gps"
+    msg.status.status = NavSatFix().status.STATUS_FIX
+    msg.latitude, msg.longitude, msg.altitude = lat_deg, lon_deg, 400.0
+    msg.position_covariance = [0.25, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.0, 1.0]
+    msg.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
+    return msg
+
+
+def test_priors_with_free_axes_warn_once_per_cause_and_count_each(caplog):
+    """Every GPS fix is position-only: one warning saying so (and what to change), not one per fix.
+
+    Unthrottled (log_throttle_sec 0), so a warning per prior would show here; another
+    set of free axes (heading-only priors) is another cause with its own advice.
+    """
+    import logging
+
+    from posegraph_ros.gnss_input import GnssInput
+
+    pytest.importorskip("sensor_msgs.msg", reason="the NavSatFix message needs ROS wheels")
+    cfg = Config.from_dict({"log_throttle_sec": 0.0, "gps_datum": [47.0, 8.0, 400.0]})
+    b = Backend(cfg)
+    gps = GnssInput(cfg, logging.getLogger("posegraph_ros.gnss_input"))
+    for k in range(30):
+        assert b.add_odometry(stamp(k), np.array([0.1 * k, 0.0, 0.0])).accepted
+    metres_per_deg_lon = 111_320.0 * math.cos(math.radians(47.0))
+    with caplog.at_level(logging.WARNING):
+        for k in range(0, 30, 3):  # ten fixes along the odometry (x = east)
+            status = gps.add_msg(b, _navsatfix(stamp(k), 47.0, 8.0 + 0.1 * k / metres_per_deg_lon))
+            assert status.accepted, status.reason
+        for k in (1, 4):  # the same cause from a pose-prior source
+            prior = np.array([0.1 * k, 0.0, 0.0])
+            assert b.add_pose_prior(stamp(k), prior, GPS_COV_YAW_UNKNOWN).accepted
+        for k in (7, 10, 13):  # heading-only priors: another cause
+            cov = np.diag([0.0, 99999.0, 0.01])
+            assert b.add_pose_prior(stamp(k), np.zeros(3), cov).accepted
+    warned = [r.getMessage() for r in caplog.records if "unconstrained" in r.getMessage()]
+    assert len(warned) == 2, warned
+    position_only, heading_only = warned
+    assert position_only.startswith(
+        f"pose_prior at {stamp(0)}: covariance leaves yaw unconstrained"
+    )
+    assert "x, y kept; expected for GPS fixes" in position_only
+    assert "publish the yaw variance (0 < variance < 1e4)" in position_only
+    assert heading_only.startswith(
+        f"pose_prior at {stamp(7)}: covariance leaves x, y unconstrained"
+    )
+    assert "yaw kept; publish the x, y variances" in heading_only
+    assert "GPS" not in heading_only
+    # Each prior is still counted (the diagnostics and the report carry the counter).
+    assert b.diagnostics()["adjusted"]["pose_prior"][prior_axes.AXES_UNKNOWN] == 10 + 2 + 3

@@ -74,6 +74,8 @@ class Ledger:
         # (kind, error) naming the parameter to set (input_frames), each logged once.
         self.advice: list[tuple[str, str]] = []
         self._advised: set[str] = set()
+        # Causes of covariance_axes_unknown already warned about: (kind, free axes).
+        self._axes_warned: set[tuple[str, str]] = set()
 
     def warn(self, key: str, message: str) -> None:
         """Warning at most once per ``throttle_sec`` per key, counting the suppressed ones."""
@@ -113,9 +115,23 @@ class Ledger:
         self.advice.append((kind, text))
         self._log.error(text)
 
-    def note_adjusted(self, kind: str, adjustment: str, stamp: int) -> None:
-        """Count and log (throttled) an input covariance the back end repaired."""
+    def note_adjusted(
+        self, kind: str, adjustment: str, stamp: int, cov: FloatArray | None = None
+    ) -> None:
+        """Count and log (throttled) an input covariance the back end repaired.
+
+        Priors leaving axes free (``cov``: the stored ``(3, 3)`` covariance) are
+        a property of their source, not of one message: every GPS fix is
+        position-only. So they warn once per cause (kind and set of free axes),
+        saying what to change; the counter counts each one.
+        """
         self.counts.adjusted[kind][adjustment] += 1
+        if adjustment == prior_axes.AXES_UNKNOWN and cov is not None:
+            cause = (kind, prior_axes.unknown_axes_text(cov))
+            if cause not in self._axes_warned:
+                self._axes_warned.add(cause)
+                self._log.warning(prior_axes.axes_unknown_warning(kind, stamp, cov))
+            return
         what = odometry.ADJUSTMENT_TEXT.get(adjustment, adjustment)
         self.warn(f"adjusted:{kind}:{adjustment}", f"{kind} at {stamp}: covariance {what}")
 
@@ -212,7 +228,7 @@ class StampedInputs:
             detail = f"covariance of {kind} {si}->{sj}"
             return self._reject(kind, why, detail, raw_stamps, z, tag=tag)
         if adjusted:
-            self._ledger.note_adjusted(kind, adjusted, sj)
+            self._ledger.note_adjusted(kind, adjusted, sj, cov)
         if cov is None:
             cov = self._default_covariance(kind)
         if kind == LOOP_CLOSURE and abs(si - sj) <= self.config.stamp_tolerance_sec * 1e9:

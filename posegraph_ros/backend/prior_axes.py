@@ -77,6 +77,27 @@ def unknown_axes_text(cov_xyt: FloatArray) -> str:
     return ", ".join(n for n, k in zip(_AXIS_NAMES, known_axes(cov_xyt), strict=True) if not k)
 
 
+def axes_unknown_warning(kind: str, stamp_ns: int, cov_xyt: FloatArray) -> str:
+    """The one warning for priors leaving the axes of ``cov_xyt`` free: what and what to change.
+
+    Position-only priors are what every GPS fix is (a NavSatFix has no heading),
+    so the text says when nothing needs changing as well as what to send if the
+    source does measure the free axes.
+    """
+    known = known_axes(cov_xyt)
+    free = unknown_axes_text(cov_xyt)
+    kept = ", ".join(n for n, k in zip(_AXIS_NAMES, known, strict=True) if k)
+    them = "variance" if int(np.count_nonzero(~known)) == 1 else "variances"
+    advice = f"publish the {free} {them} (0 < variance < 1e4) if the source measures {free}"
+    if not known[2]:
+        advice = f"expected for GPS fixes (a NavSatFix has no heading), else {advice}"
+    return (
+        f"{kind} at {stamp_ns}: covariance leaves {free} unconstrained (variance <= 0 or "
+        f">= 1e4), {kept} kept; {advice}; logged once, each such {kind} is "
+        f"counted as adjusted.{kind}.{AXES_UNKNOWN}"
+    )
+
+
 def prior_information(cov_xyt: FloatArray, z_theta: float) -> FloatArray:
     """``(3, 3)`` information of a prior; zero rows/columns on its unknown axes.
 
