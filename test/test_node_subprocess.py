@@ -27,7 +27,7 @@ def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
     if proc.poll() is None:
         proc.send_signal(sig)
     try:
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=PROCESS_WAIT_SEC)
     except subprocess.TimeoutExpired:
         proc.kill()
         out, _ = proc.communicate()
@@ -73,7 +73,7 @@ def test_process_publishes_path_over_dds_and_exits_cleanly(sig) -> None:
 def test_invalid_parameter_exits_with_message() -> None:
     proc = start_node(next_domain_id(), "-p", "covariance_mode:=bogus")
     try:
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=PROCESS_WAIT_SEC)
     except subprocess.TimeoutExpired:
         proc.kill()
         pytest.fail("posegraph-node kept running with an invalid parameter")
