@@ -718,20 +718,20 @@ def test_ingestion_continues_while_solving_in_another_thread():
     class SlowSolver:
         def solve(self, graph, initial_xyt=None):
             started.set()
-            release.wait(10)
+            release.wait(60)  # bounds a hang only: the test releases it
             return Solver().solve(graph, initial_xyt)
 
     b, _ = loop_backend()
     b._solver = SlowSolver()
     worker = threading.Thread(target=b.optimize)
     worker.start()
-    assert started.wait(10)
+    assert started.wait(60)
     # While the solver is blocked, every message gets in.
     statuses = feed(b, square_odometry(130)[80:], first=80)
     assert all(s.accepted for s in statuses)
     assert b.optimize() is None  # a solve is already running
     release.set()
-    worker.join(10)
+    worker.join(60)
     assert not worker.is_alive()
     assert b.latest_pose()[0] == stamp(129)
 

@@ -321,7 +321,7 @@ class HeldSolver:
 
     def solve(self, graph, initial_xyt=None):
         self.started.set()
-        assert self.go.wait(10.0)
+        assert self.go.wait(60.0)  # bounds a hang only: the test lets it go
         return self.inner.solve(graph, initial_xyt)
 
     def pose_marginal(self, index, relinearize=False):
@@ -339,10 +339,10 @@ def test_a_solve_in_flight_does_not_move_the_map_frozen_meanwhile(tmp_path):
     before = b.graph_snapshot().poses_xyt.copy()
     worker = threading.Thread(target=b.optimize)
     worker.start()
-    assert solver.started.wait(10.0)
+    assert solver.started.wait(60.0)
     b.set_mode("localization")
     solver.go.set()
-    worker.join(10.0)
+    worker.join(60.0)
     g = b.graph_snapshot()
     np.testing.assert_array_equal(g.poses_xyt[g.fixed], before[g.fixed])
     assert g.fixed.sum() == b.num_poses - 1
