@@ -408,7 +408,7 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         try:
-            out, _ = proc.communicate(timeout=30)
+            out, _ = proc.communicate(timeout=PROCESS_WAIT_SEC)
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate()

@@ -471,7 +471,7 @@ def _stop(proc: subprocess.Popen, sig: int) -> str:
     if proc.poll() is None:
         proc.send_signal(sig)
     try:
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=PROCESS_WAIT_SEC)
     except subprocess.TimeoutExpired:
         proc.kill()
         out, _ = proc.communicate()
