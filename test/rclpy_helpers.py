@@ -47,6 +47,27 @@ def node_command() -> list[str]:
     return [sys.executable, "-m", "posegraph_ros.ros.node"]
 
 
+# Runs a command so that it dies with the test process: a test run that is itself killed
+# (a CI timeout) would else leave its node processes running in its domain ids, answering
+# the topics and services of the next run that leases them (two /posegraph_node servers).
+# prctl(PR_SET_PDEATHSIG) is set here, in a fresh single-threaded interpreter, and kept
+# across the exec (a preexec_fn in this multi-threaded process could deadlock). Linux only.
+_DIE_WITH_PARENT = (
+    "import ctypes, os, signal, sys\n"
+    "parent = int(sys.argv[1])\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    ctypes.CDLL(None).prctl(1, signal.SIGKILL)\n"
+    "if os.getppid() != parent:\n"
+    "    sys.exit(1)\n"
+    "os.execv(sys.argv[2], sys.argv[2:])\n"
+)
+
+
+def dying_with_this_process(command: list[str]) -> list[str]:
+    """``command`` run so that it gets SIGKILL when this process ends (see above)."""
+    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *command]
+
+
 def start_node_process(
     domain_id: int, ros_args: list[str], source_on_path: bool = False
 ) -> subprocess.Popen:
@@ -63,13 +84,17 @@ def start_node_process(
     }
     if source_on_path:
         env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    lease_fd = _leased[1] if _leased is not None and _leased[1] >= 0 else None
     return subprocess.Popen(
-        [*node_command(), "--ros-args", *ros_args],
+        dying_with_this_process([*node_command(), "--ros-args", *ros_args]),
         cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        # The child shares the lease on this run's domain ids: the block stays taken
+        # for as long as the node lives, even should it outlive this process.
+        pass_fds=() if lease_fd is None else (lease_fd,),
     )
 
 

@@ -24,7 +24,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from rclpy_helpers import next_domain_id
+from rclpy_helpers import dying_with_this_process, next_domain_id
 from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
@@ -537,7 +537,7 @@ def _env() -> dict[str, str]:
 def test_record_cli_stops_cleanly_on_sigint(tmp_path):
     out = tmp_path / "rec"
     proc = subprocess.Popen(
-        _cli("posegraph_ros.ros.record", str(out)),
+        dying_with_this_process(_cli("posegraph_ros.ros.record", str(out))),
         cwd=REPO,
         env=_env(),
         stdout=subprocess.PIPE,
