@@ -218,12 +218,12 @@ def test_priors_with_free_axes_warn_once_per_cause_and_count_each(caplog):
     """
     import logging
 
-    from posegraph_ros.gnss_input import GnssInput
+    from posegraph_ros.driver.gnss_input import GnssInput
 
     pytest.importorskip("sensor_msgs.msg", reason="the NavSatFix message needs ROS wheels")
     cfg = Config.from_dict({"log_throttle_sec": 0.0, "gps_datum": [47.0, 8.0, 400.0]})
     b = Backend(cfg)
-    gps = GnssInput(cfg, logging.getLogger("posegraph_ros.gnss_input"))
+    gps = GnssInput(cfg, logging.getLogger("posegraph_ros.driver.gnss_input"))
     for k in range(30):
         assert b.add_odometry(stamp(k), np.array([0.1 * k, 0.0, 0.0])).accepted
     metres_per_deg_lon = 111_320.0 * math.cos(math.radians(47.0))
