@@ -13,7 +13,7 @@ from posegraph_ros.backend import Backend
 from posegraph_ros.backend.config import Config
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
-from posegraph_ros.core.solver import Solver, SolverOptions, chi2
+from posegraph_ros.core.solver import Solver, SolveResult, SolverOptions, chi2
 from posegraph_ros.driver.session import Session
 
 _SESSIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -736,15 +736,8 @@ def test_ingestion_continues_while_solving_in_another_thread():
     assert b.latest_pose()[0] == stamp(129)
 
 
-class _FakeResult:
-    def __init__(self, poses, success=True, initial=10.0, final=5.0):
-        self.poses_xyt = poses
-        self.success = success
-        self.initial_chi2 = initial
-        self.final_chi2 = final
-        self.iterations = 3
-        self.reason = "fake"
-        self.time_s = 0.0
+def _fake_result(poses, success=True, initial=10.0, final=5.0):
+    return SolveResult(poses, 3, initial, final, "fake", success)
 
 
 class _BadSolver:
@@ -756,14 +749,14 @@ class _BadSolver:
         if self.mode == "raise":
             raise RuntimeError("boom")
         if self.mode == "fail":
-            return _FakeResult(poses, success=False)
+            return _fake_result(poses, success=False)
         if self.mode == "nan":
             poses[0, 0] = np.nan
-            return _FakeResult(poses)
+            return _fake_result(poses)
         if self.mode == "chi2_up":
-            return _FakeResult(poses, initial=5.0, final=7.0)
+            return _fake_result(poses, initial=5.0, final=7.0)
         if self.mode == "shape":
-            return _FakeResult(poses[:-1])
+            return _fake_result(poses[:-1])
         raise AssertionError(self.mode)
 
 

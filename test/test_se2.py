@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import se2_lie
 
-from posegraph_ros.core import se2
+from posegraph_ros.core import factors, se2
 
 # Reference values computed on other machines (run again by test/other_cpu.py).
 pytestmark = pytest.mark.reproducibility
@@ -192,7 +192,7 @@ def _central_difference(fn, x, h=1e-6):
 def test_edge_jacobians_match_central_differences():
     rng = np.random.default_rng(7)
     xi, xj, z = (rng.normal(size=(200, 3)) * [5, 5, 3] for _ in range(3))
-    e, ji, jj = se2.edge_error_jacobians(xi, xj, z)
+    e, ji, jj = factors.edge_error_jacobians(xi, xj, z)
     np.testing.assert_allclose(e, se2.edge_error(xi, xj, z), atol=1e-12)
     num_i = _central_difference(lambda x: se2.edge_error(x, xj, z), xi)
     num_j = _central_difference(lambda x: se2.edge_error(xi, x, z), xj)
@@ -203,7 +203,7 @@ def test_edge_jacobians_match_central_differences():
 def test_prior_jacobian_matches_central_differences():
     rng = np.random.default_rng(8)
     x, z = (rng.normal(size=(100, 3)) * [5, 5, 3] for _ in range(2))
-    e, jac = se2.prior_error_jacobian(x, z)
+    e, jac = factors.prior_error_jacobian(x, z)
     np.testing.assert_allclose(e, se2.between(z, x), atol=1e-12)
     num = _central_difference(lambda p: se2.between(z, p), x)
     np.testing.assert_allclose(jac, num, atol=1e-6)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from posegraph_ros.core import g2o, linear, se2, solver
+from posegraph_ros.core import factors, g2o, linear, se2, solver, sparsity
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.solver import DisconnectedGraphError, Solver, SolverOptions
 
@@ -86,8 +87,8 @@ def _assembled(graph: PoseGraph):
     s.solve(graph)
     st = s._structure
     poses_ext = np.vstack([graph.poses_xyt, np.zeros((1, 3))])
-    lin = solver._linearize(st, graph, poses_ext, s.options)
-    data, grad = s._assemble(st, lin)
+    lin = factors.linearize(st, graph, poses_ext, s.options)
+    data, grad = sparsity.assemble(st, lin)
     backend = st.backend
     lower = np.zeros((st.n, st.n))
     cols = np.repeat(np.arange(st.n), np.diff(np.array(backend._matrix.CCS[0]).ravel()))
@@ -103,7 +104,7 @@ def test_edge_jacobians_match_central_differences():
     xi = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
     xj = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
     z = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
-    _, ji, jj = se2.edge_error_jacobians(xi, xj, z)
+    _, ji, jj = factors.edge_error_jacobians(xi, xj, z)
     h = 1e-6
     for axis in range(3):
         d = np.zeros((20, 3))
@@ -124,7 +125,7 @@ def test_prior_jacobian_matches_central_differences():
     rng = np.random.default_rng(2)
     x = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
     z = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
-    _, jac = se2.prior_error_jacobian(x, z)
+    _, jac = factors.prior_error_jacobian(x, z)
     h = 1e-6
     for axis in range(3):
         d = np.zeros((20, 3))
@@ -138,13 +139,13 @@ def test_fast_wrap_matches_se2_wrap_angle():
     rng = np.random.default_rng(3)
     edges = np.pi * np.array([1.0, -1.0, 3.0, -3.0, 0.0, 2.0, -2.0, 1.0 - 1e-15, -1.0 + 1e-15])
     theta = np.concatenate([rng.uniform(-20.0, 20.0, 2000), edges])
-    wrapped = solver._wrap(theta.copy())
+    wrapped = factors._wrap(theta.copy())
     assert np.all(wrapped > -np.pi) and np.all(wrapped <= np.pi)
     reference = se2.wrap_angle(theta)
     # Same angle (2 pi apart at most at the seam), same value elsewhere.
     np.testing.assert_allclose(se2.wrap_angle(wrapped - reference), 0.0, atol=1e-12)
     np.testing.assert_allclose(wrapped[:2000], reference[:2000], atol=1e-12)
-    np.testing.assert_array_equal(solver._wrap(edges[:2].copy()), [np.pi, np.pi])
+    np.testing.assert_array_equal(factors._wrap(edges[:2].copy()), [np.pi, np.pi])
 
 
 def _spinning_graph() -> tuple[PoseGraph, np.ndarray]:
@@ -595,8 +596,14 @@ def test_result_to_dict_is_json():
     for key in ("iterations", "initial_chi2", "final_chi2", "reason", "time_s", "time_factorize_s"):
         assert key in record
     assert "poses_xyt" not in record
+    # The timers are one nested record in the result, flat in the record.
+    assert record["time_s"] == result.timers.total_s > 0.0
+    assert record["time_factorize_s"] == result.timers.factorize_s > 0.0
     full = json.loads(json.dumps(result.to_dict(include_arrays=True)))
     assert len(full["poses_xyt"]) == graph.num_poses
+    assert len(full["loop_weights"]) == graph.num_factors
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        result.reason = "edited"  # type: ignore[misc]
 
 
 def test_options_are_validated():

@@ -589,7 +589,7 @@ class Backend:
                 if generation == self._generation:
                     self._apply_result(snapshot, result, problem, time_s)
                     if not problem:
-                        self._estimate_exact = getattr(result, "linear_solver", "") != "incremental"
+                        self._estimate_exact = result.linear_solver != "incremental"
                     if not problem and result.reason in _CONVERGED_REASONS:
                         # Settled unless something other than chain growth came in meanwhile.
                         self._settled_rev = non_extension_rev

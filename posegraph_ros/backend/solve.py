@@ -184,7 +184,7 @@ def solve_record(
         iterations=int(result.iterations or 0),
         initial_chi2=float(result.initial_chi2),
         final_chi2=float(result.final_chi2),
-        time_s=float(result.time_s or solve_time_s),
+        time_s=float(result.timers.total_s or solve_time_s),
         num_poses=num_poses,
         num_factors=num_factors,
     )

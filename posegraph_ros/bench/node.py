@@ -230,7 +230,7 @@ class Recorder:
             start = time.monotonic()
             result = optimize(*args, **kwargs)
             if result is not None:
-                self.solves.append((start, time.monotonic(), float(result.time_s)))
+                self.solves.append((start, time.monotonic(), float(result.timers.total_s)))
             return result
 
         self.backend.add_odometry = recorded_odometry
@@ -333,7 +333,7 @@ def bench_solve_ticks(num_poses: int, seed: int) -> dict[str, Any]:
         stream.feed(backend, lo, min(lo + per_tick, num_poses))
         result = backend.optimize()
         if result is not None:
-            times.append(float(result.time_s))
+            times.append(float(result.timers.total_s))
             iterations.append(int(result.iterations))
     tail = max(1, len(times) // 10)
     return {

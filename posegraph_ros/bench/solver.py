@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_ros.core import g2o, linear
+from posegraph_ros.core import factors, g2o, linear, sparsity
 from posegraph_ros.core.graph import PoseGraph
 from posegraph_ros.core.initialization import DEFAULT_INIT, INIT_METHODS, initialize
 from posegraph_ros.core.solver import Solver, SolveResult, SolverOptions, anchor_mask, chi2
@@ -190,26 +190,24 @@ class OursRun:
 
 def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) -> OursRun:
     """Median of our runs, plus the floor timed in isolation at the solution."""
-    median = sorted(results, key=lambda r: r.time_s)[len(results) // 2]
-    loop_s = median.time_s - median.time_setup_s
+    median = sorted(results, key=lambda r: r.timers.total_s)[len(results) // 2]
+    timers = median.timers
+    loop_s = timers.total_s - timers.setup_s
     per_iteration = loop_s / max(median.iterations, 1)
     factorize_s, linearize_s = measure_floor(graph, median.poses_xyt, repeat)
     # The same two costs as measured inside the median run (same machine load).
     floor_in_run = (
-        median.time_factorize_s / max(median.factorizations, 1) + median.full_linearization_s()
+        timers.factorize_s / max(median.factorizations, 1) + median.full_linearization_s()
     )
     split = {
-        key: getattr(median, key)
-        for key in (
-            "time_setup_s",
-            "time_linearize_s",
-            "time_assemble_s",
-            "time_factorize_s",
-            "time_solve_s",
-        )
+        "time_setup_s": timers.setup_s,
+        "time_linearize_s": timers.linearize_s,
+        "time_assemble_s": timers.assemble_s,
+        "time_factorize_s": timers.factorize_s,
+        "time_solve_s": timers.solve_s,
     }
     return OursRun(
-        time_s=median.time_s,
+        time_s=timers.total_s,
         iterations=median.iterations,
         factorizations=median.factorizations,
         final_chi2=median.final_chi2,
@@ -225,8 +223,6 @@ def summarize_ours(graph: PoseGraph, results: list[SolveResult], repeat: int) ->
 
 def measure_floor(graph: PoseGraph, poses: np.ndarray, repeat: int) -> tuple[float, float]:
     """Median time of one numeric factorization and one linearization, in isolation."""
-    from posegraph_ros.core import solver as solver_module
-
     probe = Solver(SolverOptions(max_iterations=0))
     probe.solve(graph, poses)
     st = probe._structure
@@ -234,13 +230,13 @@ def measure_floor(graph: PoseGraph, poses: np.ndarray, repeat: int) -> tuple[flo
     poses_ext = np.vstack([poses, np.zeros((1, 3))])
     # The per-solve measurement columns are a one-off cost of a solve, not of
     # an iteration: the floor's linearization starts from them.
-    meas = solver_module._measurements(graph)
-    lin = solver_module._linearize(st, graph, poses_ext, probe.options, meas)
-    data, _ = probe._assemble(st, lin)
+    meas = factors.measurements_of(graph)
+    lin = factors.linearize(st, graph, poses_ext, probe.options, meas)
+    data, _ = sparsity.assemble(st, lin)
     st.backend.set_values(data)
     factorize_s, _ = _median_time(st.backend.factorize, max(repeat, 5))
     linearize_s, _ = _median_time(
-        lambda: solver_module._linearize(st, graph, poses_ext, probe.options, meas),
+        lambda: factors.linearize(st, graph, poses_ext, probe.options, meas),
         max(repeat, 5),
     )
     return factorize_s, linearize_s
@@ -338,7 +334,7 @@ def run_side_by_side(
     ours = summarize_ours(graph, ours_results, repeat)
     if theirs is None:
         return ours, None
-    return ours, theirs.summary(gtsam_times, [r.time_s for r in ours_results])
+    return ours, theirs.summary(gtsam_times, [r.timers.total_s for r in ours_results])
 
 
 # ------------------------------------------------------------------ tables
@@ -430,7 +426,7 @@ def bench_inits(
                     "init": method,
                     "init_time_s": init_s,
                     "init_chi2": chi2(graph, start),
-                    "solve_time_s": result.time_s,
+                    "solve_time_s": result.timers.total_s,
                     "iterations": result.iterations,
                     "final_chi2": result.final_chi2,
                     "reaches_best_known": bool(reached),
@@ -442,7 +438,7 @@ def bench_inits(
                     method,
                     f"{init_s * 1e3:.1f}",
                     f"{chi2(graph, start):.6g}",
-                    f"{result.time_s * 1e3:.1f}",
+                    f"{result.timers.total_s * 1e3:.1f}",
                     str(result.iterations),
                     f"{result.final_chi2:.4f}",
                     "yes" if reached else "no",
@@ -482,13 +478,14 @@ def scale_child(num_poses: int) -> dict:
         "simulate_s": sim_s,
         "init": DEFAULT_INIT,
         "init_s": init_s,
-        "solve_s": result.time_s,
+        "solve_s": result.timers.total_s,
         "iterations": result.iterations,
         "reason": result.reason,
         "initial_chi2": result.initial_chi2,
         "final_chi2": result.final_chi2,
         "peak_rss_mb": peak_kib / 1024.0,
-        **{k: getattr(result, k) for k in ("time_setup_s", "time_factorize_s")},
+        "time_setup_s": result.timers.setup_s,
+        "time_factorize_s": result.timers.factorize_s,
     }
 
 

@@ -29,10 +29,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2 as chi2_distribution
 
-from posegraph_ros.core import linear, se2
+from posegraph_ros.core import factors, linear
 from posegraph_ros.core.graph import PoseGraph
 from posegraph_ros.core.marginals import information_matrix
-from posegraph_ros.core.solver import anchor_mask
+from posegraph_ros.core.sparsity import anchor_mask
 
 _LOG = logging.getLogger(__name__)
 
@@ -168,7 +168,7 @@ def relative_residual_covariance(
     Returns:
         ``(e, cov)``: ``(K, 3)`` residuals and ``(K, 3, 3)`` ``J Sigma_ij J^T``.
     """
-    e, jac_i, jac_j = se2.edge_error_jacobians(poses_xyt[i], poses_xyt[j], z_xyt)
+    e, jac_i, jac_j = factors.edge_error_jacobians(poses_xyt[i], poses_xyt[j], z_xyt)
     jac = np.concatenate([jac_i, jac_j], axis=2)  # (K, 3, 6)
     cov = jac @ joint_cov @ np.transpose(jac, (0, 2, 1))
     return e, cov

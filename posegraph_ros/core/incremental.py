@@ -41,14 +41,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from posegraph_ros.core import linear, se2
+from posegraph_ros.core import factors, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental_blocks import linearize_subset, subset_measurements
@@ -171,7 +171,7 @@ class IncrementalSolver:
         self._reduced: _Reduced | None = None
         self._marginal_from_batch = False
         self._fi_ext = np.zeros(0, dtype=np.int64)
-        self._meas: batch._Measurements | None = None
+        self._meas: factors.Measurements | None = None
         self._meas_factors = 0
         self._predicted = 0.0  # the quadratic model's decrease for the last step
 
@@ -206,8 +206,8 @@ class IncrementalSolver:
             raise  # a graph error (disconnected): the batch solver says the same
         except (linear.NotPositiveDefiniteError, np.linalg.LinAlgError, _BadUpdateError) as err:
             result = self._fallback(graph, initial, str(err))
-        result.time_s = time.perf_counter() - t_start
-        return result
+        timers = replace(result.timers, total_s=time.perf_counter() - t_start)
+        return replace(result, timers=timers)
 
     def pose_marginal(self, index: int, relinearize: bool = False) -> FloatArray | None:
         """``(3, 3)`` marginal covariance of pose ``index`` at the last solve, or None.
@@ -261,16 +261,16 @@ class IncrementalSolver:
             self.fallbacks,
         )
         result = self._batch_solve(graph, initial)
-        result.reason = f"{result.reason} (batch fallback)" if result.success else result.reason
-        return result
+        reason = f"{result.reason} (batch fallback)" if result.success else result.reason
+        return replace(result, reason=reason)
 
     # -------------------------------------------------------------- helpers
-    def _measurements(self, graph: PoseGraph, extends: bool) -> batch._Measurements:
+    def _measurements(self, graph: PoseGraph, extends: bool) -> factors.Measurements:
         """Measurement columns of all factors; only the appended ones when ``extends``."""
         m = graph.num_factors
         meas = self._meas
         if meas is None or self._meas_factors > m or not extends:
-            meas = batch._measurements(graph)
+            meas = factors.measurements_of(graph)
         elif self._meas_factors < m:
             sub = PoseGraph()
             sub.add_poses(np.zeros((graph.num_poses, 3)))
@@ -282,8 +282,8 @@ class IncrementalSolver:
                 graph.factor_info[lo:],
                 graph.factor_kind[lo:],
             )
-            new = batch._measurements(sub)
-            meas = batch._Measurements(
+            new = factors.measurements_of(sub)
+            meas = factors.Measurements(
                 np.concatenate([meas.z2, new.z2]),
                 np.concatenate([meas.zr0, new.zr0]),
                 np.concatenate([meas.zr1, new.zr1]),
@@ -319,26 +319,26 @@ class IncrementalSolver:
         )
 
     def _cost(
-        self, meas: batch._Measurements, poses_ext: FloatArray, loop_mask: NDArray[np.bool_]
+        self, meas: factors.Measurements, poses_ext: FloatArray, loop_mask: NDArray[np.bool_]
     ) -> tuple[float, FloatArray | None]:
         """Robust cost and per-factor weights of the whole graph at ``poses_ext``."""
         st = _FactorIndex(self._fi_ext, self._fj_graph, loop_mask)
-        lin = batch._evaluate(st, meas, poses_ext, self.options)  # type: ignore[arg-type]
+        lin = factors.evaluate(st, meas, poses_ext, self.options)
         return lin.cost, lin.weights
 
     # ---------------------------------------------------------------- rebuild
-    def _rebuild(self, graph: PoseGraph, initial: FloatArray, meas: batch._Measurements) -> None:
+    def _rebuild(self, graph: PoseGraph, initial: FloatArray, meas: factors.Measurements) -> None:
         """Linearize everything at ``initial`` and factorize H0 (the batch pattern)."""
         self.invalidate()
         self.rebuilds += 1
         n_poses, m = graph.num_poses, graph.num_factors
-        fixed, anchored = batch.anchor_mask(graph)
-        st = batch._build_structure(graph, "cholmod" if linear.HAVE_CHOLMOD else "scipy")
+        fixed, anchored = sparsity.anchor_mask(graph)
+        st = sparsity.build_structure(graph, "cholmod" if linear.HAVE_CHOLMOD else "scipy")
         poses_ext = np.zeros((n_poses + 1, 3))
         poses_ext[:n_poses] = initial
-        lin = batch._evaluate(st, meas, poses_ext, self.options)
+        lin = factors.evaluate(st, meas, poses_ext, self.options)
         lin.ensure_blocks()
-        data, grad = batch.Solver._assemble_both(st, lin)
+        data, grad = sparsity.assemble_both(st, lin)
         u0 = np.zeros(st.n)
         if st.backend is not None:
             st.backend.set_values(data)
@@ -348,7 +348,7 @@ class IncrementalSolver:
                 raise _BadUpdateError("non-finite base step")
         bi, bj = st.block_of_pose[st.fi], st.block_of_pose[st.fj]
         self_loop = (st.fi == st.fj) & (graph.factor_kind != FactorKind.PRIOR)
-        pattern = batch._block_pattern(
+        pattern = sparsity.block_pattern(
             st.free_rows.shape[0], np.where(self_loop, -1, bi), np.where(self_loop, -1, bj)
         )
         h0 = sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(st.n, st.n))
@@ -420,7 +420,7 @@ class IncrementalSolver:
         iterations, stepped = 0, False
         if not extends:
             self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
-            batch.check_connected(graph)
+            sparsity.check_connected(graph)
             self._rebuild(graph, initial, meas)  # its base step is the first iteration
             iterations, stepped = 1, True
         base, state = self._base, self._state
@@ -502,8 +502,9 @@ class IncrementalSolver:
             # Still moving after the iteration cap (a long loop closed): the batch
             # solver finishes from here; the state is rebuilt at the next tick.
             result = self.batch.solve(graph, (state.ref + state.delta)[:n_poses])
-            result.initial_chi2 = initial_cost
-            result.iterations += iterations
+            result = replace(
+                result, initial_chi2=initial_cost, iterations=result.iterations + iterations
+            )
             self.invalidate()
             self._marginal_from_batch = True
             return result
@@ -521,7 +522,7 @@ class IncrementalSolver:
             final_chi2=cost,
             reason=reason,
             success=True,
-            time_s=time.perf_counter() - t_start,
+            timers=batch.SolveTimers(total_s=time.perf_counter() - t_start),
             loop_weights=weights if self.options.robust_kernel != "none" else None,
             linear_solver="incremental",
             anchored_pose0=base.anchored_pose0,
@@ -635,7 +636,7 @@ class IncrementalSolver:
         state.t_rows = rows
 
     def _reduced_step(
-        self, graph: PoseGraph, meas: batch._Measurements, loop_mask: NDArray[np.bool_]
+        self, graph: PoseGraph, meas: factors.Measurements, loop_mask: NDArray[np.bool_]
     ) -> None:
         """One Gauss-Newton step: active factors relinearized, the base kept."""
         base, state = self._base, self._state
@@ -814,7 +815,7 @@ class _BadUpdateError(ArithmeticError):
 
 
 class _FactorIndex:
-    """The three structure fields :func:`posegraph_ros.core.solver._evaluate` reads."""
+    """The three structure fields :func:`posegraph_ros.core.factors.evaluate` reads."""
 
     def __init__(self, fi: IntArray, fj: IntArray, loop_mask: NDArray[np.bool_]) -> None:
         self.fi, self.fj, self.loop_mask = fi, fj, loop_mask

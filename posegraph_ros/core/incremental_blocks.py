@@ -1,7 +1,7 @@
 """Per-factor 3x3 blocks for a subset of factors, for the incremental solver.
 
 The batch solver computes ``J^T Omega J`` and ``J^T Omega e`` of every factor
-as rows of flat arrays (:mod:`posegraph_ros.core.solver`). The incremental solver
+as rows of flat arrays (:mod:`posegraph_ros.core.factors`). The incremental solver
 needs them only for the few factors it relinearizes in a tick, as dense
 ``(K, 3, 3)`` blocks to scatter into its small reduced system; this module
 runs the solver's vectorized kernels on such a subset and reshapes them.
@@ -10,22 +10,19 @@ runs the solver's vectorized kernels on such a subset and reshapes them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import solver as batch
+from posegraph_ros.core import factors
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-# Value row k of the solver's block kernel holds pattern row _VALUE_ROW_ORDER[k]:
+# Value row k of the solver's block kernel holds pattern row VALUE_ROW_ORDER[k]:
 # pattern rows 0-5 Hii lower, 6-11 Hjj lower, 12-20 Hij row-major.
-_PATTERN_ROW_OF_VALUE = np.asarray(batch._VALUE_ROW_ORDER)
-_LOWER = batch._LOWER_3X3
-_FULL = batch._FULL_3X3
+_PATTERN_ROW_OF_VALUE = np.asarray(factors.VALUE_ROW_ORDER)
 
 
 @dataclass
@@ -49,9 +46,18 @@ class SubsetLinearization:
     weights: FloatArray
 
 
-def subset_measurements(meas: batch._Measurements, idx: IntArray) -> batch._Measurements:
+@dataclass(frozen=True)
+class _Ends:
+    """The end points of a factor subset (:class:`posegraph_ros.core.factors.FactorEnds`)."""
+
+    fi: IntArray
+    fj: IntArray
+    loop_mask: BoolArray
+
+
+def subset_measurements(meas: factors.Measurements, idx: IntArray) -> factors.Measurements:
     """The measurement columns of factors ``idx`` (``(K,)`` indices)."""
-    return batch._Measurements(
+    return factors.Measurements(
         meas.z2[idx], meas.zr0[idx], meas.zr1[idx], meas.neg_zr0[idx], meas.omega6[:, idx]
     )
 
@@ -60,9 +66,9 @@ def linearize_subset(
     fi_ext: IntArray,
     fj: IntArray,
     loop_mask: BoolArray,
-    meas: batch._Measurements,
+    meas: factors.Measurements,
     poses_ext: FloatArray,
-    options: batch.SolverOptions,
+    options: factors.KernelOptions,
 ) -> SubsetLinearization:
     """Blocks and gradients of ``K`` factors at ``poses_ext``.
 
@@ -78,19 +84,19 @@ def linearize_subset(
         The blocks.
     """
     k = fi_ext.shape[0]
-    st = SimpleNamespace(fi=fi_ext, fj=fj, loop_mask=loop_mask)
-    lin = batch._evaluate(st, meas, poses_ext, options)  # type: ignore[arg-type]
+    ends = _Ends(fi_ext, fj, loop_mask)
+    lin = factors.evaluate(ends, meas, poses_ext, options)
     lin.ensure_blocks()
     assert lin.h_values is not None and lin.g_values is not None
-    rows = np.empty((batch._N_BLOCK_VALUES, k))
+    rows = np.empty((factors.N_BLOCK_VALUES, k))
     rows[_PATTERN_ROW_OF_VALUE] = lin.h_values
     hii = np.empty((k, 3, 3))
     hjj = np.empty((k, 3, 3))
-    for n, (r, c) in enumerate(_LOWER):
+    for n, (r, c) in enumerate(factors.LOWER_3X3):
         hii[:, r, c] = hii[:, c, r] = rows[n]
         hjj[:, r, c] = hjj[:, c, r] = rows[6 + n]
     hij = np.empty((k, 3, 3))
-    for n, (a, c) in enumerate(_FULL):
+    for n, (a, c) in enumerate(factors.FULL_3X3):
         hij[:, a, c] = rows[12 + n]
     g = lin.g_values
     weights = np.ones(k) if lin.weights is None else lin.weights

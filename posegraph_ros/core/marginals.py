@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from posegraph_ros.core import linear, se2
+from posegraph_ros.core import factors, linear
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 
 FloatArray = NDArray[np.float64]
@@ -52,7 +52,7 @@ def information_matrix(
         info = info * np.asarray(weights, dtype=np.float64)[:, None, None]
     fi, fj = graph.factor_i, graph.factor_j
     rel = graph.factor_kind != FactorKind.PRIOR
-    _, ji, jj = se2.edge_error_jacobians(
+    _, ji, jj = factors.edge_error_jacobians(
         poses_xyt[fi[rel]], poses_xyt[fj[rel]], graph.factor_z_xyt[rel]
     )
     omega = info[rel]
@@ -62,7 +62,7 @@ def information_matrix(
     h_ij = ji_t_omega @ jj
     h_jj = np.transpose(jj, (0, 2, 1)) @ omega @ jj
     prior = ~rel
-    _, jp = se2.prior_error_jacobian(poses_xyt[fi[prior]], graph.factor_z_xyt[prior])
+    _, jp = factors.prior_error_jacobian(poses_xyt[fi[prior]], graph.factor_z_xyt[prior])
     h_pp = np.transpose(jp, (0, 2, 1)) @ info[prior] @ jp
     parts = [
         _block_triplets(fi[rel], fi[rel], h_ii),

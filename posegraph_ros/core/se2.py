@@ -164,69 +164,6 @@ def edge_error(xi: FloatArray, xj: FloatArray, z: FloatArray) -> FloatArray:
     return between(z, between(xi, xj))
 
 
-def edge_error_jacobians(
-    xi: FloatArray, xj: FloatArray, z: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Residual and its Jacobians for the additive retraction.
-
-    The solver updates poses as ``x + dx`` (translation and angle added, angle
-    wrapped), as g2o's ``VertexSE2`` does; these Jacobians are exact for it.
-
-    Args:
-        xi: ``(M, 3)`` poses of the older state.
-        xj: ``(M, 3)`` poses of the newer state.
-        z: ``(M, 3)`` measurements (pose of j in frame i).
-
-    Returns:
-        ``(e, Ji, Jj)``: residuals ``(M, 3)``, ``de/dxi`` and ``de/dxj`` ``(M, 3, 3)``.
-    """
-    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
-    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
-    dx = xj[:, 0] - xi[:, 0]
-    dy = xj[:, 1] - xi[:, 1]
-    # Translation of Xi^-1 Xj, then of Z^-1 (Xi^-1 Xj).
-    tx = ci * dx + si * dy
-    ty = -si * dx + ci * dy
-    ux, uy = tx - z[:, 0], ty - z[:, 1]
-    e = np.empty_like(z)
-    e[:, 0] = cz * ux + sz * uy
-    e[:, 1] = -sz * ux + cz * uy
-    e[:, 2] = wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
-    # M = Rz^T Ri^T is the rotation by -(theta_i + theta_z).
-    c, s = np.cos(xi[:, 2] + z[:, 2]), np.sin(xi[:, 2] + z[:, 2])
-    m = len(z)
-    jj = np.zeros((m, 3, 3))
-    jj[:, 0, 0], jj[:, 0, 1] = c, s
-    jj[:, 1, 0], jj[:, 1, 1] = -s, c
-    jj[:, 2, 2] = 1.0
-    ji = -jj
-    # d(Ri^T d)/d theta_i = (ty, -tx), rotated by Rz^T.
-    ji[:, 0, 2] = cz * ty - sz * tx
-    ji[:, 1, 2] = -sz * ty - cz * tx
-    ji[:, 2, 2] = -1.0
-    return e, ji, jj
-
-
-def prior_error_jacobian(x: FloatArray, z: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Residual ``e = t2v(Z^-1 X)`` of a unary pose prior and ``de/dx``.
-
-    Args:
-        x: ``(M, 3)`` poses.
-        z: ``(M, 3)`` measured absolute poses.
-
-    Returns:
-        ``(e, J)``: residuals ``(M, 3)`` and Jacobians ``(M, 3, 3)`` for the
-        additive retraction.
-    """
-    e = between(z, x)
-    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
-    jac = np.zeros((len(z), 3, 3))
-    jac[:, 0, 0], jac[:, 0, 1] = cz, sz
-    jac[:, 1, 0], jac[:, 1, 1] = -sz, cz
-    jac[:, 2, 2] = 1.0
-    return e, jac
-
-
 def retract(x: FloatArray, dx: FloatArray) -> FloatArray:
     """Apply the solver's additive update ``x + dx`` with the angle wrapped.
 

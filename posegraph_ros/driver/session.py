@@ -28,11 +28,14 @@ while a simulated clock stands still), else on ``now_ns``. No rclpy here.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from posegraph_ros.backend import Backend
 from posegraph_ros.backend.outputs import Estimate
 from posegraph_ros.backend.status import LoopEvent
+
+if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first needed
+    from posegraph_ros.core.solver import SolveResult
 
 # Path, pose and map->odom go out at most this often as inputs arrive; every
 # solve publishes at once (the node on its steady clock, the replay in bag time).
@@ -202,7 +205,7 @@ class Session:
         return stamp_ns + (now_ns - clock_ns)
 
     # ================================================================ clock
-    def tick(self, now_ns: int) -> Any | None:
+    def tick(self, now_ns: int) -> SolveResult | None:
         """The clock reached ``now_ns`` in stamp time (a replay's log time, tests).
 
         Watches for jumps, expires the queue, and runs the timer period
@@ -221,7 +224,7 @@ class Session:
         self.backend.maybe_autosave(now_ns)
         return result
 
-    def on_timer(self, now_ns: int) -> Any | None:
+    def on_timer(self, now_ns: int) -> SolveResult | None:
         """A period of the transport's own optimize timer passed (the node's ROS timer).
 
         As :meth:`tick` without the schedule (the timer is it); the queue
@@ -235,7 +238,7 @@ class Session:
         self.backend.maybe_autosave(now_ns)
         return result
 
-    def on_period(self, now_ns: int) -> Any | None:
+    def on_period(self, now_ns: int) -> SolveResult | None:
         """One timer period: the timer solve (skipped while settled or paused), diagnostics."""
         result = None
         if not self.paused:
@@ -276,7 +279,9 @@ class Session:
             self._publish_events(now_ns)
 
     # =============================================================== solving
-    def solve(self, trigger: str, now_ns: int, *, skip_if_settled: bool = False) -> Any | None:
+    def solve(
+        self, trigger: str, now_ns: int, *, skip_if_settled: bool = False
+    ) -> SolveResult | None:
         """One back-end solve (None when nothing changed), then every output.
 
         ``skip_if_settled`` (the timer): a graph that only grew along the chain
@@ -296,7 +301,7 @@ class Session:
             self.publish_all(now_ns)
         return result
 
-    def on_solve_request(self, now_ns: int) -> Any | None:
+    def on_solve_request(self, now_ns: int) -> SolveResult | None:
         """The solve :meth:`after_input` asked the transport for (if still wanted)."""
         if self.paused or not self.backend.wants_immediate_solve:
             return None
