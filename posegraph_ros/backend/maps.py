@@ -28,7 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros.backend import covariance as cv
-from posegraph_ros.core import factors, se2
+from posegraph_ros.core import se2
+from posegraph_ros.core.factors import edge_error_jacobians, prior_error_jacobian
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 
 if TYPE_CHECKING:  # the trajectory imports this module
@@ -155,8 +156,8 @@ def _local_system(
     z, info = graph.factor_z_xyt[factors], graph.factor_info[factors]
     prior = graph.factor_kind[factors] == FactorKind.PRIOR
     rel = ~prior
-    e_rel, ji, jj = factors.edge_error_jacobians(poses_xyt[fi[rel]], poses_xyt[fj[rel]], z[rel])
-    e_prior, jp = factors.prior_error_jacobian(poses_xyt[fi[prior]], z[prior])
+    e_rel, ji, jj = edge_error_jacobians(poses_xyt[fi[rel]], poses_xyt[fj[rel]], z[rel])
+    e_prior, jp = prior_error_jacobian(poses_xyt[fi[prior]], z[prior])
     for a, ja, e, omega in (
         (fi[rel], ji, e_rel, info[rel]),
         (fj[rel], jj, e_rel, info[rel]),
@@ -216,7 +217,7 @@ def window_prior(
         return None
     z = poses[head] - np.linalg.solve(lam, g)  # the solver's additive retraction
     z[2] = se2.wrap_angle(z[2])
-    _, jp = factors.prior_error_jacobian(poses[head][None, :], z[None, :])
+    _, jp = prior_error_jacobian(poses[head][None, :], z[None, :])
     jinv = np.linalg.inv(jp[0])
     omega = jinv.T @ lam @ jinv
     return z, 0.5 * (omega + omega.T)

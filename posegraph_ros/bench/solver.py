@@ -60,10 +60,12 @@ from pathlib import Path
 
 import numpy as np
 
-from posegraph_ros.core import factors, g2o, linear, sparsity
+from posegraph_ros.core import g2o, linear
+from posegraph_ros.core.factors import linearize, measurements_of
 from posegraph_ros.core.graph import PoseGraph
 from posegraph_ros.core.initialization import DEFAULT_INIT, INIT_METHODS, initialize
 from posegraph_ros.core.solver import Solver, SolveResult, SolverOptions, anchor_mask, chi2
+from posegraph_ros.core.sparsity import assemble
 
 try:  # optional extra: pip install .[bench]
     import gtsam
@@ -230,13 +232,13 @@ def measure_floor(graph: PoseGraph, poses: np.ndarray, repeat: int) -> tuple[flo
     poses_ext = np.vstack([poses, np.zeros((1, 3))])
     # The per-solve measurement columns are a one-off cost of a solve, not of
     # an iteration: the floor's linearization starts from them.
-    meas = factors.measurements_of(graph)
-    lin = factors.linearize(st, graph, poses_ext, probe.options, meas)
-    data, _ = sparsity.assemble(st, lin)
+    meas = measurements_of(graph)
+    lin = linearize(st, graph, poses_ext, probe.options, meas)
+    data, _ = assemble(st, lin)
     st.backend.set_values(data)
     factorize_s, _ = _median_time(st.backend.factorize, max(repeat, 5))
     linearize_s, _ = _median_time(
-        lambda: factors.linearize(st, graph, poses_ext, probe.options, meas),
+        lambda: linearize(st, graph, poses_ext, probe.options, meas),
         max(repeat, 5),
     )
     return factorize_s, linearize_s
