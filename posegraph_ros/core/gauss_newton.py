@@ -290,9 +290,9 @@ def _candidate(poses_ext: FloatArray, free_index: slice | IntArray, step: FloatA
 def _wrap_free_angles(poses_xyt: FloatArray, free_index: slice | IntArray) -> None:
     """Wrap the free poses' angles to (-pi, pi] in place, as ``se2.wrap_angle``.
 
-    ``se2.wrap_angle``'s exact values (not :func:`_wrap`'s, which can differ
-    in the last bit): results saved and re-wrapped on loading must stay
-    bit-identical, and ``wrap_angle`` is idempotent. Fixed poses keep their
+    ``se2.wrap_angle``'s exact values (not those of the residuals' fast wrap,
+    which can differ in the last bit): results saved and re-wrapped on loading
+    must stay bit-identical, and ``wrap_angle`` is idempotent. Fixed poses keep their
     given values.
     """
     poses_xyt[free_index, 2] = se2.wrap_angle(poses_xyt[free_index, 2])
