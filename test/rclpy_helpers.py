@@ -10,15 +10,12 @@ executor is left spinning at interpreter exit (which aborts with code 134).
 
 from __future__ import annotations
 
-import fcntl
 import itertools
 import os
 import subprocess
 import sys
-import tempfile
 import threading
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +30,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 import msg_adapters as ma
+from posegraph_ros.ros import dds_domains
+from posegraph_ros.ros.dds_domains import DOMAIN_BLOCK_SIZE, DOMAIN_BLOCKS  # noqa: F401
 from posegraph_ros.ros.node import NodeExecutor, PoseGraphNode, wait_for_callbacks
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -84,7 +83,7 @@ def start_node_process(
     }
     if source_on_path:
         env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])
-    lease_fd = _leased[1] if _leased is not None and _leased[1] >= 0 else None
+    lease_fd = dds_domains.lease_fd()
     return subprocess.Popen(
         dying_with_this_process([*node_command(), "--ros-args", *ros_args]),
         cwd=REPO_ROOT,
@@ -113,60 +112,13 @@ RELIABLE_100 = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 WAIT_SEC = 30.0
 
 
-# DDS domain ids. Valid ones for ROS 2 with Fast DDS on Linux are 0-101 and 215-232
-# (the ports of the others, 7400 + 250 * id + ..., fall in the ephemeral range
-# 32768-60999; above 232 they pass 65535); 0 is everyone's default, left alone. They are
-# cut into blocks; each pytest process leases one block for its lifetime, by an flock on
-# one file per block in the temp directory (the kernel releases it when the process
-# ends, also on SIGKILL), so two test runs on the machine never share an id. Every
-# module of the run draws from that block in turn (``next_domain_id``), so consecutive
-# tests do not share one either (a SIGKILLed node's participant lingers until its lease
-# runs out).
-DOMAIN_BLOCK_SIZE = 8
-DOMAIN_BLOCKS: tuple[range, ...] = (
-    *(range(start, start + DOMAIN_BLOCK_SIZE) for start in range(1, 97, DOMAIN_BLOCK_SIZE)),
-    range(215, 223),
-    range(223, 231),
-)
-_LOCK_DIR = Path(tempfile.gettempdir()) / "posegraph_ros-dds-domains"
-_leased: tuple[range, int] | None = None  # (block, fd holding its lock)
-_domain_turn = itertools.count()
-
-
-def _lease_domain_block() -> range:
-    """This process's block of domain ids (leased on first use, held until exit)."""
-    global _leased
-    if _leased is not None:
-        return _leased[0]
-    _LOCK_DIR.mkdir(mode=0o777, exist_ok=True)
-    first = os.getpid() % len(DOMAIN_BLOCKS)  # spread the search start between processes
-    for k in range(len(DOMAIN_BLOCKS)):
-        block = DOMAIN_BLOCKS[(first + k) % len(DOMAIN_BLOCKS)]
-        try:
-            fd = os.open(_LOCK_DIR / f"domains-{block.start}.lock", os.O_RDONLY | os.O_CREAT, 0o666)
-        except OSError:
-            continue  # another user's file we cannot open: treat as taken
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        _leased = (block, fd)
-        return block
-    block = DOMAIN_BLOCKS[first]
-    warnings.warn(
-        f"all {len(DOMAIN_BLOCKS)} DDS domain blocks are leased by other test runs; "
-        f"sharing ids {block.start}-{block.stop - 1}",
-        stacklevel=2,
-    )
-    _leased = (block, -1)
-    return block
-
-
-def next_domain_id() -> int:
-    """A domain id of this process's leased block, the next one in turn."""
-    block = _lease_domain_block()
-    return block[next(_domain_turn) % len(block)]
+# DDS domain ids: this pytest process leases a block of ids for its lifetime (see
+# posegraph_ros.ros.dds_domains; the DDS benchmarks lease from the same blocks), so two
+# test runs on the machine never share an id, and every module of the run draws from
+# that block in turn, so consecutive tests do not share one either (a SIGKILLed node's
+# participant lingers until its lease runs out).
+_lease_domain_block = dds_domains.lease_domain_block
+next_domain_id = dds_domains.next_domain_id
 
 
 class RosEnv:

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import rclpy_helpers
 from rclpy_helpers import DOMAIN_BLOCKS, next_domain_id
 
@@ -45,3 +46,29 @@ def test_another_test_run_leases_another_block() -> None:
     ).stdout.split()
     theirs = range(int(out[0]), int(out[1]))
     assert not set(theirs) & set(mine)
+
+
+def test_a_benchmark_leases_an_id_outside_the_test_runs_block() -> None:
+    # bench_node and bench_soak take their ids from DomainIds: leased from the same blocks.
+    mine = rclpy_helpers._lease_domain_block()
+    code = (
+        "from posegraph_ros.ros.dds_domains import DomainIds as D; d = D(); "
+        "print(d.next(), d.next())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
+    ids = [int(v) for v in out]
+    assert ids[0] != ids[1]  # successive contexts of one run: ids in turn
+    assert not set(ids) & set(mine)
+    assert all(any(d in block for block in DOMAIN_BLOCKS) for d in ids)
+
+
+def test_a_requested_domain_id_is_kept_and_checked() -> None:
+    from posegraph_ros.ros.dds_domains import DomainIds
+
+    fixed = DomainIds(42)
+    assert [fixed.next(), fixed.next()] == [42, 42]
+    for bad in (-1, 102, 214, 233):
+        with pytest.raises(ValueError, match="0-101 or 215-232"):
+            DomainIds(bad)

@@ -4,8 +4,12 @@ Run as ``python -m posegraph_ros.bench_node`` (``--help`` for sizes). Three part
 
 1. Ingestion: the node in-process (own Context and DDS domain) receives
    odometry messages (raw CDR) at a paced rate, then as one burst as fast as
-   the publisher goes, while its timer keeps solving a pre-loaded graph;
-   reports messages/s and lost messages.
+   the publisher goes, while it keeps solving a pre-loaded graph: loop
+   closures between recent odometry stamps (``--ingest-closure-hz``) make its
+   closure and timer solves real (chain growth alone leaves the estimate
+   settled, and the timer then skips its solve), and ``~/optimize`` calls
+   (``--ingest-optimize-hz``) add batch solves; reports messages/s, lost
+   messages, and the solves that overlapped the ingestion, by trigger.
 2. Per-tick solve time on a simulated 10,000-pose stream at 10 keyframes/s:
    the back end the node drives gets one second of stream (10 keyframes and
    their loop closures) per tick and solves, exactly as the optimize timer
@@ -14,6 +18,11 @@ Run as ``python -m posegraph_ros.bench_node`` (``--help`` for sizes). Three part
    rest live at 10 keyframes/s over DDS with immediate solves on accepted
    closures; for each closure, the time from its arrival in the node to the
    reception of the first Path published after a solve that includes it.
+   Run once per ``--solver-modes`` entry (incremental, batch), same process.
+
+Each live node gets a DDS domain id of its own, leased as the tests lease
+theirs (:mod:`posegraph_ros.ros.dds_domains`), unless ``--domain-id`` is given:
+two runs on one machine do not cross-talk.
 
 Timing numbers are printed (and optionally written as JSON), never asserted.
 """
@@ -41,6 +50,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from std_srvs.srv import Trigger
 
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
@@ -50,6 +60,7 @@ from posegraph_ros.backend.config import Config
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind
 from posegraph_ros.offline.simulate import Simulation, simulate_manhattan
+from posegraph_ros.ros.dds_domains import DomainIds
 from posegraph_ros.ros.node import PoseGraphNode, wait_for_callbacks
 
 FloatArray = NDArray[np.float64]
@@ -174,9 +185,10 @@ def odometry_cdr_batch(stamps_ns: NDArray[np.int64], poses_xyt: FloatArray) -> l
 class LiveNode:
     """A PoseGraphNode and a driver node in their own context, spun in a background thread."""
 
-    def __init__(self, params: dict[str, Any]) -> None:
+    def __init__(self, params: dict[str, Any], domain_id: int) -> None:
+        self.domain_id = domain_id
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=10 + os.getpid() % 90)
+        rclpy.init(context=self.context, domain_id=domain_id)
         overrides = [Parameter(name, value=value) for name, value in params.items()]
         self.node = PoseGraphNode(context=self.context, parameter_overrides=overrides)
         self.driver = Node("bench_driver", context=self.context)
@@ -206,7 +218,9 @@ class Recorder:
     backend: Backend
     ingested: list[float] = field(default_factory=list)
     closures: list[tuple[float, bool]] = field(default_factory=list)
+    closure_reasons: list[str] = field(default_factory=list)  # Status.reason per closure
     solves: list[tuple[float, float, float]] = field(default_factory=list)
+    triggers: list[str] = field(default_factory=list)  # per solve: timer, closure or optimize
 
     def __post_init__(self) -> None:
         add_odometry, add_loop, optimize = (
@@ -224,6 +238,7 @@ class Recorder:
             arrived = time.monotonic()
             status = add_loop(*args, **kwargs)
             self.closures.append((arrived, bool(status.accepted or status.queued)))
+            self.closure_reasons.append(str(status.reason))
             return status
 
         def recorded_optimize(*args: Any, **kwargs: Any) -> Any:
@@ -231,11 +246,31 @@ class Recorder:
             result = optimize(*args, **kwargs)
             if result is not None:
                 self.solves.append((start, time.monotonic(), float(result.timers.total_s)))
+                self.triggers.append(solve_trigger(kwargs))
             return result
 
         self.backend.add_odometry = recorded_odometry
         self.backend.add_loop_closure = recorded_loop
         self.backend.optimize = recorded_optimize
+
+
+def solve_trigger(optimize_kwargs: dict[str, Any]) -> str:
+    """What asked for a back-end solve, from the arguments ``Session.solve`` passes.
+
+    The timer solves with ``skip_if_settled``; a closure's immediate solve is
+    ``online`` without it; ``~/optimize`` (and any direct call) is neither.
+    """
+    if optimize_kwargs.get("skip_if_settled"):
+        return "timer"
+    return "closure" if optimize_kwargs.get("online") else "optimize"
+
+
+def count_values(values: list[str]) -> dict[str, int]:
+    """How often each value occurs, in order of first occurrence."""
+    out: dict[str, int] = {}
+    for value in values:
+        out[value] = out.get(value, 0) + 1
+    return out
 
 
 def stats_ms(values_s: list[float]) -> dict[str, float]:
@@ -251,11 +286,78 @@ def stats_ms(values_s: list[float]) -> dict[str, float]:
     }
 
 
+def overlap_summary(
+    solves: list[tuple[float, float, float]], triggers: list[str], start: float, end: float
+) -> dict[str, Any]:
+    """The solves whose run ``[begin, finish]`` (monotonic s) overlapped ``[start, end]``.
+
+    Returns their count, count per trigger, solves per second of the window and
+    their solve times.
+    """
+    picked = [(s, t) for s, t in zip(solves, triggers, strict=True) if s[1] > start and s[0] < end]
+    by_trigger = count_values([trigger for _, trigger in picked])
+    window = max(end - start, 1e-9)
+    return {
+        "solves_during_ingestion": len(picked),
+        "solves_during_ingestion_by_trigger": by_trigger,
+        "solves_per_s_during_ingestion": round(len(picked) / window, 2),
+        "solve_time_during_ingestion": stats_ms([s[2] for s, _ in picked]),
+    }
+
+
+@dataclass(frozen=True)
+class ForcedSolves:
+    """What the driver sends during ingestion so that the node really solves.
+
+    Attributes:
+        closure_hz: loop closures per second of wall time, each between the
+            odometry stamps ``closure_lag`` messages apart ending at the last
+            message sent, its measurement their odometry relative pose plus a
+            small offset (so the solve has a correction to make).
+        closure_lag: messages between a closure's two stamps.
+        optimize_hz: ``~/optimize`` calls per second (batch solves); 0: none.
+    """
+
+    closure_hz: float = 2.0
+    closure_lag: int = 1000
+    optimize_hz: float = 0.0
+
+
+CLOSURE_OFFSET_XYT = np.array([0.02, -0.01, 0.002])  # m, m, rad: a correction within sigma
+CLOSURE_COV_XYT = np.diag([0.01, 0.01, 0.0025])  # sigma 0.1 m, 0.1 m, 0.05 rad
+
+
+def closure_schedule(
+    num_messages: int, rate_hz: float, forced: ForcedSolves, chunk: int
+) -> dict[int, tuple[int, int]]:
+    """Closures to send, by the chunk start after which each goes: ``{first: (i, j)}``.
+
+    ``i`` and ``j`` are message indices (``j`` the last of the chunk before
+    ``first``, ``i = j - closure_lag``). At ``rate_hz == 0`` (a burst) the
+    paced spacing is taken at 5,000 msg/s.
+    """
+    if forced.closure_hz <= 0:
+        return {}
+    every = max(chunk, round((rate_hz or 5_000.0) / forced.closure_hz / chunk) * chunk)
+    out = {}
+    for first in range(every, num_messages, every):
+        j = first - 1
+        if j - forced.closure_lag >= 0:
+            out[first] = (j - forced.closure_lag, j)
+    return out
+
+
 # ------------------------------------------------------------------ part 1
 def bench_ingestion(
-    num_messages: int, rate_hz: float, preload_poses: int, seed: int
+    num_messages: int,
+    rate_hz: float,
+    preload_poses: int,
+    seed: int,
+    domain_id: int,
+    forced: ForcedSolves | None = None,
+    solver_mode: str = "incremental",
 ) -> dict[str, Any]:
-    """Odometry over DDS into the node while its timer solves a loaded graph.
+    """Odometry over DDS into the node while it solves a loaded graph.
 
     Args:
         num_messages: messages to send.
@@ -264,14 +366,21 @@ def bench_ingestion(
             for Fast DDS, or a burst loses what the buffer cannot hold).
         preload_poses: size of the graph being solved meanwhile.
         seed: simulation seed.
+        domain_id: DDS domain of the node and the driver.
+        forced: closures and ``~/optimize`` calls sent meanwhile (default
+            :class:`ForcedSolves`: 2 closures/s).
+        solver_mode: the node's ``solver_mode``.
     """
+    forced = ForcedSolves() if forced is None else forced
     stream = simulated_stream(preload_poses, seed)
     live = LiveNode(
         {
             "optimize_period_sec": 1.0,  # the default
-            "optimize_on_loop_closure": False,
+            "optimize_on_loop_closure": True,  # the default
             "odom_qos_depth": num_messages,
-        }
+            "solver_mode": solver_mode,
+        },
+        domain_id,
     )
     try:
         backend = live.node.backend
@@ -279,7 +388,7 @@ def bench_ingestion(
         backend.optimize()
         recorder = Recorder(backend)
         # Continue from the last pose in 1 cm steps at 1 kHz of stamps: a keyframe
-        # every 0.2 m, so the graph keeps changing and the timer keeps solving.
+        # every 0.2 m, so the graph keeps growing.
         steps = np.tile([0.01, 0.0, 0.0005], (num_messages, 1))
         poses = np.empty((num_messages, 3))
         pose = stream.odom_xyt[-1]
@@ -291,53 +400,92 @@ def bench_ingestion(
         payloads = odometry_cdr_batch(stamps, poses)
         qos = QoSProfile(depth=num_messages, reliability=ReliabilityPolicy.RELIABLE)
         publisher = live.driver.create_publisher(Odometry, "odom", qos)
-        live.wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
-        solves_before = len(recorder.solves)
-        started = time.monotonic()
+        loop_pub = live.driver.create_publisher(
+            LoopClosure,
+            "loop_closures",
+            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
+        )
+        optimizer = live.driver.create_client(Trigger, "posegraph_node/optimize")
+        live.wait_for(
+            lambda: (
+                publisher.get_subscription_count() > 0 and loop_pub.get_subscription_count() > 0
+            ),
+            10.0,
+        )
+        if forced.optimize_hz > 0 and not optimizer.wait_for_service(timeout_sec=10.0):
+            raise RuntimeError("posegraph_node/optimize is not available")
         chunk = 25
+        closures = closure_schedule(num_messages, rate_hz, forced, chunk)
+        optimize_calls = []
+        next_optimize = 0.0
+        started = time.monotonic()
         for first in range(0, num_messages, chunk):
             if rate_hz > 0:
                 time.sleep(max(0.0, started + first / rate_hz - time.monotonic()))
+            if first in closures:
+                i, j = closures[first]
+                z = se2.compose(se2.between(poses[i], poses[j]), CLOSURE_OFFSET_XYT)
+                loop_pub.publish(
+                    ma.typed_loop_closure_msg(
+                        LoopClosure, int(stamps[i]), int(stamps[j]), z, CLOSURE_COV_XYT
+                    )
+                )
+            if forced.optimize_hz > 0 and time.monotonic() >= next_optimize:
+                optimize_calls.append(optimizer.call_async(Trigger.Request()))
+                next_optimize = time.monotonic() + 1.0 / forced.optimize_hz
             for payload in payloads[first : first + chunk]:
                 publisher.publish(payload)
         published = time.monotonic()
         live.wait_for(lambda: len(recorder.ingested) >= num_messages, 30.0)
         done = recorder.ingested[-1] if recorder.ingested else time.monotonic()
         received = len(recorder.ingested)
-        overlapping = [s for s in recorder.solves[solves_before:] if s[1] > started and s[0] < done]
+        live.wait_for(lambda: all(f.done() for f in optimize_calls), 30.0)
+        live.wait_for(lambda: len(recorder.closures) >= len(closures), 10.0)
         return {
             "messages": num_messages,
             "target_rate_msgs_per_s": rate_hz or "max",
             "preloaded_poses": preload_poses,
+            "solver_mode": solver_mode,
+            "domain_id": live.domain_id,
             "received": received,
             "lost": num_messages - received,
             "publish_rate_msgs_per_s": round(num_messages / (published - started)),
             "ingest_rate_msgs_per_s": round(received / (done - started)),
-            "solves_during_ingestion": len(overlapping),
-            "solve_time_during_ingestion": stats_ms([s[2] for s in overlapping]),
+            "ingest_seconds": round(done - started, 3),
+            "closures_sent": len(closures),
+            "closures_received": len(recorder.closures),
+            "closures_accepted": sum(ok for _, ok in recorder.closures),
+            "closure_outcomes": count_values(recorder.closure_reasons),
+            "optimize_calls": len(optimize_calls),
+            **overlap_summary(recorder.solves, recorder.triggers, started, done),
         }
     finally:
         live.close()
 
 
 # ------------------------------------------------------------------ part 2
-def bench_solve_ticks(num_poses: int, seed: int) -> dict[str, Any]:
+def bench_solve_ticks(
+    num_poses: int, seed: int, solver_mode: str = "incremental"
+) -> dict[str, Any]:
     """One optimize per second of stream (10 keyframes + closures), as the timer does."""
     stream = simulated_stream(num_poses, seed)
-    config = Config.from_dict({**EVERY_MESSAGE_A_KEYFRAME, "optimize_on_loop_closure": False})
+    config = Config.from_dict(
+        {**EVERY_MESSAGE_A_KEYFRAME, "optimize_on_loop_closure": False, "solver_mode": solver_mode}
+    )
     backend = Backend(config)
     per_tick = int(KEYFRAME_RATE_HZ)
     times: list[float] = []
     iterations: list[int] = []
     for lo in range(0, num_poses, per_tick):
         stream.feed(backend, lo, min(lo + per_tick, num_poses))
-        result = backend.optimize()
+        result = backend.optimize(skip_if_settled=True, online=True)  # as the timer does
         if result is not None:
             times.append(float(result.timers.total_s))
             iterations.append(int(result.iterations))
     tail = max(1, len(times) // 10)
     return {
         "poses": num_poses,
+        "solver_mode": solver_mode,
         "loop_closures": len(stream.loop_i),
         "ticks": len(times),
         "solve_time": stats_ms(times),
@@ -347,13 +495,25 @@ def bench_solve_ticks(num_poses: int, seed: int) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ part 3
-def bench_loop_latency(num_poses: int, live_seconds: float, seed: int) -> dict[str, Any]:
+def bench_loop_latency(
+    num_poses: int,
+    live_seconds: float,
+    seed: int,
+    domain_id: int,
+    solver_mode: str = "incremental",
+) -> dict[str, Any]:
     """Closure arrival in the node -> first corrected Path received, live at 10 keyframes/s."""
     stream = simulated_stream(num_poses, seed)
     live_poses = int(live_seconds * KEYFRAME_RATE_HZ)
     preload = num_poses - live_poses
     live = LiveNode(
-        {**EVERY_MESSAGE_A_KEYFRAME, "optimize_period_sec": 1.0, "optimize_on_loop_closure": True}
+        {
+            **EVERY_MESSAGE_A_KEYFRAME,
+            "optimize_period_sec": 1.0,
+            "optimize_on_loop_closure": True,
+            "solver_mode": solver_mode,
+        },
+        domain_id,
     )
     try:
         backend = live.node.backend
@@ -395,6 +555,8 @@ def bench_loop_latency(num_poses: int, live_seconds: float, seed: int) -> dict[s
         time.sleep(1.5)  # the last closures' solves and Paths
         latencies = closure_latencies(recorder, path_received)
         return {
+            "solver_mode": solver_mode,
+            "domain_id": live.domain_id,
             "preloaded_poses": preload,
             "live_poses": live_poses,
             "closures_accepted": sum(ok for _, ok in recorder.closures),
@@ -424,6 +586,9 @@ def closure_latencies(recorder: Recorder, path_received: list[float]) -> list[fl
 
 
 # --------------------------------------------------------------------- CLI
+SOLVER_MODES = ("incremental", "batch")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m posegraph_ros.bench_node", description=__doc__.split("\n")[0]
@@ -435,33 +600,97 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--ingest-preload", type=int, default=5_000, help="graph size to solve meanwhile"
     )
+    parser.add_argument(
+        "--ingest-closure-hz",
+        type=float,
+        default=ForcedSolves.closure_hz,
+        help="loop closures per second sent during ingestion (each forces a real solve); 0: none",
+    )
+    parser.add_argument(
+        "--ingest-optimize-hz",
+        type=float,
+        default=ForcedSolves.optimize_hz,
+        help="~/optimize calls per second during ingestion (batch solves); 0: none",
+    )
     parser.add_argument("--live-seconds", type=float, default=20.0, help="live part of part 3 (s)")
+    parser.add_argument(
+        "--solver-modes",
+        default="incremental,batch",
+        help="comma-separated solver_mode values; ticks and latency run once per mode, "
+        "ingestion in the first",
+    )
+    parser.add_argument(
+        "--domain-id",
+        type=int,
+        help="DDS domain of every live node (default: a free one, leased as the tests do)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--parts", default="ingest,ticks,latency", help="comma-separated subset")
     parser.add_argument("--json", help="also write the results to this file")
     return parser
 
 
+def _modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in SOLVER_MODES]
+    if bad or not modes:
+        raise ValueError(f"--solver-modes: {bad or text!r}; choose from {', '.join(SOLVER_MODES)}")
+    return modes
+
+
+def _emit(results: dict[str, Any], key: str, value: dict[str, Any]) -> None:
+    results[key] = value
+    print(json.dumps({key: value, "load_average": _load()}, indent=2), flush=True)
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"{one:.2f} {five:.2f} {fifteen:.2f}"
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the selected parts and print one JSON document of results."""
-    args = _parser().parse_args(argv)
+    """Run the selected parts and print one JSON document of results per part."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        modes = _modes(args.solver_modes)
+        domains = DomainIds(args.domain_id)
+    except ValueError as err:
+        parser.error(str(err))
     parts = set(args.parts.split(","))
-    results: dict[str, Any] = {"machine_cpus": os.cpu_count()}
+    results: dict[str, Any] = {"machine_cpus": os.cpu_count(), "load_average_start": _load()}
+    forced = ForcedSolves(closure_hz=args.ingest_closure_hz, optimize_hz=args.ingest_optimize_hz)
     if "ingest" in parts:
-        results["ingestion"] = bench_ingestion(
-            args.ingest_messages, args.ingest_rate, args.ingest_preload, args.seed
+        paced = bench_ingestion(
+            args.ingest_messages,
+            args.ingest_rate,
+            args.ingest_preload,
+            args.seed,
+            domains.next(),
+            forced,
+            modes[0],
         )
-        print(json.dumps({"ingestion": results["ingestion"]}, indent=2), flush=True)
-        results["ingestion_burst"] = bench_ingestion(
-            args.burst_messages, 0.0, args.ingest_preload, args.seed
+        _emit(results, "ingestion", paced)
+        burst = bench_ingestion(
+            args.burst_messages,
+            0.0,
+            args.ingest_preload,
+            args.seed,
+            domains.next(),
+            forced,
+            modes[0],
         )
-        print(json.dumps({"ingestion_burst": results["ingestion_burst"]}, indent=2), flush=True)
-    if "ticks" in parts:
-        results["solve_ticks"] = bench_solve_ticks(args.poses, args.seed)
-        print(json.dumps({"solve_ticks": results["solve_ticks"]}, indent=2), flush=True)
-    if "latency" in parts:
-        results["loop_latency"] = bench_loop_latency(args.poses, args.live_seconds, args.seed)
-        print(json.dumps({"loop_latency": results["loop_latency"]}, indent=2), flush=True)
+        _emit(results, "ingestion_burst", burst)
+    for mode in modes:
+        suffix = "" if mode == "incremental" else f"_{mode}"
+        if "ticks" in parts:
+            _emit(results, "solve_ticks" + suffix, bench_solve_ticks(args.poses, args.seed, mode))
+        if "latency" in parts:
+            latency = bench_loop_latency(
+                args.poses, args.live_seconds, args.seed, domains.next(), mode
+            )
+            _emit(results, "loop_latency" + suffix, latency)
+    results["load_average_end"] = _load()
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(results, f, indent=2)

@@ -182,9 +182,23 @@ def _stats_ms(values: list[float]) -> dict[str, float]:
 
 
 def run_graph(
-    name: str, per_tick: int, samples: int, factorization: str | None, mode: str = "incremental"
+    name: str,
+    per_tick: int,
+    samples: int,
+    factorization: str | None,
+    mode: str = "incremental",
+    time_limit_s: float | None = None,
+    use_isam: bool = True,
 ) -> dict[str, Any]:
-    """Stream one graph through the back end (and iSAM2); the summary as a dict."""
+    """Stream one graph through the back end (and iSAM2); the summary as a dict.
+
+    ``time_limit_s`` (wall seconds from the start of streaming) ends the stream
+    at the first tick past it (one tick at least): the record then covers the ticks streamed
+    (``streamed_poses`` of ``poses``, ``stopped_by_time_limit``), the final
+    solves run on the graph streamed so far. ``use_isam=False`` leaves GTSAM
+    out (peak RSS of ours alone).
+    """
+    wall_start = time.perf_counter()
     stream = load_stream(name)
     n = stream.stamps_ns.shape[0]
     config = Config.from_dict(
@@ -197,7 +211,7 @@ def run_graph(
         }
     )
     backend = Backend(config)
-    isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None else None
+    isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None and use_isam else None
     reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
     ticks = list(range(0, n, per_tick))
     sample_at = set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
@@ -205,8 +219,14 @@ def run_graph(
     theirs_t: list[float] = []
     gaps_ours: list[float] = []
     gaps_isam: list[float] = []
+    stream_start = time.perf_counter()
+    streamed = 0
     for t_index, lo in enumerate(ticks):
+        over = time_limit_s is not None and time.perf_counter() - stream_start > time_limit_s
+        if t_index and over:
+            break  # at least one tick, so the record has something to report
         hi = min(n, lo + per_tick)
+        streamed = hi
         feed(backend, stream, lo, hi)
         start = time.perf_counter()
         backend.optimize(skip_if_settled=True)
@@ -231,6 +251,8 @@ def run_graph(
     out: dict[str, Any] = {
         "graph": name if mode == "incremental" else f"{name} ({mode})",
         "poses": n,
+        "streamed_poses": streamed,
+        "stopped_by_time_limit": streamed < n,
         "factors": final.num_factors,
         "ticks": len(ours_t),
         "ours_total_s": sum(ours_t),
@@ -243,6 +265,7 @@ def run_graph(
         "rebuilds": getattr(solver, "rebuilds", None),
         "fallbacks": getattr(solver, "fallbacks", None),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "wall_s": time.perf_counter() - wall_start,
     }
     if isam is not None:
         out.update(
@@ -259,35 +282,44 @@ def run_graph(
     return out
 
 
-def _child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
+@dataclass(frozen=True)
+class RunOptions:
+    """How each graph is streamed (the command-line options a child gets)."""
+
+    per_tick: int = 10
+    samples: int = 20
+    mode: str = "incremental"
+    time_limit_s: float | None = None  # wall seconds of streaming; None: the whole graph
+    use_isam: bool = True
+
+    def child_args(self) -> list[str]:
+        """These options as ``bench_online`` arguments."""
+        args = ["--poses-per-tick", str(self.per_tick), "--samples", str(self.samples)]
+        args += ["--solver-mode", self.mode]
+        if self.time_limit_s is not None:
+            args += ["--time-limit", repr(self.time_limit_s)]
+        return args if self.use_isam else [*args, "--no-isam"]
+
+
+def _child(name: str, opts: RunOptions) -> dict[str, Any]:
     """One graph; with GTSAM's Cholesky first, QR when that reports an indeterminate system."""
+    run = (opts.per_tick, opts.samples)
+    extra = {"mode": opts.mode, "time_limit_s": opts.time_limit_s, "use_isam": opts.use_isam}
     try:
-        return run_graph(name, per_tick, samples, None, mode)
+        return run_graph(name, *run, None, **extra)
     except RuntimeError as err:
         text = str(err)
         if gtsam is None or ("ndeterminant" not in text and "ndeterminate" not in text):
             raise
-        record = run_graph(name, per_tick, samples, "QR", mode)
+        record = run_graph(name, *run, "QR", **extra)
         record["isam_cholesky_error"] = str(err).splitlines()[0][:120]
         return record
 
 
-def _run_in_child(name: str, per_tick: int, samples: int, mode: str) -> dict[str, Any]:
+def _run_in_child(name: str, opts: RunOptions) -> dict[str, Any]:
     """:func:`_child` in a fresh interpreter, so that its peak RSS is its own."""
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "posegraph_ros.bench.online",
-            "--child",
-            name,
-            "--poses-per-tick",
-            str(per_tick),
-            "--samples",
-            str(samples),
-            "--solver-mode",
-            mode,
-        ],
+        [sys.executable, "-m", "posegraph_ros.bench.online", "--child", name, *opts.child_args()],
         capture_output=True,
         text=True,
         check=False,
@@ -313,7 +345,11 @@ def format_row(r: dict[str, Any]) -> str:
     note = f" ({r['isam_factorization']})" if isam and r["isam_factorization"] != "CHOLESKY" else ""
     cells = [
         r["graph"],
-        f"{r['poses']} / {r['factors']}",
+        (
+            f"{r['poses']} / {r['factors']}"
+            if not r.get("stopped_by_time_limit")
+            else f"{r['streamed_poses']} of {r['poses']} (time limit) / {r['factors']}"
+        ),
         f"{r['ours_total_s']:.2f} s",
         f"{r['isam_total_s']:.2f} s{note}" if isam else "–",
         f"{r['ratio']:.2f}×" if isam else "–",
@@ -360,6 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="incremental",
         help="the back end's solver_mode (batch: today's whole-graph solve per tick)",
     )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        help="wall seconds of streaming per graph; the record covers the ticks streamed by then",
+    )
+    parser.add_argument(
+        "--no-isam", action="store_true", help="leave GTSAM out (ours alone: its peak RSS)"
+    )
     parser.add_argument("--json", type=Path, help="also write the records here")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     return parser
@@ -371,8 +415,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.poses_per_tick < 1:
         print("--poses-per-tick must be >= 1", file=sys.stderr)
         return 2
+    opts = RunOptions(
+        args.poses_per_tick, args.samples, args.solver_mode, args.time_limit, not args.no_isam
+    )
     if args.child:
-        print(json.dumps(_child(args.child, args.poses_per_tick, args.samples, args.solver_mode)))
+        print(json.dumps(_child(args.child, opts)))
         return 0
     names = [g.strip() for g in args.graphs.split(",") if g.strip()]
     unknown = [g for g in names if g not in DATASETS and g not in SIMULATED]
@@ -380,11 +427,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown graphs {unknown}; choose from {[*DATASETS, *SIMULATED]}", file=sys.stderr)
         return 2
     print(f"load before: {load_average()}")
-    if gtsam is None:
+    if gtsam is None and opts.use_isam:
         print("gtsam is not installed: iSAM2 columns skipped (pip install gtsam==4.3.0)")
     records = []
     for name in names:
-        record = _run_in_child(name, args.poses_per_tick, args.samples, args.solver_mode)
+        record = _run_in_child(name, opts)
         records.append(record)
         print(json.dumps({k: v for k, v in record.items() if k != "ours_gaps"}), flush=True)
     print(format_rows(records))

@@ -23,6 +23,7 @@ not of writing the TUM/g2o/report files. A line whose first run takes more than
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from posegraph_ros.backend.config import Config
+from posegraph_ros.bench.solver import load_average
 from posegraph_ros.offline import bags, replay
 from posegraph_ros.offline.simulate import simulate_manhattan
 from posegraph_ros.offline.topics import absolute_topic
@@ -42,6 +44,7 @@ BAG_ODOM_TOPICS = {
     "ardrone": "/ardrone/odometry/raw",
 }
 BAG_GT_TOPICS = {"turtlebot": "/ground_truth", "simulated": "/ground_truth"}
+SOLVER_MODES = ("incremental", "batch")
 SIM_POSES = 500  # the bundled simulated bag's length
 LONG_RUN_S = 30.0
 
@@ -84,8 +87,10 @@ class Row:
         return self.messages / rest if rest > 0 else float("nan")
 
 
-def _options(bag: Path, out: Path, mode: str) -> replay.ReplayOptions:
-    config = Config()
+def _options(
+    bag: Path, out: Path, mode: str, solver_mode: str = "incremental"
+) -> replay.ReplayOptions:
+    config = Config().replace(solver_mode=solver_mode)
     if mode == "core":
         # No timer solve within any bag (1e9 s) and none per closure: only the final one.
         config = config.replace(optimize_period_sec=1e9, optimize_on_loop_closure=False)
@@ -119,16 +124,27 @@ def _read_only(options: replay.ReplayOptions) -> tuple[float, int]:
     return time.perf_counter() - start, count
 
 
-def measure(label: str, bag: Path, mode: str, repeats: int, work_dir: Path) -> Row:
-    """Median of ``repeats`` replays of ``bag`` in ``mode``."""
+def measure(
+    label: str,
+    bag: Path,
+    mode: str,
+    repeats: int,
+    work_dir: Path,
+    solver_mode: str = "incremental",
+    repeat_long: bool = False,
+) -> Row:
+    """Median of ``repeats`` replays of ``bag`` in ``mode`` with the back end's ``solver_mode``.
+
+    A first run longer than ``LONG_RUN_S`` is not repeated unless ``repeat_long``.
+    """
     walls: list[float] = []
     result = None
     count = 0
     for k in range(repeats):
-        if walls and walls[0] > LONG_RUN_S:
+        if walls and walls[0] > LONG_RUN_S and not repeat_long:
             break  # a long replay is not repeated: its noise is small against its length
-        out = work_dir / f"{label}-{mode}-{k}"
-        options = _options(bag, out, mode)
+        out = work_dir / f"{label}-{mode}-{solver_mode}-{k}"
+        options = _options(bag, out, mode, solver_mode)
         if mode == "read":
             wall, count = _read_only(options)
             walls.append(wall)
@@ -139,7 +155,7 @@ def measure(label: str, bag: Path, mode: str, repeats: int, work_dir: Path) -> R
     summary = bags.bag_summary(bag)
     return Row(
         bag=label,
-        mode=mode,
+        mode=mode if solver_mode == "incremental" else f"{mode} ({solver_mode})",
         messages=count,
         bag_sec=(summary.end_ns - summary.start_ns) / 1e9,
         wall_s=statistics.median(walls),
@@ -148,6 +164,34 @@ def measure(label: str, bag: Path, mode: str, repeats: int, work_dir: Path) -> R
         poses=result.graph.num_poses if result else 0,
         runs=len(walls),
     )
+
+
+def compare_solver_modes(
+    label: str, bag: Path, solver_modes: list[str], repeats: int, work_dir: Path
+) -> list[Row]:
+    """``node``-mode replays of ``bag`` per solver mode, runs alternating between the modes.
+
+    Run k of every mode goes before run k + 1 of any, so that load drifting over
+    the session reaches all modes alike; each row's wall time is the median of
+    its ``repeats`` runs (long ones included), solves and poses of its last run.
+    """
+    runs: dict[str, list[Row]] = {m: [] for m in solver_modes}
+    for k in range(repeats):
+        for solver_mode in solver_modes:
+            one = measure(label, bag, "node", 1, work_dir / f"run{k}", solver_mode)
+            runs[solver_mode].append(one)
+            print(
+                f"{label} {solver_mode} run {k + 1}: {one.wall_s:.2f} s, {one.solves} solves "
+                f"({one.solve_s:.2f} s), {load_average()}",
+                file=sys.stderr,
+                flush=True,
+            )
+    return [
+        dataclasses.replace(
+            rows[-1], wall_s=statistics.median(r.wall_s for r in rows), runs=len(rows)
+        )
+        for rows in runs.values()
+    ]
 
 
 def simulated_bag(scale: int, work_dir: Path) -> Path:
@@ -185,6 +229,15 @@ def _parser() -> argparse.ArgumentParser:
         "--node-scales", default="1,10", help="simulated bag lengths also run in node mode"
     )
     p.add_argument("--skip-bundled", action="store_true", help="only the simulated scaling")
+    p.add_argument(
+        "--bags", help="comma-separated bundled bag names to run (default: every bundled bag)"
+    )
+    p.add_argument(
+        "--solver-modes",
+        default="incremental",
+        help="comma-separated solver_mode values for the bundled bags' node mode; with more "
+        "than one, their runs alternate and long runs are repeated too",
+    )
     return p
 
 
@@ -194,17 +247,38 @@ def _scales(text: str) -> list[int]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the table."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    solver_modes = [m.strip() for m in args.solver_modes.split(",") if m.strip()]
+    bad = [m for m in solver_modes if m not in SOLVER_MODES] or ([] if solver_modes else ["''"])
+    if bad:
+        parser.error(f"--solver-modes: {', '.join(bad)}; choose from {', '.join(SOLVER_MODES)}")
+    bundled = sorted(p for p in args.bags_dir.glob("*") if (p / "metadata.yaml").is_file())
+    if args.bags:
+        wanted = [b.strip() for b in args.bags.split(",") if b.strip()]
+        unknown = sorted(set(wanted) - {p.name for p in bundled})
+        if unknown:
+            parser.error(f"--bags: no bundled bag {', '.join(unknown)} in {args.bags_dir}")
+        bundled = [p for p in bundled if p.name in wanted]
+    print(load_average(), file=sys.stderr)
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench_replay_") as tmp:
         work = Path(tmp)
         if not args.skip_bundled:
-            for bag in sorted(
-                p for p in args.bags_dir.glob("*") if (p / "metadata.yaml").is_file()
-            ):
-                for mode in ("read", "node"):
-                    rows.append(measure(bag.name, bag, mode, args.repeats, work))
-                    print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
+            for bag in bundled:
+                rows.append(measure(bag.name, bag, "read", args.repeats, work))
+                print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
+                if len(solver_modes) == 1:
+                    node_rows = [
+                        measure(bag.name, bag, "node", args.repeats, work, solver_modes[0])
+                    ]
+                else:
+                    node_rows = compare_solver_modes(
+                        bag.name, bag, solver_modes, args.repeats, work
+                    )
+                rows.extend(node_rows)
+                for row in node_rows:
+                    print(format_table([row]).splitlines()[-1], file=sys.stderr)
         node_scales = set(_scales(args.node_scales))
         for scale in _scales(args.scales):
             bag = simulated_bag(scale, work)
@@ -213,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(measure(f"simulated x{scale}", bag, mode, args.repeats, work))
                 print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(format_table(rows))
+    print(load_average(), file=sys.stderr)
     return 0
 
 

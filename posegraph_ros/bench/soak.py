@@ -44,6 +44,7 @@ from rosgraph_msgs.msg import Clock
 import msg_adapters as ma
 from posegraph_msgs.msg import LoopClosure
 from posegraph_ros.bench.node import odometry_cdr_batch, poll_until, spin_in_background
+from posegraph_ros.ros.dds_domains import DomainIds
 from posegraph_ros.ros.node import EXECUTOR_THREADS, PoseGraphNode, wait_for_callbacks
 
 FloatArray = NDArray[np.float64]
@@ -568,6 +569,11 @@ def _parser() -> argparse.ArgumentParser:
         help="odometry history depth, soak and sweep (the default 1,000 scaled by 10x)",
     )
     parser.add_argument("--skip-soak", action="store_true", help="only the rate sweep")
+    parser.add_argument(
+        "--domain-id",
+        type=int,
+        help="DDS domain of the run (default: a free one, leased as the tests do)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     return parser
 
@@ -641,9 +647,17 @@ def _print_sweep(args: argparse.Namespace, domain_id: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the soak (table) and the rate sweep; print both."""
-    args = _parser().parse_args(argv)
-    domain_id = 10 + os.getpid() % 90
-    print(f"machine cpus: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        domain_id = DomainIds(args.domain_id).next()
+    except ValueError as err:
+        parser.error(str(err))
+    print(
+        f"machine cpus: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, "
+        f"DDS domain {domain_id}",
+        flush=True,
+    )
     if not args.skip_soak:
         _print_soak(args, domain_id)
     _print_sweep(args, domain_id)

@@ -1,0 +1,91 @@
+"""bench_node's ingestion part forces real solves and reports them; its DDS domain choice."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import rclpy_helpers
+
+from posegraph_ros.bench import node as bench_node
+from posegraph_ros.bench.node import ForcedSolves
+
+
+def test_solve_trigger_names_what_session_asked_for() -> None:
+    # The arguments Session.solve passes for the timer, a closure and ~/optimize.
+    assert bench_node.solve_trigger({"skip_if_settled": True, "online": True}) == "timer"
+    assert bench_node.solve_trigger({"skip_if_settled": False, "online": True}) == "closure"
+    assert bench_node.solve_trigger({"skip_if_settled": False, "online": False}) == "optimize"
+    assert bench_node.solve_trigger({}) == "optimize"
+
+
+def test_count_values_keeps_first_occurrence_order() -> None:
+    assert bench_node.count_values(["ok", "queued", "ok"]) == {"ok": 2, "queued": 1}
+    assert list(bench_node.count_values(["b", "a", "b"])) == ["b", "a"]
+
+
+def test_overlap_summary_counts_solves_touching_the_window() -> None:
+    solves = [
+        (0.0, 0.9, 0.9),  # ends before the window
+        (0.5, 1.5, 1.0),  # runs into it
+        (2.0, 2.2, 0.2),  # inside
+        (2.9, 3.5, 0.6),  # runs out of it
+        (3.0, 3.1, 0.1),  # starts at its end: not during
+    ]
+    triggers = ["timer", "closure", "closure", "optimize", "timer"]
+    out = bench_node.overlap_summary(solves, triggers, 1.0, 3.0)
+    assert out["solves_during_ingestion"] == 3
+    assert out["solves_during_ingestion_by_trigger"] == {"closure": 2, "optimize": 1}
+    assert out["solves_per_s_during_ingestion"] == 1.5
+    assert out["solve_time_during_ingestion"]["median_ms"] == 600.0
+
+
+def test_closure_schedule_spacing_and_lag() -> None:
+    forced = ForcedSolves(closure_hz=2.0, closure_lag=1000)
+    # 5,000 msg/s, 2 closures/s: one every 2,500 messages, each back 1,000 messages.
+    assert bench_node.closure_schedule(10_000, 5_000.0, forced, 25) == {
+        2500: (1499, 2499),
+        5000: (3999, 4999),
+        7500: (6499, 7499),
+    }
+    assert bench_node.closure_schedule(10_000, 5_000.0, ForcedSolves(closure_hz=0.0), 25) == {}
+
+
+def test_ingestion_overlaps_forced_solves() -> None:
+    # Chain growth alone leaves the estimate settled (the timer skips): closures and
+    # ~/optimize calls must make the node solve while odometry streams in.
+    domain = rclpy_helpers.next_domain_id()
+    closures = bench_node.bench_ingestion(
+        2_000, 2_000.0, 200, 0, domain, ForcedSolves(closure_hz=4.0, closure_lag=200)
+    )
+    assert closures["lost"] == 0
+    assert closures["closures_sent"] == 3
+    assert closures["closures_received"] == closures["closures_accepted"] == 3
+    assert set(closures["closure_outcomes"]) <= {"ok", "queued"}
+    assert closures["solves_during_ingestion_by_trigger"].get("closure", 0) >= 1
+    assert closures["domain_id"] == domain
+    calls = bench_node.bench_ingestion(
+        2_000,
+        2_000.0,
+        200,
+        0,
+        rclpy_helpers.next_domain_id(),
+        ForcedSolves(closure_hz=0.0, optimize_hz=5.0),
+    )
+    assert calls["closures_sent"] == 0
+    assert calls["optimize_calls"] >= 2
+    assert calls["solves_during_ingestion_by_trigger"].get("optimize", 0) >= 1
+
+
+@pytest.mark.parametrize("module", ["posegraph_ros.bench.node", "posegraph_ros.bench.soak"])
+def test_bench_refuses_an_invalid_domain_id(module: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--domain-id", "150"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert "not valid with Fast DDS" in proc.stderr

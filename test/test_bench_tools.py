@@ -1,0 +1,86 @@
+"""The benchmark tools' own behaviour (what they run and report), not their timings."""
+
+from __future__ import annotations
+
+import pytest
+
+from posegraph_ros.bench import online as bench_online
+from posegraph_ros.bench import replay as bench_replay
+from posegraph_ros.bench.replay import REPO_BAGS as REPO_BAGS_DIR
+from posegraph_ros.offline import bags
+from posegraph_ros.offline.simulate import simulate_manhattan
+
+
+def test_bench_online_time_limit_stops_the_stream_and_says_so() -> None:
+    # A 0 s limit: the first tick runs, the check before the second stops the stream.
+    record = bench_online.run_graph(
+        "mit", per_tick=10, samples=2, factorization=None, time_limit_s=0.0, use_isam=False
+    )
+    assert record["ticks"] == 1
+    assert record["streamed_poses"] == 10
+    assert record["poses"] == 808  # mit.g2o's poses: the whole stream was not run
+    assert record["stopped_by_time_limit"] is True
+    assert "isam_total_s" not in record  # --no-isam
+    assert record["wall_s"] > 0.0
+    assert "10 of 808 (time limit)" in bench_online.format_row(record)
+
+
+def test_bench_online_without_limit_streams_everything() -> None:
+    record = bench_online.run_graph(
+        "mit", per_tick=100, samples=2, factorization=None, use_isam=False
+    )
+    assert record["streamed_poses"] == record["poses"] == 808
+    assert record["ticks"] == 9
+    assert record["stopped_by_time_limit"] is False
+
+
+def test_bench_online_child_arguments_round_trip() -> None:
+    opts = bench_online.RunOptions(
+        per_tick=5, samples=3, mode="batch", time_limit_s=12.5, use_isam=False
+    )
+    args = bench_online.build_parser().parse_args(["--child", "mit", *opts.child_args()])
+    assert (args.poses_per_tick, args.samples, args.solver_mode) == (5, 3, "batch")
+    assert args.time_limit == 12.5 and args.no_isam is True
+
+
+def test_bench_replay_compares_solver_modes_alternately(tmp_path, monkeypatch) -> None:
+    calls: list[tuple[str, str, int]] = []
+    real_measure = bench_replay.measure
+
+    def spy(label, bag, mode, repeats, work_dir, solver_mode="incremental", repeat_long=False):
+        calls.append((mode, solver_mode, repeats))
+        return real_measure(label, bag, mode, repeats, work_dir, solver_mode, repeat_long)
+
+    monkeypatch.setattr(bench_replay, "measure", spy)
+    sim = simulate_manhattan(60, seed=0, rate_hz=10.0)
+    bag = bags.write_simulation_bag(sim, tmp_path / "sim60")
+    rows = bench_replay.compare_solver_modes(
+        "sim60", bag, ["incremental", "batch"], 2, tmp_path / "work"
+    )
+    assert [c[1] for c in calls] == ["incremental", "batch", "incremental", "batch"]
+    assert all(c[0] == "node" and c[2] == 1 for c in calls)
+    assert [r.mode for r in rows] == ["node", "node (batch)"]
+    assert [r.runs for r in rows] == [2, 2]
+    assert all(r.solves > 0 and r.poses > 0 for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--bags", "nosuchbag"], "no bundled bag nosuchbag"),
+        (["--solver-modes", "incremental,fast"], "--solver-modes: fast"),
+    ],
+)
+def test_bench_replay_refuses_unknown_bags_and_modes(argv, message, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        bench_replay.main(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bench_replay_options_carry_the_solver_mode(tmp_path) -> None:
+    bag = REPO_BAGS_DIR / "m3500"
+    assert bench_replay._options(bag, tmp_path, "node", "batch").config.solver_mode == "batch"
+    default = bench_replay._options(bag, tmp_path, "node").config
+    assert default.solver_mode == "incremental"
+    assert default.optimize_period_sec == 1.0  # the default schedule, as posegraph-replay's
