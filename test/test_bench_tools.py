@@ -32,6 +32,15 @@ def test_bench_online_without_limit_streams_everything() -> None:
     assert record["streamed_poses"] == record["poses"] == 808
     assert record["ticks"] == 9
     assert record["stopped_by_time_limit"] is False
+    assert len(record["ours_gaps"]) == 2  # the first and the last tick
+
+
+def test_bench_online_zero_samples_runs_no_reference_solve() -> None:
+    record = bench_online.run_graph(
+        "mit", per_tick=400, samples=0, factorization=None, use_isam=False
+    )
+    assert record["ticks"] == 3
+    assert record["ours_gaps"] == []
 
 
 def test_bench_online_child_arguments_round_trip() -> None:

@@ -214,7 +214,12 @@ def run_graph(
     isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None and use_isam else None
     reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
     ticks = list(range(0, n, per_tick))
-    sample_at = set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
+    # samples <= 0: no reference solves (the peak RSS is then the back end's alone).
+    sample_at = (
+        set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
+        if samples > 0
+        else set()
+    )
     ours_t: list[float] = []
     theirs_t: list[float] = []
     gaps_ours: list[float] = []
@@ -388,7 +393,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--poses-per-tick", type=int, default=10, help="poses per timer tick")
     parser.add_argument(
-        "--samples", type=int, default=20, help="ticks whose chi2 is compared with the optimum"
+        "--samples",
+        type=int,
+        default=20,
+        help="ticks whose chi2 is compared with the optimum (at least 2; 0: none)",
     )
     parser.add_argument(
         "--solver-mode",
