@@ -26,7 +26,7 @@ from posegraph_ros.driver import ingest
 from posegraph_ros.offline import bags, replay
 from posegraph_ros.ros.node import PoseGraphNode
 
-README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+README = (Path(__file__).resolve().parent.parent / "doc" / "robots.md").read_text()
 T0 = 1_700_000_000_000_000_000
 N = 40
 STAMPS = T0 + 100_000_000 * np.arange(N)  # 10 Hz
@@ -39,7 +39,7 @@ def errors(caplog: pytest.LogCaptureFixture) -> list[str]:
 
 
 def quoted_in_readme(line: str) -> bool:
-    """The README's "Bringing up a new robot" copies the messages the code prints."""
+    """doc/robots.md ("Bringing up a new robot") copies the messages the code prints."""
     return f"    {line}\n" in README
 
 

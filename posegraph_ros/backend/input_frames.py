@@ -125,7 +125,7 @@ def closure_id_advice(detail: str, received: int, reason: str) -> str:
     return (
         f"no loop closure accepted yet ({received} received): this closure's {detail}; "
         "a loop closure on nav_msgs/Odometry carries its stamps in the frame ids "
-        "(header.frame_id = stamp i, child_frame_id = stamp j, decimal ns: README, "
+        "(header.frame_id = stamp i, child_frame_id = stamp j, decimal ns: doc/node.md, "
         f"'Loop closures on the wire'; {_counted(reason)})"
     )
 
