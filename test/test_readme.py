@@ -258,3 +258,92 @@ def test_path_check_catches_a_missing_file():
     assert not _module_reference_resolves("posegraph_ros.no_such_module")
     assert not _module_reference_resolves("msg_adapters.no_such_function")
     assert github_anchor("Load: `bench_soak`") == "load-bench_soak"
+
+
+# ------------------------------------------------------------------ topics and services
+
+GPS_TOPIC = "gps/fix"
+
+
+def _ros_type(written: str, kind: str) -> str:
+    """``nav_msgs/Odometry`` as the graph spells it: ``nav_msgs/msg/Odometry``."""
+    package, _, name = written.partition("/")
+    return f"{package}/{kind}/{name}" if name else f"{package}/{kind}/"
+
+
+def _resolve(written: str, namespace: str, node_name: str) -> str:
+    if written == "gps_topic":
+        written = GPS_TOPIC
+    if written.startswith("~/"):
+        return f"{namespace}/{node_name}/{written[2:]}"
+    return written if written.startswith("/") else f"{namespace}/{written}"
+
+
+def readme_interfaces() -> tuple[list[tuple[str, str, str, str]], list[tuple[str, str]]]:
+    """(name, type, direction, QoS) of each topic and (name, type) of each service."""
+    topics, services = [], []
+    for cells in table_rows(section(README, "Topics and services")):
+        names = re.findall(r"`([^`]+)`", cells[0])
+        written_type = re.findall(r"`([^`]+)`", cells[1])[0]
+        if len(cells) == 4:
+            topics += [(n, written_type, cells[2], cells[3]) for n in names]
+        else:
+            services += [(n, written_type) for n in names]
+    return topics, services
+
+
+def _expected_qos(text: str) -> tuple[str, str]:
+    """(reliability, durability) a QoS cell states, parameter names read at their defaults."""
+    defaults = {s.name: s.default for s in Config.parameter_specs()}
+    text = re.sub(r"`(\w+)`", lambda m: str(defaults[m.group(1)]), text)
+    reliability = "best_effort" if re.search(r"best.effort", text) else "reliable"
+    durability = "transient_local" if "transient local" in text else "volatile"
+    return reliability, durability
+
+
+def test_topic_and_service_tables_are_what_the_node_offers():
+    """Every row names an entity of the running node with that type, direction and QoS; every
+    entity of the node is in a row, but for what every ROS 2 node and lifecycle node has."""
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    from rclpy_helpers import RosEnv, make_node
+
+    topics, services = readme_interfaces()
+    with RosEnv() as env:
+        node = make_node(env, gps_topic=GPS_TOPIC)
+        name, ns = node.get_name(), node.get_namespace()
+        pubs = dict(node.get_publisher_names_and_types_by_node(name, ns))
+        subs = dict(node.get_subscriber_names_and_types_by_node(name, ns))
+        srvs = dict(node.get_service_names_and_types_by_node(name, ns))
+        for written, written_type, direction, qos in topics:
+            topic = _resolve(written, ns, name)
+            offered = pubs if direction == "out" else subs
+            assert topic in offered, f"{written} ({direction}) is not on the node"
+            assert offered[topic] == [_ros_type(written_type, "msg")], written
+            infos = (
+                node.get_publishers_info_by_topic(topic)
+                if direction == "out"
+                else node.get_subscriptions_info_by_topic(topic)
+            )
+            mine = [i.qos_profile for i in infos if i.node_name == name]
+            assert mine, written
+            reliability, durability = _expected_qos(qos)
+            assert mine[0].reliability == ReliabilityPolicy[reliability.upper()], written
+            assert mine[0].durability == DurabilityPolicy[durability.upper()], written
+        for written, written_type in services:
+            service = _resolve(written, ns, name)
+            assert service in srvs, f"{written} is not served"
+            assert srvs[service][0].startswith(_ros_type(written_type, "srv")), written
+        documented_topics = {_resolve(t[0], ns, name) for t in topics}
+        documented_services = {_resolve(s[0], ns, name) for s in services}
+    standard_topics = {"/rosout", "/parameter_events", f"{ns}/{name}/transition_event"}
+    extra_topics = set(pubs) | set(subs)
+    assert sorted(extra_topics - documented_topics - standard_topics) == []
+    extra = {
+        s
+        for s, types in srvs.items()
+        if s not in documented_services
+        and not types[0].startswith(
+            ("rcl_interfaces/srv/", "lifecycle_msgs/srv/", "type_description_interfaces/srv/")
+        )
+    }
+    assert sorted(extra) == []
