@@ -7,7 +7,7 @@ posegraph_node:
     odom_topic: "odom"
     # loop-closure input topic (posegraph_msgs/LoopClosure)
     loop_closure_topic: "loop_closures"
-    # loop-closure input topic in the nav_msgs/Odometry convention of the README
+    # loop-closure input topic in the nav_msgs/Odometry convention of doc/node.md
     loop_closure_odom_topic: "loop_closures_odom"
     # absolute pose input topic (geometry_msgs/PoseWithCovarianceStamped, map frame)
     pose_prior_topic: "pose_priors"

@@ -95,7 +95,7 @@ def test_rotation_threshold_makes_keyframes(direction):
     b = make(min_translation_m=0.0, min_rotation_rad=0.3)
     poses = np.column_stack([np.zeros(10), np.zeros(10), direction * 0.1 * np.arange(10)])
     keyframes = [k for k, s in enumerate(feed(b, poses)) if s.keyframe]
-    # 0.1 rad per message either way (README: |yaw|): 0.3 rad reached after 3 messages.
+    # 0.1 rad per message either way (doc/backend.md: |yaw|): 0.3 rad reached after 3 messages.
     assert keyframes == [0, 3, 6, 9]
 
 
@@ -573,7 +573,7 @@ def test_optimize_returns_none_when_nothing_changed():
 
 
 def reference_keyframe_graph(cfg: Config, stamps, poses, loops) -> tuple[list[int], PoseGraph]:
-    """The README's keyframe graph built from the raw messages, with its own simple code.
+    """The keyframe graph of doc/backend.md built from the raw messages, with its own simple code.
 
     Keyframe when the straight-line translation or |yaw| since the last one
     reaches the thresholds; motion-scaled covariance of each step from the path

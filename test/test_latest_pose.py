@@ -3,7 +3,7 @@
 The reference is an independent first-order propagation written here
 (``se2_reference``: central-difference Jacobians of the composition formula)
 from the raw inputs: the first-pose prior, then every keyframe step's
-covariance as the README states it for each ``covariance_mode``, then the
+covariance as doc/backend.md states it for each ``covariance_mode``, then the
 odometry since the newest keyframe. On a chain (prior + odometry, no loop) the
 solver's marginal of the newest keyframe is that same propagation, so the
 reference holds before and after a solve.
@@ -60,7 +60,7 @@ def config(mode: str) -> Config:
 
 
 def step_covariance(cfg: Config, poses, covs, a: int, b: int) -> np.ndarray:
-    """Covariance of the odometry from message a to message b in frame a (README's rules)."""
+    """Covariance of the odometry from message a to message b in frame a (doc/backend.md)."""
     if cfg.covariance_mode == "fixed":
         return np.diag([cfg.fixed_sigma_x_m**2, cfg.fixed_sigma_y_m**2, cfg.fixed_sigma_yaw_rad**2])
     if cfg.covariance_mode == "motion_scaled":

@@ -1,6 +1,6 @@
 """Throttled back-end warnings: one per reason per ``log_throttle_sec``, then re-armed.
 
-README ("Bad input"): "A dropped one gets a warning naming the reason, at most
+doc/bad-input.md: "A dropped one gets a warning naming the reason, at most
 one per reason per ``log_throttle_sec``". The throttle reads the steady clock;
 the test replaces it with one it advances, so nothing depends on how long the
 test takes.

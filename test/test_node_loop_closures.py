@@ -132,7 +132,7 @@ def test_both_conventions_at_once_reach_the_batch_optimum(env) -> None:
 
 
 def test_odometry_closures_on_loop_closures_with_the_typed_input_moved(env) -> None:
-    """The README's advice for an old front end publishing Odometry closures on loop_closures.
+    """The advice of doc/node.md for an old front end publishing Odometry closures on loop_closures.
 
     Parameters are declared one at a time; the check that the two closure topics
     differ must see both start-up values (in either order), not one of them and a default.

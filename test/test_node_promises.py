@@ -1,4 +1,4 @@
-"""README promises of the node's behaviour that no other test checks.
+"""Promises of doc/node.md about the node's behaviour that no other test checks.
 
 - ``~/pause true``: automatic solves stop, also the immediate one after an
   accepted closure; data is still ingested and published by odometry

@@ -149,7 +149,7 @@ def test_stamp_between_the_newest_keyframe_and_the_buffer_uses_the_oldest_messag
 
 
 def test_closure_newer_to_older_through_the_api_is_kept_as_given():
-    """README: the API takes either order (z is j in frame i); the wire decoder refuses it."""
+    """doc/backend.md: the API takes either order (z is j in frame i); the wire decoder refuses."""
     forward, backward = make(), make()
     drive(forward, 0.0, 60.0)
     drive(backward, 0.0, 60.0)

@@ -384,7 +384,7 @@ def test_no_import_cycle():
 
 
 def test_colcon_builds_the_interfaces_with_the_package(tmp_path):
-    """The README's workspace command: posegraph_msgs is found, built first, and works."""
+    """The workspace command of doc/install.md: posegraph_msgs is found, built first, and works."""
     src = tmp_path / "src" / "posegraph_ros"
     shutil.copytree(
         REPO,

@@ -301,7 +301,7 @@ def test_corrupted_save_gives_clear_error_and_clean_start(tmp_path, name, good_s
     path, config = _write_save(tmp_path, CORRUPTIONS[name](good_save))
     with pytest.raises(PersistenceError) as err:
         Backend(config).load(path)
-    # README: "a PersistenceError naming the file": the sidecar, the file that is corrupted.
+    # doc/backend.md: "a PersistenceError naming the file": the sidecar, the file that is corrupted.
     assert str(persistence.sidecar_path(path)) in str(err.value)
     # At start-up (load_path): an error naming the file, then an empty, working graph.
     resumed = Backend(config.replace(load_path=str(path)))

@@ -1,6 +1,6 @@
 """posegraph-replay with ``--gt-topic`` on a ``geometry_msgs/PoseWithCovarianceStamped`` topic.
 
-README: "Ground truth only with ``--gt-topic`` (Odometry or PoseWithCovarianceStamped)";
+doc/replay.md: "Ground truth only with ``--gt-topic`` (Odometry or PoseWithCovarianceStamped)";
 ``ground_truth.tum`` holds the topic, ``report.json`` the ATE against it. The
 bag is built here; the expected ATE comes from a planar rigid alignment written
 in this test (closed form), on the keyframes of ``trajectory.tum`` and the

@@ -1,6 +1,6 @@
 """posegraph-replay's solve schedule: the immediate solve after an accepted closure.
 
-README ("Offline replay"): "if ``optimize_on_loop_closure`` is set and a closure
+doc/replay.md: "if ``optimize_on_loop_closure`` is set and a closure
 was accepted, a solve runs at once", and the outputs go out after every solve.
 The bag is built here; the expected estimate right after the closure is the
 batch optimum of a graph built in this test from the bag's own inputs (every
@@ -163,11 +163,11 @@ def test_accepted_closure_is_solved_at_once_and_its_estimate_published(tmp_path,
     assert stamps.tolist() == (T0 + DT * np.arange(CLOSURE_TO + 1)).tolist()
     cfg = Config.from_dict(PARAMS)
     want = batch_optimum(odom[: CLOSURE_TO + 1], z, cfg)
-    if solver_mode == "batch":  # README: the batch optimum of the same graph to 1e-6
+    if solver_mode == "batch":  # doc/backend.md: the batch optimum of the same graph to 1e-6
         np.testing.assert_allclose(poses[:, :2], want[:, :2], rtol=0, atol=1e-6)
         yaw_err = np.abs(np.angle(np.exp(1j * (poses[:, 2] - want[:, 2]))))
         assert yaw_err.max() < 1e-6
-    else:  # README: an incremental tick is within 0.1 % chi2 of that graph's optimum
+    else:  # doc/backend.md: an incremental tick is within 0.1 % chi2 of that graph's optimum
         graph = reference_graph(odom[: CLOSURE_TO + 1], z, cfg)
         best = solver.chi2(graph, want)
         assert best <= solver.chi2(graph, poses) <= 1.001 * best

@@ -1,6 +1,6 @@
 """Splitting an odometry factor a->b at an inserted pose p: each part's share of the covariance.
 
-README ("Stamp association"): a->p and p->b each get their motion fraction of
+doc/backend.md ("Stamp association"): a->p and p->b each get their motion fraction of
 a->b's covariance, the p->b part re-expressed in frame p. The references here
 are independent of the code under test: Monte Carlo sampling of the composed
 motion and central-difference Jacobians of the plain composition formula

@@ -8,7 +8,7 @@ may be -- is checked here, so the back end (and through it the node and the
 replay) applies one policy. Everything is scalar ``math``: these run once per
 odometry message, where small numpy calls would cost more than the arithmetic.
 
-Policy (the README documents it):
+Policy (doc/bad-input.md documents it):
 
 - quaternion: non-finite -> ``nonfinite_pose``; norm below 1e-6 ->
   ``zero_quaternion``; ``| |q| - 1 |`` above ``quaternion_norm_tolerance`` ->

@@ -191,7 +191,7 @@ class NodeConfig(_Parameters):
     )
     loop_closure_odom_topic: str = _param(
         "loop_closures_odom",
-        "loop-closure input topic in the nav_msgs/Odometry convention of the README",
+        "loop-closure input topic in the nav_msgs/Odometry convention of doc/node.md",
         read_only=True,
     )
     pose_prior_topic: str = _param(

@@ -1,6 +1,6 @@
 """Covariance models of factors and the one frame rule ``Omega = (T^T Sigma T)^-1``.
 
-Conventions (README, "Odometry covariance"): a covariance of a relative
+Conventions (doc/backend.md, "Odometry covariance"): a covariance of a relative
 measurement Z is given in the frame of its older state i, as the additive
 covariance of Z's ``[x, y, theta]``. The g2o residual's translation is
 ``R(theta_z)^T`` times the translation error, so the factor's information is

@@ -2,7 +2,8 @@
 
 Plain functions on the values they are given; the state they update is owned
 by :class:`~posegraph_ros.backend.trajectory.Trajectory`. Covariances are ``(3, 3)``
-in the frame of the older state (README, "Odometry covariance"); stamps are integer nanoseconds.
+in the frame of the older state (doc/backend.md, "Odometry covariance"); stamps are integer
+nanoseconds.
 """
 
 from __future__ import annotations

@@ -371,7 +371,7 @@ def format_row(r: dict[str, Any]) -> str:
 
 
 def format_rows(records: list[dict[str, Any]]) -> str:
-    """The table of the README: one row per graph."""
+    """The table of doc/incremental.md: one row per graph."""
     head = (
         "| graph | poses / factors | ours total | iSAM2 total | ratio | ours median / max "
         "tick (last 10 %) | iSAM2 median / max tick (last 10 %) | worst sampled chi2 gap "

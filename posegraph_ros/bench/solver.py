@@ -76,7 +76,7 @@ PACKAGE = "posegraph_ros"
 DATASETS = ("intel", "mit", "m3500", "csail")
 # Best-known minima, g2o residual, pose 0 fixed (shared datasets README).
 REFERENCE_CHI2 = {"mit": 41.1633, "csail": 40.5551, "intel": 45.0047, "m3500": 137.913}
-# GTSAM holds pose 0 with a prior this strong (the README's baseline setting).
+# GTSAM holds pose 0 with a prior this strong (the baseline setting of doc/benchmarks.md).
 GTSAM_PRIOR_INFORMATION = 1e6
 
 

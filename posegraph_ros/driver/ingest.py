@@ -51,7 +51,7 @@ def add_typed_loop_closure_msg(backend: Backend, msg: Any) -> Status:
 
 
 def add_loop_closure_msg(backend: Backend, msg: Any) -> Status:
-    """Feed a loop closure in the ``nav_msgs/Odometry`` wire convention (README)."""
+    """Feed a loop closure in the ``nav_msgs/Odometry`` wire convention (doc/node.md)."""
     return _add_loop_closure(backend, ma.read_loop_closure(msg))
 
 

@@ -5,7 +5,7 @@ README) from ``test/data/graphs`` and the robot bags of
 ``../shared/external/bags``; each subcommand makes one bag:
 
 * ``g2o GRAPH OUT``: the sequential edges as ``/odom``, every other edge as
-  a ``/loop_closures`` message (the README's compatibility convention), fixed rate.
+  a ``/loop_closures`` message (the compatibility convention of doc/node.md), fixed rate.
 * ``jackal SRC OUT``: the Jackal's wheel odometry, copied byte for byte.
 * ``turtlebot SRC OUT``: the Nav2 TurtleBot's ``/odom`` and ``/amcl_pose``,
   plus ``/loop_closures`` from AMCL revisits and ``/ground_truth`` (AMCL as
@@ -558,7 +558,8 @@ _COVARIANCE_NOTE = (
     "carries zeros. A loop closure carries the covariance of its measurement in frame i. Both "
     "are `Sigma = T Omega^-1 T^T`, `T = blockdiag(R(dtheta_z), 1)`, of the edge's g2o "
     "information `Omega`, so applying the covariance-frame rule `Omega = (T^T Sigma T)^-1` "
-    '(posegraph_ros README, "Odometry covariance") gives the file\'s information back exactly.'
+    '(posegraph_ros doc/backend.md, "Odometry covariance") gives the file\'s information back '
+    "exactly."
 )
 
 
@@ -571,8 +572,8 @@ def _g2o_body(name: str, streams: bags.GraphStreams, optimum: str) -> str:
   {DEFAULT_START_NS} ns. Pose k is the chain of the sequential edges 0->1, ..., k-1->k of
   `test/data/graphs/{name}.g2o` composed from (0, 0, 0) (every pose k has exactly one such
   edge, stored i < j).
-- `/loop_closures` (`nav_msgs/Odometry`, the compatibility convention of the README): the other
-  {m} edges, each
+- `/loop_closures` (`nav_msgs/Odometry`, the compatibility convention of posegraph_ros
+  doc/node.md): the other {m} edges, each
   logged 1 ms after the odometry message of its newer pose (`header.stamp` = stamp j,
   `header.frame_id` / `child_frame_id` = stamps i / j in decimal ns).
 - No ground truth (the data set has none).

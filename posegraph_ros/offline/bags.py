@@ -7,7 +7,7 @@ Foxglove and ``rosbags.highlevel.AnyReader`` decode it without ROS. Messages
 are built as rosbags objects, which carry the same field names as rclpy
 messages, so ``msg_adapters`` works on what :func:`read_messages` yields.
 
-Conventions written by the helpers (see the README, "Loop closures on the wire"):
+Conventions written by the helpers (see doc/node.md, "Loop closures on the wire"):
 
 * Odometry: ``nav_msgs/Odometry`` with ``pose.covariance`` holding the 3x3
   (x, y, yaw) block at rows/columns 0, 1, 5 of the 6x6, every other entry 0.
@@ -578,7 +578,7 @@ def graph_streams(
     relative factor becomes a loop closure older -> newer. Information of
     the g2o residual becomes a covariance in the older frame
     (``covariance.covariance_from_information``), so a back end that applies
-    The README's rotation recovers the file's information exactly; edges
+    The rotation of doc/bags.md recovers the file's information exactly; edges
     stored newer -> older are inverted (covariance to first order).
 
     Args:

@@ -15,7 +15,7 @@ so two replays give the same trajectory byte for byte.
 Outputs (in ``--out``, default ``./replay_out/<bag name>``): ``trajectory.tum``,
 ``trajectory_full.tum`` (``full_rate``), ``odometry.tum``, ``ground_truth.tum`` (with
 ``--gt-topic``), ``graph.g2o``, ``report.json``, ``trajectory.png``
-and ``output_bag/`` (see README).
+and ``output_bag/`` (see doc/replay.md).
 """
 
 from __future__ import annotations

@@ -246,7 +246,7 @@ def _bag_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]:
 
 
 def build_report(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]:
-    """The JSON-ready report of a replay (see README for the fields)."""
+    """The JSON-ready report of a replay (see doc/replay.md for the fields)."""
     from posegraph_ros.offline import replay_types as rp
 
     diag = result.backend.diagnostics()
