@@ -76,9 +76,52 @@ class Manager:
         return self.env.call(self.get, GetState.Request()).current_state.label
 
     def transition(self, transition_id: int) -> bool:
-        request = ChangeState.Request()
-        request.transition.id = transition_id
-        return self.env.call(self.change, request).success
+        return self.request(transition_id=transition_id)
+
+    def request(self, transition_id: int = 0, label: str = "") -> bool:
+        """``~/change_state`` with this id and label (a non-empty label is what rclpy reads)."""
+        return self.env.call(self.change, change_request(transition_id, label)).success
+
+
+def change_request(transition_id: int = 0, label: str = "") -> ChangeState.Request:
+    request = ChangeState.Request()
+    request.transition.id, request.transition.label = transition_id, label
+    return request
+
+
+# Requests no state has, and per primary state what its transitions are not (ids the
+# state machine knows, but from another state; labels likewise). Refused, the state stays.
+NEVER_VALID = [
+    (255, ""),
+    (0, "no_such_transition"),
+    (Transition.TRANSITION_ON_CONFIGURE_SUCCESS, ""),
+]
+INVALID_IN = {
+    "unconfigured": [
+        (Transition.TRANSITION_ACTIVATE, ""),
+        (Transition.TRANSITION_DEACTIVATE, ""),
+        (Transition.TRANSITION_CLEANUP, ""),
+        (Transition.TRANSITION_ACTIVE_SHUTDOWN, ""),
+        (0, "activate"),
+        # A valid id with an invalid label: rclpy goes by the label.
+        (Transition.TRANSITION_CONFIGURE, "cleanup"),
+    ],
+    "inactive": [
+        (Transition.TRANSITION_CONFIGURE, ""),
+        (Transition.TRANSITION_DEACTIVATE, ""),
+        (Transition.TRANSITION_UNCONFIGURED_SHUTDOWN, ""),
+        (0, "configure"),
+        (0, "deactivate"),
+    ],
+    "active": [
+        (Transition.TRANSITION_CONFIGURE, ""),
+        (Transition.TRANSITION_ACTIVATE, ""),
+        (Transition.TRANSITION_CLEANUP, ""),
+        (Transition.TRANSITION_INACTIVE_SHUTDOWN, ""),
+        (0, "cleanup"),
+        (0, "activate"),
+    ],
+}
 
 
 def entity_names(node: PoseGraphNode) -> dict[str, object]:
@@ -156,6 +199,48 @@ def test_transitions_create_and_release_the_node_entities(env) -> None:
     assert manager.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
     assert manager.state() == "finalized"
     assert entity_names(node) == baseline
+
+
+def test_invalid_transitions_are_refused_and_the_node_goes_on(env) -> None:
+    node = make_node(env, autostart=False, **KEYFRAME_EACH)
+    helper = env.node("manager")
+    manager = Manager(env, helper)
+    odom = helper.create_publisher(Odometry, "odom", 100)
+
+    def refuse_all(state: str) -> None:
+        for transition_id, label in [*INVALID_IN[state], *NEVER_VALID]:
+            assert not manager.request(transition_id, label), (state, transition_id, label)
+            assert manager.state() == state, (state, transition_id, label)
+
+    refuse_all("unconfigured")
+    assert node.valid_transitions() == [
+        (Transition.TRANSITION_CONFIGURE, "configure"),
+        (Transition.TRANSITION_UNCONFIGURED_SHUTDOWN, "shutdown"),
+    ]
+    assert manager.request(0, "configure")  # by label
+    refuse_all("inactive")
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    refuse_all("active")
+    # Still serving: odometry goes in, and every valid transition still works.
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 0, 3)
+    assert env.spin_until(lambda: node.backend.num_poses == 3)
+    assert node.diagnostics()["callback_errors"] == {}
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    assert manager.state() == "unconfigured"
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.request(0, "activate")
+    assert env.spin_until(lambda: odom.get_subscription_count() == 1)
+    send(env, odom, 10, 2)
+    assert env.spin_until(lambda: node.backend.num_poses == 2)
+    assert manager.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
+    assert manager.state() == "finalized"
+    # Finalized has no transitions: anything asked is refused.
+    for transition_id, label in [(Transition.TRANSITION_CONFIGURE, ""), (0, "shutdown"), (255, "")]:
+        assert not manager.request(transition_id, label)
+    assert manager.state() == "finalized"
+    assert node.valid_transitions() == []
 
 
 def test_an_inactive_node_publishes_nothing_and_takes_no_input(env) -> None:
@@ -414,3 +499,57 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
             out, _ = proc.communicate()
     assert proc.returncode == 0, out
     assert "Traceback" not in out and "callback failed" not in out, out
+
+
+def test_managed_process_refuses_invalid_transitions_and_keeps_serving() -> None:
+    """posegraph-node (active by autostart) answers bad ``~/change_state`` requests and lives."""
+    domain = next_domain_id()
+    keyframes = ["-p", "min_translation_m:=0.0", "-p", "min_rotation_rad:=0.0"]
+    proc = start_node_process(domain, keyframes)
+    try:
+        with RosEnv(domain_id=domain) as env:
+            helper = env.node("manager")
+            change = helper.create_client(ChangeState, "/posegraph_node/change_state")
+            get = helper.create_client(GetState, "/posegraph_node/get_state")
+            odom = helper.create_publisher(Odometry, "/odom", 100)
+            path = Inbox(helper, Path, "/posegraph_node/path", LATCHED)
+            assert get.wait_for_service(timeout_sec=PROCESS_WAIT_SEC), (
+                "posegraph-node not discovered"
+            )
+
+            def state() -> str:
+                return env.call(get, GetState.Request(), PROCESS_WAIT_SEC).current_state.label
+
+            def request(transition_id: int, label: str = "") -> bool:
+                return env.call(
+                    change, change_request(transition_id, label), PROCESS_WAIT_SEC
+                ).success
+
+            assert state() == "active"
+            for transition_id, label in [*INVALID_IN["active"], *NEVER_VALID]:
+                assert not request(transition_id, label), (transition_id, label)
+            assert state() == "active"
+            assert env.spin_until(lambda: odom.get_subscription_count() == 1, PROCESS_WAIT_SEC)
+            send(env, odom, 0, 3)
+            assert env.spin_until(
+                lambda: path.last is not None and len(path.last.poses) == 3, PROCESS_WAIT_SEC
+            )
+            assert request(Transition.TRANSITION_DEACTIVATE)
+            assert not request(Transition.TRANSITION_DEACTIVATE)
+            assert request(0, "activate")
+            assert state() == "active"
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=PROCESS_WAIT_SEC)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    assert proc.returncode == 0, out
+    assert "Traceback" not in out and "callback failed" not in out, out
+    # The first refusal's warning names the state and what it allows (later ones are throttled).
+    assert (
+        "change_state: transition id 1 not a transition of this state; the node is 'active'" in out
+    )
+    assert "valid transitions: deactivate (4), shutdown (7)" in out, out

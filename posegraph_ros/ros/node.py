@@ -31,6 +31,7 @@ from typing import Any
 
 import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from lifecycle_msgs.srv import ChangeState
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
@@ -38,6 +39,7 @@ from rclpy.duration import Duration
 from rclpy.exceptions import InvalidHandle, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.guard_condition import GuardCondition
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
 from rclpy.parameter import Parameter
@@ -141,6 +143,7 @@ class PoseGraphNode(LifecycleNode):
         self._active = False
         self._running = 0
         self._running_changed = threading.Condition()
+        self._check_change_state_requests()
 
         if self._config.autostart:
             for name, transition in (
@@ -227,6 +230,63 @@ class PoseGraphNode(LifecycleNode):
         self._release_active()
         self._release_state()
         return SUCCESS
+
+    def _check_change_state_requests(self) -> None:
+        """Put :meth:`_checked_change_state` in front of rclpy's ``~/change_state`` callback.
+
+        rclpy 7.1.6 (``LifecycleNodeMixin.__on_change_state``) passes a transition
+        id that the current state does not have straight to the state machine,
+        which raises ``RCLError`` in the executor and ends the node's spin. The
+        service object is rclpy's; only the callback it calls is wrapped.
+        """
+        for service in self.services:
+            if service.srv_type is ChangeState and service.srv_name.endswith("/change_state"):
+                service.callback = self._checked_change_state(service.callback)
+
+    def valid_transitions(self) -> list[tuple[int, str]]:
+        """(id, label) of each transition the current lifecycle state has."""
+        current_id = self._state_machine.current_state[0]
+        # Each row: transition id, label, start id, start label, goal id, goal label.
+        return [
+            (row[0], row[1])
+            for row in self._state_machine.available_transitions
+            if row[2] == current_id
+        ]
+
+    def _checked_change_state(self, change_state: Callable[..., Any]) -> Callable[..., Any]:
+        """``change_state`` that answers ``success=False`` to a transition the state lacks.
+
+        Bad input from a manager must not stop the node: the request is refused
+        with a throttled warning naming the state and what it allows.
+        """
+
+        def run(request: ChangeState.Request, response: ChangeState.Response) -> Any:
+            transition = request.transition
+            valid = self.valid_transitions()
+            # rclpy looks a non-empty label up and then ignores the id.
+            if transition.label:
+                known = any(label == transition.label for _, label in valid)
+                asked = f"label '{transition.label}'"
+            else:
+                known = any(tid == transition.id for tid, _ in valid)
+                asked = f"id {transition.id}"
+            if known:
+                try:
+                    return change_state(request, response)
+                except _rclpy.RCLError as exc:  # the state changed meanwhile (a direct trigger_*)
+                    reason = f"refused by the state machine ({exc})"
+            else:
+                reason = "not a transition of this state"
+            allowed = ", ".join(f"{label} ({tid})" for tid, label in valid) or "none"
+            self.get_logger().warning(
+                f"change_state: transition {asked} {reason}; the node is "
+                f"'{self.lifecycle_state}', valid transitions: {allowed}. Request ignored.",
+                throttle_duration_sec=max(self._config.log_throttle_sec, 1e-3),
+            )
+            response.success = False
+            return response
+
+        return run
 
     @property
     def lifecycle_state(self) -> str:
