@@ -150,3 +150,22 @@ def test_frames_checked_against_each_others_start_up_values(env) -> None:
     """map_frame is declared before odom_frame: odom_frame:=map is valid with map_frame:=world."""
     other = make_node(env, map_frame="world", odom_frame="map", base_frame="base_footprint")
     assert (other.config.map_frame, other.config.odom_frame) == ("world", "map")
+
+
+def test_odometry_is_the_last_ingestion_subscription(env) -> None:
+    """Closures, priors and fixes come before odometry in the executor's dispatch order.
+
+    rclpy 7.1.6 hands ready subscriptions out in ``node.subscriptions`` order and
+    those of the ingestion group then race for it; odometry first won nearly every
+    race under load and left closures waiting (the soak's "closures never drained").
+    """
+    node = make_node(env, gps_topic="fix", **EVERY_MESSAGE_A_KEYFRAME)
+    ingestion = [
+        s.topic_name.rsplit("/", 1)[-1]
+        for s in node.subscriptions
+        if s.callback_group is node._ingest_group
+    ]
+    assert sorted(ingestion) == sorted(
+        ["loop_closures", "loop_closures_odom", "pose_priors", "fix", "odom"]
+    )
+    assert ingestion[-1] == "odom"

@@ -357,21 +357,16 @@ class PoseGraphNode(LifecycleNode):
 
     # ============================================================== set-up
     def _create_subscriptions(self) -> None:
+        """The input subscriptions, all in the ingestion group; odometry's is made last.
+
+        rclpy 7.1.6's executor hands out the ready subscriptions of a node in
+        creation order, and those of one mutually exclusive group then race for
+        it: under load the first one wins nearly every race. Odometry (a stream,
+        nearly always waiting, each callback draining it) made first kept the
+        closures waiting for seconds in the soak; made last, the few closures,
+        priors and fixes are taken first and odometry right after them.
+        """
         cfg = self._config
-        reliability = (
-            ReliabilityPolicy.BEST_EFFORT
-            if cfg.odom_qos_reliability == "best_effort"
-            else ReliabilityPolicy.RELIABLE
-        )
-        self._odom_subscription = self.create_subscription(
-            Odometry,
-            cfg.odom_topic,
-            self._guarded("odometry", self._on_odometry),
-            QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
-            callback_group=self._ingest_group,
-            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
-            raw=True,  # decoded by msg_adapters.read_odometry_cdr, 5x cheaper
-        )
         self.create_subscription(
             LoopClosure,
             cfg.loop_closure_topic,
@@ -409,6 +404,20 @@ class PoseGraphNode(LifecycleNode):
                 callback_group=self._ingest_group,
                 qos_overriding_options=QoSOverridingOptions.with_default_policies(),
             )
+        reliability = (
+            ReliabilityPolicy.BEST_EFFORT
+            if cfg.odom_qos_reliability == "best_effort"
+            else ReliabilityPolicy.RELIABLE
+        )
+        self._odom_subscription = self.create_subscription(
+            Odometry,
+            cfg.odom_topic,
+            self._guarded("odometry", self._on_odometry),
+            QoSProfile(depth=cfg.odom_qos_depth, reliability=reliability),
+            callback_group=self._ingest_group,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+            raw=True,  # decoded by msg_adapters.read_odometry_cdr, 5x cheaper
+        )
 
     def _stamped_qos(self) -> QoSProfile:
         """QoS of the closure and prior subscriptions (a new profile each: overrides edit it)."""
