@@ -156,8 +156,8 @@ def test_odometry_is_the_last_ingestion_subscription(env) -> None:
     """Closures, priors and fixes come before odometry in the executor's dispatch order.
 
     rclpy 7.1.6 hands ready subscriptions out in ``node.subscriptions`` order and
-    those of the ingestion group then race for it; odometry first won nearly every
-    race under load and left closures waiting (the soak's "closures never drained").
+    those of the ingestion group then race for it; odometry first won a third of the
+    closures' dispatches under load and left them waiting (test_soak's keeps-up check).
     """
     node = make_node(env, gps_topic="fix", **EVERY_MESSAGE_A_KEYFRAME)
     ingestion = [

@@ -361,10 +361,11 @@ class PoseGraphNode(LifecycleNode):
 
         rclpy 7.1.6's executor hands out the ready subscriptions of a node in
         creation order, and those of one mutually exclusive group then race for
-        it: under load the first one wins nearly every race. Odometry (a stream,
-        nearly always waiting, each callback draining it) made first kept the
-        closures waiting for seconds in the soak; made last, the few closures,
-        priors and fixes are taken first and odometry right after them.
+        it (the loser goes back to the wait set): the first one handed out
+        mostly wins. Odometry is a stream, nearly always waiting. Made first, it
+        won a third of the closures' dispatches in the loaded soak (closures
+        were up to 29 behind); made last, the few closures, priors and
+        fixes are taken first and odometry right after them.
         """
         cfg = self._config
         self.create_subscription(
