@@ -11,6 +11,7 @@ import se2_reference as ref
 
 from posegraph_ros.backend import Backend
 from posegraph_ros.backend.config import Config
+from posegraph_ros.backend.solve import PoseGraphSolver, run_solver
 from posegraph_ros.core import se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.solver import Solver, SolveResult, SolverOptions, chi2
@@ -669,7 +670,7 @@ def test_map_to_odom_maps_latest_odometry_to_latest_path_pose():
     assert not np.allclose(correction, 0.0, atol=1e-3)
 
 
-class _HookSolver:
+class _HookSolver(PoseGraphSolver):
     """Real solver that runs a callback in the middle of solve (outside the lock)."""
 
     def __init__(self, hook):
@@ -715,7 +716,7 @@ def test_data_added_during_solve_is_kept_and_placed_by_composition():
 def test_ingestion_continues_while_solving_in_another_thread():
     started, release = threading.Event(), threading.Event()
 
-    class SlowSolver:
+    class SlowSolver(PoseGraphSolver):
         def solve(self, graph, initial_xyt=None):
             started.set()
             release.wait(60)  # bounds a hang only: the test releases it
@@ -740,7 +741,7 @@ def _fake_result(poses, success=True, initial=10.0, final=5.0):
     return SolveResult(poses, 3, initial, final, "fake", success)
 
 
-class _BadSolver:
+class _BadSolver(PoseGraphSolver):
     def __init__(self, mode):
         self.mode = mode
 
@@ -991,3 +992,53 @@ def test_time_limited_solve_is_applied_and_does_not_settle():
     feed(b, square_odometry(90)[80:], first=80)
     tick(b, stamp(100))
     assert tick(b, stamp(100) + 2_000_000_000) is not None and b.skipped_solves == 0
+
+
+def test_both_solvers_have_the_solver_protocol_and_its_reads():
+    from posegraph_ros.core.incremental import IncrementalSolver
+
+    batch, online = Solver(), IncrementalSolver()
+    assert isinstance(batch, PoseGraphSolver) and isinstance(online, PoseGraphSolver)
+    assert (batch.supports_exact, batch.fallbacks, batch.rebuilds) == (False, 0, 0)
+    assert online.supports_exact and (online.fallbacks, online.rebuilds) == (0, 0)
+    batch.invalidate()  # keeps nothing: a no-op that must exist
+
+
+class _RecordingSolver(PoseGraphSolver):
+    """A fake with an online mode: records the ``exact`` it is asked and each invalidate."""
+
+    supports_exact = True
+
+    def __init__(self) -> None:
+        self.exact: list[bool] = []
+        self.invalidated = 0
+        self.fallbacks = 2
+
+    def solve(self, graph, initial_xyt=None, exact=True):
+        self.exact.append(exact)
+        return Solver().solve(graph, initial_xyt)
+
+    def invalidate(self) -> None:
+        self.invalidated += 1
+
+
+def test_run_solver_asks_exact_only_of_a_solver_that_supports_it():
+    b, _ = loop_backend()
+    snapshot = b.graph_snapshot()
+    online = _RecordingSolver()
+    result, problem, _ = run_solver(online, snapshot, exact=False)
+    assert problem == "" and result.success and online.exact == [False]
+    # A fake that subclasses the protocol and keeps its defaults is never passed exact.
+    result, problem, _ = run_solver(_BadSolver("fail"), snapshot, exact=False)
+    assert result is not None and problem == "solver failed (fake)"
+
+
+def test_reset_invalidates_the_solver_and_diagnostics_read_its_fallbacks():
+    b, _ = loop_backend()
+    fake = _RecordingSolver()
+    b._solver = fake  # inject after construction
+    assert b.diagnostics()["solver_fallbacks"] == 2
+    b.reset()
+    feed(b, square_odometry(10))
+    assert b.optimize() is not None
+    assert fake.invalidated == 1

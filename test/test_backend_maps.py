@@ -9,6 +9,7 @@ from test_backend import graph_state, loop_backend, make, square_odometry, stamp
 from posegraph_ros.backend import covariance as cv
 from posegraph_ros.backend import maps as backend_maps
 from posegraph_ros.backend.backend import Backend, PersistenceError
+from posegraph_ros.backend.solve import PoseGraphSolver
 from posegraph_ros.core import marginals, se2
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.solver import Solver, SolverOptions
@@ -312,7 +313,7 @@ def test_window_prior_keeps_estimate_and_uncertainty_when_closures_stop(tmp_path
     np.testing.assert_allclose(cov_w, cov_all, rtol=1e-3, atol=1e-9)
 
 
-class HeldSolver:
+class HeldSolver(PoseGraphSolver):
     """The real solver, held at the start of each solve until the test lets it go."""
 
     def __init__(self) -> None:

@@ -172,7 +172,8 @@ class Backend:
             self._inputs.config = config
             self._non_extension_rev += 1  # the optimum may differ under new parameters
             if self._own_solver:
-                self._retired_fallbacks += getattr(self._solver, "fallbacks", 0)
+                if self._solver is not None:  # None until the first solve builds it
+                    self._retired_fallbacks += self._solver.fallbacks
                 self._solver = None  # rebuilt with the new options at the next solve
 
     @property
@@ -579,7 +580,7 @@ class Backend:
                 if self._solver_stale:
                     # A reset, load or clock jump: the incremental state restarts from
                     # the graph (here, under the solve lock, not while a solve runs).
-                    getattr(solver, "invalidate", lambda: None)()
+                    solver.invalidate()
                     self._solver_stale = False
             result, problem, time_s = run_solver(solver, snapshot, exact=not online)
             tail_cov = None
@@ -759,7 +760,8 @@ class Backend:
                 "solves": self._solve_count,
                 "skipped_solves": self._skipped_solves,
                 "solve_failures": self._solve_failures,
-                "solver_fallbacks": self._retired_fallbacks + getattr(self._solver, "fallbacks", 0),
+                "solver_fallbacks": self._retired_fallbacks
+                + (0 if self._solver is None else self._solver.fallbacks),
                 "resets": self._resets,
                 "changed": self.changed,
                 "last_solve": None if last is None else dataclasses.asdict(last),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,12 +24,32 @@ if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first n
 FloatArray = NDArray[np.float64]
 
 
+@runtime_checkable
 class PoseGraphSolver(Protocol):
-    """What the back end solves with: ``solver.Solver`` or any object of this shape."""
+    """What the back end solves with: the batch or the incremental solver, or any of this shape.
+
+    ``core.solver.Solver`` and ``core.incremental.IncrementalSolver`` match it by
+    shape (the core does not import the back end); a solver written for the back
+    end (a test's fake) may subclass it and inherit the defaults: no online mode,
+    no counts, no state to drop.
+
+    Attributes:
+        supports_exact: ``solve`` takes ``exact`` (False: one online tick); the
+            incremental solver's, read by :func:`run_solver`.
+        fallbacks: online ticks that fell back to a batch solve (0 for a batch solver).
+        rebuilds: refactorizations of the incremental state (0 for a batch solver).
+    """
+
+    supports_exact: bool = False
+    fallbacks: int = 0
+    rebuilds: int = 0
 
     def solve(self, graph: PoseGraph, initial_xyt: FloatArray | None = None) -> SolveResult:
         """Optimize ``graph`` from ``initial_xyt`` (``(N, 3)``)."""
         ...
+
+    def invalidate(self) -> None:
+        """Drop state kept between solves (a reset, load or clock jump); by default none is kept."""
 
 
 @dataclass(frozen=True)
@@ -120,8 +140,9 @@ def run_solver(
 ) -> tuple[SolveResult | None, str, float]:
     """Solve a snapshot from its own estimate.
 
-    ``exact=False`` asks a solver that has an online mode (``supports_exact``:
-    the incremental one) for one online tick; other solvers ignore it.
+    ``exact=False`` asks a solver that has an online mode
+    (:attr:`PoseGraphSolver.supports_exact`: the incremental one) for one online
+    tick; other solvers are not asked.
 
     Returns:
         ``(result, problem, time_s)``: problem is "" when the result is usable
@@ -131,7 +152,7 @@ def run_solver(
     """
     started = time.perf_counter()
     try:
-        if getattr(solver, "supports_exact", False):
+        if solver.supports_exact:
             result = solver.solve(  # type: ignore[call-arg]
                 snapshot, initial_xyt=snapshot.poses_xyt.copy(), exact=exact
             )

@@ -267,8 +267,9 @@ def run_graph(
         "exact_final_chi2": chi2(exact),
         "ours_worst_gap": max(gaps_ours) if gaps_ours else float("nan"),
         "ours_gaps": gaps_ours,
-        "rebuilds": getattr(solver, "rebuilds", None),
-        "fallbacks": getattr(solver, "fallbacks", None),
+        # A batch solver keeps no incremental state: its counts print as "–".
+        "rebuilds": solver.rebuilds if solver.supports_exact else None,
+        "fallbacks": solver.fallbacks if solver.supports_exact else None,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "wall_s": time.perf_counter() - wall_start,
     }

@@ -74,7 +74,13 @@ class Solver:
 
     One instance keeps the last structure (pattern, scatter map, symbolic
     factorization) and reuses it while the graph's structure is unchanged.
+    It has the shape of the back end's ``PoseGraphSolver`` (the core does not
+    import the back end): no online mode, nothing to fall back from or rebuild.
     """
+
+    supports_exact = False  # solve() takes no ``exact``: every solve is a batch solve
+    fallbacks = 0
+    rebuilds = 0
 
     def __init__(self, options: SolverOptions | None = None) -> None:
         self.options = options if options is not None else SolverOptions()
@@ -102,6 +108,9 @@ class Solver:
             _LOG.warning("graph has no prior and no fixed pose: holding pose 0 constant")
             self._warned_anchor = True
         return st
+
+    def invalidate(self) -> None:
+        """Nothing to drop: the cached structure is checked against each graph it solves."""
 
     def pose_marginal(self, index: int, relinearize: bool = False) -> FloatArray | None:
         """``(3, 3)`` marginal covariance of pose ``index`` at the last solve's result.
