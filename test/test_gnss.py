@@ -386,3 +386,18 @@ def test_decoder_refuses_malformed() -> None:
     del bad.status
     with pytest.raises(AdapterError, match="unreadable NavSatFix"):
         navsatfix_from_msg(bad)
+
+
+def test_back_end_covariance_type_codes_are_navsatfix_s():
+    """The back end restates NavSatFix's covariance-type numbers (it imports no adapters)."""
+    from sensor_msgs.msg import NavSatFix
+
+    from msg_adapters import navsatfix
+    from posegraph_ros.backend import gnss as backend_gnss
+
+    for name in (
+        "COVARIANCE_TYPE_APPROXIMATED",
+        "COVARIANCE_TYPE_DIAGONAL_KNOWN",
+        "COVARIANCE_TYPE_KNOWN",
+    ):
+        assert getattr(backend_gnss, name) == getattr(NavSatFix, name) == getattr(navsatfix, name)

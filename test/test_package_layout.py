@@ -58,10 +58,6 @@ WINGS = ("core", "backend", "driver", "offline", "ros", "bench")
 DDS_WINGS = {"ros", "bench"}
 ADAPTER_WINGS = {"driver", "offline", "ros", "bench"}
 # Old flat module paths kept as `python -m posegraph_ros.<name>` entry points (README, Makefile).
-# Known breaks of the wing rule, to go (the test fails when one is mended, so it is struck here):
-# backend/gnss.py takes msg_adapters.navsatfix's GnssFix and covariance-type codes (issue 10
-# step 2: the back end takes plain values; the value type moves out of msg_adapters).
-KNOWN_OFFENCES = {"posegraph_ros.backend.gnss": ["msg_adapters"]}
 ENTRY_SHIMS = {
     "bag_convert",
     "bench_node",
@@ -291,7 +287,7 @@ def test_wings_import_downward_only():
     """
     files = _wing_files()
     assert {_wing(f) for f in files} >= set(WINGS)
-    assert _wing_offences(files) == KNOWN_OFFENCES
+    assert _wing_offences(files) == {}
 
 
 def test_the_wing_rule_catches_an_upward_import(tmp_path, monkeypatch):

@@ -34,20 +34,37 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from msg_adapters.navsatfix import (
-    COVARIANCE_TYPE_APPROXIMATED,
-    COVARIANCE_TYPE_DIAGONAL_KNOWN,
-    COVARIANCE_TYPE_KNOWN,
-    GnssFix,
-)
-
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+# sensor_msgs/NavSatFix.position_covariance_type values (the wire protocol's numbers; the back
+# end reads plain values and imports no message adapters, a test holds these to msg_adapters').
+COVARIANCE_TYPE_APPROXIMATED = 1
+COVARIANCE_TYPE_DIAGONAL_KNOWN = 2
+COVARIANCE_TYPE_KNOWN = 3
+
+
+class GnssFix(Protocol):
+    """The plain values of one fix the back end reads (``msg_adapters.GnssFix`` has them).
+
+    ``stamp_ns`` (ns), ``latitude_deg``/``longitude_deg`` (WGS-84 degrees), ``altitude_m`` (m above
+    the ellipsoid), ``position_covariance`` ``(3, 3)`` ENU (m^2), ``covariance_type`` (0..3),
+    ``status`` (NavSatStatus.status).
+    """
+
+    stamp_ns: int
+    latitude_deg: float
+    longitude_deg: float
+    altitude_m: float
+    position_covariance: FloatArray
+    covariance_type: int
+    status: int
+
 
 # WGS-84 defining constants (NIMA TR8350.2).
 WGS84_A = 6378137.0
@@ -159,7 +176,7 @@ class FixBatch(NamedTuple):
 
 
 def stack_fixes(fixes: Sequence[GnssFix]) -> FixBatch:
-    """Fixes (``msg_adapters.navsatfix_from_msg`` values) as one :class:`FixBatch`."""
+    """Fixes (values with :class:`GnssFix`'s fields) as one :class:`FixBatch`."""
     n = len(fixes)
     cov = np.empty((n, 3, 3))
     for k, f in enumerate(fixes):
