@@ -36,6 +36,7 @@ class SubsetLinearization:
         gi: ``(K, 3)`` ``Ji^T W e``.
         gj: ``(K, 3)`` ``Jj^T W e``.
         weights: ``(K,)`` robust weights (1 without a kernel or for non-loop factors).
+        chi2: ``(K,)`` ``e^T Omega e`` (unweighted) at the poses.
     """
 
     hii: FloatArray
@@ -44,6 +45,7 @@ class SubsetLinearization:
     gi: FloatArray
     gj: FloatArray
     weights: FloatArray
+    chi2: FloatArray
 
 
 @dataclass(frozen=True)
@@ -100,4 +102,6 @@ def linearize_subset(
         hij[:, a, c] = rows[12 + n]
     g = lin.g_values
     weights = np.ones(k) if lin.weights is None else lin.weights
-    return SubsetLinearization(hii, hjj, hij, g[0:3].T.copy(), g[3:6].T.copy(), weights)
+    return SubsetLinearization(
+        hii, hjj, hij, g[0:3].T.copy(), g[3:6].T.copy(), weights, lin.factor_chi2
+    )

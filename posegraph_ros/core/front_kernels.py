@@ -1,0 +1,439 @@
+"""Dense kernels on one clique front of the Bayes tree, compiled with numba.
+
+A front is the ``(d, d)`` symmetric system of a clique's frontal and
+separator variables (3 scalars each, frontal first) with its right-hand side
+``(d,)``. Fronts are small (tens to a few hundred scalars) and a tick touches
+tens to hundreds of them: per-call overhead decides, so these are explicit
+loops compiled once (``cache=True``: the compiled code is kept on disk)
+instead of several numpy/LAPACK calls per clique.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = numba.njit(cache=True, nogil=True)
+
+
+@_JIT
+def scatter_factors(h, b, sa, sb, haa, hbb, hab, ga, gb):
+    """Add factors to a front: ``h += H_f``, ``b -= g_f`` at block slots ``sa``, ``sb``.
+
+    ``sb[k] < 0``: a unary factor on ``sa[k]`` (``hbb``, ``hab``, ``gb`` unused).
+    """
+    for k in range(sa.shape[0]):
+        i = 3 * sa[k]
+        for r in range(3):
+            b[i + r] -= ga[k, r]
+            for c in range(3):
+                h[i + r, i + c] += haa[k, r, c]
+        if sb[k] < 0:
+            continue
+        j = 3 * sb[k]
+        for r in range(3):
+            b[j + r] -= gb[k, r]
+            for c in range(3):
+                h[j + r, j + c] += hbb[k, r, c]
+                h[i + r, j + c] += hab[k, r, c]
+                h[j + c, i + r] += hab[k, r, c]
+
+
+@_JIT
+def add_child(h, b, slots, child_front, child_rhs, nf_child):
+    """Add a child's cached marginal ``U, u`` (its separator at block ``slots``)."""
+    ns = slots.shape[0]
+    for p in range(ns):
+        for r in range(3):
+            row = 3 * slots[p] + r
+            cr = nf_child + 3 * p + r
+            b[row] += child_rhs[cr]
+            for q in range(ns):
+                for c in range(3):
+                    h[row, 3 * slots[q] + c] += child_front[cr, nf_child + 3 * q + c]
+
+
+@_JIT
+def partial_cholesky(h, b, nf):
+    """Eliminate the first ``nf`` scalars of the front in place; False if not PD.
+
+    Afterwards ``h[:nf, :nf]`` (lower) is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``,
+    ``h[nf:, nf:]`` the Schur complement ``U``; ``b[:nf]`` is ``y_F``,
+    ``b[nf:]`` the separator's right-hand side ``u``. Uses the lower triangle.
+    """
+    d = h.shape[0]
+    for k in range(nf):
+        pivot = h[k, k]
+        for j in range(k):
+            pivot -= h[k, j] * h[k, j]
+        if not pivot > 0.0:  # also catches NaN
+            return False
+        lkk = np.sqrt(pivot)
+        h[k, k] = lkk
+        for i in range(k + 1, d):
+            s = h[i, k]
+            for j in range(k):
+                s -= h[i, j] * h[k, j]
+            h[i, k] = s / lkk
+        s = b[k]
+        for j in range(k):
+            s -= h[k, j] * b[j]
+        b[k] = s / lkk
+    for i in range(nf, d):
+        s = b[i]
+        for j in range(nf):
+            s -= h[i, j] * b[j]
+        b[i] = s
+        for c in range(nf, i + 1):
+            s = h[i, c]
+            for j in range(nf):
+                s -= h[i, j] * h[c, j]
+            h[i, c] = s
+            h[c, i] = s
+    for k in range(nf):  # the strict upper part of the frontal block is unused: clear it
+        for j in range(k + 1, nf):
+            h[k, j] = 0.0
+    return True
+
+
+@_JIT
+def back_substitute(front, rhs, nf, x_s):
+    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``."""
+    d = front.shape[0]
+    x = np.empty(nf)
+    for k in range(nf):
+        s = rhs[k]
+        for i in range(nf, d):
+            s -= front[i, k] * x_s[i - nf]
+        x[k] = s
+    for k in range(nf - 1, -1, -1):
+        s = x[k]
+        for i in range(k + 1, nf):
+            s -= front[i, k] * x[i]
+        x[k] = s / front[k, k]
+    return x
+
+
+@_JIT
+def front_covariance(front, nf, s_ss):
+    """``(d, d)`` covariance of the front's variables given the separator's ``s_ss``.
+
+    ``Sigma_FF = L^-T L^-1 + W S W^T``, ``Sigma_FS = -W S`` with
+    ``W = L_FF^-T L_SF^T``.
+    """
+    d = front.shape[0]
+    ns = d - nf
+    linv = np.zeros((nf, nf))  # L_FF^-1, lower
+    for c in range(nf):
+        linv[c, c] = 1.0 / front[c, c]
+        for i in range(c + 1, nf):
+            s = 0.0
+            for j in range(c, i):
+                s -= front[i, j] * linv[j, c]
+            linv[i, c] = s / front[i, i]
+    w = np.zeros((nf, ns))  # L_FF^-T L_SF^T
+    for q in range(ns):
+        for k in range(nf - 1, -1, -1):
+            s = front[nf + q, k]
+            for i in range(k + 1, nf):
+                s -= front[i, k] * w[i, q]
+            w[k, q] = s / front[k, k]
+    cov = np.zeros((d, d))
+    cov[:nf, :nf] = linv.T @ linv
+    if ns:
+        ws = w @ s_ss
+        cov[:nf, :nf] += ws @ w.T
+        cov[:nf, nf:] = -ws
+        cov[nf:, :nf] = -ws.T
+        cov[nf:, nf:] = s_ss
+    return cov
+
+
+@_JIT
+def eliminate_cliques(
+    first,
+    count,
+    nf,
+    ns,
+    voff,
+    off,
+    roff,
+    vpool,
+    pool,
+    rpool,
+    child_ptr,
+    child_ids,
+    fac_ptr,
+    fac_ids,
+    fa,
+    fb,
+    haa,
+    hbb,
+    hab,
+    ga,
+    gb,
+    slot,
+):
+    """Assemble and factor the fronts of cliques ``first..first+count-1`` (children first).
+
+    Returns the index (0-based among the new ones) of a clique whose front is
+    not positive definite, or -1.
+    """
+    for g in range(count):
+        c = first + g
+        nv = nf[c] + ns[c]
+        d = 3 * nv
+        vo = voff[c]
+        for p in range(nv):
+            slot[vpool[vo + p]] = p
+        h = pool[off[c] : off[c] + d * d].reshape((d, d))
+        b = rpool[roff[c] : roff[c] + d]
+        h[:, :] = 0.0
+        b[:] = 0.0
+        for q in range(fac_ptr[g], fac_ptr[g + 1]):
+            f = fac_ids[q]
+            i = 3 * slot[fa[f]]
+            for r in range(3):
+                b[i + r] -= ga[f, r]
+                for s in range(3):
+                    h[i + r, i + s] += haa[f, r, s]
+            if fb[f] < 0:
+                continue
+            j = 3 * slot[fb[f]]
+            for r in range(3):
+                b[j + r] -= gb[f, r]
+                for s in range(3):
+                    h[j + r, j + s] += hbb[f, r, s]
+                    h[i + r, j + s] += hab[f, r, s]
+                    h[j + s, i + r] += hab[f, r, s]
+        for q in range(child_ptr[g], child_ptr[g + 1]):
+            ch = child_ids[q]
+            cnf, cns = 3 * nf[ch], ns[ch]
+            cd = cnf + 3 * cns
+            cf = pool[off[ch] : off[ch] + cd * cd].reshape((cd, cd))
+            cr = rpool[roff[ch] : roff[ch] + cd]
+            cvo = voff[ch] + nf[ch]
+            for p in range(cns):
+                sp = 3 * slot[vpool[cvo + p]]
+                for r in range(3):
+                    b[sp + r] += cr[cnf + 3 * p + r]
+                    for q2 in range(cns):
+                        sq = 3 * slot[vpool[cvo + q2]]
+                        for s in range(3):
+                            h[sp + r, sq + s] += cf[cnf + 3 * p + r, cnf + 3 * q2 + s]
+        ok = partial_cholesky(h, b, 3 * nf[c])
+        for p in range(nv):
+            slot[vpool[vo + p]] = -1
+        if not ok:
+            return g
+    return -1
+
+
+@_JIT
+def solve_tree(
+    n_cliques,
+    first_new,
+    alive,
+    nf,
+    ns,
+    voff,
+    off,
+    roff,
+    vpool,
+    pool,
+    rpool,
+    delta,
+    wildfire,
+):
+    """Back-substitution from the roots (ids descending: parents before children).
+
+    An old clique is solved only when one of its separator variables moved
+    by more than ``wildfire`` in this pass. Returns the cliques solved.
+    """
+    moved = np.zeros(delta.shape[0], dtype=np.bool_)
+    solved = 0
+    for c in range(n_cliques - 1, -1, -1):
+        if not alive[c]:
+            continue
+        vo = voff[c]
+        nfc, nsc = nf[c], ns[c]
+        if c < first_new:
+            need = False
+            for p in range(nsc):
+                if moved[vpool[vo + nfc + p]]:
+                    need = True
+                    break
+            if not need:
+                continue
+        d = 3 * (nfc + nsc)
+        front = pool[off[c] : off[c] + d * d].reshape((d, d))
+        rhs = rpool[roff[c] : roff[c] + d]
+        x_s = np.empty(3 * nsc)
+        for p in range(nsc):
+            v = vpool[vo + nfc + p]
+            for r in range(3):
+                x_s[3 * p + r] = delta[v, r]
+        x = back_substitute(front, rhs, 3 * nfc, x_s)
+        for p in range(nfc):
+            v = vpool[vo + p]
+            change = 0.0
+            for r in range(3):
+                change = max(change, abs(x[3 * p + r] - delta[v, r]))
+                delta[v, r] = x[3 * p + r]
+            moved[v] = change > wildfire
+        solved += 1
+    return solved
+
+
+@_JIT
+def mark_paths(start, parent, flag):
+    """Flag the cliques ``start`` and their ancestors; the newly flagged ids."""
+    out = np.empty(flag.shape[0], dtype=np.int64)
+    n = 0
+    for k in range(start.shape[0]):
+        c = start[k]
+        while c >= 0 and not flag[c]:
+            flag[c] = True
+            out[n] = c
+            n += 1
+            c = parent[c]
+    return out[:n]
+
+
+@_JIT
+def clique_pairs(sep_ptr, sep_idx):
+    """All pairs ``(a, b)``, ``a < b`` in position, inside each separator of a CSR list."""
+    total = 0
+    for o in range(sep_ptr.shape[0] - 1):
+        k = sep_ptr[o + 1] - sep_ptr[o]
+        total += k * (k - 1) // 2
+    ra = np.empty(total, dtype=np.int64)
+    rb = np.empty(total, dtype=np.int64)
+    n = 0
+    for o in range(sep_ptr.shape[0] - 1):
+        for x in range(sep_ptr[o], sep_ptr[o + 1]):
+            for y in range(x + 1, sep_ptr[o + 1]):
+                ra[n] = sep_idx[x]
+                rb[n] = sep_idx[y]
+                n += 1
+    return ra, rb
+
+
+@_JIT
+def symbolic_cliques(n, low_ptr, low_idx, relax, max_frontal):
+    """Elimination tree, column structures and cliques of a graph in elimination order.
+
+    ``low_idx[low_ptr[i]:low_ptr[i+1]]`` are the neighbours ``j < i`` of ``i``
+    (positions). A variable joins its parent's clique when its column has
+    all of the parent's but at most ``relax`` entries and that clique has
+    fewer than ``max_frontal`` frontal variables.
+
+    Returns:
+        ``(clique_of, nf, ns, cparent, vptr, vlist)``: clique of each position;
+        per clique (children before parents) its frontal and separator
+        counts, parent (-1 at a root) and its positions (frontal ascending,
+        then the separator ascending) at ``vlist[vptr[c]:vptr[c+1]]``.
+    """
+    parent = np.full(n, -1, dtype=np.int64)
+    ancestor = np.full(n, -1, dtype=np.int64)
+    for i in range(n):  # Liu's algorithm with path compression
+        for q in range(low_ptr[i], low_ptr[i + 1]):
+            r = low_idx[q]
+            while ancestor[r] != -1 and ancestor[r] != i:
+                t = ancestor[r]
+                ancestor[r] = i
+                r = t
+            if ancestor[r] == -1:
+                ancestor[r] = i
+                parent[r] = i
+    count = np.zeros(n, dtype=np.int64)
+    mark = np.full(n, -1, dtype=np.int64)
+    for i in range(n):  # row subtrees: i is in the column of every node visited
+        mark[i] = i
+        for q in range(low_ptr[i], low_ptr[i + 1]):
+            k = low_idx[q]
+            while mark[k] != i:
+                mark[k] = i
+                count[k] += 1
+                k = parent[k]
+    sptr = np.zeros(n + 1, dtype=np.int64)
+    for k in range(n):
+        sptr[k + 1] = sptr[k] + count[k]
+    sidx = np.empty(sptr[n], dtype=np.int64)
+    fill = sptr[:n].copy()
+    mark[:] = -1
+    for i in range(n):
+        mark[i] = i
+        for q in range(low_ptr[i], low_ptr[i + 1]):
+            k = low_idx[q]
+            while mark[k] != i:
+                mark[k] = i
+                sidx[fill[k]] = i
+                fill[k] += 1
+                k = parent[k]
+    group = np.full(n, -1, dtype=np.int64)
+    gtop = np.empty(n, dtype=np.int64)
+    gpar = np.empty(n, dtype=np.int64)
+    gsize = np.zeros(n, dtype=np.int64)
+    n_groups = 0
+    for k in range(n - 1, -1, -1):
+        p = parent[k]
+        if p >= 0:
+            extra = count[p] + 1 - count[k]
+            gp = group[p]
+            if extra == 0 or (extra <= relax and gsize[gp] < max_frontal):
+                group[k] = gp
+                gsize[gp] += 1
+                continue
+        g = n_groups
+        n_groups += 1
+        group[k] = g
+        gtop[g] = k
+        gpar[g] = group[p] if p >= 0 else -1
+        gsize[g] = 1
+    # Final ids: creation order reversed (children before parents).
+    nf = np.empty(n_groups, dtype=np.int64)
+    ns = np.empty(n_groups, dtype=np.int64)
+    cparent = np.empty(n_groups, dtype=np.int64)
+    for g in range(n_groups):
+        c = n_groups - 1 - g
+        nf[c] = gsize[g]
+        ns[c] = count[gtop[g]]
+        cparent[c] = -1 if gpar[g] < 0 else n_groups - 1 - gpar[g]
+    vptr = np.zeros(n_groups + 1, dtype=np.int64)
+    for c in range(n_groups):
+        vptr[c + 1] = vptr[c] + nf[c] + ns[c]
+    vlist = np.empty(vptr[n_groups], dtype=np.int64)
+    put = vptr[:n_groups].copy()
+    clique_of = np.empty(n, dtype=np.int64)
+    for k in range(n):  # ascending: frontal lists come out in elimination order
+        c = n_groups - 1 - group[k]
+        clique_of[k] = c
+        vlist[put[c]] = k
+        put[c] += 1
+    for c in range(n_groups):
+        top = gtop[n_groups - 1 - c]
+        for q in range(sptr[top], sptr[top + 1]):
+            vlist[put[c]] = sidx[q]
+            put[c] += 1
+    return clique_of, nf, ns, cparent, vptr, vlist
+
+
+@_JIT
+def gather_factors(variables, head, nxt, fac):
+    """Factor ids on ``variables`` from per-variable linked lists (with repeats)."""
+    total = 0
+    for v in variables:
+        e = head[v]
+        while e >= 0:
+            total += 1
+            e = nxt[e]
+    out = np.empty(total, dtype=np.int64)
+    n = 0
+    for v in variables:
+        e = head[v]
+        while e >= 0:
+            out[n] = fac[e]
+            n += 1
+            e = nxt[e]
+    return out
