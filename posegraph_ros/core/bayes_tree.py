@@ -74,7 +74,7 @@ class BayesTree:
     cliques leave dead space; the pools are compacted when it exceeds the live.
     """
 
-    def __init__(self, relax: int = 1, max_frontal: int = 4) -> None:
+    def __init__(self, relax: int = 2, max_frontal: int = 8) -> None:
         # A variable joins its parent's clique when its column holds all of the
         # parent's but ``relax`` (explicit zeros), while that clique has fewer
         # than ``max_frontal`` frontal variables (big fronts make every update
@@ -89,13 +89,17 @@ class BayesTree:
         self._nxt = _Grow(np.int64)
         self._fac = _Grow(np.int64)
         self.n_factors = 0
-        self.fa = np.zeros(0, dtype=np.int64)
-        self.fb = np.zeros(0, dtype=np.int64)  # -1: a unary factor
-        self.haa = np.zeros((0, 3, 3))
-        self.hbb = np.zeros((0, 3, 3))
-        self.hab = np.zeros((0, 3, 3))
-        self.ga = np.zeros((0, 3))
-        self.gb = np.zeros((0, 3))
+        # Factor arrays with spare capacity (views of the first n_factors rows below).
+        self._fcap = {
+            "fa": np.zeros(0, dtype=np.int64),
+            "fb": np.zeros(0, dtype=np.int64),  # -1: a unary factor
+            "haa": np.zeros((0, 3, 3)),
+            "hbb": np.zeros((0, 3, 3)),
+            "hab": np.zeros((0, 3, 3)),
+            "ga": np.zeros((0, 3)),
+            "gb": np.zeros((0, 3)),
+        }
+        self._views()
         self._clear_cliques()
         self.last_top = 0  # cliques re-eliminated by the last update
         self.last_solved = 0  # cliques back-substituted by the last solve
@@ -131,13 +135,16 @@ class BayesTree:
         k = fa.shape[0]
         lo = self.n_factors
         self.n_factors += k
-        self.fa = np.concatenate([self.fa, fa.astype(np.int64)])
-        self.fb = np.concatenate([self.fb, fb.astype(np.int64)])
-        self.haa = np.concatenate([self.haa, np.zeros((k, 3, 3))])
-        self.hbb = np.concatenate([self.hbb, np.zeros((k, 3, 3))])
-        self.hab = np.concatenate([self.hab, np.zeros((k, 3, 3))])
-        self.ga = np.concatenate([self.ga, np.zeros((k, 3))])
-        self.gb = np.concatenate([self.gb, np.zeros((k, 3))])
+        cap = self._fcap
+        if self.n_factors > cap["fa"].shape[0]:
+            size = max(self.n_factors, 2 * cap["fa"].shape[0], 64)
+            for name, arr in cap.items():
+                grown = np.zeros((size, *arr.shape[1:]), dtype=arr.dtype)
+                grown[:lo] = arr[:lo]
+                cap[name] = grown
+        cap["fa"][lo : self.n_factors] = fa
+        cap["fb"][lo : self.n_factors] = fb
+        self._views()
         ids = np.arange(lo, self.n_factors, dtype=np.int64)
         two = (fb >= 0) & (fb != fa)
         ends = np.concatenate([fa, fb[two]]).astype(np.int64)
@@ -149,6 +156,12 @@ class BayesTree:
         self._fac.size = self._nxt.size = first + ends.shape[0]
         _link(self._head, self._nxt.data, ends, first)
         return np.arange(lo, self.n_factors, dtype=np.int64)
+
+    def _views(self) -> None:
+        n, cap = self.n_factors, self._fcap
+        self.fa, self.fb = cap["fa"][:n], cap["fb"][:n]
+        self.haa, self.hbb, self.hab = cap["haa"][:n], cap["hbb"][:n], cap["hab"][:n]
+        self.ga, self.gb = cap["ga"][:n], cap["gb"][:n]
 
     def set_factors(
         self,
@@ -370,40 +383,30 @@ class BayesTree:
         nf, ns = self._nf.data[live], self._ns.data[live]
         parent = self._parent.data[live]
         parent = np.where(parent >= 0, new_id[np.maximum(parent, 0)], -1)
-        nv = nf + ns
-        vpool = np.concatenate(
-            [
-                self._vpool.data[o : o + k]
-                for o, k in zip(self._voff.data[live].tolist(), nv.tolist(), strict=True)
-            ]
+        vpool, pool, rpool, voff, off, roff, tv, tp, tr = kern.compact_pools(
+            live,
+            self._nf.data,
+            self._ns.data,
+            self._voff.data,
+            self._off.data,
+            self._roff.data,
+            self._vpool.data,
+            self._pool.data,
+            self._rpool.data,
         )
-        pool = np.concatenate(
-            [
-                self._pool.data[o : o + 9 * k * k]
-                for o, k in zip(self._off.data[live].tolist(), nv.tolist(), strict=True)
-            ]
-        )
-        rpool = np.concatenate(
-            [
-                self._rpool.data[o : o + 3 * k]
-                for o, k in zip(self._roff.data[live].tolist(), nv.tolist(), strict=True)
-            ]
-        )
-        # Room to grow again without copying at once.
-        self._clear_cliques(2 * live.shape[0] + 16, 2 * pool.shape[0] + 1024)
         m = live.shape[0]
+        self._clear_cliques(2 * m + 16, 16)
         self._reserve_cliques(m)
         self.n_cl = m
         self._nf.data[:m], self._ns.data[:m], self._parent.data[:m] = nf, ns, parent
         self._alive.data[:m] = True
-        zero = np.zeros(1, dtype=np.int64)
-        self._voff.data[:m] = np.concatenate([zero, np.cumsum(nv)[:-1]])
-        self._off.data[:m] = np.concatenate([zero, np.cumsum(9 * nv * nv)[:-1]])
-        self._roff.data[:m] = np.concatenate([zero, np.cumsum(3 * nv)[:-1]])
-        for grow, arr in ((self._vpool, vpool), (self._pool, pool), (self._rpool, rpool)):
-            grow.reserve(arr.shape[0])
-            grow.data[: arr.shape[0]] = arr
-            grow.size = arr.shape[0]
+        self._voff.data[:m], self._off.data[:m], self._roff.data[:m] = voff, off, roff
+        for grow, arr, used in (
+            (self._vpool, vpool, tv),
+            (self._pool, pool, tp),
+            (self._rpool, rpool, tr),
+        ):
+            grow.data, grow.size = arr, int(used)
         has = self.clique_of >= 0
         self.clique_of[has] = new_id[self.clique_of[has]]
         self._first_new = int(np.searchsorted(live, first_new))

@@ -84,12 +84,17 @@ def partial_cholesky(h, b, nf):
         for j in range(nf):
             s -= h[i, j] * b[j]
         b[i] = s
-        for c in range(nf, i + 1):
-            s = h[i, c]
-            for j in range(nf):
-                s -= h[i, j] * h[c, j]
-            h[i, c] = s
-            h[c, i] = s
+    if d - nf >= 24:  # a large separator: the Schur update through BLAS
+        lsf = np.ascontiguousarray(h[nf:, :nf])
+        h[nf:, nf:] -= np.dot(lsf, lsf.T)
+    else:
+        for i in range(nf, d):
+            for c in range(nf, i + 1):
+                s = h[i, c]
+                for j in range(nf):
+                    s -= h[i, j] * h[c, j]
+                h[i, c] = s
+                h[c, i] = s
     for k in range(nf):  # the strict upper part of the frontal block is unused: clear it
         for j in range(k + 1, nf):
             h[k, j] = 0.0
@@ -437,3 +442,65 @@ def gather_factors(variables, head, nxt, fac):
             n += 1
             e = nxt[e]
     return out
+
+
+@_JIT
+def model_errors(fa, fb, gf, pose_of_var, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab):
+    """``|chi2_now - (c + 2 g^T d + d^T H d)|`` of every tree factor (``(T,)``).
+
+    ``gf``: graph factor of each tree factor (indexes ``lin_chi2``, ``chi2_now``);
+    ``delta``: ``(N + 1, 3)`` pose deltas, ``pose_of_var`` maps variables to poses.
+    """
+    t = fa.shape[0]
+    out = np.empty(t)
+    da = np.empty(3)
+    db = np.zeros(3)
+    for k in range(t):
+        pa = pose_of_var[fa[k]]
+        for r in range(3):
+            da[r] = delta[pa, r]
+        m = lin_chi2[gf[k]]
+        for r in range(3):
+            m += 2.0 * ga[k, r] * da[r]
+            for c in range(3):
+                m += da[r] * haa[k, r, c] * da[c]
+        if fb[k] >= 0:
+            pb = pose_of_var[fb[k]]
+            for r in range(3):
+                db[r] = delta[pb, r]
+            for r in range(3):
+                m += 2.0 * gb[k, r] * db[r]
+                for c in range(3):
+                    m += db[r] * hbb[k, r, c] * db[c] + 2.0 * da[r] * hab[k, r, c] * db[c]
+        out[k] = abs(chi2_now[gf[k]] - m)
+    return out
+
+
+@_JIT
+def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
+    """Copy the live cliques' variables, fronts and right-hand sides into new pools.
+
+    Returns ``(vpool, pool, rpool, voff, off, roff)`` for the live cliques in order.
+    """
+    m = live.shape[0]
+    nvo = np.empty(m, dtype=np.int64)
+    no = np.empty(m, dtype=np.int64)
+    nro = np.empty(m, dtype=np.int64)
+    tv = tp = tr = 0
+    for q in range(m):
+        c = live[q]
+        nv = nf[c] + ns[c]
+        nvo[q], no[q], nro[q] = tv, tp, tr
+        tv += nv
+        tp += 9 * nv * nv
+        tr += 3 * nv
+    nv_pool = np.empty(2 * tv + 1024, dtype=np.int64)
+    n_pool = np.empty(2 * tp + 8192, dtype=np.float64)
+    nr_pool = np.empty(2 * tr + 1024, dtype=np.float64)
+    for q in range(m):
+        c = live[q]
+        nv = nf[c] + ns[c]
+        nv_pool[nvo[q] : nvo[q] + nv] = vpool[voff[c] : voff[c] + nv]
+        n_pool[no[q] : no[q] + 9 * nv * nv] = pool[off[c] : off[c] + 9 * nv * nv]
+        nr_pool[nro[q] : nro[q] + 3 * nv] = rpool[roff[c] : roff[c] + 3 * nv]
+    return nv_pool, n_pool, nr_pool, nvo, no, nro, tv, tp, tr

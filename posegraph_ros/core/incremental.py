@@ -42,7 +42,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, linear, se2, sparsity
+from posegraph_ros.core import factors, front_kernels, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError
 from posegraph_ros.core.graph import FactorKind, PoseGraph
@@ -128,6 +128,7 @@ class _State:
     poses_at_rebuild: int
     returned: FloatArray | None = None  # (N, 3) poses of the last result
     weights: FloatArray | None = None  # (M,) robust weights at the last result
+    final_chi2: FloatArray | None = None  # (M,) per-factor chi2 at the last result
 
 
 class IncrementalSolver:
@@ -312,18 +313,20 @@ class IncrementalSolver:
         t = tree.n_factors
         if not t:
             return np.zeros(0, dtype=np.int64)
-        gf = state.graph_factor
-        fa, fb = tree.fa[:t], tree.fb[:t]
-        d_a = state.delta[state.pose_of_var[fa]]
-        has_b = fb >= 0
-        d_b = np.where(has_b[:, None], state.delta[state.pose_of_var[np.maximum(fb, 0)]], 0.0)
-        model = state.lin_chi2[gf] + 2.0 * (
-            np.einsum("ka,ka->k", tree.ga[:t], d_a) + np.einsum("ka,ka->k", tree.gb[:t], d_b)
+        err = front_kernels.model_errors(
+            tree.fa,
+            tree.fb,
+            state.graph_factor,
+            state.pose_of_var,
+            state.delta,
+            state.lin_chi2,
+            self._factor_chi2,
+            tree.ga,
+            tree.gb,
+            tree.haa,
+            tree.hbb,
+            tree.hab,
         )
-        model += np.einsum("ka,kab,kb->k", d_a, tree.haa[:t], d_a)
-        model += np.einsum("ka,kab,kb->k", d_b, tree.hbb[:t], d_b)
-        model += 2.0 * np.einsum("ka,kab,kb->k", d_a, tree.hab[:t], d_b)
-        err = np.abs(self._factor_chi2[gf] - model)
         total = float(err.sum())
         allowed = self.incremental.model_tol * cost + 1e-9
         if total <= allowed:
@@ -343,7 +346,7 @@ class IncrementalSolver:
         """An empty tree for ``graph``'s gauge; poses and factors come from :meth:`_append`."""
         fixed, anchored = sparsity.anchor_mask(graph)
         return _State(
-            tree=BayesTree(2, 8),
+            tree=BayesTree(),
             ref=np.zeros((1, 3)),
             delta=np.zeros((1, 3)),
             var_of=np.full(1, -1, dtype=np.int64),
@@ -543,7 +546,17 @@ class IncrementalSolver:
         loop_mask = graph.factor_kind == FactorKind.LOOP
         start_ext = np.zeros((n_poses + 1, 3))
         start_ext[:n_poses] = initial
-        initial_cost, start_weights = self._cost(meas, start_ext, loop_mask)
+        cached = self._state.final_chi2 if extends and self._state is not None else None
+        if cached is not None and self.options.robust_kernel == "none":
+            # The old factors' chi2 at the returned estimate is known: evaluate the new ones.
+            lo = cached.shape[0]
+            sub = _FactorIndex(self._fi_ext[lo:], graph.factor_j[lo:], loop_mask[lo:])
+            new_meas = subset_measurements(meas, np.arange(lo, graph.num_factors))
+            lin = factors.evaluate(sub, new_meas, start_ext, self.options)  # type: ignore[arg-type]
+            self._factor_chi2 = np.concatenate([cached, lin.factor_chi2])
+            initial_cost, start_weights = float(self._factor_chi2.sum()), None
+        else:
+            initial_cost, start_weights = self._cost(meas, start_ext, loop_mask)
         opts = self.incremental
         marked = constrained = np.zeros(0, dtype=np.int64)
         if extends:
@@ -641,6 +654,7 @@ class IncrementalSolver:
         poses[free, 2] = se2.wrap_angle(poses[free, 2])
         state.returned = poses.copy()
         state.weights = weights
+        state.final_chi2 = self._factor_chi2
         return batch.SolveResult(
             poses_xyt=poses,
             iterations=iterations,
