@@ -35,6 +35,7 @@ MODULE_KEYS = {
     "lifecycle_msgs": "lifecycle_msgs",
     "matplotlib": "python3-matplotlib",
     "nav_msgs": "nav_msgs",
+    "numba": "python3-numba",
     "numpy": "python3-numpy",
     "posegraph_msgs": "posegraph_msgs",
     "rcl_interfaces": "rcl_interfaces",
