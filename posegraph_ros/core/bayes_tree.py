@@ -351,8 +351,10 @@ class BayesTree:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
         self.last_top = n_groups
         live = self.n_cl - self._dead_cliques
-        if self._dead_values > max(self._pool.size - self._dead_values, 1 << 16) or (
-            self._dead_cliques > max(live, 1024)
+        # Compact once the dead space is twice the live (the pools then have room for
+        # that again: each cycle copies the live once, no growth copies in between).
+        if self._dead_values > max(2 * (self._pool.size - self._dead_values), 1 << 16) or (
+            self._dead_cliques > max(2 * live, 1024)
         ):
             self._compact()
 
@@ -395,7 +397,7 @@ class BayesTree:
             self._rpool.data,
         )
         m = live.shape[0]
-        self._clear_cliques(2 * m + 16, 16)
+        self._clear_cliques(4 * m + 16, 16)
         self._reserve_cliques(m)
         self.n_cl = m
         self._nf.data[:m], self._ns.data[:m], self._parent.data[:m] = nf, ns, parent

@@ -494,9 +494,9 @@ def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
         tv += nv
         tp += 9 * nv * nv
         tr += 3 * nv
-    nv_pool = np.empty(2 * tv + 1024, dtype=np.int64)
-    n_pool = np.empty(2 * tp + 8192, dtype=np.float64)
-    nr_pool = np.empty(2 * tr + 1024, dtype=np.float64)
+    nv_pool = np.empty(4 * tv + 1024, dtype=np.int64)
+    n_pool = np.empty(4 * tp + 8192, dtype=np.float64)
+    nr_pool = np.empty(4 * tr + 1024, dtype=np.float64)
     for q in range(m):
         c = live[q]
         nv = nf[c] + ns[c]
