@@ -17,43 +17,6 @@ _JIT = numba.njit(cache=True, nogil=True)
 
 
 @_JIT
-def scatter_factors(h, b, sa, sb, haa, hbb, hab, ga, gb):
-    """Add factors to a front: ``h += H_f``, ``b -= g_f`` at block slots ``sa``, ``sb``.
-
-    ``sb[k] < 0``: a unary factor on ``sa[k]`` (``hbb``, ``hab``, ``gb`` unused).
-    """
-    for k in range(sa.shape[0]):
-        i = 3 * sa[k]
-        for r in range(3):
-            b[i + r] -= ga[k, r]
-            for c in range(3):
-                h[i + r, i + c] += haa[k, r, c]
-        if sb[k] < 0:
-            continue
-        j = 3 * sb[k]
-        for r in range(3):
-            b[j + r] -= gb[k, r]
-            for c in range(3):
-                h[j + r, j + c] += hbb[k, r, c]
-                h[i + r, j + c] += hab[k, r, c]
-                h[j + c, i + r] += hab[k, r, c]
-
-
-@_JIT
-def add_child(h, b, slots, child_front, child_rhs, nf_child):
-    """Add a child's cached marginal ``U, u`` (its separator at block ``slots``)."""
-    ns = slots.shape[0]
-    for p in range(ns):
-        for r in range(3):
-            row = 3 * slots[p] + r
-            cr = nf_child + 3 * p + r
-            b[row] += child_rhs[cr]
-            for q in range(ns):
-                for c in range(3):
-                    h[row, 3 * slots[q] + c] += child_front[cr, nf_child + 3 * q + c]
-
-
-@_JIT
 def partial_cholesky(h, b, nf):
     """Eliminate the first ``nf`` scalars of the front in place; False if not PD.
 
