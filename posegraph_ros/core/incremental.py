@@ -162,6 +162,7 @@ class IncrementalSolver:
         self._wildfire_now = self.incremental.wildfire
         self._far = False  # the last step lowered the cost by more than far_decrease
         self._factor_chi2 = np.zeros(0)
+        front_kernels.warm_up()  # the compiled kernels' load belongs to start-up, not a tick
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
