@@ -79,7 +79,10 @@ class IncrementalOptions:
             0.001, which left INTEL ticks 0.14 % above their optimum here).
             A retried step back-substitutes everything.
         max_new_poses: rebuild (a fresh ordering of the whole graph) once
-            this many poses were added since the last rebuild.
+            this many poses were added since the last rebuild (on the
+            10,000-pose stream every 1000 poses took the last 10 % median
+            tick from 65 to 52 ms of CPU and the longest from 553 to 255 ms;
+            every 300: 67 ms, no gain).
         max_touched_poses: rebuild when a tick changes the factors of more
             than this many poses already in the tree (closures to old poses,
             relinearized poses): their paths to the root make the top.
@@ -99,7 +102,7 @@ class IncrementalOptions:
     robust_relinearize_threshold: float = 0.005
     weight_change: float = 0.01
     wildfire: float = 1e-4
-    max_new_poses: int = 1_000_000
+    max_new_poses: int = 1000
     max_touched_poses: int = 1_000_000
     max_tick_iterations: int = 8
     far_decrease: float = 0.01
