@@ -211,6 +211,7 @@ def run_graph(
         }
     )
     backend = Backend(config)
+    backend._get_solver()  # untimed start-up (imports, compiled kernels), as gtsam's import
     isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None and use_isam else None
     reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
     ticks = list(range(0, n, per_tick))
