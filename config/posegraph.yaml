@@ -115,7 +115,7 @@ posegraph_node:
     solver_rel_chi2_tol: 1.0e-10
     # solver stops when the step norm is below this
     solver_step_tol: 1.0e-9
-    # timer and loop-closure solves: incremental (a kept factorization, only what changed is relinearized; each estimate within 0.1% chi2 of the optimum) or batch (the whole graph every time); ~/optimize and a replay's final solve are batch either way [incremental, batch]
+    # timer and loop-closure solves: incremental (a Bayes tree: only the cliques of what changed are re-eliminated, only what went nonlinear is relinearized; each estimate within 0.1% chi2 of the optimum) or batch (the whole graph every time); ~/optimize and a replay's final solve are batch either way [incremental, batch]
     solver_mode: "incremental"
     # after each solve, ~/pose covariance from the marginal of the newest keyframe (three triangular solves with the solve's factorization); false: odometry-propagated covariance only
     compute_pose_covariance: true

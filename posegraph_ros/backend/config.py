@@ -494,9 +494,10 @@ class BackendConfig(_Parameters):
     )
     solver_mode: str = _param(
         "incremental",
-        "timer and loop-closure solves: incremental (a kept factorization, only what changed "
-        "is relinearized; each estimate within 0.1% chi2 of the optimum) or batch (the whole "
-        "graph every time); ~/optimize and a replay's final solve are batch either way",
+        "timer and loop-closure solves: incremental (a Bayes tree: only the cliques of what "
+        "changed are re-eliminated, only what went nonlinear is relinearized; each estimate "
+        "within 0.1% chi2 of the optimum) or batch (the whole graph every time); ~/optimize "
+        "and a replay's final solve are batch either way",
         choices=("incremental", "batch"),
     )
     compute_pose_covariance: bool = _param(
