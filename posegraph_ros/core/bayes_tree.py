@@ -494,6 +494,28 @@ class BayesTree:
         return int(self._alive.data[: self.n_cl].sum())
 
 
+def warm_up() -> None:
+    """Load (or compile, the first time) every kernel on a tiny tree: a process pays it once.
+
+    Called when an incremental solver is built, so that the first tick does not
+    (loading the cached machine code takes about a second on a loaded machine).
+    """
+    tree = BayesTree()
+    tree.add_variables(3)
+    ids = tree.add_factors(np.array([0, 0, 1]), np.array([-1, 1, 2]))
+    eye = np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
+    tree.set_factors(ids, eye, eye, -eye, np.zeros((3, 3)), np.zeros((3, 3)))
+    tree.update(np.arange(3), np.array([2]))
+    tree.solve(0.0)
+    tree.marginal(0)
+    tree._compact()
+    t = tree.n_factors
+    kern.model_errors(
+        tree.fa, tree.fb, np.arange(t), np.arange(3), np.zeros((4, 3)), np.zeros(t),
+        np.zeros(t), tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab,
+    )  # fmt: skip
+
+
 def _link(head: IntArray, nxt: IntArray, ends: IntArray, first: int) -> None:
     """Push entries ``first..`` (one per element of ``ends``) onto the lists of ``ends``."""
     for e, v in enumerate(ends.tolist(), start=first):

@@ -467,27 +467,3 @@ def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
         n_pool[no[q] : no[q] + 9 * nv * nv] = pool[off[c] : off[c] + 9 * nv * nv]
         nr_pool[nro[q] : nro[q] + 3 * nv] = rpool[roff[c] : roff[c] + 3 * nv]
     return nv_pool, n_pool, nr_pool, nvo, no, nro, tv, tp, tr
-
-
-def warm_up() -> None:
-    """Load (or compile, the first time) every kernel on a tiny tree: a process pays it once.
-
-    Called when an incremental solver is built, so that the first tick does not
-    (loading the cached machine code takes about a second on a loaded machine).
-    """
-    from posegraph_ros.core.bayes_tree import BayesTree  # here: bayes_tree imports this module
-
-    tree = BayesTree()
-    tree.add_variables(3)
-    ids = tree.add_factors(np.array([0, 0, 1]), np.array([-1, 1, 2]))
-    eye = np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
-    tree.set_factors(ids, eye, eye, -eye, np.zeros((3, 3)), np.zeros((3, 3)))
-    tree.update(np.arange(3), np.array([2]))
-    tree.solve(0.0)
-    tree.marginal(0)
-    tree._compact()
-    t = tree.n_factors
-    model_errors(
-        tree.fa, tree.fb, np.arange(t), np.arange(3), np.zeros((4, 3)), np.zeros(t),
-        np.zeros(t), tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab,
-    )  # fmt: skip

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros.core import factors, front_kernels, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
-from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError
+from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental_blocks import linearize_subset, subset_measurements
 
@@ -165,7 +165,7 @@ class IncrementalSolver:
         self._wildfire_now = self.incremental.wildfire
         self._far = False  # the last step lowered the cost by more than far_decrease
         self._factor_chi2 = np.zeros(0)
-        front_kernels.warm_up()  # the compiled kernels' load belongs to start-up, not a tick
+        warm_up()  # the compiled kernels' load belongs to start-up, not a tick
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
