@@ -351,10 +351,11 @@ class BayesTree:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
         self.last_top = n_groups
         live = self.n_cl - self._dead_cliques
-        # Compact once the dead space is twice the live (the pools then have room for
-        # that again: each cycle copies the live once, no growth copies in between).
-        if self._dead_values > max(2 * (self._pool.size - self._dead_values), 1 << 16) or (
-            self._dead_cliques > max(2 * live, 1024)
+        # Compact (in place) once the dead space exceeds the live: the pools' touched
+        # size stays within twice the live plus one update's new cliques, and each
+        # cycle copies the live once.
+        if self._dead_values > max(self._pool.size - self._dead_values, 1 << 16) or (
+            self._dead_cliques > max(live, 1024)
         ):
             self._compact()
 
@@ -385,7 +386,7 @@ class BayesTree:
         nf, ns = self._nf.data[live], self._ns.data[live]
         parent = self._parent.data[live]
         parent = np.where(parent >= 0, new_id[np.maximum(parent, 0)], -1)
-        vpool, pool, rpool, voff, off, roff, tv, tp, tr = kern.compact_pools(
+        voff, off, roff, tv, tp, tr = kern.compact_pools(
             live,
             self._nf.data,
             self._ns.data,
@@ -397,18 +398,17 @@ class BayesTree:
             self._rpool.data,
         )
         m = live.shape[0]
-        self._clear_cliques(4 * m + 16, 16)
+        # The pools keep their buffers (compacted in place, their capacity kept for
+        # the next cycle); only the per-clique arrays are made anew.
+        pools = (self._vpool, self._pool, self._rpool)
+        self._clear_cliques(2 * m + 16, 16)
+        self._vpool, self._pool, self._rpool = pools
         self._reserve_cliques(m)
         self.n_cl = m
         self._nf.data[:m], self._ns.data[:m], self._parent.data[:m] = nf, ns, parent
         self._alive.data[:m] = True
         self._voff.data[:m], self._off.data[:m], self._roff.data[:m] = voff, off, roff
-        for grow, arr, used in (
-            (self._vpool, vpool, tv),
-            (self._pool, pool, tp),
-            (self._rpool, rpool, tr),
-        ):
-            grow.data, grow.size = arr, int(used)
+        self._vpool.size, self._pool.size, self._rpool.size = int(tv), int(tp), int(tr)
         has = self.clique_of >= 0
         self.clique_of[has] = new_id[self.clique_of[has]]
         self._first_new = int(np.searchsorted(live, first_new))

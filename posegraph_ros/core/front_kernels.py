@@ -441,9 +441,13 @@ def model_errors(fa, fb, gf, pose_of_var, delta, lin_chi2, chi2_now, ga, gb, haa
 
 @_JIT
 def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
-    """Copy the live cliques' variables, fronts and right-hand sides into new pools.
+    """Slide the live cliques' variables, fronts and right-hand sides down, in place.
 
-    Returns ``(vpool, pool, rpool, voff, off, roff)`` for the live cliques in order.
+    ``live`` is increasing and a clique's offsets grow with its id, so every
+    destination lies at or below its source and a forward copy never overwrites
+    data still to be moved (no second pool: a copy would double the resident
+    size at each compaction). Returns the live cliques' new ``(voff, off, roff)``
+    and the pools' used sizes ``(tv, tp, tr)``.
     """
     m = live.shape[0]
     nvo = np.empty(m, dtype=np.int64)
@@ -454,16 +458,14 @@ def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
         c = live[q]
         nv = nf[c] + ns[c]
         nvo[q], no[q], nro[q] = tv, tp, tr
+        for k in range(nv):
+            vpool[tv + k] = vpool[voff[c] + k]
+        src = off[c]
+        for k in range(9 * nv * nv):
+            pool[tp + k] = pool[src + k]
+        for k in range(3 * nv):
+            rpool[tr + k] = rpool[roff[c] + k]
         tv += nv
         tp += 9 * nv * nv
         tr += 3 * nv
-    nv_pool = np.empty(4 * tv + 1024, dtype=np.int64)
-    n_pool = np.empty(4 * tp + 8192, dtype=np.float64)
-    nr_pool = np.empty(4 * tr + 1024, dtype=np.float64)
-    for q in range(m):
-        c = live[q]
-        nv = nf[c] + ns[c]
-        nv_pool[nvo[q] : nvo[q] + nv] = vpool[voff[c] : voff[c] + nv]
-        n_pool[no[q] : no[q] + 9 * nv * nv] = pool[off[c] : off[c] + 9 * nv * nv]
-        nr_pool[nro[q] : nro[q] + 3 * nv] = rpool[roff[c] : roff[c] + 3 * nv]
-    return nv_pool, n_pool, nr_pool, nvo, no, nro, tv, tp, tr
+    return nvo, no, nro, tv, tp, tr
