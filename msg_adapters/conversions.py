@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from posegraph_ros.core.se2 import MIN_QUATERNION_NORM  # the one bound (re-exported)
+
 FloatArray = NDArray[np.float64]
 
 NS_PER_SEC = 1_000_000_000
@@ -22,11 +24,6 @@ PLANAR_COV_INDICES = (0, 1, 5)
 _PLANAR_FLAT = np.array([6 * r + c for r in PLANAR_COV_INDICES for c in PLANAR_COV_INDICES])
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
-
-# Below this norm a quaternion carries no orientation (an all-zero message). The back end's checks
-# use the same bound, ``posegraph_ros.backend.checks.MIN_QUATERNION_NORM``; this package imports
-# nothing of posegraph_ros, so a test (test_bad_input.py) holds the two to one line.
-MIN_QUATERNION_NORM = 1e-6
 
 
 class AdapterError(ValueError):

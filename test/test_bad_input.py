@@ -319,12 +319,12 @@ def test_backend_array_api_checks_frames_and_quaternion_when_given(flavour):
 
 @pytest.mark.parametrize("scale", [0.5, 2.0], ids=["below", "above"])
 def test_decoder_and_back_end_draw_the_zero_quaternion_line_at_one_norm(scale):
-    """msg_adapters and the back end's checks may not import each other: one bound all the same."""
+    """msg_adapters' decoder and the back end's checks draw the zero-quaternion line at one norm."""
     from msg_adapters import conversions
     from posegraph_ros.backend import checks as validation
+    from posegraph_ros.core import se2
 
-    assert conversions.MIN_QUATERNION_NORM == validation.MIN_QUATERNION_NORM
-    w = scale * validation.MIN_QUATERNION_NORM
+    w = scale * se2.MIN_QUATERNION_NORM
     q = type("Quaternion", (), {"x": 0.0, "y": 0.0, "z": 0.0, "w": w})()
     decoder_says_zero = False
     try:

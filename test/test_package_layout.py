@@ -310,11 +310,25 @@ def test_the_wing_rule_catches_an_upward_import(tmp_path, monkeypatch):
     }
 
 
-def test_msg_adapters_import_nothing_of_the_package():
-    offenders = [
-        f.name for f in (REPO / "msg_adapters").glob("*.py") if "posegraph_ros" in _imports(f)
-    ]
-    assert offenders == []
+def test_msg_adapters_import_only_the_core_of_the_package():
+    """msg_adapters sits beside the wings, above core: it may take core's values, nothing else."""
+    offenders = {}
+    for f in (REPO / "msg_adapters").glob("*.py"):
+        tree = ast.parse(f.read_text())
+        mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        mods |= {
+            n.module
+            for n in ast.walk(tree)
+            if isinstance(n, ast.ImportFrom) and n.module and n.level == 0
+        }
+        bad = sorted(
+            m
+            for m in mods
+            if m.split(".")[0] == "posegraph_ros" and not m.startswith("posegraph_ros.core")
+        )
+        if bad:
+            offenders[f.name] = bad
+    assert offenders == {}
 
 
 def _runtime_nodes(tree: ast.AST) -> list[ast.AST]:

@@ -37,11 +37,7 @@ from posegraph_ros.backend.status import (
     WRONG_FRAME,
     ZERO_QUATERNION,
 )
-
-# Below this norm a quaternion carries no orientation. msg_adapters' decoders use the same bound
-# (``msg_adapters.conversions.MIN_QUATERNION_NORM``: neither side may import the other; a test,
-# test_bad_input.py, holds both to one line).
-MIN_QUATERNION_NORM = 1e-6
+from posegraph_ros.core import se2
 
 
 def quaternion_problem(quaternion_xyzw: Any, config: BackendConfig) -> tuple[str, str]:
@@ -62,7 +58,7 @@ def quaternion_problem(quaternion_xyzw: Any, config: BackendConfig) -> tuple[str
     if not math.isfinite(norm_sq):
         return NONFINITE_POSE, "quaternion is not finite"
     norm = math.sqrt(norm_sq)
-    if norm < MIN_QUATERNION_NORM:
+    if norm < se2.MIN_QUATERNION_NORM:
         return ZERO_QUATERNION, "quaternion is zero"
     if abs(norm - 1.0) > config.quaternion_norm_tolerance:
         return (

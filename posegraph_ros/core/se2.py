@@ -14,6 +14,10 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+# Below this norm a quaternion carries no orientation (an all-zero message): the one bound of
+# msg_adapters' decoders and the back end's checks.
+MIN_QUATERNION_NORM = 1e-6
+
 FloatArray = NDArray[np.float64]
 
 
