@@ -326,14 +326,7 @@ class BayesTree:
         bad = kern.eliminate_cliques(
             base,
             n_groups,
-            self._nf.data,
-            self._ns.data,
-            self._voff.data,
-            self._off.data,
-            self._roff.data,
-            self._vpool.data,
-            self._pool.data,
-            self._rpool.data,
+            *self._clique_arrays(),
             child_ptr,
             child_ids,
             fac_ptr,
@@ -358,6 +351,19 @@ class BayesTree:
             self._dead_cliques > max(live, 1024)
         ):
             self._compact()
+
+    def _clique_arrays(self) -> tuple[NDArray[np.generic], ...]:
+        """The per-clique sizes and offsets and the three pools, in the kernels' argument order."""
+        return (
+            self._nf.data,
+            self._ns.data,
+            self._voff.data,
+            self._off.data,
+            self._roff.data,
+            self._vpool.data,
+            self._pool.data,
+            self._rpool.data,
+        )
 
     def _dead_size(self, cliques: IntArray) -> int:
         nv = self._nf.data[cliques] + self._ns.data[cliques]
@@ -388,14 +394,7 @@ class BayesTree:
         parent = np.where(parent >= 0, new_id[np.maximum(parent, 0)], -1)
         voff, off, roff, tv, tp, tr = kern.compact_pools(
             live,
-            self._nf.data,
-            self._ns.data,
-            self._voff.data,
-            self._off.data,
-            self._roff.data,
-            self._vpool.data,
-            self._pool.data,
-            self._rpool.data,
+            *self._clique_arrays(),
         )
         m = live.shape[0]
         # The pools keep their buffers (compacted in place, their capacity kept for
@@ -442,14 +441,7 @@ class BayesTree:
             self.n_cl,
             self._first_new,
             self._alive.data,
-            self._nf.data,
-            self._ns.data,
-            self._voff.data,
-            self._off.data,
-            self._roff.data,
-            self._vpool.data,
-            self._pool.data,
-            self._rpool.data,
+            *self._clique_arrays(),
             self.delta,
             wildfire,
         )
