@@ -608,7 +608,9 @@ class IncrementalSolver:
             before = state.delta.copy()
             self._wildfire_now = 0.0 if retries else opts.wildfire
             self._reduced_step(marked, constrained)
-            marked = constrained = np.zeros(0, dtype=np.int64)
+            # Later rounds keep the newest pose near the root too (the next tick's
+            # factors attach there; its marginal is the tail's covariance).
+            marked, constrained = np.zeros(0, dtype=np.int64), self._newest_variables(graph)
             iterations += 1
             cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
             if not math.isfinite(cost):
