@@ -25,6 +25,32 @@ def test_bench_online_time_limit_stops_the_stream_and_says_so() -> None:
     assert "10 of 808 (time limit)" in bench_online.format_row(record)
 
 
+def test_bench_online_row_shows_isam_update_plus_estimate() -> None:
+    # A record as run_graph writes it with GTSAM (values chosen here, not computed by the tool).
+    record = bench_online.run_graph(
+        "mit", per_tick=400, samples=0, factorization=None, use_isam=False
+    )
+    record.update(
+        isam_factorization="QR",
+        isam_total_s=1.0,
+        isam_estimate_total_s=0.5,
+        isam_ticks={"median_ms": 1.0, "max_ms": 2.0},
+        isam_last10={"median_ms": 1.0, "max_ms": 2.0},
+        isam_final_chi2=40.0,
+        isam_worst_gap=0.01,
+        ratio=3.0,
+        ratio_with_estimate=2.0,
+    )
+    row = bench_online.format_row(record)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    header = [
+        c.strip() for c in bench_online.format_rows([record]).splitlines()[0].strip("|").split("|")
+    ]
+    assert len(cells) == len(header) == 12
+    assert cells[header.index("iSAM2 total")] == "1.00 s (QR)"
+    assert cells[header.index("iSAM2 update + estimate (ratio)")] == "1.50 s (2.00×)"
+
+
 def test_bench_online_without_limit_streams_everything() -> None:
     record = bench_online.run_graph(
         "mit", per_tick=100, samples=2, factorization=None, use_isam=False

@@ -9,7 +9,10 @@ timer would. GTSAM 4.3.0 ``ISAM2`` (default parameters; QR factorization where
 its default Cholesky reports an indeterminate system) gets the same new poses
 (at the back end's starting values) and factors in one ``update()`` per tick,
 in the same process, interleaved. Printed per graph: total solve time of both
-and the ratio, median and max per tick (all ticks and the last 10 % of the
+and the ratio; iSAM2's ``update()`` plus the ``calculateEstimate()`` after it
+and that ratio (``update()`` defers most back-substitution to the estimate,
+which a node publishing the corrected path needs every tick); median and max
+per tick (all ticks and the last 10 % of the
 stream), chi2 at sampled ticks against the batch optimum of that tick's
 graph, final chi2 and peak RSS (each graph in its own process).
 
@@ -151,8 +154,16 @@ class Isam2Feed:
         self.n_poses = 0
         self.n_factors = 0
 
-    def update(self, graph: PoseGraph) -> float:
-        """Add what is new in ``graph`` and run one update; returns its wall time (s)."""
+    def update(self, graph: PoseGraph) -> tuple[float, float]:
+        """Add what is new in ``graph``, run one update, then compute the estimate.
+
+        Returns the wall times (s) of ``update()`` and of ``calculateEstimate()``
+        after it. ``update()`` alone defers most back-substitution: it runs the
+        wildfire pass only when it checks relinearization (every
+        ``relinearizeSkip`` = 10 updates) or when the estimate is asked for, so
+        a tick that must publish the corrected trajectory (ours returns every
+        pose) costs both.
+        """
         factors = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         for k in range(self.n_poses, graph.num_poses):
@@ -167,7 +178,9 @@ class Isam2Feed:
         self.n_poses, self.n_factors = graph.num_poses, graph.num_factors
         start = time.perf_counter()
         self.isam.update(factors, values)
-        return time.perf_counter() - start
+        updated = time.perf_counter()
+        self.isam.calculateEstimate()
+        return updated - start, time.perf_counter() - updated
 
     def estimate(self, n: int) -> FloatArray:
         """``(n, 3)`` current iSAM2 estimate."""
@@ -223,6 +236,7 @@ def run_graph(
     )
     ours_t: list[float] = []
     theirs_t: list[float] = []
+    estimate_t: list[float] = []  # iSAM2's calculateEstimate() after each update
     gaps_ours: list[float] = []
     gaps_isam: list[float] = []
     stream_start = time.perf_counter()
@@ -240,7 +254,9 @@ def run_graph(
         if isam is not None or t_index in sample_at:
             graph = backend.graph_snapshot()  # untimed
         if isam is not None:
-            theirs_t.append(isam.update(graph))
+            update_s, estimate_s = isam.update(graph)
+            theirs_t.append(update_s)
+            estimate_t.append(estimate_s)
         if t_index in sample_at and graph.num_factors:
             optimum = reference.solve(graph, graph.poses_xyt.copy()).final_chi2
             ours_chi2 = chi2(graph)
@@ -284,6 +300,8 @@ def run_graph(
                 "isam_final_chi2": chi2(final, isam.estimate(final.num_poses)),
                 "isam_worst_gap": max(gaps_isam) if gaps_isam else float("nan"),
                 "ratio": sum(ours_t) / max(sum(theirs_t), 1e-12),
+                "isam_estimate_total_s": sum(estimate_t),
+                "ratio_with_estimate": sum(ours_t) / max(sum(theirs_t) + sum(estimate_t), 1e-12),
             }
         )
     return out
@@ -347,7 +365,7 @@ def _ticks_cell(all_ticks: dict[str, float], last: dict[str, float]) -> str:
 def format_row(r: dict[str, Any]) -> str:
     """One table row (``–`` in the iSAM2 cells when GTSAM did not run)."""
     if "error" in r:
-        return f"| {r['graph']} | failed: {r['error'][-200:]} |" + " |" * 9
+        return f"| {r['graph']} | failed: {r['error'][-200:]} |" + " |" * 10
     isam = "isam_total_s" in r
     note = f" ({r['isam_factorization']})" if isam and r["isam_factorization"] != "CHOLESKY" else ""
     cells = [
@@ -360,6 +378,12 @@ def format_row(r: dict[str, Any]) -> str:
         f"{r['ours_total_s']:.2f} s",
         f"{r['isam_total_s']:.2f} s{note}" if isam else "–",
         f"{r['ratio']:.2f}×" if isam else "–",
+        (
+            f"{r['isam_total_s'] + r['isam_estimate_total_s']:.2f} s "
+            f"({r['ratio_with_estimate']:.2f}×)"
+            if isam and "isam_estimate_total_s" in r
+            else "–"
+        ),
         _ticks_cell(r["ours_ticks"], r["ours_last10"]),
         _ticks_cell(r["isam_ticks"], r["isam_last10"]) if isam else "–",
         f"{100 * r['ours_worst_gap']:.3f} % / "
@@ -375,11 +399,12 @@ def format_row(r: dict[str, Any]) -> str:
 def format_rows(records: list[dict[str, Any]]) -> str:
     """The table of doc/incremental.md: one row per graph."""
     head = (
-        "| graph | poses / factors | ours total | iSAM2 total | ratio | ours median / max "
+        "| graph | poses / factors | ours total | iSAM2 total | ratio | iSAM2 update + "
+        "estimate (ratio) | ours median / max "
         "tick (last 10 %) | iSAM2 median / max tick (last 10 %) | worst sampled chi2 gap "
         "ours / iSAM2 | final chi2 ours (exact) / iSAM2 | rebuilds / fallbacks | peak RSS |"
     )
-    return "\n".join([head, "|" + "---|" * 11, *(format_row(r) for r in records)])
+    return "\n".join([head, "|" + "---|" * 12, *(format_row(r) for r in records)])
 
 
 def build_parser() -> argparse.ArgumentParser:
