@@ -51,6 +51,17 @@ def test_bench_online_row_shows_isam_update_plus_estimate() -> None:
     assert cells[header.index("iSAM2 update + estimate (ratio)")] == "1.50 s (2.00×)"
 
 
+def test_bench_online_first_tick_carries_the_requested_poses() -> None:
+    record = bench_online.run_graph(
+        "mit", per_tick=50, samples=0, factorization=None, use_isam=False, first_tick_poses=700
+    )
+    # 808 poses: one tick of 700, then 50 + 50 + 8.
+    assert record["ticks"] == 4
+    assert record["streamed_poses"] == 808
+    assert record["first_tick_poses"] == 700
+    assert "(first tick 700)" in bench_online.format_row(record)
+
+
 def test_bench_online_without_limit_streams_everything() -> None:
     record = bench_online.run_graph(
         "mit", per_tick=100, samples=2, factorization=None, use_isam=False
@@ -71,11 +82,17 @@ def test_bench_online_zero_samples_runs_no_reference_solve() -> None:
 
 def test_bench_online_child_arguments_round_trip() -> None:
     opts = bench_online.RunOptions(
-        per_tick=5, samples=3, mode="batch", time_limit_s=12.5, use_isam=False
+        per_tick=5,
+        samples=3,
+        mode="batch",
+        time_limit_s=12.5,
+        use_isam=False,
+        first_tick_poses=90,
     )
     args = bench_online.build_parser().parse_args(["--child", "mit", *opts.child_args()])
     assert (args.poses_per_tick, args.samples, args.solver_mode) == (5, 3, "batch")
     assert args.time_limit == 12.5 and args.no_isam is True
+    assert args.first_tick_poses == 90
 
 
 def test_bench_replay_compares_solver_modes_alternately(tmp_path, monkeypatch) -> None:

@@ -202,6 +202,7 @@ def run_graph(
     mode: str = "incremental",
     time_limit_s: float | None = None,
     use_isam: bool = True,
+    first_tick_poses: int = 0,
 ) -> dict[str, Any]:
     """Stream one graph through the back end (and iSAM2); the summary as a dict.
 
@@ -209,7 +210,9 @@ def run_graph(
     at the first tick past it (one tick at least): the record then covers the ticks streamed
     (``streamed_poses`` of ``poses``, ``stopped_by_time_limit``), the final
     solves run on the graph streamed so far. ``use_isam=False`` leaves GTSAM
-    out (peak RSS of ours alone).
+    out (peak RSS of ours alone). ``first_tick_poses`` > 0: the first tick
+    carries that many poses (one update for both solvers: the state of a long
+    run reached without streaming it), the later ones ``per_tick``.
     """
     wall_start = time.perf_counter()
     stream = load_stream(name)
@@ -227,7 +230,8 @@ def run_graph(
     backend._get_solver()  # untimed start-up (imports, compiled kernels), as gtsam's import
     isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None and use_isam else None
     reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
-    ticks = list(range(0, n, per_tick))
+    first = min(max(first_tick_poses, 0), n)
+    ticks = [0, *range(first, n, per_tick)] if first else list(range(0, n, per_tick))
     # samples <= 0: no reference solves (the peak RSS is then the back end's alone).
     sample_at = (
         set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
@@ -245,7 +249,7 @@ def run_graph(
         over = time_limit_s is not None and time.perf_counter() - stream_start > time_limit_s
         if t_index and over:
             break  # at least one tick, so the record has something to report
-        hi = min(n, lo + per_tick)
+        hi = ticks[t_index + 1] if t_index + 1 < len(ticks) else n
         streamed = hi
         feed(backend, stream, lo, hi)
         start = time.perf_counter()
@@ -277,6 +281,7 @@ def run_graph(
         "stopped_by_time_limit": streamed < n,
         "factors": final.num_factors,
         "ticks": len(ours_t),
+        "first_tick_poses": first,
         "ours_total_s": sum(ours_t),
         "ours_ticks": _stats_ms(ours_t),
         "ours_last10": _stats_ms(ours_t[-tail:]),
@@ -316,11 +321,12 @@ class RunOptions:
     mode: str = "incremental"
     time_limit_s: float | None = None  # wall seconds of streaming; None: the whole graph
     use_isam: bool = True
+    first_tick_poses: int = 0  # > 0: the first tick carries this many poses
 
     def child_args(self) -> list[str]:
         """These options as ``bench_online`` arguments."""
         args = ["--poses-per-tick", str(self.per_tick), "--samples", str(self.samples)]
-        args += ["--solver-mode", self.mode]
+        args += ["--solver-mode", self.mode, "--first-tick-poses", str(self.first_tick_poses)]
         if self.time_limit_s is not None:
             args += ["--time-limit", repr(self.time_limit_s)]
         return args if self.use_isam else [*args, "--no-isam"]
@@ -329,7 +335,12 @@ class RunOptions:
 def _child(name: str, opts: RunOptions) -> dict[str, Any]:
     """One graph; with GTSAM's Cholesky first, QR when that reports an indeterminate system."""
     run = (opts.per_tick, opts.samples)
-    extra = {"mode": opts.mode, "time_limit_s": opts.time_limit_s, "use_isam": opts.use_isam}
+    extra = {
+        "mode": opts.mode,
+        "time_limit_s": opts.time_limit_s,
+        "use_isam": opts.use_isam,
+        "first_tick_poses": opts.first_tick_poses,
+    }
     try:
         return run_graph(name, *run, None, **extra)
     except RuntimeError as err:
@@ -374,7 +385,8 @@ def format_row(r: dict[str, Any]) -> str:
             f"{r['poses']} / {r['factors']}"
             if not r.get("stopped_by_time_limit")
             else f"{r['streamed_poses']} of {r['poses']} (time limit) / {r['factors']}"
-        ),
+        )
+        + (f" (first tick {r['first_tick_poses']})" if r.get("first_tick_poses") else ""),
         f"{r['ours_total_s']:.2f} s",
         f"{r['isam_total_s']:.2f} s{note}" if isam else "–",
         f"{r['ratio']:.2f}×" if isam else "–",
@@ -439,6 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-isam", action="store_true", help="leave GTSAM out (ours alone: its peak RSS)"
     )
+    parser.add_argument(
+        "--first-tick-poses",
+        type=int,
+        default=0,
+        help="the first tick carries this many poses (one update for both solvers: the "
+        "state of a long stream without streaming it); 0: every tick --poses-per-tick",
+    )
     parser.add_argument("--json", type=Path, help="also write the records here")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     return parser
@@ -451,7 +470,12 @@ def main(argv: list[str] | None = None) -> int:
         print("--poses-per-tick must be >= 1", file=sys.stderr)
         return 2
     opts = RunOptions(
-        args.poses_per_tick, args.samples, args.solver_mode, args.time_limit, not args.no_isam
+        args.poses_per_tick,
+        args.samples,
+        args.solver_mode,
+        args.time_limit,
+        not args.no_isam,
+        args.first_tick_poses,
     )
     if args.child:
         print(json.dumps(_child(args.child, opts)))
