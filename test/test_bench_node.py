@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 
 import pytest
 import rclpy_helpers
 
+from posegraph_ros.backend import Backend
 from posegraph_ros.bench import node as bench_node
 from posegraph_ros.bench.node import ForcedSolves
 
@@ -76,6 +78,28 @@ def test_ingestion_overlaps_forced_solves() -> None:
     assert calls["closures_sent"] == 0
     assert calls["optimize_calls"] >= 2
     assert calls["solves_during_ingestion_by_trigger"].get("optimize", 0) >= 1
+
+
+def test_preload_runs_before_the_node_spins_and_leaves_an_online_solve() -> None:
+    # The optimize timer must not solve a half-fed graph: the preload happens before
+    # the executor thread exists, and ends with an online tick of the whole graph.
+    stream = bench_node.simulated_stream(300, 0)
+    seen: dict[str, object] = {}
+
+    def before_spin(backend: Backend) -> None:
+        seen["spinning"] = any(t.name == "bench-spin" for t in threading.enumerate())
+        bench_node.preload_stream(backend, stream, 300)
+        seen["solves"] = backend.diagnostics()["solves"]
+
+    live = bench_node.LiveNode({}, rclpy_helpers.next_domain_id(), before_spin)
+    try:
+        backend = live.node.backend
+        assert seen == {"spinning": False, "solves": 2}  # the exact solve, then the online tick
+        assert backend.num_poses == 300
+        assert backend.last_solve is not None and backend.last_solve.applied
+        assert not backend.changed  # nothing left for the first live solve but the live input
+    finally:
+        live.close()
 
 
 @pytest.mark.parametrize("module", ["posegraph_ros.bench.node", "posegraph_ros.bench.soak"])

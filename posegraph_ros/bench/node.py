@@ -14,7 +14,8 @@ Run as ``python -m posegraph_ros.bench_node`` (``--help`` for sizes). Three part
    the back end the node drives gets one second of stream (10 keyframes and
    their loop closures) per tick and solves, exactly as the optimize timer
    does; reports median and max solve times, overall and at the largest sizes.
-3. Loop-closure latency: the node, pre-loaded with most of the stream, gets the
+3. Loop-closure latency: the node, pre-loaded with most of the stream (solved,
+   its incremental state built, before the node spins), gets the
    rest live at 10 keyframes/s over DDS with immediate solves on accepted
    closures; for each closure, the time from its arrival in the node to the
    reception of the first Path published after a solve that includes it.
@@ -182,15 +183,42 @@ def odometry_cdr_batch(stamps_ns: NDArray[np.int64], poses_xyt: FloatArray) -> l
 
 
 # ---------------------------------------------------------------- ROS setup
-class LiveNode:
-    """A PoseGraphNode and a driver node in their own context, spun in a background thread."""
+def preload_stream(backend: Backend, stream: Stream, num_poses: int) -> None:
+    """The first ``num_poses`` of ``stream`` into ``backend``, solved as a running node has them.
 
-    def __init__(self, params: dict[str, Any], domain_id: int) -> None:
+    The optimum of all but the last second of poses (an exact solve), then one
+    online tick with that second: the incremental solver's state then exists
+    and starts from a converged estimate, as in a node that has been running,
+    and the first live closure's solve does not pay for building it.
+    """
+    warm = min(int(KEYFRAME_RATE_HZ), num_poses - 1)
+    stream.feed(backend, 0, num_poses - warm)
+    backend.optimize()
+    stream.feed(backend, num_poses - warm, num_poses)
+    backend.optimize(online=True)
+
+
+class LiveNode:
+    """A PoseGraphNode and a driver node in their own context, spun in a background thread.
+
+    ``before_spin`` gets the node's back end before the executor starts: a
+    preload there is not raced by the node's optimize timer (whose solves of a
+    half-fed graph would leave the incremental state at a random point).
+    """
+
+    def __init__(
+        self,
+        params: dict[str, Any],
+        domain_id: int,
+        before_spin: Callable[[Backend], None] | None = None,
+    ) -> None:
         self.domain_id = domain_id
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         overrides = [Parameter(name, value=value) for name, value in params.items()]
         self.node = PoseGraphNode(context=self.context, parameter_overrides=overrides)
+        if before_spin is not None:
+            before_spin(self.node.backend)
         self.driver = Node("bench_driver", context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.node)
@@ -381,11 +409,10 @@ def bench_ingestion(
             "solver_mode": solver_mode,
         },
         domain_id,
+        lambda backend: preload_stream(backend, stream, preload_poses),
     )
     try:
         backend = live.node.backend
-        stream.feed(backend, 0, preload_poses)
-        backend.optimize()
         recorder = Recorder(backend)
         # Continue from the last pose in 1 cm steps at 1 kHz of stamps: a keyframe
         # every 0.2 m, so the graph keeps growing.
@@ -514,11 +541,10 @@ def bench_loop_latency(
             "solver_mode": solver_mode,
         },
         domain_id,
+        lambda backend: preload_stream(backend, stream, preload),
     )
     try:
         backend = live.node.backend
-        stream.feed(backend, 0, preload)
-        backend.optimize()
         recorder = Recorder(backend)
         path_received: list[float] = []
         live.driver.create_subscription(
