@@ -72,6 +72,33 @@ def test_live_throttle_then_a_closure_solves_at_once_and_publishes_everything():
     assert solved.version == b.graph_version and solved.loop_edges is not None
 
 
+def test_a_closure_asks_the_transport_to_solve_before_echoing_and_sends_no_stale_estimate():
+    b = make(optimize_on_loop_closure=True)
+    out = RecordingOutputs()
+    session = Session(
+        b,
+        out,
+        live_publish_period_sec=0.25,
+        request_solve=lambda: out.calls.append(("request", 0, None)),
+    )
+    poses = square_odometry(60)
+    for k in range(60):
+        b.add_odometry(stamp(k), poses[k])
+        session.after_input(stamp(k), odometry=True)
+    out.calls.clear()
+    assert b.add_loop_closure(stamp(2), stamp(59), se2.between(poses[2], poses[59])).accepted
+    # Past the throttle, so without the request the old estimate would go out here.
+    session.after_input(stamp(59) + SEC, odometry=False)
+    assert out.kinds() == ["request", "events"]
+    assert out.calls[1][2][0].accepted
+    assert b.last_solve is None  # not solved in the call
+    out.calls.clear()
+    session.on_solve_request(stamp(59) + SEC)  # the transport's thread
+    assert out.kinds() == ["estimate", "markers", "diagnostics"]
+    assert out.calls[0][2].version == b.graph_version
+    assert b.last_solve.applied and b.last_solve.num_poses == b.num_poses
+
+
 def test_one_schedule_in_stamp_time_and_the_snapshot_is_one_state():
     b = make(optimize_period_sec=1.0)
     out = RecordingOutputs(markers=False)

@@ -14,7 +14,8 @@ What goes out when:
 - after a solve, or a timer solve skipped because the estimate is settled:
   everything (decision echoes, the estimate, markers, diagnostics);
 - after an input: decision echoes (after odometry only with the estimate), and
-  the estimate at most every ``live_publish_period_sec``;
+  the estimate at most every ``live_publish_period_sec`` (not when the input
+  asked the transport for an immediate solve: that solve publishes it);
 - :meth:`Session.flush` (the node's trailing-edge timer, the end of a replay):
   the estimate if it changed since it was last published;
 - every timer period: diagnostics.
@@ -171,15 +172,21 @@ class Session:
         steady_ns = self._steady(now_ns)
         last = self._last_live_ns
         live_due = last is None or steady_ns - last >= self._live_period_ns
+        solve_now = self.backend.wants_immediate_solve and not self.paused
+        if solve_now and self._request_solve is not None:
+            # The transport solves on another thread, and that solve publishes the
+            # corrected estimate: ask for it first, so it starts while this thread
+            # echoes, and send no estimate of the uncorrected graph meanwhile.
+            self._request_solve()
+            if live_due or not odometry:
+                self._publish_events(now_ns)
+            return
         if live_due or not odometry:
             self._publish_events(now_ns)
         if live_due and self._live_period_ns > 0 and not self._silent:
             self._publish_estimate(self.backend.estimate(), now_ns)
-        if self.backend.wants_immediate_solve and not self.paused:
-            if self._request_solve is not None:
-                self._request_solve()
-            else:
-                self.solve("loop_closure", now_ns)
+        if solve_now:
+            self.solve("loop_closure", now_ns)
 
     def _note_stamp_clock(self, now_ns: int) -> None:
         """Remember the clock at which the newest odometry stamp arrived.
