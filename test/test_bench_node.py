@@ -5,9 +5,11 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 import rclpy_helpers
+from rclpy.callback_groups import ReentrantCallbackGroup
 
 from posegraph_ros.backend import Backend
 from posegraph_ros.bench import node as bench_node
@@ -100,6 +102,33 @@ def test_preload_runs_before_the_node_spins_and_leaves_an_online_solve() -> None
         assert not backend.changed  # nothing left for the first live solve but the live input
     finally:
         live.close()
+
+
+def test_close_shuts_the_executor_down_only_once_its_callbacks_finished() -> None:
+    # Jazzy's Executor.shutdown does not wait for running callbacks; one starting or
+    # ending after it met a destroyed guard condition ("exception was never retrieved").
+    live = bench_node.LiveNode({}, rclpy_helpers.next_domain_id())
+    started, finished = threading.Event(), threading.Event()
+
+    def slow() -> None:
+        started.set()
+        time.sleep(0.3)
+        finished.set()
+
+    live.driver.create_timer(0.01, slow, callback_group=ReentrantCallbackGroup())
+    at_shutdown: dict[str, object] = {}
+    shutdown = live.executor.shutdown
+
+    def recorded_shutdown(*args: object, **kwargs: object) -> bool:
+        at_shutdown["finished"] = finished.is_set()
+        at_shutdown["in_flight"] = sum(not t.done() for t in live.executor._futures)
+        at_shutdown["nodes"] = len(live.executor.get_nodes())
+        return shutdown(*args, **kwargs)
+
+    live.executor.shutdown = recorded_shutdown
+    assert started.wait(10.0)
+    live.close()
+    assert at_shutdown == {"finished": True, "in_flight": 0, "nodes": 0}
 
 
 @pytest.mark.parametrize("module", ["posegraph_ros.bench.node", "posegraph_ros.bench.soak"])

@@ -88,6 +88,24 @@ def spin_in_background(executor: MultiThreadedExecutor, name: str) -> threading.
     return thread
 
 
+def settle(executor: MultiThreadedExecutor, timeout_sec: float) -> bool:
+    """Wait until the executor has had no callback in flight for 50 ms (True) or timeout.
+
+    After ``remove_node`` the spinning thread may still hand out callbacks of
+    the wait set it was in; the quiet interval lets those start and finish.
+    """
+    deadline = time.monotonic() + timeout_sec
+    quiet = 0
+    while quiet < 5:
+        if time.monotonic() > deadline:
+            return False
+        busy = not wait_for_callbacks(executor, max(0.0, deadline - time.monotonic()))
+        busy = busy or any(not task.done() for task in list(getattr(executor, "_futures", [])))
+        quiet = 0 if busy else quiet + 1
+        time.sleep(0.01)
+    return True
+
+
 def poll_until(predicate: Callable[[], bool], timeout_sec: float) -> bool:
     """Poll ``predicate`` every 5 ms until true or ``timeout_sec`` passed; its last value."""
     deadline = time.monotonic() + timeout_sec
@@ -230,9 +248,19 @@ class LiveNode:
         return poll_until(predicate, timeout_sec)
 
     def close(self) -> None:
-        """Stop spinning, wait for running callbacks, destroy everything."""
+        """Stop dispatching, let running callbacks finish, then shut down and destroy.
+
+        Jazzy's ``Executor.shutdown`` destroys its guard condition without
+        waiting for the callbacks already handed to its threads: one that
+        starts after it raises ``InvalidHandle``, printed at exit as "exception
+        was never retrieved: cannot use Destroyable because destruction was
+        requested". With the nodes removed first nothing new is dispatched, and
+        the executor is idle when it is shut down.
+        """
+        for node in (self.node, self.driver):
+            self.executor.remove_node(node)
+        settle(self.executor, 60.0)
         self.executor.shutdown()
-        wait_for_callbacks(self.executor, 60.0)
         self.context.try_shutdown()
         self._thread.join(timeout=60.0)
         self.node.destroy_node()
