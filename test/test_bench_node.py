@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 import rclpy_helpers
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -43,6 +44,20 @@ def test_overlap_summary_counts_solves_touching_the_window() -> None:
     assert out["solves_during_ingestion_by_trigger"] == {"closure": 2, "optimize": 1}
     assert out["solves_per_s_during_ingestion"] == 1.5
     assert out["solve_time_during_ingestion"]["median_ms"] == 600.0
+
+
+def test_closure_routes_split_arrival_to_path_at_the_solve() -> None:
+    closures = [(1.0, True), (1.5, False), (2.05, True), (2.1, True), (9.0, True)]
+    solves = [(1.2, 1.4, 0.15), (2.0, 2.3, 0.25), (2.4, 2.6, 0.2)]
+    paths = [1.3, 1.45, 2.35, 2.65, 2.7]
+    routes = bench_node.closure_routes(closures, solves, paths)
+    # 1.0: solve 1.2-1.4 (the Path at 1.3 came before its end), Path 1.45. 1.5 refused.
+    # 2.05 and 2.1: the solve running at their arrival does not count; 2.4-2.6, Path 2.65.
+    # 9.0: no solve after it.
+    np.testing.assert_allclose(routes.total, [0.45, 0.6, 0.55])
+    np.testing.assert_allclose(routes.wait, [0.2, 0.35, 0.3])
+    np.testing.assert_allclose(routes.solve, [0.2, 0.2, 0.2])
+    np.testing.assert_allclose(routes.publish, [0.05, 0.05, 0.05])
 
 
 def test_closure_schedule_spacing_and_lag() -> None:

@@ -18,7 +18,9 @@ Run as ``python -m posegraph_ros.bench_node`` (``--help`` for sizes). Three part
    its incremental state built, before the node spins), gets the
    rest live at 10 keyframes/s over DDS with immediate solves on accepted
    closures; for each closure, the time from its arrival in the node to the
-   reception of the first Path published after a solve that includes it.
+   reception of the first Path published after a solve that includes it, and
+   that route in stages (waiting for the solve thread, the solve, the
+   outputs and transport).
    Run once per ``--solver-modes`` entry (incremental, batch), same process.
 
 Each live node gets a DDS domain id of its own, leased as the tests lease
@@ -607,7 +609,7 @@ def bench_loop_latency(
                 loop_pub.publish(msg)
         live.wait_for(lambda: len(recorder.ingested) >= live_poses, 10.0)
         time.sleep(1.5)  # the last closures' solves and Paths
-        latencies = closure_latencies(recorder, path_received)
+        routes = closure_routes(recorder.closures, recorder.solves, path_received)
         return {
             "solver_mode": solver_mode,
             "domain_id": live.domain_id,
@@ -616,26 +618,60 @@ def bench_loop_latency(
             "closures_accepted": sum(ok for _, ok in recorder.closures),
             "solves": len(recorder.solves),
             "solve_time": stats_ms([s[2] for s in recorder.solves]),
-            "arrival_to_path": stats_ms(latencies),
+            "arrival_to_path": stats_ms(routes.total),
+            # The same route in three stages (ClosureRoutes).
+            "arrival_to_solve_start": stats_ms(routes.wait),
+            "solve_call": stats_ms(routes.solve),
+            "solve_end_to_path": stats_ms(routes.publish),
         }
     finally:
         live.close()
 
 
-def closure_latencies(recorder: Recorder, path_received: list[float]) -> list[float]:
-    """Per accepted closure: first Path received after the first solve started after it."""
-    solves = sorted(recorder.solves)
+@dataclass
+class ClosureRoutes:
+    """Per accepted closure that reached a Path: its route in stages (s, monotonic).
+
+    ``total[k] == wait[k] + solve[k] + publish[k]``: arrival in the node to the
+    start of the first solve that began after it (the solve thread busy with
+    an earlier solve, the request's dispatch), that solve's
+    ``Backend.optimize`` call, and its end to the first Path received after it
+    (the session's outputs, the transport).
+    """
+
+    total: list[float] = field(default_factory=list)
+    wait: list[float] = field(default_factory=list)
+    solve: list[float] = field(default_factory=list)
+    publish: list[float] = field(default_factory=list)
+
+
+def closure_routes(
+    closures: list[tuple[float, bool]],
+    solves: list[tuple[float, float, float]],
+    path_received: list[float],
+) -> ClosureRoutes:
+    """Per accepted closure: first Path received after the first solve started after it.
+
+    Args:
+        closures: ``(arrival, accepted)`` per closure (:attr:`Recorder.closures`).
+        solves: ``(start, end, solver time)`` per solve (:attr:`Recorder.solves`).
+        path_received: reception times of the Paths.
+    """
+    ordered = sorted(solves)
     paths = np.asarray(sorted(path_received))
-    out = []
-    for arrived, accepted in recorder.closures:
+    out = ClosureRoutes()
+    for arrived, accepted in closures:
         if not accepted:
             continue
-        solve = next((s for s in solves if s[0] >= arrived), None)
+        solve = next((s for s in ordered if s[0] >= arrived), None)
         if solve is None:
             continue
         after = paths[paths >= solve[1]]
         if after.size:
-            out.append(float(after[0] - arrived))
+            out.total.append(float(after[0] - arrived))
+            out.wait.append(solve[0] - arrived)
+            out.solve.append(solve[1] - solve[0])
+            out.publish.append(float(after[0] - solve[1]))
     return out
 
 
