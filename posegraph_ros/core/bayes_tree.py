@@ -23,8 +23,9 @@ The top's variables are ordered anew by AMD with the constrained ones
 subtree only when its separator's solution moved by more than a threshold
 ("wildfire").
 
-The dense per-clique kernels are :mod:`posegraph_ros.core.front_kernels`
-(compiled with numba).
+The dense per-clique kernels are :mod:`posegraph_ros.core.front_kernels`,
+the symbolic ones (the top, its graph and cliques, the pools' layout)
+:mod:`posegraph_ros.core.tree_symbolic` (both compiled with numba).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from cvxopt import amd, matrix, spmatrix
 from numpy.typing import NDArray
 
 from posegraph_ros.core import front_kernels as kern
+from posegraph_ros.core import tree_symbolic as sym
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -86,6 +88,8 @@ class BayesTree:
         self.clique_of = np.zeros(0, dtype=np.int64)
         # Factors of each variable as linked lists: head[v] -> entry, nxt[entry].
         self._head = np.zeros(0, dtype=np.int64)
+        # Per-variable scratch of the kernels, all -1 between calls (each restores it).
+        self._scratch = np.zeros(0, dtype=np.int64)
         self._nxt = _Grow(np.int64)
         self._fac = _Grow(np.int64)
         self.n_factors = 0
@@ -128,6 +132,7 @@ class BayesTree:
         self.delta = np.concatenate([self.delta, np.zeros((count, 3))])
         self.clique_of = np.concatenate([self.clique_of, np.full(count, -1, dtype=np.int64)])
         self._head = np.concatenate([self._head, np.full(count, -1, dtype=np.int64)])
+        self._scratch = np.concatenate([self._scratch, np.full(count, -1, dtype=np.int64)])
         return np.arange(lo, self.n_vars, dtype=np.int64)
 
     def add_factors(self, fa: IntArray, fb: IntArray) -> IntArray:
@@ -146,16 +151,19 @@ class BayesTree:
         cap["fb"][lo : self.n_factors] = fb
         self._views()
         ids = np.arange(lo, self.n_factors, dtype=np.int64)
-        two = (fb >= 0) & (fb != fa)
-        ends = np.concatenate([fa, fb[two]]).astype(np.int64)
-        owners = np.concatenate([ids, ids[two]])
         for grow in (self._nxt, self._fac):
-            grow.reserve(ends.shape[0])
-        first = self._fac.size
-        self._fac.data[first : first + ends.shape[0]] = owners
-        self._fac.size = self._nxt.size = first + ends.shape[0]
-        _link(self._head, self._nxt.data, ends, first)
-        return np.arange(lo, self.n_factors, dtype=np.int64)
+            grow.reserve(2 * k)  # at most two entries a factor
+        used = sym.link_factors(
+            self._head,
+            self._nxt.data,
+            self._fac.data,
+            self._fac.size,
+            ids,
+            self.fa[lo:],
+            self.fb[lo:],
+        )
+        self._fac.size = self._nxt.size = int(used)
+        return ids
 
     def _views(self) -> None:
         n, cap = self.n_factors, self._fcap
@@ -183,35 +191,31 @@ class BayesTree:
 
     def factor_variables(self, ids: IntArray) -> IntArray:
         """The distinct variables of factors ``ids``."""
-        b = self.fb[ids]
-        return np.unique(np.concatenate([self.fa[ids], b[b >= 0]]))
+        return sym.distinct_variables(np.asarray(ids, dtype=np.int64), self.fa, self.fb)
 
     def factors_of(self, variables: IntArray) -> IntArray:
         """The distinct factors on any of ``variables``."""
-        flat = kern.gather_factors(
+        return sym.distinct_factors(
             np.asarray(variables, dtype=np.int64), self._head, self._nxt.data, self._fac.data
         )
-        return np.unique(flat)
 
-    def _frontal(self, c: int) -> IntArray:
+    def _clique_vars(self, c: int) -> IntArray:
+        """Clique ``c``'s frontal then separator variables."""
         vo = int(self._voff.data[c])
-        return self._vpool.data[vo : vo + int(self._nf.data[c])]
-
-    def _sep(self, c: int) -> IntArray:
-        vo = int(self._voff.data[c]) + int(self._nf.data[c])
-        return self._vpool.data[vo : vo + int(self._ns.data[c])]
-
-    def _affected(self, marked: IntArray) -> IntArray:
-        """Cliques of ``marked`` variables and their ancestors."""
-        start = self.clique_of[marked]
-        flag = np.zeros(self.n_cl, dtype=np.bool_)
-        return kern.mark_paths(start[start >= 0], self._parent.data[: self.n_cl], flag)
+        return self._vpool.data[vo : vo + int(self._nf.data[c] + self._ns.data[c])]
 
     # ------------------------------------------------------------- update
     def top_poses(self, marked: IntArray) -> int:
         """Variables already in the tree that :meth:`update` of ``marked`` would re-eliminate."""
-        affected = self._affected(np.unique(marked))
-        return int(self._nf.data[affected].sum())
+        return int(
+            sym.top_size(
+                np.asarray(marked, dtype=np.int64),
+                self.clique_of,
+                self._parent.data,
+                self._nf.data,
+                self.n_cl,
+            )
+        )
 
     def update(self, marked: IntArray, constrained: IntArray) -> None:
         """Re-eliminate the cliques of ``marked`` variables and their ancestors.
@@ -225,106 +229,80 @@ class BayesTree:
             NotPositiveDefiniteFrontError: some front is not positive definite
                 (the tree is then unusable: rebuild it).
         """
-        marked = np.unique(marked)
-        clique_of = self.clique_of
-        affected = self._affected(marked)
-        fresh = marked[clique_of[marked] < 0]
-        parts = [self._frontal(int(c)) for c in affected.tolist()]
-        parts.append(fresh)
-        top_vars = np.concatenate(parts)
+        n_cl = self.n_cl
+        self._first_new = n_cl
+        # The top (local ids), its factors and the pattern AMD orders (tree_symbolic).
+        affected, top_vars, orphans, sep_ptr, sep_idx, fids, la, lb, r, c, last = sym.gather_top(
+            np.asarray(marked, dtype=np.int64),
+            np.asarray(constrained, dtype=np.int64),
+            n_cl,
+            self.clique_of,
+            self._parent.data,
+            self._alive.data,
+            self._nf.data,
+            self._ns.data,
+            self._voff.data,
+            self._vpool.data,
+            self._head,
+            self._nxt.data,
+            self._fac.data,
+            self.fa,
+            self.fb,
+            self._scratch,
+        )
         n_top = top_vars.shape[0]
-        self._first_new = self.n_cl
         if n_top == 0:
             self.last_top = 0
             return
-        n_cl = self.n_cl
-        parent_arr = self._parent.data[:n_cl]
-        alive = self._alive.data[:n_cl]
-        is_aff = np.zeros(n_cl, dtype=np.bool_)
-        is_aff[affected] = True
-        has_aff_parent = np.zeros(n_cl, dtype=np.bool_)
-        ok_parent = parent_arr >= 0
-        has_aff_parent[ok_parent] = is_aff[parent_arr[ok_parent]]
-        orphans = np.flatnonzero(alive & has_aff_parent & ~is_aff)
-        in_top = np.full(self.n_vars, -1, dtype=np.int64)
-        in_top[top_vars] = np.arange(n_top)
-        # Factors entirely inside the top (those with an orphan variable are in its U).
-        fids = self.factors_of(top_vars)
-        fa, fb = self.fa[fids], self.fb[fids]
-        inside = (fb < 0) | (in_top[np.maximum(fb, 0)] >= 0)
-        inside &= in_top[fa] >= 0
-        fids, fa, fb = fids[inside], fa[inside], fb[inside]
-        la = in_top[fa]
-        lb = np.where(fb >= 0, in_top[np.maximum(fb, 0)], -1)
-        seps = [self._sep(int(o)) for o in orphans.tolist()]
-        sep_len = np.fromiter((x.shape[0] for x in seps), dtype=np.int64, count=len(seps))
-        sep_ptr = np.zeros(len(seps) + 1, dtype=np.int64)
-        np.cumsum(sep_len, out=sep_ptr[1:])
-        sep_idx = in_top[np.concatenate(seps)] if seps else np.zeros(0, dtype=np.int64)
-        oa, ob = kern.clique_pairs(sep_ptr, sep_idx)
-        two = lb >= 0
-        ea = np.concatenate([la[two], oa])
-        eb = np.concatenate([lb[two], ob])
-        order = self._order(n_top, ea, eb, in_top[np.asarray(constrained, np.int64)])
-        pos = np.empty(n_top, dtype=np.int64)
-        pos[order] = np.arange(n_top)
-        # From here local ids are positions in the elimination order.
-        pa, pb = pos[la], np.where(lb >= 0, pos[np.maximum(lb, 0)], -1)
-        var_at = top_vars[order]
-        hi, lo = np.maximum(pos[ea], pos[eb]), np.minimum(pos[ea], pos[eb])
-        by_hi = np.argsort(hi, kind="stable")
-        low_ptr = np.searchsorted(hi[by_hi], np.arange(n_top + 1))
-        low_idx = lo[by_hi]
-        clique_local, nf_new, ns_new, cparent, vptr, vlist = kern.symbolic_cliques(
-            n_top, low_ptr, low_idx, self.relax, self.max_frontal
-        )
+        (
+            var_at, clique_local, nf_new, ns_new, cparent, vptr, vlist, orphan_parent, child_ptr,
+            child_ids, fac_ptr, fac_ids,
+        ) = sym.layout_top(
+            _amd_order(n_top, r, c), last, r, c, top_vars, orphans, sep_ptr, sep_idx, la, lb,
+            fids, n_cl, self.relax, self.max_frontal,
+        )  # fmt: skip
         n_groups = nf_new.shape[0]
-        # Retire the old top.
-        alive[affected] = False
-        self._dead_values += int(self._dead_size(affected))
-        self._dead_cliques += affected.shape[0]
-        base = n_cl
-        gids = base + np.arange(n_groups, dtype=np.int64)
-        self._reserve_cliques(n_groups)
-        flat_vars = var_at[vlist]
         nv = nf_new + ns_new
-        d2 = 9 * nv * nv
-        sl = slice(base, base + n_groups)
-        self._nf.data[sl], self._ns.data[sl] = nf_new, ns_new
-        self._parent.data[sl] = np.where(cparent >= 0, base + cparent, -1)
-        self._alive.data[sl] = True
-        self._voff.data[sl] = self._vpool.size + vptr[:-1]
-        self._off.data[sl] = self._pool.size + np.concatenate([[0], np.cumsum(d2)[:-1]])
-        self._roff.data[sl] = self._rpool.size + np.concatenate([[0], np.cumsum(3 * nv)[:-1]])
-        self._vpool.reserve(flat_vars.shape[0])
-        self._vpool.data[self._vpool.size : self._vpool.size + flat_vars.shape[0]] = flat_vars
-        self._vpool.size += flat_vars.shape[0]
-        self._pool.reserve(int(d2.sum()))
-        self._pool.size += int(d2.sum())
-        self._rpool.reserve(int(3 * nv.sum()))
-        self._rpool.size += int(3 * nv.sum())
-        self.n_cl = base + n_groups
-        clique_of[var_at] = gids[clique_local]
-        # Orphans hang under the clique of their separator's first variable.
-        if orphans.shape[0]:
-            first = np.minimum.reduceat(pos[sep_idx], sep_ptr[:-1])
-            self._parent.data[orphans] = gids[clique_local[first]]
-        # Children of each new clique (CSR), factors by the clique of their first variable.
-        parent_all = self._parent.data[: self.n_cl]
-        kids = np.concatenate([orphans, np.arange(base, self.n_cl, dtype=np.int64)])
-        kid_parent = parent_all[kids]
-        kids, kid_parent = kids[kid_parent >= 0], kid_parent[kid_parent >= 0]
-        order_k = np.argsort(kid_parent, kind="stable")
-        child_ids = kids[order_k]
-        child_ptr = np.searchsorted(kid_parent[order_k], np.arange(base, self.n_cl + 1))
-        first_local = np.where(pb >= 0, np.minimum(pa, pb), pa)
-        owner = clique_of[var_at[first_local]] - base
-        order_f = np.argsort(owner, kind="stable")
-        fac_ids = fids[order_f]
-        fac_ptr = np.searchsorted(owner[order_f], np.arange(n_groups + 1))
-        slot = np.full(self.n_vars, -1, dtype=np.int64)
+        front_size = int((9 * nv * nv).sum())
+        rhs_size = int(3 * nv.sum())
+        self._reserve_cliques(n_groups)
+        self._vpool.reserve(vlist.shape[0])
+        self._pool.reserve(front_size)
+        self._rpool.reserve(rhs_size)
+        self._dead_values += int(
+            sym.install_top(
+                n_cl,
+                affected,
+                orphans,
+                orphan_parent,
+                var_at,
+                clique_local,
+                nf_new,
+                ns_new,
+                cparent,
+                vptr,
+                vlist,
+                self._nf.data,
+                self._ns.data,
+                self._parent.data,
+                self._voff.data,
+                self._off.data,
+                self._roff.data,
+                self._alive.data,
+                self._vpool.data,
+                self._vpool.size,
+                self._pool.size,
+                self._rpool.size,
+                self.clique_of,
+            )
+        )
+        self._dead_cliques += affected.shape[0]
+        self._vpool.size += vlist.shape[0]
+        self._pool.size += front_size
+        self._rpool.size += rhs_size
+        self.n_cl = n_cl + n_groups
         bad = kern.eliminate_cliques(
-            base,
+            n_cl,
             n_groups,
             *self._clique_arrays(),
             child_ptr,
@@ -338,7 +316,7 @@ class BayesTree:
             self.hab,
             self.ga,
             self.gb,
-            slot,
+            self._scratch,
         )
         if bad >= 0:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
@@ -364,10 +342,6 @@ class BayesTree:
             self._pool.data,
             self._rpool.data,
         )
-
-    def _dead_size(self, cliques: IntArray) -> int:
-        nv = self._nf.data[cliques] + self._ns.data[cliques]
-        return int((9 * nv * nv).sum())
 
     def _reserve_cliques(self, count: int) -> None:
         for arr in (
@@ -412,23 +386,6 @@ class BayesTree:
         self.clique_of[has] = new_id[self.clique_of[has]]
         self._first_new = int(np.searchsorted(live, first_new))
 
-    @staticmethod
-    def _order(n: int, ea: IntArray, eb: IntArray, constrained: IntArray) -> IntArray:
-        """AMD order of the top's graph (edges ``ea``-``eb``), constrained ones last."""
-        if n > 3:
-            diag = np.arange(n, dtype=np.int64)
-            r = np.concatenate([np.maximum(ea, eb), diag]).astype(np.int32)
-            c = np.concatenate([np.minimum(ea, eb), diag]).astype(np.int32)
-            pattern = spmatrix(1.0, matrix(r), matrix(c), (n, n))
-            order = np.asarray(amd.order(pattern), dtype=np.int64).ravel()
-        else:
-            order = np.arange(n, dtype=np.int64)
-        if constrained.shape[0]:
-            last = np.zeros(n, dtype=bool)
-            last[constrained[constrained >= 0]] = True
-            order = np.concatenate([order[~last[order]], order[last[order]]])
-        return order
-
     # -------------------------------------------------------------- solve
     def solve(self, wildfire: float) -> int:
         """Back-substitute into ``delta``; returns the cliques solved.
@@ -460,24 +417,15 @@ class BayesTree:
         c = int(self.clique_of[v]) if 0 <= v < self.n_vars else -1
         if c < 0:
             return None
-        path = []
-        while c >= 0:
-            path.append(c)
-            c = int(self._parent.data[c])
         cov = np.zeros((0, 0))
         parent_vars = np.zeros(0, dtype=np.int64)
-        for c in reversed(path):
-            frontal, sep = self._frontal(c), self._sep(c)
-            nf = 3 * frontal.shape[0]
-            if sep.shape[0]:
-                slot = {int(u): k for k, u in enumerate(parent_vars.tolist())}
-                rows = np.asarray([3 * slot[int(u)] + r for u in sep.tolist() for r in range(3)])
-                s_ss = np.ascontiguousarray(cov[np.ix_(rows, rows)])
-            else:
-                s_ss = np.zeros((0, 0))
-            cov = kern.front_covariance(self._front(c), nf, s_ss)
-            parent_vars = np.concatenate([frontal, sep])
-        k = int(np.flatnonzero(self._frontal(path[0]) == v)[0])
+        for q in sym.root_path(c, self._parent.data).tolist():
+            clique_vars = self._clique_vars(q)
+            nf = int(self._nf.data[q])
+            s_ss = sym.separator_covariance(cov, parent_vars, clique_vars[nf:], self._scratch)
+            cov = kern.front_covariance(self._front(q), 3 * nf, s_ss)
+            parent_vars = clique_vars
+        k = int(np.flatnonzero(parent_vars == v)[0])
         block = cov[3 * k : 3 * k + 3, 3 * k : 3 * k + 3]
         return 0.5 * (block + block.T)
 
@@ -500,6 +448,8 @@ def warm_up() -> None:
     tree.update(np.arange(3), np.array([2]))
     tree.solve(0.0)
     tree.marginal(0)
+    tree.top_poses(np.arange(3))
+    tree.factor_variables(tree.factors_of(np.arange(3)))
     tree._compact()
     t = tree.n_factors
     kern.model_errors(
@@ -508,8 +458,9 @@ def warm_up() -> None:
     )  # fmt: skip
 
 
-def _link(head: IntArray, nxt: IntArray, ends: IntArray, first: int) -> None:
-    """Push entries ``first..`` (one per element of ``ends``) onto the lists of ``ends``."""
-    for e, v in enumerate(ends.tolist(), start=first):
-        nxt[e] = head[v]
-        head[v] = e
+def _amd_order(n: int, r: NDArray[np.int32], c: NDArray[np.int32]) -> IntArray:
+    """AMD order (cvxopt) of the ``(n, n)`` pattern with lower-triangle entries ``(r, c)``."""
+    if n <= 3:
+        return np.arange(n, dtype=np.int64)
+    pattern = spmatrix(1.0, matrix(r), matrix(c), (n, n))
+    return np.asarray(amd.order(pattern), dtype=np.int64).ravel()
