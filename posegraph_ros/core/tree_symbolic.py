@@ -180,14 +180,14 @@ def gather_top(
         f = fids[k]
         la[k] = in_top[fa[f]]
         lb[k] = in_top[fb[f]] if fb[f] >= 0 else -1
-        if lb[k] >= 0:
+        if lb[k] >= 0 and lb[k] != la[k]:
             n_two += 1
     m = n_two + pairs
     r = np.empty(m + n_top, dtype=np.int32)
     cc = np.empty(m + n_top, dtype=np.int32)
     e = 0
     for k in range(count):
-        if lb[k] >= 0:
+        if lb[k] >= 0 and lb[k] != la[k]:  # a factor on one variable twice is no edge
             r[e] = max(la[k], lb[k])
             cc[e] = min(la[k], lb[k])
             e += 1
