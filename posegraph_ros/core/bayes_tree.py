@@ -191,12 +191,15 @@ class BayesTree:
 
     def factor_variables(self, ids: IntArray) -> IntArray:
         """The distinct variables of factors ``ids``."""
-        return sym.distinct_variables(np.asarray(ids, dtype=np.int64), self.fa, self.fb)
+        return sym.distinct_variables(np.ascontiguousarray(ids, dtype=np.int64), self.fa, self.fb)
 
     def factors_of(self, variables: IntArray) -> IntArray:
         """The distinct factors on any of ``variables``."""
         return sym.distinct_factors(
-            np.asarray(variables, dtype=np.int64), self._head, self._nxt.data, self._fac.data
+            np.ascontiguousarray(variables, dtype=np.int64),
+            self._head,
+            self._nxt.data,
+            self._fac.data,
         )
 
     def _clique_vars(self, c: int) -> IntArray:
@@ -209,7 +212,7 @@ class BayesTree:
         """Variables already in the tree that :meth:`update` of ``marked`` would re-eliminate."""
         return int(
             sym.top_size(
-                np.asarray(marked, dtype=np.int64),
+                np.ascontiguousarray(marked, dtype=np.int64),
                 self.clique_of,
                 self._parent.data,
                 self._nf.data,
@@ -233,8 +236,8 @@ class BayesTree:
         self._first_new = n_cl
         # The top (local ids), its factors and the pattern AMD orders (tree_symbolic).
         affected, top_vars, orphans, sep_ptr, sep_idx, fids, la, lb, r, c, last = sym.gather_top(
-            np.asarray(marked, dtype=np.int64),
-            np.asarray(constrained, dtype=np.int64),
+            np.ascontiguousarray(marked, dtype=np.int64),
+            np.ascontiguousarray(constrained, dtype=np.int64),
             n_cl,
             self.clique_of,
             self._parent.data,
