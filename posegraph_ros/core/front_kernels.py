@@ -14,18 +14,23 @@ import numba
 import numpy as np
 
 _JIT = numba.njit(cache=True, nogil=True)
+# The dense loops below may reassociate sums (so that LLVM vectorizes the stride-1 dot
+# products: 3-8x on fronts of 100+ rows) and fuse multiply-adds; NaN and infinity keep
+# their IEEE meaning (no "nnan"/"ninf"), the pivot test depends on it.
+_DENSE = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 
 
-@_JIT
+@_DENSE
 def partial_cholesky(h, b, nf):
     """Eliminate the first ``nf`` scalars of the front in place; False if not PD.
 
-    Afterwards ``h[:nf, :nf]`` (lower) is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``,
-    ``h[nf:, nf:]`` the Schur complement ``U``; ``b[:nf]`` is ``y_F``,
-    ``b[nf:]`` the separator's right-hand side ``u``. Uses the lower triangle.
+    Reads and writes the lower triangle only. Afterwards ``h[:nf, :nf]`` (lower)
+    is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``, the lower triangle of ``h[nf:, nf:]``
+    the Schur complement ``U`` (its strict upper part is left as it was);
+    ``b[:nf]`` is ``y_F``, ``b[nf:]`` the separator's right-hand side ``u``.
     """
     d = h.shape[0]
-    for k in range(nf):
+    for k in range(nf):  # left-looking: row-major rows make every dot product stride-1
         pivot = h[k, k]
         for j in range(k):
             pivot -= h[k, j] * h[k, j]
@@ -33,87 +38,104 @@ def partial_cholesky(h, b, nf):
             return False
         lkk = np.sqrt(pivot)
         h[k, k] = lkk
+        inv = 1.0 / lkk
         for i in range(k + 1, d):
             s = h[i, k]
             for j in range(k):
                 s -= h[i, j] * h[k, j]
-            h[i, k] = s / lkk
+            h[i, k] = s * inv
+    for k in range(nf):
         s = b[k]
         for j in range(k):
             s -= h[k, j] * b[j]
-        b[k] = s / lkk
+        b[k] = s / h[k, k]
     for i in range(nf, d):
         s = b[i]
         for j in range(nf):
             s -= h[i, j] * b[j]
         b[i] = s
-    if d - nf >= 24:  # a large separator: the Schur update through BLAS
-        lsf = np.ascontiguousarray(h[nf:, :nf])
-        h[nf:, nf:] -= np.dot(lsf, lsf.T)
-    else:
-        for i in range(nf, d):
-            for c in range(nf, i + 1):
-                s = h[i, c]
-                for j in range(nf):
-                    s -= h[i, j] * h[c, j]
-                h[i, c] = s
-                h[c, i] = s
-    for k in range(nf):  # the strict upper part of the frontal block is unused: clear it
-        for j in range(k + 1, nf):
-            h[k, j] = 0.0
+    # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: these sizes
+    # (ns <= a few hundred, nf <= ~300) run as fast as single-threaded OpenBLAS, and a
+    # threaded BLAS call on the shared 2 cores took 20-40 ms instead of 0.2.
+    for i in range(nf, d):
+        for c in range(nf, i + 1):
+            s = 0.0
+            for j in range(nf):
+                s += h[i, j] * h[c, j]
+            h[i, c] -= s
     return True
 
 
-@_JIT
+@_DENSE
 def back_substitute(front, rhs, nf, x_s):
-    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``."""
+    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``.
+
+    Both passes walk ``front`` by rows (stride-1 inner loops).
+    """
     d = front.shape[0]
-    x = np.empty(nf)
-    for k in range(nf):
-        s = rhs[k]
-        for i in range(nf, d):
-            s -= front[i, k] * x_s[i - nf]
-        x[k] = s
-    for k in range(nf - 1, -1, -1):
-        s = x[k]
-        for i in range(k + 1, nf):
-            s -= front[i, k] * x[i]
-        x[k] = s / front[k, k]
+    x = rhs[:nf].copy()
+    for i in range(nf, d):
+        xi = x_s[i - nf]
+        for k in range(nf):
+            x[k] -= front[i, k] * xi
+    for i in range(nf - 1, -1, -1):
+        xi = x[i] / front[i, i]
+        x[i] = xi
+        for k in range(i):
+            x[k] -= front[i, k] * xi
     return x
 
 
-@_JIT
+@_DENSE
 def front_covariance(front, nf, s_ss):
     """``(d, d)`` covariance of the front's variables given the separator's ``s_ss``.
 
-    ``Sigma_FF = L^-T L^-1 + W S W^T``, ``Sigma_FS = -W S`` with
-    ``W = L_FF^-T L_SF^T``.
+    ``Sigma_FF = L^-T L^-1 + W^T S W``, ``Sigma_SF = -S W`` with
+    ``W = L_SF L_FF^-1`` ``(ns, nf)``. Loops by rows (no BLAS: see
+    ``partial_cholesky``).
     """
     d = front.shape[0]
     ns = d - nf
-    linv = np.zeros((nf, nf))  # L_FF^-1, lower
-    for c in range(nf):
-        linv[c, c] = 1.0 / front[c, c]
-        for i in range(c + 1, nf):
-            s = 0.0
-            for j in range(c, i):
-                s -= front[i, j] * linv[j, c]
-            linv[i, c] = s / front[i, i]
-    w = np.zeros((nf, ns))  # L_FF^-T L_SF^T
-    for q in range(ns):
-        for k in range(nf - 1, -1, -1):
-            s = front[nf + q, k]
-            for i in range(k + 1, nf):
-                s -= front[i, k] * w[i, q]
-            w[k, q] = s / front[k, k]
+    linv = np.zeros((nf, nf))  # L_FF^-1, lower, row by row
+    for i in range(nf):
+        for j in range(i):
+            a = front[i, j]
+            for c in range(j + 1):
+                linv[i, c] -= a * linv[j, c]
+        inv = 1.0 / front[i, i]
+        for c in range(i):
+            linv[i, c] *= inv
+        linv[i, i] = inv
     cov = np.zeros((d, d))
-    cov[:nf, :nf] = linv.T @ linv
+    for k in range(nf):  # L^-T L^-1 = sum_k linv[k, :]^T linv[k, :]
+        for i in range(k + 1):
+            a = linv[k, i]
+            for j in range(k + 1):
+                cov[i, j] += a * linv[k, j]
     if ns:
-        ws = w @ s_ss
-        cov[:nf, :nf] += ws @ w.T
-        cov[:nf, nf:] = -ws
-        cov[nf:, :nf] = -ws.T
-        cov[nf:, nf:] = s_ss
+        w = np.zeros((ns, nf))
+        for q in range(ns):
+            for i in range(nf):
+                a = front[nf + q, i]
+                for c in range(i + 1):
+                    w[q, c] += a * linv[i, c]
+        sw = np.zeros((ns, nf))  # S W
+        for p in range(ns):
+            for q in range(ns):
+                a = s_ss[p, q]
+                for c in range(nf):
+                    sw[p, c] += a * w[q, c]
+        for p in range(ns):  # Sigma_FF += W^T (S W)
+            for i in range(nf):
+                a = w[p, i]
+                for j in range(nf):
+                    cov[i, j] += a * sw[p, j]
+        for p in range(ns):
+            for c in range(nf):
+                cov[nf + p, c] = -sw[p, c]
+                cov[c, nf + p] = -sw[p, c]
+            for q in range(ns):
+                cov[nf + p, nf + q] = s_ss[p, q]
     return cov
 
 
@@ -147,6 +169,7 @@ def eliminate_cliques(
     Returns the index (0-based among the new ones) of a clique whose front is
     not positive definite, or -1.
     """
+    target = np.empty(slot.shape[0], dtype=np.int64)  # a child's separator slots (x3)
     for g in range(count):
         c = first + g
         nv = nf[c] + ns[c]
@@ -158,6 +181,8 @@ def eliminate_cliques(
         b = rpool[roff[c] : roff[c] + d]
         h[:, :] = 0.0
         b[:] = 0.0
+        # Only the lower triangle is assembled (partial_cholesky reads no other): an
+        # off-diagonal block goes below the diagonal, transposed if its row comes first.
         for q in range(fac_ptr[g], fac_ptr[g + 1]):
             f = fac_ids[q]
             i = 3 * slot[fa[f]]
@@ -172,8 +197,14 @@ def eliminate_cliques(
                 b[j + r] -= gb[f, r]
                 for s in range(3):
                     h[j + r, j + s] += hbb[f, r, s]
-                    h[i + r, j + s] += hab[f, r, s]
-                    h[j + s, i + r] += hab[f, r, s]
+            if i > j:
+                for r in range(3):
+                    for s in range(3):
+                        h[i + r, j + s] += hab[f, r, s]
+            else:
+                for r in range(3):
+                    for s in range(3):
+                        h[j + s, i + r] += hab[f, r, s]
         for q in range(child_ptr[g], child_ptr[g + 1]):
             ch = child_ids[q]
             cnf, cns = 3 * nf[ch], ns[ch]
@@ -182,13 +213,27 @@ def eliminate_cliques(
             cr = rpool[roff[ch] : roff[ch] + cd]
             cvo = voff[ch] + nf[ch]
             for p in range(cns):
-                sp = 3 * slot[vpool[cvo + p]]
+                target[p] = 3 * slot[vpool[cvo + p]]
+            # The child's U (lower triangle) by 3x3 blocks; a reordered orphan's
+            # separator can map a lower block above the parent's diagonal.
+            for p in range(cns):
+                sp = target[p]
+                rp = cnf + 3 * p
                 for r in range(3):
-                    b[sp + r] += cr[cnf + 3 * p + r]
-                    for q2 in range(cns):
-                        sq = 3 * slot[vpool[cvo + q2]]
-                        for s in range(3):
-                            h[sp + r, sq + s] += cf[cnf + 3 * p + r, cnf + 3 * q2 + s]
+                    b[sp + r] += cr[rp + r]
+                    for s in range(r + 1):
+                        h[sp + r, sp + s] += cf[rp + r, rp + s]
+                for q2 in range(p):
+                    sq = target[q2]
+                    rq = cnf + 3 * q2
+                    if sp > sq:
+                        for r in range(3):
+                            for s in range(3):
+                                h[sp + r, sq + s] += cf[rp + r, rq + s]
+                    else:
+                        for r in range(3):
+                            for s in range(3):
+                                h[sq + s, sp + r] += cf[rp + r, rq + s]
         ok = partial_cholesky(h, b, 3 * nf[c])
         for p in range(nv):
             slot[vpool[vo + p]] = -1
