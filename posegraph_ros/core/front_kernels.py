@@ -119,21 +119,29 @@ def front_covariance(front, nf, s_ss):
                 a = front[nf + q, i]
                 for c in range(i + 1):
                     w[q, c] += a * linv[i, c]
-        sw = np.zeros((ns, nf))  # S W
+        wt = np.ascontiguousarray(w.T)
+        # (S W)^T and W^T (S W) as dot products over the separator (long, stride-1;
+        # s_ss is symmetric): small nf would leave an axpy form's inner loop short.
+        swt = np.empty((nf, ns))
+        for c in range(nf):
+            for p in range(ns):
+                acc = 0.0
+                for q in range(ns):
+                    acc += wt[c, q] * s_ss[p, q]
+                swt[c, p] = acc
+        for i in range(nf):
+            for j in range(i + 1):
+                acc = 0.0
+                for p in range(ns):
+                    acc += wt[i, p] * swt[j, p]
+                cov[i, j] += acc
+                if j < i:
+                    cov[j, i] += acc
+        for c in range(nf):
+            for p in range(ns):
+                cov[c, nf + p] = -swt[c, p]
+                cov[nf + p, c] = -swt[c, p]
         for p in range(ns):
-            for q in range(ns):
-                a = s_ss[p, q]
-                for c in range(nf):
-                    sw[p, c] += a * w[q, c]
-        for p in range(ns):  # Sigma_FF += W^T (S W)
-            for i in range(nf):
-                a = w[p, i]
-                for j in range(nf):
-                    cov[i, j] += a * sw[p, j]
-        for p in range(ns):
-            for c in range(nf):
-                cov[nf + p, c] = -sw[p, c]
-                cov[c, nf + p] = -sw[p, c]
             for q in range(ns):
                 cov[nf + p, nf + q] = s_ss[p, q]
     return cov
