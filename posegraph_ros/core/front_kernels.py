@@ -54,26 +54,68 @@ def partial_cholesky(h, b, nf):
         for j in range(nf):
             s -= h[i, j] * b[j]
         b[i] = s
-    # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: these sizes
-    # (ns <= a few hundred, nf <= ~300) run as fast as single-threaded OpenBLAS, and a
+    # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: at these sizes
+    # (ns <= a few hundred, nf <= ~300) they run as fast as single-threaded OpenBLAS, and a
     # threaded BLAS call on the shared 2 cores took 20-40 ms instead of 0.2.
-    for i in range(nf, d):
-        for c in range(nf, i + 1):
-            s = 0.0
-            for j in range(nf):
-                s += h[i, j] * h[c, j]
-            h[i, c] -= s
+    _schur_lower(h, nf)
     return True
 
 
 @_DENSE
-def back_substitute(front, rhs, nf, x_s):
-    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``.
+def _schur_lower(h, nf):
+    """``h[i, c] -= h[i, :nf] . h[c, :nf]`` for ``nf <= c <= i``: 2x2 entries per pass.
 
-    Both passes walk ``front`` by rows (stride-1 inner loops).
+    Four dot products share each pair of row loads (1.7x the one-at-a-time loop).
     """
+    d = h.shape[0]
+    i = nf
+    while i + 1 < d:
+        c = nf
+        while c + 1 <= i:
+            a00 = a01 = a10 = a11 = 0.0
+            for j in range(nf):
+                x0, x1, y0, y1 = h[i, j], h[i + 1, j], h[c, j], h[c + 1, j]
+                a00 += x0 * y0
+                a01 += x0 * y1
+                a10 += x1 * y0
+                a11 += x1 * y1
+            h[i, c] -= a00
+            h[i, c + 1] -= a01
+            h[i + 1, c] -= a10
+            h[i + 1, c + 1] -= a11
+            c += 2
+        for cc in range(c, i + 2):  # the diagonal's remaining one or two columns
+            a0 = a1 = 0.0
+            for j in range(nf):
+                y = h[cc, j]
+                a0 += h[i, j] * y
+                a1 += h[i + 1, j] * y
+            if cc <= i:
+                h[i, cc] -= a0
+            h[i + 1, cc] -= a1
+        i += 2
+    if i < d:  # an odd last row
+        for c in range(nf, i + 1):
+            a = 0.0
+            for j in range(nf):
+                a += h[i, j] * h[c, j]
+            h[i, c] -= a
+
+
+@_DENSE
+def back_substitute(front, rhs, nf, x_s):
+    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``."""
+    x = np.empty(nf)
+    _back_substitute_into(front, rhs, nf, x_s, x)
+    return x
+
+
+@_DENSE
+def _back_substitute_into(front, rhs, nf, x_s, x):
+    """:func:`back_substitute` into ``x[:nf]``; both passes walk ``front`` by rows (stride-1)."""
     d = front.shape[0]
-    x = rhs[:nf].copy()
+    for k in range(nf):
+        x[k] = rhs[k]
     for i in range(nf, d):
         xi = x_s[i - nf]
         for k in range(nf):
@@ -83,7 +125,6 @@ def back_substitute(front, rhs, nf, x_s):
         x[i] = xi
         for k in range(i):
             x[k] -= front[i, k] * xi
-    return x
 
 
 @_DENSE
@@ -107,11 +148,14 @@ def front_covariance(front, nf, s_ss):
             linv[i, c] *= inv
         linv[i, i] = inv
     cov = np.zeros((d, d))
-    for k in range(nf):  # L^-T L^-1 = sum_k linv[k, :]^T linv[k, :]
+    for k in range(nf):  # L^-T L^-1 = sum_k linv[k, :]^T linv[k, :], lower triangle
         for i in range(k + 1):
             a = linv[k, i]
-            for j in range(k + 1):
+            for j in range(i + 1):
                 cov[i, j] += a * linv[k, j]
+    for i in range(nf):
+        for j in range(i):
+            cov[j, i] = cov[i, j]
     if ns:
         w = np.zeros((ns, nf))
         for q in range(ns):
@@ -273,6 +317,12 @@ def solve_tree(
     """
     moved = np.zeros(delta.shape[0], dtype=np.bool_)
     solved = 0
+    width = 0
+    for c in range(n_cliques):
+        if alive[c]:
+            width = max(width, 3 * (nf[c] + ns[c]))
+    x_s = np.empty(width)  # scratch: the separator's and the frontal solution
+    x = np.empty(width)
     for c in range(n_cliques - 1, -1, -1):
         if not alive[c]:
             continue
@@ -289,12 +339,11 @@ def solve_tree(
         d = 3 * (nfc + nsc)
         front = pool[off[c] : off[c] + d * d].reshape((d, d))
         rhs = rpool[roff[c] : roff[c] + d]
-        x_s = np.empty(3 * nsc)
         for p in range(nsc):
             v = vpool[vo + nfc + p]
             for r in range(3):
                 x_s[3 * p + r] = delta[v, r]
-        x = back_substitute(front, rhs, 3 * nfc, x_s)
+        _back_substitute_into(front, rhs, 3 * nfc, x_s, x)
         for p in range(nfc):
             v = vpool[vo + p]
             change = 0.0
