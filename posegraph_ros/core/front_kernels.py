@@ -30,11 +30,49 @@ def partial_cholesky(h, b, nf):
     ``b[:nf]`` is ``y_F``, ``b[nf:]`` the separator's right-hand side ``u``.
     """
     d = h.shape[0]
-    for k in range(nf):  # left-looking: row-major rows make every dot product stride-1
+    # Left-looking, two columns at a time: row-major rows make every dot product
+    # stride-1, and two rows by two columns share their loads (2x one at a time).
+    k = 0
+    while k + 1 < nf:
+        p0, t, p1 = h[k, k], h[k + 1, k], h[k + 1, k + 1]
+        for j in range(k):
+            a, c = h[k, j], h[k + 1, j]
+            p0 -= a * a
+            t -= c * a
+            p1 -= c * c
+        if not p0 > 0.0:  # also catches NaN
+            return False
+        l00 = np.sqrt(p0)
+        i0 = 1.0 / l00
+        l10 = t * i0
+        p1 -= l10 * l10
+        if not p1 > 0.0:
+            return False
+        l11 = np.sqrt(p1)
+        i1 = 1.0 / l11
+        h[k, k], h[k + 1, k], h[k + 1, k + 1] = l00, l10, l11
+        i = k + 2
+        while i < d:
+            two = i + 1 < d
+            r1 = i + 1 if two else i  # an odd last row is done twice (same values)
+            s00, s01, s10, s11 = h[i, k], h[i, k + 1], h[r1, k], h[r1, k + 1]
+            for j in range(k):
+                x0, x1, y0, y1 = h[i, j], h[r1, j], h[k, j], h[k + 1, j]
+                s00 -= x0 * y0
+                s01 -= x0 * y1
+                s10 -= x1 * y0
+                s11 -= x1 * y1
+            a0 = s00 * i0
+            a1 = s10 * i0
+            h[i, k], h[i, k + 1] = a0, (s01 - a0 * l10) * i1
+            h[r1, k], h[r1, k + 1] = a1, (s11 - a1 * l10) * i1
+            i += 2
+        k += 2
+    if k < nf:  # an odd last frontal column
         pivot = h[k, k]
         for j in range(k):
             pivot -= h[k, j] * h[k, j]
-        if not pivot > 0.0:  # also catches NaN
+        if not pivot > 0.0:
             return False
         lkk = np.sqrt(pivot)
         h[k, k] = lkk
