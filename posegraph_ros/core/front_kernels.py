@@ -5,7 +5,10 @@ separator variables (3 scalars each, frontal first) with its right-hand side
 ``(d,)``. Fronts are small (tens to a few hundred scalars) and a tick touches
 tens to hundreds of them: per-call overhead decides, so these are explicit
 loops compiled once (``cache=True``: the compiled code is kept on disk)
-instead of several numpy/LAPACK calls per clique.
+instead of several numpy/LAPACK calls per clique. The numeric kernels touch
+the lower triangle of a front only, walk it by rows (stride-1 inner loops)
+and call no BLAS: numba's ``np.dot`` goes to a multithreaded OpenBLAS, whose
+threads on a loaded machine turned a 0.2 ms Schur update into 20-40 ms.
 """
 
 from __future__ import annotations
@@ -15,8 +18,8 @@ import numpy as np
 
 _JIT = numba.njit(cache=True, nogil=True)
 # The dense loops below may reassociate sums (so that LLVM vectorizes the stride-1 dot
-# products: 3-8x on fronts of 100+ rows) and fuse multiply-adds; NaN and infinity keep
-# their IEEE meaning (no "nnan"/"ninf"), the pivot test depends on it.
+# products) and fuse multiply-adds; NaN and infinity keep their IEEE meaning (no
+# "nnan"/"ninf"): the pivot test depends on it.
 _DENSE = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 
 
@@ -31,7 +34,7 @@ def partial_cholesky(h, b, nf):
     """
     d = h.shape[0]
     # Left-looking, two columns at a time: row-major rows make every dot product
-    # stride-1, and two rows by two columns share their loads (2x one at a time).
+    # stride-1, and two rows by two columns share their loads.
     k = 0
     while k + 1 < nf:
         p0, t, p1 = h[k, k], h[k + 1, k], h[k + 1, k + 1]
