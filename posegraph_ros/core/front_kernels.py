@@ -259,6 +259,9 @@ def eliminate_cliques(
 ):
     """Assemble and factor the fronts of cliques ``first..first+count-1`` (children first).
 
+    A stored front is its lower triangle (see :func:`partial_cholesky`); the
+    strict upper triangle keeps whatever the pool held.
+
     Returns the index (0-based among the new ones) of a clique whose front is
     not positive definite, or -1.
     """
@@ -272,23 +275,25 @@ def eliminate_cliques(
             slot[vpool[vo + p]] = p
         h = pool[off[c] : off[c] + d * d].reshape((d, d))
         b = rpool[roff[c] : roff[c] + d]
-        h[:, :] = 0.0
+        # Only the lower triangle is cleared and assembled (no kernel reads the rest, which
+        # keeps stale values: half the memory traffic of a large front); an off-diagonal
+        # block goes below the diagonal, transposed if its row comes first.
+        for i in range(d):
+            h[i, : i + 1] = 0.0
         b[:] = 0.0
-        # Only the lower triangle is assembled (partial_cholesky reads no other): an
-        # off-diagonal block goes below the diagonal, transposed if its row comes first.
         for q in range(fac_ptr[g], fac_ptr[g + 1]):
             f = fac_ids[q]
             i = 3 * slot[fa[f]]
             for r in range(3):
                 b[i + r] -= ga[f, r]
-                for s in range(3):
+                for s in range(r + 1):
                     h[i + r, i + s] += haa[f, r, s]
             if fb[f] < 0:
                 continue
             j = 3 * slot[fb[f]]
             for r in range(3):
                 b[j + r] -= gb[f, r]
-                for s in range(3):
+                for s in range(r + 1):
                     h[j + r, j + s] += hbb[f, r, s]
             if i > j:
                 for r in range(3):
