@@ -5,7 +5,10 @@ separator variables (3 scalars each, frontal first) with its right-hand side
 ``(d,)``. Fronts are small (tens to a few hundred scalars) and a tick touches
 tens to hundreds of them: per-call overhead decides, so these are explicit
 loops compiled once (``cache=True``: the compiled code is kept on disk)
-instead of several numpy/LAPACK calls per clique.
+instead of several numpy/LAPACK calls per clique. The numeric kernels touch
+the lower triangle of a front only, walk it by rows (stride-1 inner loops)
+and call no BLAS: numba's ``np.dot`` goes to a multithreaded OpenBLAS, whose
+threads on a loaded machine turned a 0.2 ms Schur update into 20-40 ms.
 """
 
 from __future__ import annotations
@@ -14,106 +17,218 @@ import numba
 import numpy as np
 
 _JIT = numba.njit(cache=True, nogil=True)
+# The dense loops below may reassociate sums (so that LLVM vectorizes the stride-1 dot
+# products) and fuse multiply-adds; NaN and infinity keep their IEEE meaning (no
+# "nnan"/"ninf"): the pivot test depends on it.
+_DENSE = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 
 
-@_JIT
+@_DENSE
 def partial_cholesky(h, b, nf):
     """Eliminate the first ``nf`` scalars of the front in place; False if not PD.
 
-    Afterwards ``h[:nf, :nf]`` (lower) is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``,
-    ``h[nf:, nf:]`` the Schur complement ``U``; ``b[:nf]`` is ``y_F``,
-    ``b[nf:]`` the separator's right-hand side ``u``. Uses the lower triangle.
+    Reads and writes the lower triangle only. Afterwards ``h[:nf, :nf]`` (lower)
+    is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``, the lower triangle of ``h[nf:, nf:]``
+    the Schur complement ``U`` (its strict upper part is left as it was);
+    ``b[:nf]`` is ``y_F``, ``b[nf:]`` the separator's right-hand side ``u``.
     """
     d = h.shape[0]
-    for k in range(nf):
+    # Left-looking, two columns at a time: row-major rows make every dot product
+    # stride-1, and two rows by two columns share their loads.
+    k = 0
+    while k + 1 < nf:
+        p0, t, p1 = h[k, k], h[k + 1, k], h[k + 1, k + 1]
+        for j in range(k):
+            a, c = h[k, j], h[k + 1, j]
+            p0 -= a * a
+            t -= c * a
+            p1 -= c * c
+        if not p0 > 0.0:  # also catches NaN
+            return False
+        l00 = np.sqrt(p0)
+        i0 = 1.0 / l00
+        l10 = t * i0
+        p1 -= l10 * l10
+        if not p1 > 0.0:
+            return False
+        l11 = np.sqrt(p1)
+        i1 = 1.0 / l11
+        h[k, k], h[k + 1, k], h[k + 1, k + 1] = l00, l10, l11
+        i = k + 2
+        while i < d:
+            two = i + 1 < d
+            r1 = i + 1 if two else i  # an odd last row is done twice (same values)
+            s00, s01, s10, s11 = h[i, k], h[i, k + 1], h[r1, k], h[r1, k + 1]
+            for j in range(k):
+                x0, x1, y0, y1 = h[i, j], h[r1, j], h[k, j], h[k + 1, j]
+                s00 -= x0 * y0
+                s01 -= x0 * y1
+                s10 -= x1 * y0
+                s11 -= x1 * y1
+            a0 = s00 * i0
+            a1 = s10 * i0
+            h[i, k], h[i, k + 1] = a0, (s01 - a0 * l10) * i1
+            h[r1, k], h[r1, k + 1] = a1, (s11 - a1 * l10) * i1
+            i += 2
+        k += 2
+    if k < nf:  # an odd last frontal column
         pivot = h[k, k]
         for j in range(k):
             pivot -= h[k, j] * h[k, j]
-        if not pivot > 0.0:  # also catches NaN
+        if not pivot > 0.0:
             return False
         lkk = np.sqrt(pivot)
         h[k, k] = lkk
+        inv = 1.0 / lkk
         for i in range(k + 1, d):
             s = h[i, k]
             for j in range(k):
                 s -= h[i, j] * h[k, j]
-            h[i, k] = s / lkk
+            h[i, k] = s * inv
+    for k in range(nf):
         s = b[k]
         for j in range(k):
             s -= h[k, j] * b[j]
-        b[k] = s / lkk
+        b[k] = s / h[k, k]
     for i in range(nf, d):
         s = b[i]
         for j in range(nf):
             s -= h[i, j] * b[j]
         b[i] = s
-    if d - nf >= 24:  # a large separator: the Schur update through BLAS
-        lsf = np.ascontiguousarray(h[nf:, :nf])
-        h[nf:, nf:] -= np.dot(lsf, lsf.T)
-    else:
-        for i in range(nf, d):
-            for c in range(nf, i + 1):
-                s = h[i, c]
-                for j in range(nf):
-                    s -= h[i, j] * h[c, j]
-                h[i, c] = s
-                h[c, i] = s
-    for k in range(nf):  # the strict upper part of the frontal block is unused: clear it
-        for j in range(k + 1, nf):
-            h[k, j] = 0.0
+    # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: at these sizes
+    # (ns <= a few hundred, nf <= ~300) they run as fast as single-threaded OpenBLAS, and a
+    # threaded BLAS call on the shared 2 cores took 20-40 ms instead of 0.2.
+    _schur_lower(h, nf)
     return True
 
 
-@_JIT
+@_DENSE
+def _schur_lower(h, nf):
+    """``h[i, c] -= h[i, :nf] . h[c, :nf]`` for ``nf <= c <= i``: 2x2 entries per pass.
+
+    Four dot products share each pair of row loads (1.7x the one-at-a-time loop).
+    """
+    d = h.shape[0]
+    i = nf
+    while i + 1 < d:
+        c = nf
+        while c + 1 <= i:
+            a00 = a01 = a10 = a11 = 0.0
+            for j in range(nf):
+                x0, x1, y0, y1 = h[i, j], h[i + 1, j], h[c, j], h[c + 1, j]
+                a00 += x0 * y0
+                a01 += x0 * y1
+                a10 += x1 * y0
+                a11 += x1 * y1
+            h[i, c] -= a00
+            h[i, c + 1] -= a01
+            h[i + 1, c] -= a10
+            h[i + 1, c + 1] -= a11
+            c += 2
+        for cc in range(c, i + 2):  # the diagonal's remaining one or two columns
+            a0 = a1 = 0.0
+            for j in range(nf):
+                y = h[cc, j]
+                a0 += h[i, j] * y
+                a1 += h[i + 1, j] * y
+            if cc <= i:
+                h[i, cc] -= a0
+            h[i + 1, cc] -= a1
+        i += 2
+    if i < d:  # an odd last row
+        for c in range(nf, i + 1):
+            a = 0.0
+            for j in range(nf):
+                a += h[i, j] * h[c, j]
+            h[i, c] -= a
+
+
+@_DENSE
 def back_substitute(front, rhs, nf, x_s):
     """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``."""
-    d = front.shape[0]
     x = np.empty(nf)
-    for k in range(nf):
-        s = rhs[k]
-        for i in range(nf, d):
-            s -= front[i, k] * x_s[i - nf]
-        x[k] = s
-    for k in range(nf - 1, -1, -1):
-        s = x[k]
-        for i in range(k + 1, nf):
-            s -= front[i, k] * x[i]
-        x[k] = s / front[k, k]
+    _back_substitute_into(front, rhs, nf, x_s, x)
     return x
 
 
-@_JIT
+@_DENSE
+def _back_substitute_into(front, rhs, nf, x_s, x):
+    """:func:`back_substitute` into ``x[:nf]``; both passes walk ``front`` by rows (stride-1)."""
+    d = front.shape[0]
+    for k in range(nf):
+        x[k] = rhs[k]
+    for i in range(nf, d):
+        xi = x_s[i - nf]
+        for k in range(nf):
+            x[k] -= front[i, k] * xi
+    for i in range(nf - 1, -1, -1):
+        xi = x[i] / front[i, i]
+        x[i] = xi
+        for k in range(i):
+            x[k] -= front[i, k] * xi
+
+
+@_DENSE
 def front_covariance(front, nf, s_ss):
     """``(d, d)`` covariance of the front's variables given the separator's ``s_ss``.
 
-    ``Sigma_FF = L^-T L^-1 + W S W^T``, ``Sigma_FS = -W S`` with
-    ``W = L_FF^-T L_SF^T``.
+    ``Sigma_FF = L^-T L^-1 + W^T S W``, ``Sigma_SF = -S W`` with
+    ``W = L_SF L_FF^-1`` ``(ns, nf)``. Loops by rows (no BLAS: see
+    ``partial_cholesky``).
     """
     d = front.shape[0]
     ns = d - nf
-    linv = np.zeros((nf, nf))  # L_FF^-1, lower
-    for c in range(nf):
-        linv[c, c] = 1.0 / front[c, c]
-        for i in range(c + 1, nf):
-            s = 0.0
-            for j in range(c, i):
-                s -= front[i, j] * linv[j, c]
-            linv[i, c] = s / front[i, i]
-    w = np.zeros((nf, ns))  # L_FF^-T L_SF^T
-    for q in range(ns):
-        for k in range(nf - 1, -1, -1):
-            s = front[nf + q, k]
-            for i in range(k + 1, nf):
-                s -= front[i, k] * w[i, q]
-            w[k, q] = s / front[k, k]
+    linv = np.zeros((nf, nf))  # L_FF^-1, lower, row by row
+    for i in range(nf):
+        for j in range(i):
+            a = front[i, j]
+            for c in range(j + 1):
+                linv[i, c] -= a * linv[j, c]
+        inv = 1.0 / front[i, i]
+        for c in range(i):
+            linv[i, c] *= inv
+        linv[i, i] = inv
     cov = np.zeros((d, d))
-    cov[:nf, :nf] = linv.T @ linv
+    for k in range(nf):  # L^-T L^-1 = sum_k linv[k, :]^T linv[k, :], lower triangle
+        for i in range(k + 1):
+            a = linv[k, i]
+            for j in range(i + 1):
+                cov[i, j] += a * linv[k, j]
+    for i in range(nf):
+        for j in range(i):
+            cov[j, i] = cov[i, j]
     if ns:
-        ws = w @ s_ss
-        cov[:nf, :nf] += ws @ w.T
-        cov[:nf, nf:] = -ws
-        cov[nf:, :nf] = -ws.T
-        cov[nf:, nf:] = s_ss
+        w = np.zeros((ns, nf))
+        for q in range(ns):
+            for i in range(nf):
+                a = front[nf + q, i]
+                for c in range(i + 1):
+                    w[q, c] += a * linv[i, c]
+        wt = np.ascontiguousarray(w.T)
+        # (S W)^T and W^T (S W) as dot products over the separator (long, stride-1;
+        # s_ss is symmetric): small nf would leave an axpy form's inner loop short.
+        swt = np.empty((nf, ns))
+        for c in range(nf):
+            for p in range(ns):
+                acc = 0.0
+                for q in range(ns):
+                    acc += wt[c, q] * s_ss[p, q]
+                swt[c, p] = acc
+        for i in range(nf):
+            for j in range(i + 1):
+                acc = 0.0
+                for p in range(ns):
+                    acc += wt[i, p] * swt[j, p]
+                cov[i, j] += acc
+                if j < i:
+                    cov[j, i] += acc
+        for c in range(nf):
+            for p in range(ns):
+                cov[c, nf + p] = -swt[c, p]
+                cov[nf + p, c] = -swt[c, p]
+        for p in range(ns):
+            for q in range(ns):
+                cov[nf + p, nf + q] = s_ss[p, q]
     return cov
 
 
@@ -144,9 +259,13 @@ def eliminate_cliques(
 ):
     """Assemble and factor the fronts of cliques ``first..first+count-1`` (children first).
 
+    A stored front is its lower triangle (see :func:`partial_cholesky`); the
+    strict upper triangle keeps whatever the pool held.
+
     Returns the index (0-based among the new ones) of a clique whose front is
     not positive definite, or -1.
     """
+    target = np.empty(slot.shape[0], dtype=np.int64)  # a child's separator slots (x3)
     for g in range(count):
         c = first + g
         nv = nf[c] + ns[c]
@@ -156,24 +275,34 @@ def eliminate_cliques(
             slot[vpool[vo + p]] = p
         h = pool[off[c] : off[c] + d * d].reshape((d, d))
         b = rpool[roff[c] : roff[c] + d]
-        h[:, :] = 0.0
+        # Only the lower triangle is cleared and assembled (no kernel reads the rest, which
+        # keeps stale values: half the memory traffic of a large front); an off-diagonal
+        # block goes below the diagonal, transposed if its row comes first.
+        for i in range(d):
+            h[i, : i + 1] = 0.0
         b[:] = 0.0
         for q in range(fac_ptr[g], fac_ptr[g + 1]):
             f = fac_ids[q]
             i = 3 * slot[fa[f]]
             for r in range(3):
                 b[i + r] -= ga[f, r]
-                for s in range(3):
+                for s in range(r + 1):
                     h[i + r, i + s] += haa[f, r, s]
             if fb[f] < 0:
                 continue
             j = 3 * slot[fb[f]]
             for r in range(3):
                 b[j + r] -= gb[f, r]
-                for s in range(3):
+                for s in range(r + 1):
                     h[j + r, j + s] += hbb[f, r, s]
-                    h[i + r, j + s] += hab[f, r, s]
-                    h[j + s, i + r] += hab[f, r, s]
+            if i > j:
+                for r in range(3):
+                    for s in range(3):
+                        h[i + r, j + s] += hab[f, r, s]
+            else:
+                for r in range(3):
+                    for s in range(3):
+                        h[j + s, i + r] += hab[f, r, s]
         for q in range(child_ptr[g], child_ptr[g + 1]):
             ch = child_ids[q]
             cnf, cns = 3 * nf[ch], ns[ch]
@@ -182,13 +311,27 @@ def eliminate_cliques(
             cr = rpool[roff[ch] : roff[ch] + cd]
             cvo = voff[ch] + nf[ch]
             for p in range(cns):
-                sp = 3 * slot[vpool[cvo + p]]
+                target[p] = 3 * slot[vpool[cvo + p]]
+            # The child's U (lower triangle) by 3x3 blocks; a reordered orphan's
+            # separator can map a lower block above the parent's diagonal.
+            for p in range(cns):
+                sp = target[p]
+                rp = cnf + 3 * p
                 for r in range(3):
-                    b[sp + r] += cr[cnf + 3 * p + r]
-                    for q2 in range(cns):
-                        sq = 3 * slot[vpool[cvo + q2]]
-                        for s in range(3):
-                            h[sp + r, sq + s] += cf[cnf + 3 * p + r, cnf + 3 * q2 + s]
+                    b[sp + r] += cr[rp + r]
+                    for s in range(r + 1):
+                        h[sp + r, sp + s] += cf[rp + r, rp + s]
+                for q2 in range(p):
+                    sq = target[q2]
+                    rq = cnf + 3 * q2
+                    if sp > sq:
+                        for r in range(3):
+                            for s in range(3):
+                                h[sp + r, sq + s] += cf[rp + r, rq + s]
+                    else:
+                        for r in range(3):
+                            for s in range(3):
+                                h[sq + s, sp + r] += cf[rp + r, rq + s]
         ok = partial_cholesky(h, b, 3 * nf[c])
         for p in range(nv):
             slot[vpool[vo + p]] = -1
@@ -220,6 +363,12 @@ def solve_tree(
     """
     moved = np.zeros(delta.shape[0], dtype=np.bool_)
     solved = 0
+    width = 0
+    for c in range(n_cliques):
+        if alive[c]:
+            width = max(width, 3 * (nf[c] + ns[c]))
+    x_s = np.empty(width)  # scratch: the separator's and the frontal solution
+    x = np.empty(width)
     for c in range(n_cliques - 1, -1, -1):
         if not alive[c]:
             continue
@@ -236,12 +385,11 @@ def solve_tree(
         d = 3 * (nfc + nsc)
         front = pool[off[c] : off[c] + d * d].reshape((d, d))
         rhs = rpool[roff[c] : roff[c] + d]
-        x_s = np.empty(3 * nsc)
         for p in range(nsc):
             v = vpool[vo + nfc + p]
             for r in range(3):
                 x_s[3 * p + r] = delta[v, r]
-        x = back_substitute(front, rhs, 3 * nfc, x_s)
+        _back_substitute_into(front, rhs, 3 * nfc, x_s, x)
         for p in range(nfc):
             v = vpool[vo + p]
             change = 0.0
