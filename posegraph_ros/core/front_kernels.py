@@ -299,6 +299,10 @@ def eliminate_cliques(
                 for r in range(3):
                     for s in range(3):
                         h[i + r, j + s] += hab[f, r, s]
+            elif i == j:  # one variable at both ends: its block gets hab + hab^T
+                for r in range(3):
+                    for s in range(r + 1):
+                        h[i + r, i + s] += hab[f, r, s] + hab[f, s, r]
             else:
                 for r in range(3):
                     for s in range(3):
