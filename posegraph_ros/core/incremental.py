@@ -42,11 +42,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, front_kernels, linear, se2, sparsity
+from posegraph_ros.core import factors, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental_blocks import linearize_subset, subset_measurements
+from posegraph_ros.core.incremental_costs import FactorCosts, ModelErrors
 
 _LOG = logging.getLogger(__name__)
 
@@ -99,6 +100,8 @@ class IncrementalOptions:
 
     relinearize_threshold: float = 0.1
     model_tol: float = 1e-4
+    model_accept_tol: float = 2.5e-4
+    far_model_tol: float = 1e-3
     robust_relinearize_threshold: float = 0.005
     weight_change: float = 0.01
     wildfire: float = 1e-4
@@ -122,6 +125,7 @@ class _State:
     graph_factor: IntArray  # (T,) graph factor of each tree factor
     lin_weights: FloatArray  # (M,) robust weight each factor was linearized with
     lin_chi2: FloatArray  # (M,) chi2 of each factor at its linearization point
+    model: ModelErrors  # per tree factor |chi2 - model|, kept between checks
     key_fi: IntArray  # (M,) structure seen so far (to detect edits)
     key_fj: IntArray
     key_kind: NDArray[np.int8]
@@ -130,8 +134,6 @@ class _State:
     fixed: NDArray[np.bool_]  # (N,) held poses
     poses_at_rebuild: int
     returned: FloatArray | None = None  # (N, 3) poses of the last result
-    weights: FloatArray | None = None  # (M,) robust weights at the last result
-    final_chi2: FloatArray | None = None  # (M,) per-factor chi2 at the last result
 
 
 class IncrementalSolver:
@@ -164,7 +166,14 @@ class IncrementalSolver:
         self._meas_factors = 0
         self._wildfire_now = self.incremental.wildfire
         self._far = False  # the last step lowered the cost by more than far_decrease
-        self._factor_chi2 = np.zeros(0)
+        self._costs = FactorCosts(self.options)
+        self.updates = 0  # tree updates (lifetime; one per round)
+        # At the last model check: summed signed and absolute model errors / cost.
+        self.last_model_error = 0.0
+        self.last_model_abs = 0.0
+        # Why a tick took more than one round or step: "model", "moved", "robust"
+        # (another round), "retry" (a step redone), "short" (a shortened step tried).
+        self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
 
     # ------------------------------------------------------------ public
@@ -297,47 +306,42 @@ class IncrementalSolver:
     def _cost(
         self, meas: factors.Measurements, poses_ext: FloatArray, loop_mask: NDArray[np.bool_]
     ) -> tuple[float, FloatArray | None]:
-        """Robust cost and per-factor weights of the whole graph at ``poses_ext``."""
-        st = _FactorIndex(self._fi_ext, self._fj_graph, loop_mask)
-        lin = factors.evaluate(st, meas, poses_ext, self.options)  # type: ignore[arg-type]
-        self._factor_chi2 = lin.factor_chi2
-        return lin.cost, lin.weights
+        """Robust cost and ``(M,)`` weights (None without a kernel) at ``poses_ext``.
 
-    def _model_stale(self, state: _State, cost: float) -> IntArray:
-        """Variables of factors whose frozen quadratic model is off at the estimate.
+        Only the factors on poses that changed since the last evaluation are
+        evaluated (:class:`~posegraph_ros.core.incremental_costs.FactorCosts`).
+        """
+        costs = self._costs
+        cost = costs.at(poses_ext, self._fi_ext, self._fj_graph, loop_mask, meas)
+        weights = costs.weights.copy() if self.options.robust_kernel != "none" else None
+        return cost, weights
+
+    def _model_check(self, state: _State, cost: float) -> IntArray:
+        """The variables to relinearize where the factors' frozen models are off.
 
         A factor's model ``c + 2 g^T d + d^T H d`` (at its linearization
-        point, in the deltas of its poses) against its true chi2 now: when
-        the errors sum to more than ``model_tol`` of the cost, the variables
-        of the factors that carry them are relinearized. Translation-only
-        moves leave the model exact, so only what went nonlinear is redone.
-        Empty when the model holds (the estimate is then its minimum).
+        point, in the deltas of its poses) against its true chi2 now. When
+        the errors' absolute values sum to more than ``model_tol`` of the
+        cost, the variables of the factors that carry them (each over 0.3 of
+        that) are returned. Translation-only moves leave the model exact, so
+        only what went nonlinear is redone. Sets :attr:`last_model_error`
+        (the signed sum over the cost) and :attr:`last_model_abs`.
         """
         tree = state.tree
-        t = tree.n_factors
-        if not t:
+        if not tree.n_factors:
+            self.last_model_error = self.last_model_abs = 0.0
             return np.zeros(0, dtype=np.int64)
-        err = front_kernels.model_errors(
-            tree.fa,
-            tree.fb,
-            state.graph_factor,
-            state.pose_of_var,
-            state.delta,
-            state.lin_chi2,
-            self._factor_chi2,
-            tree.ga,
-            tree.gb,
-            tree.haa,
-            tree.hbb,
-            tree.hab,
+        err = state.model.check(
+            tree, state.graph_factor, state.delta, state.lin_chi2, self._costs.chi2
         )
-        total = float(err.sum())
+        size = np.abs(err)
+        total = float(size.sum())
+        self.last_model_error = float(err.sum()) / max(cost, 1e-300)
+        self.last_model_abs = total / max(cost, 1e-300)
         allowed = self.incremental.model_tol * cost + 1e-9
         if total <= allowed:
             return np.zeros(0, dtype=np.int64)
-        # The factors that carry the error (each over a share of what is allowed).
-        worst = np.flatnonzero(err > 0.3 * allowed)
-        return tree.factor_variables(worst)
+        return tree.factor_variables(np.flatnonzero(size > 0.3 * allowed))
 
     def _threshold(self) -> float:
         opts = self.incremental
@@ -359,6 +363,7 @@ class IncrementalSolver:
             graph_factor=np.zeros(0, dtype=np.int64),
             lin_weights=np.zeros(0),
             lin_chi2=np.zeros(0),
+            model=ModelErrors(),
             key_fi=np.zeros(0, dtype=np.int64),
             key_fj=np.zeros(0, dtype=np.int64),
             key_kind=np.zeros(0, dtype=np.int8),
@@ -400,6 +405,8 @@ class IncrementalSolver:
             a = np.where(vi >= 0, vi, vj)[has]
             b = np.where((vi >= 0) & (vj >= 0), vj, -1)[has]
             ids = state.tree.add_factors(a, b)
+            pose_a = state.pose_of_var[a]
+            state.model.add(pose_a, np.where(b >= 0, state.pose_of_var[np.maximum(b, 0)], pose_a))
             tree_factor = np.full(new.shape[0], -1, dtype=np.int64)
             tree_factor[has] = ids
             state.tree_factor = np.concatenate([state.tree_factor, tree_factor])
@@ -447,6 +454,7 @@ class IncrementalSolver:
         ga = np.where(i_first[:, None], lin.gi, lin.gj)
         gb = np.where(i_first[:, None], lin.gj, 0.0)
         tree.set_factors(tf, haa, hbb, hab, ga, gb)
+        state.model.relinearized(tf)
         state.lin_weights[factors] = lin.weights
         state.lin_chi2[factors] = lin.chi2
         return tree.factor_variables(tf)
@@ -476,31 +484,47 @@ class IncrementalSolver:
         return poses_ext
 
     def _stale_variables(
-        self, state: _State, weights: FloatArray | None, threshold: float, cost: float
-    ) -> IntArray:
-        """Variables to relinearize: the model is off, delta over ``threshold``, a weight moved.
+        self,
+        state: _State,
+        weights: FloatArray | None,
+        threshold: float,
+        cost: float,
+        start: bool = False,
+    ) -> tuple[IntArray, str]:
+        """Variables to relinearize, and why a round must take them now ("": it need not).
 
-        Without a robust kernel the model test (:meth:`_model_stale`) decides
-        and ``threshold`` is only a backstop for large moves.
+        Without a robust kernel the model test (:meth:`_model_check`) picks
+        them; a round is needed only when the signed model error exceeds
+        ``model_accept_tol`` of ``cost`` (else the next tick's first update
+        takes them with its new factors; module docstring). Poses whose delta
+        exceeds ``threshold`` are added at the ``start`` of a tick, on a
+        retry (a tighter threshold) and after a far step whose absolute model
+        error exceeds ``far_model_tol`` (then they need the round). With a
+        kernel: poses whose delta exceeds ``threshold`` and the ends of loop
+        factors whose weight moved, always now.
         """
         poses = state.pose_of_var
+        opts = self.incremental
         if self.options.robust_kernel == "none":
-            stale = self._model_stale(state, cost)
-            if threshold < self.incremental.relinearize_threshold or self._far:
+            stale = self._model_check(state, cost)
+            why = "model" if abs(self.last_model_error) > opts.model_accept_tol else ""
+            far = self._far and self.last_model_abs > opts.far_model_tol
+            if start or far or threshold < opts.relinearize_threshold:
                 moved = np.abs(state.delta[poses]).max(axis=1, initial=0.0) > threshold
-                stale = np.union1d(stale, np.flatnonzero(moved))
-            return stale
+                moved = np.flatnonzero(moved)
+                if moved.size:
+                    stale = np.union1d(stale, moved)
+                    why = why or ("moved" if far else "")
+            return stale, why
         moved = np.abs(state.delta[poses]).max(axis=1, initial=0.0) > threshold
         stale = np.flatnonzero(moved)
-        if weights is not None and self.options.robust_kernel != "none":
-            changed = np.flatnonzero(
-                np.abs(weights - state.lin_weights) > self.incremental.weight_change
-            )
+        if weights is not None:
+            changed = np.flatnonzero(np.abs(weights - state.lin_weights) > opts.weight_change)
             if changed.size:
                 ends = np.concatenate([self._fi_ext[changed], state.key_fj[changed]])
                 ends = state.var_of[ends]
                 stale = np.union1d(stale, ends[ends >= 0])
-        return stale
+        return stale, "robust" if stale.size else ""
 
     def _newest_variables(self, graph: PoseGraph) -> IntArray:
         """Tree variables of the newest pose and its factors' poses (ordered last at a rebuild).
@@ -550,17 +574,6 @@ class IncrementalSolver:
         loop_mask = graph.factor_kind == FactorKind.LOOP
         start_ext = np.zeros((n_poses + 1, 3))
         start_ext[:n_poses] = initial
-        cached = self._state.final_chi2 if extends and self._state is not None else None
-        if cached is not None and self.options.robust_kernel == "none":
-            # The old factors' chi2 at the returned estimate is known: evaluate the new ones.
-            lo = cached.shape[0]
-            sub = _FactorIndex(self._fi_ext[lo:], graph.factor_j[lo:], loop_mask[lo:])
-            new_meas = subset_measurements(meas, np.arange(lo, graph.num_factors))
-            lin = factors.evaluate(sub, new_meas, start_ext, self.options)  # type: ignore[arg-type]
-            self._factor_chi2 = np.concatenate([cached, lin.factor_chi2])
-            initial_cost, start_weights = float(self._factor_chi2.sum()), None
-        else:
-            initial_cost, start_weights = self._cost(meas, start_ext, loop_mask)
         opts = self.incremental
         marked = constrained = np.zeros(0, dtype=np.int64)
         if extends:
@@ -573,18 +586,23 @@ class IncrementalSolver:
                 constrained = self._linearize(graph, meas, loop_mask, new, state)
                 marked = constrained
         if not extends:
+            self._costs = FactorCosts(self.options)  # the factors' indices may have changed
             self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
             sparsity.check_connected(graph)
             marked = self._rebuild(graph, initial, meas, loop_mask)
             constrained = self._newest_variables(graph)
         state = self._state
         assert state is not None
-        weights = start_weights
+        # The start is the state's own estimate (``initial`` wraps its angles): the
+        # kept per-factor costs stay valid and only the new factors are evaluated.
+        initial_cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
         prev_cost, reason, iterations = initial_cost, "max_iterations", 0
         threshold, accepted, retries = self._threshold(), 0, 0
         self._far = False
+        # iSAM2's order: what the last tick left stale is relinearized in this
+        # tick's first update, with the new factors.
+        stale, _ = self._stale_variables(state, weights, threshold, prev_cost, start=True)
         while True:
-            stale = self._stale_variables(state, weights, threshold, prev_cost)
             if stale.size:
                 marked = np.union1d(
                     marked, self._relinearize_poses(graph, meas, loop_mask, stale, state)
@@ -619,24 +637,52 @@ class IncrementalSolver:
                 # Far from the optimum (a large decrease): relinearize what moved too.
                 self._far = prev_cost - cost > opts.far_decrease * prev_cost
                 prev_cost, accepted, threshold = cost, accepted + 1, self._threshold()
-                continue
-            # The step raised the cost: the frozen linearizations are too stale
-            # somewhere. Back to the last point, relinearize more of it (a
-            # tighter threshold) and step again; after that a shorter step.
+                stale, why_now = self._stale_variables(state, weights, threshold, cost)
+                if why_now:
+                    self._count(why_now)
+                    continue
+                reason = "rel_chi2"  # what is still stale goes into the next tick's update
+                break
+            # The step raised the cost. Without a kernel: when the models (just
+            # relinearized where they were off) hold at the rejected point to
+            # the tolerance of the last point's cost, the rejected point is
+            # within the tick tolerance and the last point lower still: stop
+            # there (module docstring).
+            if self.options.robust_kernel == "none":
+                _, why_now = self._stale_variables(state, weights, threshold, prev_cost)
+                if not why_now:
+                    self._count("rise_stop")
+                    state.delta = before
+                    cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+                    prev_cost, reason = cost, "rel_chi2"
+                    break
+            # Else the frozen linearizations are too stale somewhere. Back to
+            # the last point, relinearize more of it (a tighter threshold) and
+            # step again; after that a shorter step.
             if retries < opts.max_retries:
                 retries += 1
+                self._count("retry")
                 state.delta = before
                 threshold *= 0.1
-                weights = None
+                cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+                stale, _ = self._stale_variables(state, weights, threshold, cost)
                 continue
+            full = state.delta
             for fraction in (0.5, 0.25):
-                state.delta = before + fraction * (state.delta - before)
+                self._count("short")
+                state.delta = before + fraction * (full - before)
                 cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
                 if cost <= prev_cost:
                     break
             if cost <= prev_cost:  # a shorter step went down: go on from there
+                self._far = False
                 prev_cost, accepted = cost, accepted + 1
-                continue
+                stale, why_now = self._stale_variables(state, weights, threshold, cost)
+                if why_now:
+                    self._count(why_now)
+                    continue
+                reason = "rel_chi2"
+                break
             if not accepted and cost > prev_cost * (1.0 + 1e-4) + 1e-9:
                 raise _BadUpdateError(f"the step raised chi2 from {prev_cost:.6g} to {cost:.6g}")
             state.delta = before  # keep the last good point; the next tick goes on
@@ -653,14 +699,10 @@ class IncrementalSolver:
             self.invalidate()
             self._marginal_from_batch = True
             return result
-        if weights is None and self.options.robust_kernel != "none":
-            prev_cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
         poses = (state.ref + state.delta)[:n_poses].copy()
         free = ~state.fixed[:n_poses]
         poses[free, 2] = se2.wrap_angle(poses[free, 2])
         state.returned = poses.copy()
-        state.weights = weights
-        state.final_chi2 = self._factor_chi2
         return batch.SolveResult(
             poses_xyt=poses,
             iterations=iterations,
@@ -674,6 +716,9 @@ class IncrementalSolver:
             anchored_pose0=state.anchored_pose0,
         )
 
+    def _count(self, cause: str) -> None:
+        self.round_causes[cause] = self.round_causes.get(cause, 0) + 1
+
     def _reduced_step(self, marked: IntArray, constrained: IntArray) -> None:
         """One update of the tree (marked variables re-eliminated) and its back-substitution."""
         state = self._state
@@ -682,6 +727,7 @@ class IncrementalSolver:
         poses = state.pose_of_var
         tree.delta[:] = state.delta[poses]
         tree.update(marked, constrained)
+        self.updates += 1
         self.last_top += tree.last_top
         tree.solve(self._wildfire_now)
         if not np.all(np.isfinite(tree.delta)):
@@ -691,10 +737,3 @@ class IncrementalSolver:
 
 class _BadUpdateError(ArithmeticError):
     """The incremental update is not usable; the batch solver takes over."""
-
-
-class _FactorIndex:
-    """The three structure fields :func:`posegraph_ros.core.factors.evaluate` reads."""
-
-    def __init__(self, fi: IntArray, fj: IntArray, loop_mask: NDArray[np.bool_]) -> None:
-        self.fi, self.fj, self.loop_mask = fi, fj, loop_mask
