@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from posegraph_ros.bench.solver import load_dataset
-from posegraph_ros.core import linear, marginals
+from posegraph_ros.core import factors, front_kernels, linear, marginals
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental import IncrementalOptions, IncrementalSolver
 from posegraph_ros.core.solver import Solver, SolverOptions
@@ -46,10 +46,14 @@ def _stream(graph: PoseGraph, solver: IncrementalSolver, check_every: int, per_t
 
 
 @pytest.mark.parametrize(
-    ("name", "check_every"),
-    [("m3500.g2o", 10), ("intel.g2o", 4), ("mit.g2o", 2), ("csail.g2o", 3)],
+    ("name", "check_every", "updates_per_tick"),
+    # Tree updates (rounds) per tick: before the signed model test and the
+    # deferral of what is still stale to the next tick, 2.57 / 1.71 / 1.73 / 1.58.
+    [("m3500.g2o", 10, 1.8), ("intel.g2o", 4, 1.35), ("mit.g2o", 2, 1.6), ("csail.g2o", 3, 1.5)],
 )
-def test_dataset_streams_stay_within_a_tenth_percent(graphs_dir, name, check_every):
+def test_dataset_streams_stay_within_a_tenth_percent(
+    graphs_dir, name, check_every, updates_per_tick
+):
     graph = load_dataset(graphs_dir / name)
     solver = IncrementalSolver(EXACT)
     worst, checked, _ = _stream(graph, solver, check_every)
@@ -59,6 +63,63 @@ def test_dataset_streams_stay_within_a_tenth_percent(graphs_dir, name, check_eve
     # and none needed the batch fallback.
     assert solver.ticks > 0 and solver.rebuilds < 0.9 * solver.ticks
     assert solver.fallbacks == 0
+    assert solver.updates <= updates_per_tick * solver.ticks, (solver.updates, solver.ticks)
+
+
+@pytest.mark.parametrize("kernel", ["none", "cauchy"])
+def test_kept_costs_and_model_errors_equal_full_evaluations(graphs_dir, kernel):
+    """The per-factor values kept between ticks are those of a whole-graph evaluation."""
+    graph = load_dataset(graphs_dir / "intel.g2o")
+    options = SolverOptions(rel_chi2_tol=1e-10, max_iterations=100, robust_kernel=kernel)
+    solver = IncrementalSolver(options)
+    checked = 0
+    for n_tick, tick in enumerate(stream_ticks(graph, 10)):
+        g = tick.graph
+        if not g.num_factors:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        g.set_poses(result.poses_xyt)
+        state = solver._state
+        if n_tick % 20 or state is None:
+            continue
+        # Costs: the robust cost and weights of every factor at the returned poses.
+        full = factors.evaluate(solver_structure(g), factors.measurements_of(g), _ext(g), options)
+        assert result.final_chi2 == pytest.approx(full.cost, rel=1e-10)
+        np.testing.assert_allclose(solver._costs.chi2, full.factor_chi2, rtol=1e-9, atol=1e-12)
+        if kernel != "none":
+            np.testing.assert_allclose(result.loop_weights, full.weights, rtol=1e-9, atol=1e-12)
+            checked += 1
+            continue
+        # Model errors (recomputed where deltas moved since the last check): the
+        # numba kernel over every tree factor at the state's deltas.
+        tree = state.tree
+        kept = np.abs(
+            state.model.check(
+                tree, state.graph_factor, state.delta, state.lin_chi2, full.factor_chi2
+            )
+        )
+        expected = front_kernels.model_errors(
+            tree.fa, tree.fb, state.graph_factor, state.pose_of_var, state.delta,
+            state.lin_chi2, solver._costs.chi2, tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab,
+        )  # fmt: skip
+        np.testing.assert_allclose(kept, expected, rtol=1e-7, atol=1e-10)
+        checked += 1
+    assert checked >= 5
+
+
+def solver_structure(graph: PoseGraph):
+    """The factor ends the kernels read (priors on the world row ``N``)."""
+
+    class Ends:
+        fi = np.where(graph.factor_kind == FactorKind.PRIOR, graph.num_poses, graph.factor_i)
+        fj = graph.factor_j
+        loop_mask = graph.factor_kind == FactorKind.LOOP
+
+    return Ends()
+
+
+def _ext(graph: PoseGraph) -> np.ndarray:
+    return np.vstack([graph.poses_xyt, np.zeros((1, 3))])
 
 
 def test_exact_solve_is_the_batch_optimum(graphs_dir):

@@ -5,20 +5,50 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
 * Every pose has a linearization point ``ref`` and a delta ``d`` from it
   (the estimate is ``ref + d``); every factor is linearized at the ``ref`` of
   its poses and kept in the tree as its ``J^T W J`` and ``J^T W e`` blocks.
-* A tick adds its new poses (``ref`` = their starting values) and factors,
-  then **relinearizes** only the poses whose delta exceeds
-  ``relinearize_threshold`` (iSAM2's fluid relinearization): their ``ref``
-  moves to the estimate and their factors are linearized anew. A robust
-  weight that changed by more than ``weight_change`` relinearizes its
-  factor's poses the same way.
+* A tick adds its new poses (``ref`` = their starting values) and factors
+  and, in the same tree update (iSAM2's order), **relinearizes** what the
+  last tick left stale: the poses of factors whose frozen quadratic model is
+  off from their true chi2 (together over ``model_tol`` of the cost, each
+  over 0.3 of that) and poses whose delta exceeds ``relinearize_threshold``.
+  Their ``ref`` moves to the estimate and their factors are linearized
+  anew. With a robust kernel: poses whose delta exceeds
+  ``robust_relinearize_threshold`` and the ends of loop factors whose weight
+  changed by more than ``weight_change``.
 * The tree re-eliminates only the cliques of the variables of new and
   relinearized factors and their ancestors, ordered anew (AMD, the new
   factors' variables last); the subtrees below keep their cached Schur
   complements. Back-substitution enters an old subtree only where its
   separator moved by more than ``wildfire`` ("wildfire" updates).
-* A tick repeats this (relinearize what moved, update, solve) until no
-  delta exceeds the threshold; one still moving after ``max_tick_iterations``
-  (a long loop closed) is finished by the batch solver.
+* **When a tick is done.** The step ``x`` minimizes the tree's model
+  ``q`` (the sum of the factors' frozen models), so ``q(x) <= q(x*)`` at the
+  tick's optimum ``x*`` and the gap is
+  ``f(x) - f(x*) <= S(x) - S(x*)`` with ``S = f - q`` (``f`` the true
+  chi2). ``S(x)`` is the signed sum of the model errors, known after each
+  step; ``S(x*)`` is not, but ``x*`` lies about as far from the
+  linearization points as ``x`` (the errors are smooth, cubic in the
+  distance), so ``|S(x*)| ~ |S(x)|`` and the gap is within about
+  ``2 |S(x)|``. Another round (relinearize, update, solve) runs only when
+  ``|S(x)|`` exceeds ``model_accept_tol`` (2.5e-4) of the cost: about 0.05 %,
+  half the 0.1 % the tests allow (measured worst 0.026 % with every tick
+  of the four datasets checked). What is still stale joins the next tick's
+  update. The signed sum, not the sum of absolute errors (ten times and more
+  larger on M3500 at convergence, and that was relinearized round after
+  round to no gain in cost): the errors of a rotated chain cancel. After a
+  step that lowered the cost by more than ``far_decrease`` the assumption is
+  weakest (a large move, the step of a still-linearized region), so then
+  the moved poses get a round when the absolute error exceeds
+  ``far_model_tol``. With a robust kernel a round runs while anything is
+  stale (the weights change the model beyond this test).
+* A step that raises the cost: when the models (relinearized where they
+  were off) hold at the rejected point to ``model_accept_tol`` of the last
+  point's cost, the rejected point is within the tolerance and the last
+  point is lower: the tick stops there. Else the step is redone with more
+  relinearized (``max_retries``), then shortened. A tick still moving after
+  ``max_tick_iterations`` rounds (a long loop closed) is finished by the
+  batch solver.
+* The cost after a step and the model errors are kept per factor and
+  recomputed only for factors on poses that moved
+  (:mod:`posegraph_ros.core.incremental_costs`).
 * A **rebuild** (new tree from the whole graph, one AMD ordering of all of
   it) happens at the first tick, when the structure changed other than by
   appending (reset, load, removed factors, new fixed poses), when the
@@ -62,13 +92,26 @@ class IncrementalOptions:
     Attributes:
         relinearize_threshold: poses whose delta from their linearization
             point exceeds this (m and rad, per component; iSAM2's default is
-            0.1) are relinearized after a large decrease (``far_decrease``)
-            and, ten times tighter, on a retried step.
+            0.1) are relinearized at the start of a tick, after a large
+            decrease (``far_decrease``) and, ten times tighter, on a retried
+            step.
         model_tol: without a robust kernel, the factors' frozen quadratic
             models may be off from their true chi2 by this fraction of the
-            cost in sum; beyond it their poses are relinearized (fluid
-            relinearization by what went nonlinear, not by how far a pose
-            moved: a translation keeps the model exact).
+            cost in sum (absolute errors); beyond it their poses are
+            relinearized at the next update (fluid relinearization by what
+            went nonlinear, not by how far a pose moved: a translation keeps
+            the model exact).
+        model_accept_tol: a tick takes another round only while the signed
+            sum of the model errors exceeds this fraction of the cost (the
+            gap is within about twice it; module docstring). On the four
+            datasets' streams: 2.57 / 1.71 / 1.73 / 1.58 tree updates per tick
+            with ``model_tol`` as the test on absolute errors, 1.67 / 1.19 /
+            1.44 / 1.34 with this.
+        far_model_tol: after a far step (``far_decrease``), the moved poses
+            take a round only when the absolute model errors exceed this
+            fraction of the cost (a round after every far step, without the
+            start's delta test: 1.89 updates per tick on M3500; 3e-3: 1.46,
+            but a tick 0.053 % above its optimum).
         robust_relinearize_threshold: the same with a robust kernel (its
             weights make a stale linearization go wrong sooner: on a
             simulation with 10 % false closures under DCS, 0.03 and 0.01 left
