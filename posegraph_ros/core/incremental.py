@@ -72,7 +72,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, linear, se2, sparsity
+from posegraph_ros.core import factors, incremental_costs, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
@@ -218,6 +218,7 @@ class IncrementalSolver:
         # (another round), "retry" (a step redone), "short" (a shortened step tried).
         self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
+        incremental_costs.warm_up()
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:

@@ -12,6 +12,7 @@ evaluation would give.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -21,6 +22,30 @@ from posegraph_ros.core.incremental_blocks import subset_measurements
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+
+@numba.njit(cache=True, nogil=True)
+def _signed_model_errors(
+    idx, pose_a, pose_b, gf, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab, out
+):
+    """``out[k] = chi2_now - (c + 2 g^T d + d^T H d)`` for the tree factors ``k`` in ``idx``.
+
+    ``pose_a``/``pose_b``: the poses of each tree factor's ends (a unary one's
+    b blocks are zero); ``gf`` its graph factor (indexes ``lin_chi2``,
+    ``chi2_now``); ``delta``: ``(N + 1, 3)``. In place: no gathered copies.
+    """
+    for q in range(idx.shape[0]):
+        k = idx[q]
+        pa, pb = pose_a[k], pose_b[k]
+        m = lin_chi2[gf[k]]
+        for r in range(3):
+            da_r, db_r = delta[pa, r], delta[pb, r]
+            m += 2.0 * (ga[k, r] * da_r + gb[k, r] * db_r)
+            for c in range(3):
+                da_c, db_c = delta[pa, c], delta[pb, c]
+                m += da_r * haa[k, r, c] * da_c + db_r * hbb[k, r, c] * db_c
+                m += 2.0 * da_r * hab[k, r, c] * db_c
+        out[k] = chi2_now[gf[k]] - m
 
 
 class _Ends:
@@ -119,6 +144,7 @@ class ModelErrors:
         self._dirty = np.zeros(0, dtype=bool)  # (T,) linearized since the last check
         self._delta: FloatArray | None = None
         self.evaluated = 0
+        self.checks = 0
 
     def add(self, pose_a: IntArray, pose_b: IntArray) -> None:
         """Append tree factors on poses ``pose_a``, ``pose_b`` (``(K,)``)."""
@@ -144,18 +170,21 @@ class ModelErrors:
         dirty = self._dirty | changed[self.pose_a] | changed[self.pose_b]
         idx = np.flatnonzero(dirty)
         if idx.size:
-            da = delta[self.pose_a[idx]]
-            # A unary factor's second end is its first: its b blocks are zero.
-            db = delta[self.pose_b[idx]]
-            ga, gb = tree.ga[idx], tree.gb[idx]
-            ha = np.einsum("kr,krc->kc", da, tree.haa[idx])
-            hb = np.einsum("kr,krc->kc", db, tree.hbb[idx])
-            hab = np.einsum("kr,krc->kc", da, tree.hab[idx])  # da^T Hab
-            model = lin_chi2[graph_factor[idx]]
-            model = model + np.einsum("kc,kc->k", 2.0 * ga + ha, da)
-            model += np.einsum("kc,kc->k", 2.0 * gb + hb + 2.0 * hab, db)
-            self.err[idx] = chi2_now[graph_factor[idx]] - model
+            _signed_model_errors(
+                idx, self.pose_a, self.pose_b, graph_factor, delta, lin_chi2, chi2_now,
+                tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
+            )  # fmt: skip
+            self.checks += 1
             self.evaluated += int(idx.size)
         self._dirty[:] = False
         self._delta = delta.copy()
         return self.err
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time) this module's kernel: start-up, not a tick."""
+    one = np.zeros(1, dtype=np.int64)
+    z3, z33 = np.zeros((1, 3)), np.zeros((1, 3, 3))
+    _signed_model_errors(
+        one, one, one, one, z3, np.zeros(1), np.zeros(1), z3, z3, z33, z33, z33, np.zeros(1)
+    )
