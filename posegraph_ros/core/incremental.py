@@ -15,8 +15,8 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
   ``robust_relinearize_threshold`` and the ends of loop factors whose weight
   changed by more than ``weight_change``.
 * The tree re-eliminates only the cliques of the variables of new and
-  relinearized factors and their ancestors, ordered anew (AMD, the new
-  factors' variables last); the subtrees below keep their cached Schur
+  relinearized factors and their ancestors, ordered anew (AMD, the newest
+  pose's variables last: in the root); the subtrees below keep their cached Schur
   complements. Back-substitution enters an old subtree only where its
   separator moved by more than ``wildfire`` ("wildfire" updates).
 * **When a tick is done.** The step ``x`` minimizes the tree's model
@@ -627,8 +627,10 @@ class IncrementalSolver:
                 extends, why = False, "new poses limit"
             else:
                 new = self._append(graph, initial, state)
-                constrained = self._linearize(graph, meas, loop_mask, new, state)
-                marked = constrained
+                marked = self._linearize(graph, meas, loop_mask, new, state)
+                # The newest pose's variables last (in the root): the next tick's
+                # factors attach there and the tail's marginal is read from there.
+                constrained = self._newest_variables(graph)
         if not extends:
             self._costs = FactorCosts(self.options)  # the factors' indices may have changed
             self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
