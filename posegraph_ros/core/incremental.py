@@ -8,8 +8,8 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
 * A tick adds its new poses (``ref`` = their starting values) and factors
   and, in the same tree update (iSAM2's order), **relinearizes** what the
   last tick left stale: the poses of factors whose frozen quadratic model is
-  off from their true chi2 (together over ``model_tol`` of the cost, each
-  over 0.3 of that) and poses whose delta exceeds ``relinearize_threshold``.
+  off from their true chi2 (their signed sum over ``model_tol`` of the
+  cost, each over 0.3 of that) and poses whose delta exceeds ``relinearize_threshold``.
   Their ``ref`` moves to the estimate and their factors are linearized
   anew. With a robust kernel: poses whose delta exceeds
   ``robust_relinearize_threshold`` and the ends of loop factors whose weight
@@ -365,9 +365,11 @@ class IncrementalSolver:
 
         A factor's model ``c + 2 g^T d + d^T H d`` (at its linearization
         point, in the deltas of its poses) against its true chi2 now. When
-        the errors' absolute values sum to more than ``model_tol`` of the
-        cost, the variables of the factors that carry them (each over 0.3 of
-        that) are returned. Translation-only moves leave the model exact, so
+        the errors sum to more than ``model_tol`` of the cost (signed: at
+        convergence the absolute errors stay ten times that, scattered over
+        the whole tree, and relinearizing them made every top large on the
+        10,000-pose stream), the variables of the factors whose errors exceed
+        0.3 of that are returned. Translation-only moves leave the model exact, so
         only what went nonlinear is redone. Sets :attr:`last_model_error`
         (the signed sum over the cost) and :attr:`last_model_abs`.
         """
@@ -383,7 +385,7 @@ class IncrementalSolver:
         self.last_model_error = float(err.sum()) / max(cost, 1e-300)
         self.last_model_abs = total / max(cost, 1e-300)
         allowed = self.incremental.model_tol * cost + 1e-9
-        if total <= allowed:
+        if abs(float(err.sum())) <= allowed:
             return np.zeros(0, dtype=np.int64)
         return tree.factor_variables(np.flatnonzero(size > 0.3 * allowed))
 
