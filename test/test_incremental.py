@@ -48,7 +48,7 @@ def _stream(graph: PoseGraph, solver: IncrementalSolver, check_every: int, per_t
 @pytest.mark.parametrize(
     ("name", "check_every", "updates_per_tick"),
     # Tree updates (rounds) per tick: before the signed model test and the
-    # deferral of what is still stale to the next tick, 2.57 / 1.71 / 1.73 / 1.58.
+    # deferral of what is still stale to the next tick, 2.57 / 1.73 / 1.73 / 1.57.
     [("m3500.g2o", 10, 1.8), ("intel.g2o", 4, 1.35), ("mit.g2o", 2, 1.6), ("csail.g2o", 3, 1.5)],
 )
 def test_dataset_streams_stay_within_a_tenth_percent(

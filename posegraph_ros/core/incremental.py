@@ -29,7 +29,7 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
   distance), so ``|S(x*)| ~ |S(x)|`` and the gap is within about
   ``2 |S(x)|``. Another round (relinearize, update, solve) runs only when
   ``|S(x)|`` exceeds ``model_accept_tol`` (2.5e-4) of the cost: about 0.05 %,
-  half the 0.1 % the tests allow (measured worst 0.026 % with every tick
+  half the 0.1 % the tests allow (measured worst 0.028 % with every tick
   of the four datasets checked). What is still stale joins the next tick's
   update. The signed sum, not the sum of absolute errors (ten times and more
   larger on M3500 at convergence, and that was relinearized round after
@@ -104,14 +104,14 @@ class IncrementalOptions:
         model_accept_tol: a tick takes another round only while the signed
             sum of the model errors exceeds this fraction of the cost (the
             gap is within about twice it; module docstring). On the four
-            datasets' streams: 2.57 / 1.71 / 1.73 / 1.58 tree updates per tick
-            with ``model_tol`` as the test on absolute errors, 1.67 / 1.19 /
-            1.44 / 1.34 with this.
+            datasets' streams: 2.57 / 1.73 / 1.73 / 1.57 tree updates per tick
+            with ``model_tol`` as the test on absolute errors, 1.71 / 1.17 /
+            1.44 / 1.30 with this.
         far_model_tol: after a far step (``far_decrease``), the moved poses
             take a round only when the absolute model errors exceed this
-            fraction of the cost (a round after every far step, without the
-            start's delta test: 1.89 updates per tick on M3500; 3e-3: 1.46,
-            but a tick 0.053 % above its optimum).
+            fraction of the cost (a round after every far step took 1.89
+            updates per tick on the M3500 stream, 1e-3 1.67, 3e-3 1.46 but
+            left a tick 0.053 % above its optimum).
         robust_relinearize_threshold: the same with a robust kernel (its
             weights make a stale linearization go wrong sooner: on a
             simulation with 10 % false closures under DCS, 0.03 and 0.01 left
