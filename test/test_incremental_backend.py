@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -173,3 +179,50 @@ def test_bench_stream_reproduces_the_graph_in_the_back_end():
     np.testing.assert_allclose(source.factor_z_xyt[a], g.factor_z_xyt[c], atol=1e-9)
     scale = np.abs(source.factor_info[a]).max(axis=(1, 2))[:, None, None]
     np.testing.assert_allclose(source.factor_info[a] / scale, g.factor_info[c] / scale, atol=1e-9)
+
+
+_BLAS_THREADS_SCRIPT = """
+import ctypes, json, os
+from posegraph_ros.backend import Backend
+from posegraph_ros.backend.config import Config
+from posegraph_ros.bench.online import feed, stream_from_graph
+from posegraph_ros.core import linear
+from posegraph_ros.offline.simulate import simulate_manhattan
+
+stream = stream_from_graph("sim", simulate_manhattan(60, seed=1).to_graph())
+b = Backend(Config.from_dict({"min_translation_m": 0.0, "min_rotation_rad": 0.0,
+                              "optimize_on_loop_closure": False}))
+feed(b, stream, 0, 60)
+result = b.optimize(skip_if_settled=True)  # an online tick: the batch path never ran
+counts = {}
+for path in linear._loaded_openblas_paths():
+    library = ctypes.CDLL(path, mode=os.RTLD_NOLOAD)
+    for name in ("openblas_get_num_threads", "scipy_openblas_get_num_threads64_",
+                 "scipy_openblas_get_num_threads"):
+        getter = getattr(library, name, None)
+        if getter is not None:
+            counts[path] = int(getter())
+            break
+print(json.dumps({"linear_solver": result.linear_solver, "counts": counts}))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: OpenBLAS starts one thread")
+def test_an_online_tick_runs_with_one_blas_thread():
+    # A fresh process: the limit is applied once per process (another test may have set it).
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", _BLAS_THREADS_SCRIPT],
+        cwd=Path(__file__).resolve().parents[1],  # this tree's sources
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["linear_solver"] == "incremental"
+    assert report["counts"], "no OpenBLAS found in the process"
+    assert set(report["counts"].values()) == {1}, report["counts"]

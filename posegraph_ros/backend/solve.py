@@ -85,6 +85,7 @@ def build_solver(cfg: BackendConfig) -> PoseGraphSolver:
     ``posegraph_ros.core.solver.Solver``.
     """
     # Imported here: the solver (and CHOLMOD) loads only when a solve is first needed.
+    from posegraph_ros.core import linear
     from posegraph_ros.core.solver import Solver, SolverOptions
 
     options = SolverOptions(
@@ -95,11 +96,20 @@ def build_solver(cfg: BackendConfig) -> PoseGraphSolver:
         robust_kernel=cfg.robust_kernel,
         robust_scale=cfg.robust_scale,
     )
+    solver: PoseGraphSolver
     if cfg.solver_mode == "incremental":
         from posegraph_ros.core.incremental import IncrementalSolver
 
-        return IncrementalSolver(options)
-    return Solver(options)
+        solver = IncrementalSolver(options)
+    else:
+        solver = Solver(options)
+    # One BLAS thread (unless OPENBLAS_NUM_THREADS / OMP_NUM_THREADS say otherwise): the
+    # batch path sets it when it first factorizes, but online ticks never do, and the
+    # numba kernels' small matrix products (the tail marginal's root front) then wait on
+    # busy OpenBLAS workers: 0.45 ms with one thread, 13-56 ms with two on 2 loaded cores
+    # (a 135-row front). Here, after the solver's libraries are loaded.
+    linear.limit_blas_threads()
+    return solver
 
 
 def load_gating_if_on(config: BackendConfig) -> None:
