@@ -719,8 +719,8 @@ class Backend:
         """
         with self._lock:
             trajectory = self._trajectory
-            stamps_ns, poses_xyt = trajectory.path()
             latest = trajectory.latest_pose()
+            stamps_ns, poses_xyt = trajectory.path(latest)
             if latest is not None:
                 latest = (latest[0], frozen(latest[1]), frozen(latest[2]))
             return Estimate(

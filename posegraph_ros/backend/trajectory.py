@@ -340,9 +340,17 @@ class Trajectory:
             self._tail_cov = cov_xyt
 
     # ============================================================== outputs
-    def path(self) -> tuple[NDArray[np.int64], FloatArray]:
-        """``(stamps_ns (K,), poses_xyt (K, 3))``: keyframes plus the latest pose, map frame."""
-        return outputs.path(self.chain, self.graph.poses_xyt, self.latest_pose())
+    def path(
+        self, latest: tuple[int, FloatArray, FloatArray] | None = None
+    ) -> tuple[NDArray[np.int64], FloatArray]:
+        """``(stamps_ns (K,), poses_xyt (K, 3))``: keyframes plus the latest pose, map frame.
+
+        ``latest``: :meth:`latest_pose` when the caller has it already (an estimate
+        takes both, computed once); None computes it (None only while the chain is empty).
+        """
+        if latest is None:
+            latest = self.latest_pose()
+        return outputs.path(self.chain, self.graph.poses_xyt, latest)
 
     def latest_odometry(self) -> tuple[int, FloatArray] | None:
         """``(stamp_ns, odom_xyt (3,))`` of the newest accepted odometry, None before any."""
