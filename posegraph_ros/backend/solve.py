@@ -104,10 +104,10 @@ def build_solver(cfg: BackendConfig) -> PoseGraphSolver:
     else:
         solver = Solver(options)
     # One BLAS thread (unless OPENBLAS_NUM_THREADS / OMP_NUM_THREADS say otherwise): the
-    # batch path sets it when it first factorizes, but online ticks never do, and the
-    # numba kernels' small matrix products (the tail marginal's root front) then wait on
-    # busy OpenBLAS workers: 0.45 ms with one thread, 13-56 ms with two on 2 loaded cores
-    # (a 135-row front). Here, after the solver's libraries are loaded.
+    # batch path sets it when it first factorizes, but online ticks never do; small
+    # products then wait on spinning OpenBLAS workers (a 135-row front's covariance with
+    # np.dot: 0.45 ms with one thread, 13-56 ms with two on 2 loaded cores). Here, after
+    # the solver's libraries are loaded.
     linear.limit_blas_threads()
     return solver
 
