@@ -46,16 +46,18 @@ class NotPositiveDefiniteFrontError(ArithmeticError):
 
 
 class _Grow:
-    """A growable 1-D array (capacity doubles)."""
+    """A growable 1-D array (capacity doubles unless told)."""
 
     def __init__(self, dtype: type, capacity: int = 16) -> None:
         self.data = np.zeros(capacity, dtype=dtype)
         self.size = 0
 
-    def reserve(self, extra: int) -> None:
+    def reserve(self, extra: int, capacity: int = 0) -> None:
+        """Room for ``extra`` more; a growth takes ``capacity`` (default: double)."""
         need = self.size + extra
         if need > self.data.shape[0]:
-            grown = np.empty(max(need, 2 * self.data.shape[0]), dtype=self.data.dtype)
+            capacity = capacity or 2 * self.data.shape[0]
+            grown = np.empty(max(need, capacity), dtype=self.data.dtype)
             grown[: self.size] = self.data[: self.size]
             self.data = grown
 
@@ -268,6 +270,13 @@ class BayesTree:
         nv = nf_new + ns_new
         front_size = int((9 * nv * nv).sum())
         rhs_size = int(3 * nv.sum())
+        if self._pool.size + front_size > self._pool.data.shape[0]:
+            # The fronts do not fit: retire the old top now, so that a compaction frees
+            # its space too, and compact before growing (the ids renumber, so the top's
+            # arrays are remapped; no new clique id is in use yet).
+            affected, orphans, orphan_parent, child_ids, n_cl = self._make_room(
+                front_size, affected, orphans, orphan_parent, child_ids, n_cl
+            )
         self._reserve_cliques(n_groups)
         self._vpool.reserve(vlist.shape[0])
         self._pool.reserve(front_size)
@@ -333,6 +342,42 @@ class BayesTree:
         ):
             self._compact()
 
+    def _make_room(
+        self,
+        front_size: int,
+        affected: IntArray,
+        orphans: IntArray,
+        orphan_parent: IntArray,
+        child_ids: IntArray,
+        base: int,
+    ) -> tuple[IntArray, IntArray, IntArray, IntArray, int]:
+        """Retire ``affected`` and compact the pools if that saves a growth or much space.
+
+        Called when the new top's ``front_size`` scalars exceed the pool's capacity.
+        Returns the top's arrays in the (possibly renumbered) ids and the new cliques'
+        first id; ``affected`` comes back empty (retired here).
+        """
+        nv = self._nf.data[affected] + self._ns.data[affected]
+        self._alive.data[affected] = False
+        self._dead_values += int((9 * nv * nv).sum())
+        self._dead_cliques += affected.shape[0]
+        used, dead = self._pool.size, self._dead_values
+        if dead and (used - dead + front_size <= self._pool.data.shape[0] or 4 * dead >= used):
+            new_id = self._compact()
+            m = self.n_cl
+            orphans = new_id[orphans]
+            orphan_parent = orphan_parent - base + m
+            old = child_ids < base  # the orphans; the rest are new cliques
+            child_ids = child_ids - base + m
+            child_ids[old] = new_id[child_ids[old] + base - m]
+            self._first_new = base = m
+        need = self._pool.size + front_size
+        if need > self._pool.data.shape[0]:
+            # Half the need as headroom, not a doubled capacity: the dead space of the next
+            # updates is reclaimed by a compaction before the pool grows again.
+            self._pool.reserve(front_size, need + need // 2)
+        return affected[:0], orphans, orphan_parent, child_ids, base
+
     def _clique_arrays(self) -> tuple[NDArray[np.generic], ...]:
         """The per-clique sizes and offsets and the three pools, in the kernels' argument order."""
         return (
@@ -359,8 +404,11 @@ class BayesTree:
             arr.reserve(count)
             arr.size = self.n_cl + count
 
-    def _compact(self) -> None:
-        """Copy the live cliques into fresh pools (ids renumbered, order kept)."""
+    def _compact(self) -> IntArray:
+        """Slide the live cliques down in the pools (ids renumbered, order kept).
+
+        Returns the new id of every old one (-1: dead).
+        """
         n = self.n_cl
         first_new = self._first_new
         live = np.flatnonzero(self._alive.data[:n])
@@ -388,6 +436,7 @@ class BayesTree:
         has = self.clique_of >= 0
         self.clique_of[has] = new_id[self.clique_of[has]]
         self._first_new = int(np.searchsorted(live, first_new))
+        return new_id
 
     # -------------------------------------------------------------- solve
     def solve(self, wildfire: float) -> int:
