@@ -17,6 +17,26 @@ def _spd(rng: np.random.Generator, d: int) -> np.ndarray:
     return a @ a.T / d + 0.1 * np.eye(d)
 
 
+PAD = 64  # guard scalars each side of a packed front inside its pool
+GUARD = 12345.0
+
+
+def _in_pool(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``h``'s packed lower triangle as a view into a pool guarded each side; (view, pool).
+
+    The kernels do not check bounds: a read past the front would bring a guard value
+    into the results, a write past it would change a guard.
+    """
+    packed = fk.pack_lower(h)
+    pool = np.full(packed.shape[0] + 2 * PAD, GUARD)
+    pool[PAD:-PAD] = packed
+    return pool[PAD:-PAD], pool
+
+
+def _guards_intact(pool: np.ndarray) -> bool:
+    return bool((pool[:PAD] == GUARD).all() and (pool[-PAD:] == GUARD).all())
+
+
 @pytest.mark.parametrize(("d", "nf"), SIZES)
 def test_partial_cholesky_matches_numpy(d: int, nf: int) -> None:
     rng = np.random.default_rng(d + nf)
@@ -26,18 +46,20 @@ def test_partial_cholesky_matches_numpy(d: int, nf: int) -> None:
     l_sf = np.linalg.solve(l_ff, h_full[:nf, nf:]).T
     u = h_full[nf:, nf:] - l_sf @ l_sf.T
     y_f = np.linalg.solve(l_ff, b_full[:nf])
-    # Only the lower triangle is read: garbage above the diagonal must not matter.
-    h = np.tril(h_full) + np.triu(rng.standard_normal((d, d)), 1)
+    # Only the packed lower triangle is read: garbage above the diagonal must not matter.
+    packed, pool = _in_pool(h_full + np.triu(rng.standard_normal((d, d)), 1))
     b = b_full.copy()
-    assert fk.partial_cholesky(h, b, nf)
-    np.testing.assert_allclose(np.tril(h[:nf, :nf]), l_ff, rtol=0, atol=1e-11)
+    assert fk.partial_cholesky(packed, b, nf)
+    assert _guards_intact(pool)
+    h = fk.unpack_lower(packed, d)
+    np.testing.assert_allclose(h[:nf, :nf], l_ff, rtol=0, atol=1e-11)
     np.testing.assert_allclose(h[nf:, :nf], l_sf, rtol=0, atol=1e-11)
-    np.testing.assert_allclose(np.tril(h[nf:, nf:]), np.tril(u), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(h[nf:, nf:], np.tril(u), rtol=0, atol=1e-10)
     np.testing.assert_allclose(b[:nf], y_f, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b[nf:], b_full[nf:] - l_sf @ y_f, rtol=0, atol=1e-10)
     # Back-substitution of the frontal part given a separator solution.
     x_s = rng.standard_normal(d - nf)
-    x_f = fk.back_substitute(h, b, nf, x_s)
+    x_f = fk.back_substitute(packed, b, nf, x_s)
     np.testing.assert_allclose(x_f, np.linalg.solve(l_ff.T, y_f - l_sf.T @ x_s), atol=1e-9)
 
 
@@ -47,7 +69,7 @@ def test_partial_cholesky_rejects_indefinite_and_nan(bad: float) -> None:
     h = _spd(rng, 60)
     h[20, :] = h[:, 20] = 0.0
     h[20, 20] = bad
-    assert not fk.partial_cholesky(h, np.zeros(60), 30)
+    assert not fk.partial_cholesky(fk.pack_lower(h), np.zeros(60), 30)
 
 
 @pytest.mark.parametrize(("d", "nf"), SIZES[:-1])
@@ -55,10 +77,11 @@ def test_front_covariance_matches_inverse(d: int, nf: int) -> None:
     rng = np.random.default_rng(7 * d + nf)
     h_full = _spd(rng, d)
     sigma = np.linalg.inv(h_full)
-    h = np.tril(h_full)
+    h, pool = _in_pool(h_full)
     assert fk.partial_cholesky(h, np.zeros(d), nf)
     s_ss = np.ascontiguousarray(sigma[nf:, nf:])
     cov = fk.front_covariance(h, nf, s_ss)
+    assert _guards_intact(pool)
     np.testing.assert_allclose(cov, sigma, rtol=0, atol=1e-8 * np.abs(sigma).max())
 
 
@@ -106,9 +129,10 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     vpool = np.concatenate([child_frontal, sep, root_frontal]).astype(np.int64)
     voff = np.array([0, n], dtype=np.int64)
     d = 3 * (nf + ns)
-    off = np.array([0, d[0] ** 2], dtype=np.int64)
+    size = d * (d + 1) // 2  # packed lower triangles
+    off = np.array([0, size[0]], dtype=np.int64)
     roff = np.array([0, d[0]], dtype=np.int64)
-    pool = np.full(int((d**2).sum()), np.nan)  # stale values must be overwritten
+    pool = np.full(int(size.sum()), np.nan)  # stale values must be overwritten
     rpool = np.full(int(d.sum()), np.nan)
     in_child = (fa < n_child) | ((fb >= 0) & (fb < n_child))
     fac_ids = np.concatenate([np.flatnonzero(in_child), np.flatnonzero(~in_child)]).astype(np.int64)

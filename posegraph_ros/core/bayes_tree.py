@@ -72,7 +72,8 @@ class BayesTree:
     Cliques live in flat pools (numba kernels walk them): clique ``c`` has
     ``nf[c]`` frontal and ``ns[c]`` separator variables at
     ``vpool[voff[c]:]`` (frontal first, in elimination order), its factored
-    ``(d, d)`` front at ``pool[off[c]:]`` and right-hand side at
+    ``(d, d)`` front's lower triangle, packed by rows (``d (d + 1) / 2``
+    scalars), at ``pool[off[c]:]`` and right-hand side at
     ``rpool[roff[c]:]`` (``d = 3 (nf + ns)``). Ids only grow and a parent's id
     is larger than its children's, so descending ids run top-down. Replaced
     cliques leave dead space; the pools are compacted when it exceeds the live.
@@ -268,7 +269,7 @@ class BayesTree:
         )  # fmt: skip
         n_groups = nf_new.shape[0]
         nv = nf_new + ns_new
-        front_size = int((9 * nv * nv).sum())
+        front_size = int((3 * nv * (3 * nv + 1) // 2).sum())
         rhs_size = int(3 * nv.sum())
         if self._pool.size + front_size > self._pool.data.shape[0]:
             # The fronts do not fit: retire the old top now, so that a compaction frees
@@ -359,7 +360,7 @@ class BayesTree:
         """
         nv = self._nf.data[affected] + self._ns.data[affected]
         self._alive.data[affected] = False
-        self._dead_values += int((9 * nv * nv).sum())
+        self._dead_values += int((3 * nv * (3 * nv + 1) // 2).sum())
         self._dead_cliques += affected.shape[0]
         used, dead = self._pool.size, self._dead_values
         if dead and (used - dead + front_size <= self._pool.data.shape[0] or 4 * dead >= used):
@@ -460,9 +461,10 @@ class BayesTree:
 
     # ---------------------------------------------------------- marginals
     def _front(self, c: int) -> FloatArray:
+        """Clique ``c``'s packed front (a view)."""
         d = 3 * int(self._nf.data[c] + self._ns.data[c])
         o = int(self._off.data[c])
-        return self._pool.data[o : o + d * d].reshape(d, d)
+        return self._pool.data[o : o + kern.packed_size(d)]
 
     def marginal(self, v: int) -> FloatArray | None:
         """``(3, 3)`` block of ``H^-1`` of variable ``v`` (down the path from its root)."""

@@ -5,10 +5,12 @@ separator variables (3 scalars each, frontal first) with its right-hand side
 ``(d,)``. Fronts are small (tens to a few hundred scalars) and a tick touches
 tens to hundreds of them: per-call overhead decides, so these are explicit
 loops compiled once (``cache=True``: the compiled code is kept on disk)
-instead of several numpy/LAPACK calls per clique. The numeric kernels touch
-the lower triangle of a front only, walk it by rows (stride-1 inner loops)
-and call no BLAS: numba's ``np.dot`` goes to a multithreaded OpenBLAS, whose
-threads on a loaded machine turned a 0.2 ms Schur update into 20-40 ms.
+instead of several numpy/LAPACK calls per clique. A stored front is its
+lower triangle packed by rows (``d (d + 1) / 2`` scalars, entry ``(i, j)``,
+``j <= i``, at ``i (i + 1) / 2 + j``: half the memory of the square). The
+numeric kernels walk it by rows (stride-1 inner loops) and call no BLAS:
+numba's ``np.dot`` goes to a multithreaded OpenBLAS, whose threads on a
+loaded machine turned a 0.2 ms Schur update into 20-40 ms.
 """
 
 from __future__ import annotations
@@ -23,23 +25,43 @@ _JIT = numba.njit(cache=True, nogil=True)
 _DENSE = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 
 
+def packed_size(d: int) -> int:
+    """Scalars of a packed ``(d, d)`` lower triangle."""
+    return d * (d + 1) // 2
+
+
+def pack_lower(h: np.ndarray) -> np.ndarray:
+    """The lower triangle of ``(d, d)`` ``h`` packed by rows: ``(d (d + 1) / 2,)``."""
+    return np.ascontiguousarray(h[np.tril_indices(h.shape[0])])
+
+
+def unpack_lower(packed: np.ndarray, d: int) -> np.ndarray:
+    """The ``(d, d)`` lower-triangular matrix of a row-packed triangle (zeros above)."""
+    h = np.zeros((d, d))
+    h[np.tril_indices(d)] = packed
+    return h
+
+
 @_DENSE
 def partial_cholesky(h, b, nf):
-    """Eliminate the first ``nf`` scalars of the front in place; False if not PD.
+    """Eliminate the first ``nf`` scalars of the packed front ``h`` in place; False if not PD.
 
-    Reads and writes the lower triangle only. Afterwards ``h[:nf, :nf]`` (lower)
-    is ``L_FF``, ``h[nf:, :nf]`` is ``L_SF``, the lower triangle of ``h[nf:, nf:]``
-    the Schur complement ``U`` (its strict upper part is left as it was);
-    ``b[:nf]`` is ``y_F``, ``b[nf:]`` the separator's right-hand side ``u``.
+    ``h`` is the lower triangle of the ``(d, d)`` front packed by rows (entry
+    ``(i, j)``, ``j <= i``, at ``i (i + 1) / 2 + j``; ``d = b.shape[0]``).
+    Afterwards its first ``nf`` columns hold ``L_FF`` and ``L_SF``, the rest
+    the lower triangle of the Schur complement ``U``; ``b[:nf]`` is ``y_F``,
+    ``b[nf:]`` the separator's right-hand side ``u``.
     """
-    d = h.shape[0]
-    # Left-looking, two columns at a time: row-major rows make every dot product
-    # stride-1, and two rows by two columns share their loads.
+    d = b.shape[0]
+    # Left-looking, two columns at a time: rows are contiguous, so every dot product
+    # is stride-1, and two rows by two columns share their loads.
     k = 0
     while k + 1 < nf:
-        p0, t, p1 = h[k, k], h[k + 1, k], h[k + 1, k + 1]
+        rk = k * (k + 1) // 2
+        rk1 = rk + k + 1  # row k + 1
+        p0, t, p1 = h[rk + k], h[rk1 + k], h[rk1 + k + 1]
         for j in range(k):
-            a, c = h[k, j], h[k + 1, j]
+            a, c = h[rk + j], h[rk1 + j]
             p0 -= a * a
             t -= c * a
             p1 -= c * c
@@ -53,99 +75,111 @@ def partial_cholesky(h, b, nf):
             return False
         l11 = np.sqrt(p1)
         i1 = 1.0 / l11
-        h[k, k], h[k + 1, k], h[k + 1, k + 1] = l00, l10, l11
+        h[rk + k], h[rk1 + k], h[rk1 + k + 1] = l00, l10, l11
         i = k + 2
         while i < d:
             two = i + 1 < d
             r1 = i + 1 if two else i  # an odd last row is done twice (same values)
-            s00, s01, s10, s11 = h[i, k], h[i, k + 1], h[r1, k], h[r1, k + 1]
+            ri = i * (i + 1) // 2
+            rr = r1 * (r1 + 1) // 2
+            s00, s01, s10, s11 = h[ri + k], h[ri + k + 1], h[rr + k], h[rr + k + 1]
             for j in range(k):
-                x0, x1, y0, y1 = h[i, j], h[r1, j], h[k, j], h[k + 1, j]
+                x0, x1, y0, y1 = h[ri + j], h[rr + j], h[rk + j], h[rk1 + j]
                 s00 -= x0 * y0
                 s01 -= x0 * y1
                 s10 -= x1 * y0
                 s11 -= x1 * y1
             a0 = s00 * i0
             a1 = s10 * i0
-            h[i, k], h[i, k + 1] = a0, (s01 - a0 * l10) * i1
-            h[r1, k], h[r1, k + 1] = a1, (s11 - a1 * l10) * i1
+            h[ri + k], h[ri + k + 1] = a0, (s01 - a0 * l10) * i1
+            h[rr + k], h[rr + k + 1] = a1, (s11 - a1 * l10) * i1
             i += 2
         k += 2
     if k < nf:  # an odd last frontal column
-        pivot = h[k, k]
+        rk = k * (k + 1) // 2
+        pivot = h[rk + k]
         for j in range(k):
-            pivot -= h[k, j] * h[k, j]
+            pivot -= h[rk + j] * h[rk + j]
         if not pivot > 0.0:
             return False
         lkk = np.sqrt(pivot)
-        h[k, k] = lkk
+        h[rk + k] = lkk
         inv = 1.0 / lkk
         for i in range(k + 1, d):
-            s = h[i, k]
+            ri = i * (i + 1) // 2
+            s = h[ri + k]
             for j in range(k):
-                s -= h[i, j] * h[k, j]
-            h[i, k] = s * inv
+                s -= h[ri + j] * h[rk + j]
+            h[ri + k] = s * inv
     for k in range(nf):
+        rk = k * (k + 1) // 2
         s = b[k]
         for j in range(k):
-            s -= h[k, j] * b[j]
-        b[k] = s / h[k, k]
+            s -= h[rk + j] * b[j]
+        b[k] = s / h[rk + k]
     for i in range(nf, d):
+        ri = i * (i + 1) // 2
         s = b[i]
         for j in range(nf):
-            s -= h[i, j] * b[j]
+            s -= h[ri + j] * b[j]
         b[i] = s
     # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: at these sizes
     # (ns <= a few hundred, nf <= ~300) they run as fast as single-threaded OpenBLAS, and a
     # threaded BLAS call on the shared 2 cores took 20-40 ms instead of 0.2.
-    _schur_lower(h, nf)
+    _schur_lower(h, d, nf)
     return True
 
 
 @_DENSE
-def _schur_lower(h, nf):
-    """``h[i, c] -= h[i, :nf] . h[c, :nf]`` for ``nf <= c <= i``: 2x2 entries per pass.
+def _schur_lower(h, d, nf):
+    """``h[i, c] -= h[i, :nf] . h[c, :nf]`` for ``nf <= c <= i`` (packed): 2x2 entries per pass.
 
     Four dot products share each pair of row loads (1.7x the one-at-a-time loop).
     """
-    d = h.shape[0]
     i = nf
     while i + 1 < d:
+        ri = i * (i + 1) // 2
+        ri1 = ri + i + 1  # row i + 1
         c = nf
         while c + 1 <= i:
+            rc = c * (c + 1) // 2
+            rc1 = rc + c + 1
             a00 = a01 = a10 = a11 = 0.0
             for j in range(nf):
-                x0, x1, y0, y1 = h[i, j], h[i + 1, j], h[c, j], h[c + 1, j]
+                x0, x1, y0, y1 = h[ri + j], h[ri1 + j], h[rc + j], h[rc1 + j]
                 a00 += x0 * y0
                 a01 += x0 * y1
                 a10 += x1 * y0
                 a11 += x1 * y1
-            h[i, c] -= a00
-            h[i, c + 1] -= a01
-            h[i + 1, c] -= a10
-            h[i + 1, c + 1] -= a11
+            h[ri + c] -= a00
+            h[ri + c + 1] -= a01
+            h[ri1 + c] -= a10
+            h[ri1 + c + 1] -= a11
             c += 2
         for cc in range(c, i + 2):  # the diagonal's remaining one or two columns
+            rc = cc * (cc + 1) // 2
             a0 = a1 = 0.0
             for j in range(nf):
-                y = h[cc, j]
-                a0 += h[i, j] * y
-                a1 += h[i + 1, j] * y
+                y = h[rc + j]
+                a0 += h[ri + j] * y
+                a1 += h[ri1 + j] * y
             if cc <= i:
-                h[i, cc] -= a0
-            h[i + 1, cc] -= a1
+                h[ri + cc] -= a0
+            h[ri1 + cc] -= a1
         i += 2
     if i < d:  # an odd last row
+        ri = i * (i + 1) // 2
         for c in range(nf, i + 1):
+            rc = c * (c + 1) // 2
             a = 0.0
             for j in range(nf):
-                a += h[i, j] * h[c, j]
-            h[i, c] -= a
+                a += h[ri + j] * h[rc + j]
+            h[ri + c] -= a
 
 
 @_DENSE
 def back_substitute(front, rhs, nf, x_s):
-    """``x_F = L_FF^-T (y_F - L_SF^T x_S)``: the frontal solution, ``(nf,)``."""
+    """``x_F = L_FF^-T (y_F - L_SF^T x_S)`` of a packed front: the frontal solution, ``(nf,)``."""
     x = np.empty(nf)
     _back_substitute_into(front, rhs, nf, x_s, x)
     return x
@@ -154,37 +188,40 @@ def back_substitute(front, rhs, nf, x_s):
 @_DENSE
 def _back_substitute_into(front, rhs, nf, x_s, x):
     """:func:`back_substitute` into ``x[:nf]``; both passes walk ``front`` by rows (stride-1)."""
-    d = front.shape[0]
+    d = rhs.shape[0]
     for k in range(nf):
         x[k] = rhs[k]
     for i in range(nf, d):
+        ri = i * (i + 1) // 2
         xi = x_s[i - nf]
         for k in range(nf):
-            x[k] -= front[i, k] * xi
+            x[k] -= front[ri + k] * xi
     for i in range(nf - 1, -1, -1):
-        xi = x[i] / front[i, i]
+        ri = i * (i + 1) // 2
+        xi = x[i] / front[ri + i]
         x[i] = xi
         for k in range(i):
-            x[k] -= front[i, k] * xi
+            x[k] -= front[ri + k] * xi
 
 
 @_DENSE
 def front_covariance(front, nf, s_ss):
-    """``(d, d)`` covariance of the front's variables given the separator's ``s_ss``.
+    """``(d, d)`` covariance of a packed front's variables given the separator's ``s_ss``.
 
     ``Sigma_FF = L^-T L^-1 + W^T S W``, ``Sigma_SF = -S W`` with
     ``W = L_SF L_FF^-1`` ``(ns, nf)``. Loops by rows (no BLAS: see
     ``partial_cholesky``).
     """
-    d = front.shape[0]
-    ns = d - nf
+    ns = s_ss.shape[0]
+    d = nf + ns
     linv = np.zeros((nf, nf))  # L_FF^-1, lower, row by row
     for i in range(nf):
+        ri = i * (i + 1) // 2
         for j in range(i):
-            a = front[i, j]
+            a = front[ri + j]
             for c in range(j + 1):
                 linv[i, c] -= a * linv[j, c]
-        inv = 1.0 / front[i, i]
+        inv = 1.0 / front[ri + i]
         for c in range(i):
             linv[i, c] *= inv
         linv[i, i] = inv
@@ -200,8 +237,9 @@ def front_covariance(front, nf, s_ss):
     if ns:
         w = np.zeros((ns, nf))
         for q in range(ns):
+            rq = (nf + q) * (nf + q + 1) // 2
             for i in range(nf):
-                a = front[nf + q, i]
+                a = front[rq + i]
                 for c in range(i + 1):
                     w[q, c] += a * linv[i, c]
         wt = np.ascontiguousarray(w.T)
@@ -259,8 +297,7 @@ def eliminate_cliques(
 ):
     """Assemble and factor the fronts of cliques ``first..first+count-1`` (children first).
 
-    A stored front is its lower triangle (see :func:`partial_cholesky`); the
-    strict upper triangle keeps whatever the pool held.
+    A stored front is its lower triangle packed by rows (see :func:`partial_cholesky`).
 
     Returns the index (0-based among the new ones) of a clique whose front is
     not positive definite, or -1.
@@ -273,45 +310,47 @@ def eliminate_cliques(
         vo = voff[c]
         for p in range(nv):
             slot[vpool[vo + p]] = p
-        h = pool[off[c] : off[c] + d * d].reshape((d, d))
+        h = pool[off[c] : off[c] + d * (d + 1) // 2]
         b = rpool[roff[c] : roff[c] + d]
-        # Only the lower triangle is cleared and assembled (no kernel reads the rest, which
-        # keeps stale values: half the memory traffic of a large front); an off-diagonal
-        # block goes below the diagonal, transposed if its row comes first.
-        for i in range(d):
-            h[i, : i + 1] = 0.0
+        h[:] = 0.0
         b[:] = 0.0
+        # An off-diagonal block goes below the diagonal, transposed if its row comes first.
         for q in range(fac_ptr[g], fac_ptr[g + 1]):
             f = fac_ids[q]
             i = 3 * slot[fa[f]]
             for r in range(3):
                 b[i + r] -= ga[f, r]
+                row = (i + r) * (i + r + 1) // 2 + i
                 for s in range(r + 1):
-                    h[i + r, i + s] += haa[f, r, s]
+                    h[row + s] += haa[f, r, s]
             if fb[f] < 0:
                 continue
             j = 3 * slot[fb[f]]
             for r in range(3):
                 b[j + r] -= gb[f, r]
+                row = (j + r) * (j + r + 1) // 2 + j
                 for s in range(r + 1):
-                    h[j + r, j + s] += hbb[f, r, s]
+                    h[row + s] += hbb[f, r, s]
             if i > j:
                 for r in range(3):
+                    row = (i + r) * (i + r + 1) // 2 + j
                     for s in range(3):
-                        h[i + r, j + s] += hab[f, r, s]
+                        h[row + s] += hab[f, r, s]
             elif i == j:  # one variable at both ends: its block gets hab + hab^T
                 for r in range(3):
+                    row = (i + r) * (i + r + 1) // 2 + i
                     for s in range(r + 1):
-                        h[i + r, i + s] += hab[f, r, s] + hab[f, s, r]
+                        h[row + s] += hab[f, r, s] + hab[f, s, r]
             else:
-                for r in range(3):
-                    for s in range(3):
-                        h[j + s, i + r] += hab[f, r, s]
+                for s in range(3):
+                    row = (j + s) * (j + s + 1) // 2 + i
+                    for r in range(3):
+                        h[row + r] += hab[f, r, s]
         for q in range(child_ptr[g], child_ptr[g + 1]):
             ch = child_ids[q]
             cnf, cns = 3 * nf[ch], ns[ch]
             cd = cnf + 3 * cns
-            cf = pool[off[ch] : off[ch] + cd * cd].reshape((cd, cd))
+            cf = pool[off[ch] : off[ch] + cd * (cd + 1) // 2]
             cr = rpool[roff[ch] : roff[ch] + cd]
             cvo = voff[ch] + nf[ch]
             for p in range(cns):
@@ -323,19 +362,24 @@ def eliminate_cliques(
                 rp = cnf + 3 * p
                 for r in range(3):
                     b[sp + r] += cr[rp + r]
+                    row = (sp + r) * (sp + r + 1) // 2 + sp
+                    crow = (rp + r) * (rp + r + 1) // 2 + rp
                     for s in range(r + 1):
-                        h[sp + r, sp + s] += cf[rp + r, rp + s]
+                        h[row + s] += cf[crow + s]
                 for q2 in range(p):
                     sq = target[q2]
                     rq = cnf + 3 * q2
                     if sp > sq:
                         for r in range(3):
+                            row = (sp + r) * (sp + r + 1) // 2 + sq
+                            crow = (rp + r) * (rp + r + 1) // 2 + rq
                             for s in range(3):
-                                h[sp + r, sq + s] += cf[rp + r, rq + s]
+                                h[row + s] += cf[crow + s]
                     else:
-                        for r in range(3):
-                            for s in range(3):
-                                h[sq + s, sp + r] += cf[rp + r, rq + s]
+                        for s in range(3):
+                            row = (sq + s) * (sq + s + 1) // 2 + sp
+                            for r in range(3):
+                                h[row + r] += cf[(rp + r) * (rp + r + 1) // 2 + rq + s]
         ok = partial_cholesky(h, b, 3 * nf[c])
         for p in range(nv):
             slot[vpool[vo + p]] = -1
@@ -387,7 +431,7 @@ def solve_tree(
             if not need:
                 continue
         d = 3 * (nfc + nsc)
-        front = pool[off[c] : off[c] + d * d].reshape((d, d))
+        front = pool[off[c] : off[c] + d * (d + 1) // 2]
         rhs = rpool[roff[c] : roff[c] + d]
         for p in range(nsc):
             v = vpool[vo + nfc + p]
@@ -613,11 +657,12 @@ def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
         for k in range(nv):
             vpool[tv + k] = vpool[voff[c] + k]
         src = off[c]
-        for k in range(9 * nv * nv):
+        size = 3 * nv * (3 * nv + 1) // 2
+        for k in range(size):
             pool[tp + k] = pool[src + k]
         for k in range(3 * nv):
             rpool[tr + k] = rpool[roff[c] + k]
         tv += nv
-        tp += 9 * nv * nv
+        tp += size
         tr += 3 * nv
     return nvo, no, nro, tv, tp, tr

@@ -439,14 +439,15 @@ def install_top(
 
     The new cliques' variables go to ``vpool[v_used:]``, their fronts and
     right-hand sides get the space from ``p_used`` and ``r_used`` on (the
-    caller reserved it). Returns the dead front space (scalars) of ``affected``.
+    caller reserved it; a front is its packed lower triangle, ``3 nv (3 nv + 1) / 2``
+    scalars). Returns the dead front space (scalars) of ``affected``.
     """
     dead = 0
     for k in range(affected.shape[0]):
         a = affected[k]
         alive[a] = False
         nv = nf[a] + ns[a]
-        dead += 9 * nv * nv
+        dead += 3 * nv * (3 * nv + 1) // 2
     po, ro = p_used, r_used
     for g in range(new_nf.shape[0]):
         c = base + g
@@ -458,7 +459,7 @@ def install_top(
         voff[c] = v_used + vptr[g]
         off[c] = po
         roff[c] = ro
-        po += 9 * nv * nv
+        po += 3 * nv * (3 * nv + 1) // 2
         ro += 3 * nv
     for q in range(vlist.shape[0]):
         vpool[v_used + q] = var_at[vlist[q]]
