@@ -79,6 +79,11 @@ class BayesTree:
     cliques leave dead space; the pools are compacted when it exceeds the live.
     """
 
+    # A growing front pool takes this times the space it needs (1.5: the capacity stays
+    # within 1.5x the live fronts plus one update's; the headroom is what the dead space
+    # fills between compactions).
+    pool_growth = 1.5
+
     def __init__(self, relax: int = 2, max_frontal: int = 8) -> None:
         # A variable joins its parent's clique when its column holds all of the
         # parent's but ``relax`` (explicit zeros), while that clique has fewer
@@ -376,7 +381,7 @@ class BayesTree:
         if need > self._pool.data.shape[0]:
             # Half the need as headroom, not a doubled capacity: the dead space of the next
             # updates is reclaimed by a compaction before the pool grows again.
-            self._pool.reserve(front_size, need + need // 2)
+            self._pool.reserve(front_size, int(self.pool_growth * need))
         return affected[:0], orphans, orphan_parent, child_ids, base
 
     def _clique_arrays(self) -> tuple[NDArray[np.generic], ...]:

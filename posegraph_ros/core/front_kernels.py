@@ -58,10 +58,11 @@ def partial_cholesky(h, b, nf):
     k = 0
     while k + 1 < nf:
         rk = k * (k + 1) // 2
-        rk1 = rk + k + 1  # row k + 1
-        p0, t, p1 = h[rk + k], h[rk1 + k], h[rk1 + k + 1]
+        hk = h[rk : rk + k + 1]  # row k (views: their indices are provably >= 0, so the
+        hk1 = h[rk + k + 1 : rk + 2 * k + 3]  # loops vectorize without wraparound checks)
+        p0, t, p1 = hk[k], hk1[k], hk1[k + 1]
         for j in range(k):
-            a, c = h[rk + j], h[rk1 + j]
+            a, c = hk[j], hk1[j]
             p0 -= a * a
             t -= c * a
             p1 -= c * c
@@ -75,53 +76,59 @@ def partial_cholesky(h, b, nf):
             return False
         l11 = np.sqrt(p1)
         i1 = 1.0 / l11
-        h[rk + k], h[rk1 + k], h[rk1 + k + 1] = l00, l10, l11
+        hk[k], hk1[k], hk1[k + 1] = l00, l10, l11
         i = k + 2
         while i < d:
             two = i + 1 < d
             r1 = i + 1 if two else i  # an odd last row is done twice (same values)
             ri = i * (i + 1) // 2
             rr = r1 * (r1 + 1) // 2
-            s00, s01, s10, s11 = h[ri + k], h[ri + k + 1], h[rr + k], h[rr + k + 1]
+            hi = h[ri : ri + i + 1]
+            hr = h[rr : rr + r1 + 1]
+            s00, s01, s10, s11 = hi[k], hi[k + 1], hr[k], hr[k + 1]
             for j in range(k):
-                x0, x1, y0, y1 = h[ri + j], h[rr + j], h[rk + j], h[rk1 + j]
+                x0, x1, y0, y1 = hi[j], hr[j], hk[j], hk1[j]
                 s00 -= x0 * y0
                 s01 -= x0 * y1
                 s10 -= x1 * y0
                 s11 -= x1 * y1
             a0 = s00 * i0
             a1 = s10 * i0
-            h[ri + k], h[ri + k + 1] = a0, (s01 - a0 * l10) * i1
-            h[rr + k], h[rr + k + 1] = a1, (s11 - a1 * l10) * i1
+            hi[k], hi[k + 1] = a0, (s01 - a0 * l10) * i1
+            hr[k], hr[k + 1] = a1, (s11 - a1 * l10) * i1
             i += 2
         k += 2
     if k < nf:  # an odd last frontal column
         rk = k * (k + 1) // 2
-        pivot = h[rk + k]
+        hk = h[rk : rk + k + 1]
+        pivot = hk[k]
         for j in range(k):
-            pivot -= h[rk + j] * h[rk + j]
+            pivot -= hk[j] * hk[j]
         if not pivot > 0.0:
             return False
         lkk = np.sqrt(pivot)
-        h[rk + k] = lkk
+        hk[k] = lkk
         inv = 1.0 / lkk
         for i in range(k + 1, d):
             ri = i * (i + 1) // 2
-            s = h[ri + k]
+            hi = h[ri : ri + i + 1]
+            s = hi[k]
             for j in range(k):
-                s -= h[ri + j] * h[rk + j]
-            h[ri + k] = s * inv
+                s -= hi[j] * hk[j]
+            hi[k] = s * inv
     for k in range(nf):
         rk = k * (k + 1) // 2
+        hk = h[rk : rk + k + 1]
         s = b[k]
         for j in range(k):
-            s -= h[rk + j] * b[j]
-        b[k] = s / h[rk + k]
+            s -= hk[j] * b[j]
+        b[k] = s / hk[k]
     for i in range(nf, d):
         ri = i * (i + 1) // 2
+        hi = h[ri : ri + i + 1]
         s = b[i]
         for j in range(nf):
-            s -= h[ri + j] * b[j]
+            s -= hi[j] * b[j]
         b[i] = s
     # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: at these sizes
     # (ns <= a few hundred, nf <= ~300) they run as fast as single-threaded OpenBLAS, and a
@@ -139,42 +146,47 @@ def _schur_lower(h, d, nf):
     i = nf
     while i + 1 < d:
         ri = i * (i + 1) // 2
-        ri1 = ri + i + 1  # row i + 1
+        hi = h[ri : ri + i + 1]
+        hi1 = h[ri + i + 1 : ri + 2 * i + 3]  # row i + 1
         c = nf
         while c + 1 <= i:
             rc = c * (c + 1) // 2
-            rc1 = rc + c + 1
+            hc = h[rc : rc + c + 1]
+            hc1 = h[rc + c + 1 : rc + 2 * c + 3]
             a00 = a01 = a10 = a11 = 0.0
             for j in range(nf):
-                x0, x1, y0, y1 = h[ri + j], h[ri1 + j], h[rc + j], h[rc1 + j]
+                x0, x1, y0, y1 = hi[j], hi1[j], hc[j], hc1[j]
                 a00 += x0 * y0
                 a01 += x0 * y1
                 a10 += x1 * y0
                 a11 += x1 * y1
-            h[ri + c] -= a00
-            h[ri + c + 1] -= a01
-            h[ri1 + c] -= a10
-            h[ri1 + c + 1] -= a11
+            hi[c] -= a00
+            hi[c + 1] -= a01
+            hi1[c] -= a10
+            hi1[c + 1] -= a11
             c += 2
         for cc in range(c, i + 2):  # the diagonal's remaining one or two columns
             rc = cc * (cc + 1) // 2
+            hc = h[rc : rc + cc + 1]
             a0 = a1 = 0.0
             for j in range(nf):
-                y = h[rc + j]
-                a0 += h[ri + j] * y
-                a1 += h[ri1 + j] * y
+                y = hc[j]
+                a0 += hi[j] * y
+                a1 += hi1[j] * y
             if cc <= i:
-                h[ri + cc] -= a0
-            h[ri1 + cc] -= a1
+                hi[cc] -= a0
+            hi1[cc] -= a1
         i += 2
     if i < d:  # an odd last row
         ri = i * (i + 1) // 2
+        hi = h[ri : ri + i + 1]
         for c in range(nf, i + 1):
             rc = c * (c + 1) // 2
+            hc = h[rc : rc + c + 1]
             a = 0.0
             for j in range(nf):
-                a += h[ri + j] * h[rc + j]
-            h[ri + c] -= a
+                a += hi[j] * hc[j]
+            hi[c] -= a
 
 
 @_DENSE
@@ -193,15 +205,17 @@ def _back_substitute_into(front, rhs, nf, x_s, x):
         x[k] = rhs[k]
     for i in range(nf, d):
         ri = i * (i + 1) // 2
+        fi = front[ri : ri + nf]
         xi = x_s[i - nf]
         for k in range(nf):
-            x[k] -= front[ri + k] * xi
+            x[k] -= fi[k] * xi
     for i in range(nf - 1, -1, -1):
         ri = i * (i + 1) // 2
-        xi = x[i] / front[ri + i]
+        fi = front[ri : ri + i + 1]
+        xi = x[i] / fi[i]
         x[i] = xi
         for k in range(i):
-            x[k] -= front[ri + k] * xi
+            x[k] -= fi[k] * xi
 
 
 @_DENSE
@@ -654,14 +668,17 @@ def compact_pools(live, nf, ns, voff, off, roff, vpool, pool, rpool):
         c = live[q]
         nv = nf[c] + ns[c]
         nvo[q], no[q], nro[q] = tv, tp, tr
-        for k in range(nv):
-            vpool[tv + k] = vpool[voff[c] + k]
-        src = off[c]
         size = 3 * nv * (3 * nv + 1) // 2
-        for k in range(size):
-            pool[tp + k] = pool[src + k]
-        for k in range(3 * nv):
-            rpool[tr + k] = rpool[roff[c] + k]
+        # The cliques below the first dead one stay where they are (no copy): the old
+        # subtrees hold the low ids, the re-eliminated tops the high ones.
+        if off[c] != tp or voff[c] != tv or roff[c] != tr:
+            for k in range(nv):
+                vpool[tv + k] = vpool[voff[c] + k]
+            src = off[c]
+            for k in range(size):
+                pool[tp + k] = pool[src + k]
+            for k in range(3 * nv):
+                rpool[tr + k] = rpool[roff[c] + k]
         tv += nv
         tp += size
         tr += 3 * nv
