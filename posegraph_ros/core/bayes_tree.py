@@ -79,10 +79,11 @@ class BayesTree:
     cliques leave dead space; the pools are compacted when it exceeds the live.
     """
 
-    # A growing front pool takes this times the space it needs (1.5: the capacity stays
-    # within 1.5x the live fronts plus one update's; the headroom is what the dead space
-    # fills between compactions).
-    pool_growth = 1.5
+    # A growing front pool takes this times the space it needs: its capacity stays within
+    # 1.25x the live fronts plus one update's; the headroom is what the dead space fills
+    # between compactions (1.5 peaked at 1.54 GB RSS on a 100,000-pose stream, 1.25 at
+    # 1.24 GB, sim10k's time the same within the noise).
+    pool_growth = 1.25
 
     def __init__(self, relax: int = 2, max_frontal: int = 8) -> None:
         # A variable joins its parent's clique when its column holds all of the
