@@ -76,7 +76,8 @@ class BayesTree:
     scalars), at ``pool[off[c]:]`` and right-hand side at
     ``rpool[roff[c]:]`` (``d = 3 (nf + ns)``). Ids only grow and a parent's id
     is larger than its children's, so descending ids run top-down. Replaced
-    cliques leave dead space; the pools are compacted when it exceeds the live.
+    cliques leave dead space; the pools are compacted before they grow and when
+    it exceeds the live.
     """
 
     # A growing front pool takes this times the space it needs: its capacity stays within
