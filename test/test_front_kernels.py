@@ -85,6 +85,20 @@ def test_front_covariance_matches_inverse(d: int, nf: int) -> None:
     np.testing.assert_allclose(cov, sigma, rtol=0, atol=1e-8 * np.abs(sigma).max())
 
 
+@pytest.mark.parametrize("d", [3, 12, 48, 150])
+def test_trailing_marginal_of_a_root_front_matches_inverse(d: int) -> None:
+    rng = np.random.default_rng(11 * d)
+    h_full = _spd(rng, d)
+    sigma = np.linalg.inv(h_full)
+    h, pool = _in_pool(h_full)
+    assert fk.partial_cholesky(h, np.zeros(d), d)  # a root: every scalar frontal
+    for r0 in sorted({0, 3 * (d // 6), d - 3}):
+        block = fk.trailing_marginal(h, d, r0)
+        want = sigma[r0 : r0 + 3, r0 : r0 + 3]
+        np.testing.assert_allclose(block, want, rtol=0, atol=1e-9 * np.abs(want).max())
+    assert _guards_intact(pool)
+
+
 @pytest.mark.parametrize(("n_child", "n_sep"), [(1, 2), (3, 5), (10, 40), (30, 100)])
 def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     """A child clique (its separator in shuffled order, as an orphan's can be) under a root.

@@ -474,10 +474,19 @@ class BayesTree:
         return self._pool.data[o : o + kern.packed_size(d)]
 
     def marginal(self, v: int) -> FloatArray | None:
-        """``(3, 3)`` block of ``H^-1`` of variable ``v`` (down the path from its root)."""
+        """``(3, 3)`` block of ``H^-1`` of variable ``v`` (down the path from its root).
+
+        In a root clique: from its trailing block alone (:func:`front_kernels.trailing_marginal`).
+        """
         c = int(self.clique_of[v]) if 0 <= v < self.n_vars else -1
         if c < 0:
             return None
+        if self._parent.data[c] < 0 and self._ns.data[c] == 0:
+            # A root (the newest pose's clique): its trailing block from v on.
+            d = 3 * int(self._nf.data[c])
+            k = int(np.flatnonzero(self._clique_vars(c) == v)[0])
+            block = kern.trailing_marginal(self._front(c), d, 3 * k)
+            return 0.5 * (block + block.T)
         cov = np.zeros((0, 0))
         parent_vars = np.zeros(0, dtype=np.int64)
         for q in sym.root_path(c, self._parent.data).tolist():
@@ -509,6 +518,8 @@ def warm_up() -> None:
     tree.update(np.arange(3), np.array([2]))
     tree.solve(0.0)
     tree.marginal(0)
+    tree.marginal(2)
+    kern.trailing_marginal(np.ones(kern.packed_size(3)), 3, 0)
     tree.top_poses(np.arange(3))
     tree.factor_variables(tree.factors_of(np.arange(3)))
     tree._compact()

@@ -219,6 +219,36 @@ def _back_substitute_into(front, rhs, nf, x_s, x):
 
 
 @_DENSE
+def trailing_marginal(front, d, r0):
+    """``(3, 3)`` block of ``H^-1`` at scalars ``r0..r0+2`` of a fully factored front.
+
+    ``front`` is the packed lower ``L`` (``L L^T = H``) of a clique without a
+    separator (a root), ``d`` its size. The trailing block ``L_tt`` (rows and
+    columns from ``r0``) is the Cholesky factor of the Schur complement of
+    ``H`` onto those scalars, so their covariance is ``(L_tt L_tt^T)^-1`` and
+    its first block is ``X^T X`` with ``L_tt X = [I_3; 0]``: ``O((d - r0)^2)``
+    instead of the whole front's inverse (the newest pose is ordered last).
+    """
+    t = d - r0
+    x = np.zeros((t, 3))
+    for c in range(3):
+        for i in range(c, t):
+            row = (r0 + i) * (r0 + i + 1) // 2 + r0
+            s = 1.0 if i == c else 0.0
+            for j in range(c, i):
+                s -= front[row + j] * x[j, c]
+            x[i, c] = s / front[row + i]
+    out = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for i in range(t):
+                acc += x[i, a] * x[i, b]
+            out[a, b] = acc
+    return out
+
+
+@_DENSE
 def front_covariance(front, nf, s_ss):
     """``(d, d)`` covariance of a packed front's variables given the separator's ``s_ss``.
 
