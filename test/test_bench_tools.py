@@ -59,7 +59,17 @@ def test_bench_online_first_tick_carries_the_requested_poses() -> None:
     assert record["ticks"] == 4
     assert record["streamed_poses"] == 808
     assert record["first_tick_poses"] == 700
-    assert "(first tick 700)" in bench_online.format_row(record)
+    assert "(first 700 in ticks of ≤ 10000)" in bench_online.format_row(record)
+
+
+def test_bench_online_warm_up_comes_in_bounded_ticks(monkeypatch) -> None:
+    monkeypatch.setattr(bench_online, "WARM_TICK_POSES", 300)
+    record = bench_online.run_graph(
+        "mit", per_tick=50, samples=0, factorization=None, use_isam=False, first_tick_poses=700
+    )
+    # 300 + 300 + 100 (the warm-up), then 50 + 50 + 8.
+    assert record["ticks"] == 6
+    assert record["streamed_poses"] == 808
 
 
 def test_bench_online_without_limit_streams_everything() -> None:

@@ -55,6 +55,7 @@ IntArray = NDArray[np.int64]
 DATASETS = ("m3500", "intel", "mit", "csail")
 SIMULATED = {"sim10k": 10_000, "sim100k": 100_000}
 GTSAM_PRIOR_INFORMATION = 1e6
+WARM_TICK_POSES = 10_000  # the largest tick of --first-tick-poses' warm-up
 RATE_HZ = 10.0  # keyframe stamps 0.1 s apart
 START_NS = 1_700_000_000_000_000_000
 
@@ -210,9 +211,9 @@ def run_graph(
     at the first tick past it (one tick at least): the record then covers the ticks streamed
     (``streamed_poses`` of ``poses``, ``stopped_by_time_limit``), the final
     solves run on the graph streamed so far. ``use_isam=False`` leaves GTSAM
-    out (peak RSS of ours alone). ``first_tick_poses`` > 0: the first tick
-    carries that many poses (one update for both solvers: the state of a long
-    run reached without streaming it), the later ones ``per_tick``.
+    out (peak RSS of ours alone). ``first_tick_poses`` > 0: the first that
+    many poses come in ticks of at most ``WARM_TICK_POSES`` (the state of a
+    long run reached without streaming it all), the later ones ``per_tick``.
     """
     wall_start = time.perf_counter()
     stream = load_stream(name)
@@ -231,7 +232,11 @@ def run_graph(
     isam = Isam2Feed(factorization or "CHOLESKY") if gtsam is not None and use_isam else None
     reference = Solver(SolverOptions(rel_chi2_tol=1e-10, max_iterations=100))
     first = min(max(first_tick_poses, 0), n)
-    ticks = [0, *range(first, n, per_tick)] if first else list(range(0, n, per_tick))
+    # The first poses in ticks of at most WARM_TICK_POSES: one tick of 95,000 poses would
+    # start from odometry far from the optimum (measured: a batch finish at chi2 3.2e6
+    # where the streamed graph's optimum is 1.05e5), each smaller one starts near it.
+    warm = list(range(0, first, WARM_TICK_POSES)) if first else []
+    ticks = [*warm, *range(first, n, per_tick)]
     # samples <= 0: no reference solves (the peak RSS is then the back end's alone).
     sample_at = (
         set(np.linspace(0, len(ticks) - 1, max(samples, 2)).round().astype(int).tolist())
@@ -386,7 +391,11 @@ def format_row(r: dict[str, Any]) -> str:
             if not r.get("stopped_by_time_limit")
             else f"{r['streamed_poses']} of {r['poses']} (time limit) / {r['factors']}"
         )
-        + (f" (first tick {r['first_tick_poses']})" if r.get("first_tick_poses") else ""),
+        + (
+            f" (first {r['first_tick_poses']} in ticks of ≤ {WARM_TICK_POSES})"
+            if r.get("first_tick_poses")
+            else ""
+        ),
         f"{r['ours_total_s']:.2f} s",
         f"{r['isam_total_s']:.2f} s{note}" if isam else "–",
         f"{r['ratio']:.2f}×" if isam else "–",
@@ -455,8 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--first-tick-poses",
         type=int,
         default=0,
-        help="the first tick carries this many poses (one update for both solvers: the "
-        "state of a long stream without streaming it); 0: every tick --poses-per-tick",
+        help="the first this many poses come in ticks of at most 10,000 (the state of a "
+        "long stream without streaming it all); 0: every tick --poses-per-tick",
     )
     parser.add_argument("--json", type=Path, help="also write the records here")
     parser.add_argument("--child", help=argparse.SUPPRESS)
