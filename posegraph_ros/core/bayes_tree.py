@@ -523,11 +523,6 @@ def warm_up() -> None:
     tree.top_poses(np.arange(3))
     tree.factor_variables(tree.factors_of(np.arange(3)))
     tree._compact()
-    t = tree.n_factors
-    kern.model_errors(
-        tree.fa, tree.fb, np.arange(t), np.arange(3), np.zeros((4, 3)), np.zeros(t),
-        np.zeros(t), tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab,
-    )  # fmt: skip
 
 
 def _amd_order(n: int, r: NDArray[np.int32], c: NDArray[np.int32]) -> IntArray:
