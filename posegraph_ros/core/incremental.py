@@ -72,7 +72,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, incremental_costs, linear, se2, sparsity
+from posegraph_ros.core import factors, incremental_costs, incremental_rows, linear, se2, sparsity
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
@@ -381,11 +381,11 @@ class IncrementalSolver:
             tree, state.graph_factor, state.delta, state.lin_chi2, self._costs.chi2
         )
         size = np.abs(err)
-        total = float(size.sum())
-        self.last_model_error = float(err.sum()) / max(cost, 1e-300)
-        self.last_model_abs = total / max(cost, 1e-300)
+        signed = float(err.sum())
+        self.last_model_error = signed / max(cost, 1e-300)
+        self.last_model_abs = float(size.sum()) / max(cost, 1e-300)
         allowed = self.incremental.model_tol * cost + 1e-9
-        if abs(float(err.sum())) <= allowed:
+        if abs(signed) <= allowed:
             return np.zeros(0, dtype=np.int64)
         return tree.factor_variables(np.flatnonzero(size > 0.3 * allowed))
 
@@ -556,14 +556,12 @@ class IncrementalSolver:
             why = "model" if abs(self.last_model_error) > opts.model_accept_tol else ""
             far = self._far and self.last_model_abs > opts.far_model_tol
             if start or far or threshold < opts.relinearize_threshold:
-                moved = np.abs(state.delta[poses]).max(axis=1, initial=0.0) > threshold
-                moved = np.flatnonzero(moved)
+                moved = incremental_rows.moved_variables(state.delta, poses, threshold)
                 if moved.size:
                     stale = np.union1d(stale, moved)
                     why = why or ("moved" if far else "")
             return stale, why
-        moved = np.abs(state.delta[poses]).max(axis=1, initial=0.0) > threshold
-        stale = np.flatnonzero(moved)
+        stale = incremental_rows.moved_variables(state.delta, poses, threshold)
         if weights is not None:
             changed = np.flatnonzero(np.abs(weights - state.lin_weights) > opts.weight_change)
             if changed.size:
@@ -618,8 +616,6 @@ class IncrementalSolver:
         prior = graph.factor_kind == FactorKind.PRIOR
         self._fi_ext = np.where(prior, n_poses, graph.factor_i).astype(np.int64)
         loop_mask = graph.factor_kind == FactorKind.LOOP
-        start_ext = np.zeros((n_poses + 1, 3))
-        start_ext[:n_poses] = initial
         opts = self.incremental
         marked = constrained = np.zeros(0, dtype=np.int64)
         if extends:

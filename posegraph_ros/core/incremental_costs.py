@@ -16,7 +16,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors
+from posegraph_ros.core import factors, incremental_rows
+from posegraph_ros.core.growable import grow
 from posegraph_ros.core.incremental_blocks import subset_measurements
 
 FloatArray = NDArray[np.float64]
@@ -55,14 +56,10 @@ class _Ends:
         self.fi, self.fj, self.loop_mask = fi, fj, loop_mask
 
 
-def _changed_rows(now: FloatArray, seen: FloatArray | None) -> BoolArray:
-    """``(N + 1,)`` True for rows of ``now`` that differ from ``seen`` (rows past it: True)."""
-    changed = np.ones(now.shape[0], dtype=bool)
-    if seen is not None:
-        k = min(now.shape[0], seen.shape[0]) - 1  # the last row of ``seen`` is its world row
-        if k > 0:
-            changed[:k] = (now[:k] != seen[:k]).any(axis=1)
-    return changed
+# Above this share of dirty factors the whole graph is evaluated in place: the gathers of
+# the subset's ends and measurements (ten (K,) rows) cost more than the clean rest.
+# Elementwise, so a factor's values do not depend on the batch it is evaluated in.
+_WHOLE_SHARE = 0.75
 
 
 class FactorCosts:
@@ -75,11 +72,28 @@ class FactorCosts:
 
     def __init__(self, options: factors.KernelOptions) -> None:
         self.options = options
-        self.chi2 = np.zeros(0)  # (M,) plain chi2
-        self.cost = np.zeros(0)  # (M,) robust rho(chi2) (chi2 without a kernel)
-        self.weights = np.ones(0)  # (M,) robust weights (1 for non-loop factors)
-        self._poses: FloatArray | None = None  # (N + 1, 3) where they were evaluated
+        self.m = 0  # factors kept
+        self._chi2 = np.zeros(0)
+        self._cost = np.zeros(0)
+        self._weights = np.ones(0)
+        self._seen = incremental_rows.SeenRows()  # the (N + 1, 3) poses last evaluated
+        self._idx = np.zeros(0, dtype=np.int64)
         self.evaluated = 0
+
+    @property
+    def chi2(self) -> FloatArray:
+        """``(M,)`` plain chi2 of every factor."""
+        return self._chi2[: self.m]
+
+    @property
+    def cost(self) -> FloatArray:
+        """``(M,)`` robust rho(chi2) (chi2 without a kernel)."""
+        return self._cost[: self.m]
+
+    @property
+    def weights(self) -> FloatArray:
+        """``(M,)`` robust weights (1 for non-loop factors and without a kernel)."""
+        return self._weights[: self.m]
 
     def at(
         self,
@@ -94,28 +108,33 @@ class FactorCosts:
         ``fi_ext``, ``fj``, ``loop_mask``: ``(M,)`` ends and kinds of all
         factors, ``meas`` their measurements; factors past the kept ones are new.
         """
-        m, m_old = fi_ext.shape[0], self.chi2.shape[0]
-        changed = _changed_rows(poses_ext, self._poses)
-        changed[-1] = self._poses is None or self._poses.shape[0] != poses_ext.shape[0]
-        dirty = changed[fi_ext] | changed[fj]
-        dirty[m_old:] = True
+        m, m_old = fi_ext.shape[0], self.m
+        rows_before = self._seen.rows
+        changed = self._seen.changed(poses_ext)
+        # The world row (priors' first end) moves when the pose count changes.
+        changed[-1] = rows_before != poses_ext.shape[0]
+        idx, self._idx = incremental_rows.touching(changed, fi_ext, fj, m_old, self._idx)
         if m > m_old:
-            self.chi2 = np.concatenate([self.chi2, np.zeros(m - m_old)])
-            self.cost = np.concatenate([self.cost, np.zeros(m - m_old)])
-            self.weights = np.concatenate([self.weights, np.ones(m - m_old)])
-        idx = np.flatnonzero(dirty)
+            self._chi2 = grow(self._chi2, m, 64)
+            self._cost = grow(self._cost, m, 64)
+            self._weights = grow(self._weights, m, 64)
+            self._weights[m_old:m] = 1.0
+            self.m = m
         if idx.size:
+            robust = self.options.robust_kernel != "none"
+            whole = idx.size > _WHOLE_SHARE * m
+            if whole:
+                idx = np.arange(m)
             no_loops = np.zeros(idx.shape[0], dtype=bool)  # the kernel is applied below
-            lin = factors.evaluate(
-                _Ends(fi_ext[idx], fj[idx], no_loops),  # type: ignore[arg-type]
-                subset_measurements(meas, idx),
-                poses_ext,
-                self.options,
-            )
+            if whole:
+                ends, sub = _Ends(fi_ext, fj, no_loops), meas
+            else:
+                ends, sub = _Ends(fi_ext[idx], fj[idx], no_loops), subset_measurements(meas, idx)
+            lin = factors.evaluate(ends, sub, poses_ext, self.options)  # type: ignore[arg-type]
             chi2 = lin.factor_chi2
             self.chi2[idx] = chi2
             self.cost[idx] = chi2
-            if self.options.robust_kernel != "none":
+            if robust:
                 loops = loop_mask[idx]
                 w, rho = factors.robust_weights(
                     chi2[loops], self.options.robust_kernel, self.options.robust_scale
@@ -123,7 +142,6 @@ class FactorCosts:
                 self.cost[idx[loops]] = rho
                 self.weights[idx[loops]] = w
             self.evaluated += int(idx.size)
-        self._poses = poses_ext.copy()
         return float(self.cost.sum())
 
 
@@ -138,20 +156,41 @@ class ModelErrors:
     """
 
     def __init__(self) -> None:
-        self.err = np.zeros(0)  # (T,) chi2 now minus model
-        self.pose_a = np.zeros(0, dtype=np.int64)  # (T,) pose of each tree factor's first end
-        self.pose_b = np.zeros(0, dtype=np.int64)  # (T,) second end (the first for unary ones)
+        self.t = 0  # tree factors
+        self._err = np.zeros(0)
+        self._pose_a = np.zeros(0, dtype=np.int64)
+        self._pose_b = np.zeros(0, dtype=np.int64)
         self._dirty = np.zeros(0, dtype=bool)  # (T,) linearized since the last check
-        self._delta: FloatArray | None = None
+        self._seen = incremental_rows.SeenRows()  # the (N + 1, 3) deltas last checked
+        self._idx = np.zeros(0, dtype=np.int64)
         self.evaluated = 0
         self.checks = 0
 
+    @property
+    def err(self) -> FloatArray:
+        """``(T,)`` chi2 now minus model, at the last check."""
+        return self._err[: self.t]
+
+    @property
+    def pose_a(self) -> IntArray:
+        """``(T,)`` pose of each tree factor's first end."""
+        return self._pose_a[: self.t]
+
+    @property
+    def pose_b(self) -> IntArray:
+        """``(T,)`` pose of the second end (the first for unary factors)."""
+        return self._pose_b[: self.t]
+
     def add(self, pose_a: IntArray, pose_b: IntArray) -> None:
         """Append tree factors on poses ``pose_a``, ``pose_b`` (``(K,)``)."""
-        self.pose_a = np.concatenate([self.pose_a, pose_a])
-        self.pose_b = np.concatenate([self.pose_b, pose_b])
-        self.err = np.concatenate([self.err, np.zeros(pose_a.shape[0])])
-        self._dirty = np.concatenate([self._dirty, np.ones(pose_a.shape[0], dtype=bool)])
+        lo, hi = self.t, self.t + pose_a.shape[0]
+        for name in ("_err", "_pose_a", "_pose_b", "_dirty"):
+            setattr(self, name, grow(getattr(self, name), hi, 64))
+        self._pose_a[lo:hi] = pose_a
+        self._pose_b[lo:hi] = pose_b
+        self._err[lo:hi] = 0.0
+        self._dirty[lo:hi] = True
+        self.t = hi
 
     def relinearized(self, tree_factors: IntArray) -> None:
         """Tree factors whose blocks were set anew (their errors are recomputed)."""
@@ -166,9 +205,11 @@ class ModelErrors:
         chi2_now: FloatArray,
     ) -> FloatArray:
         """``(T,)`` signed errors at ``delta`` (``(N + 1, 3)``; ``chi2_now``: ``(M,)`` there)."""
-        changed = _changed_rows(delta, self._delta)
-        dirty = self._dirty | changed[self.pose_a] | changed[self.pose_b]
-        idx = np.flatnonzero(dirty)
+        changed = self._seen.changed(delta)
+        dirty = self._dirty[: self.t]
+        idx, self._idx = incremental_rows.touching(
+            changed, self.pose_a, self.pose_b, self.t, self._idx, dirty
+        )
         if idx.size:
             _signed_model_errors(
                 idx, self.pose_a, self.pose_b, graph_factor, delta, lin_chi2, chi2_now,
@@ -176,13 +217,13 @@ class ModelErrors:
             )  # fmt: skip
             self.checks += 1
             self.evaluated += int(idx.size)
-        self._dirty[:] = False
-        self._delta = delta.copy()
+        dirty[:] = False
         return self.err
 
 
 def warm_up() -> None:
-    """Load (or compile, the first time) this module's kernel: start-up, not a tick."""
+    """Load (or compile, the first time) this module's kernels: start-up, not a tick."""
+    incremental_rows.warm_up()
     one = np.zeros(1, dtype=np.int64)
     z3, z33 = np.zeros((1, 3)), np.zeros((1, 3, 3))
     _signed_model_errors(
