@@ -167,6 +167,30 @@ def test_wrap_angle_range_and_pi():
     assert se2.wrap_angle(-np.pi) == pytest.approx(np.pi)
 
 
+def test_wrap_angle_fast_path_gives_the_bits_of_the_mod_formula():
+    """Arrays already in range skip np.mod; every result is still the formula's, bit for bit."""
+
+    def formula(theta):
+        wrapped = np.mod(theta + np.pi, 2.0 * np.pi) - np.pi
+        return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)
+
+    rng = np.random.default_rng(5)
+    edges = [0.0, -0.0, np.pi, -np.pi, 1e-300, -1e-17, np.nextafter(np.pi, 0.0)]
+    edges += [np.nextafter(-np.pi, 0.0), np.nextafter(np.pi, 4.0), np.nextafter(-np.pi, -4.0)]
+    cases = [
+        rng.uniform(-np.pi, np.pi, 5000),  # in range, not yet wrapped once
+        formula(rng.uniform(-30.0, 30.0, 5000)),  # wrapped already (a solver's estimate)
+        rng.uniform(-np.pi, np.pi, 5000) * rng.choice([1e-18, 1e-9, 1.0], 5000),
+        np.concatenate([rng.uniform(-np.pi, np.pi, 100), edges]),
+        np.array([0.5, np.nan, -0.5]),
+        rng.uniform(-30.0, 30.0, (40, 3)),
+    ]
+    for theta in cases:
+        got = se2.wrap_angle(theta)
+        assert got.shape == theta.shape
+        np.testing.assert_array_equal(got.view(np.int64), formula(theta).view(np.int64))
+
+
 def test_v2t_t2v_and_group_identities():
     rng = np.random.default_rng(3)
     a, b = rng.normal(size=(50, 3)) * 3, rng.normal(size=(50, 3)) * 3
