@@ -274,10 +274,14 @@ class Measurements:
 
 def measurements_of(graph: PoseGraph) -> Measurements:
     """Contiguous copies of the measurements and information of ``graph``."""
-    z = np.ascontiguousarray(graph.factor_z_xyt.T)
+    return measurements_from(graph.factor_z_xyt, graph.factor_info)
+
+
+def measurements_from(z_xyt: FloatArray, info: FloatArray) -> Measurements:
+    """:class:`Measurements` of ``(K, 3)`` measurements ``z_xyt``, ``(K, 3, 3)`` information."""
+    z = np.ascontiguousarray(z_xyt.T)
     cz, sz = np.cos(z[2]), np.sin(z[2])
     zr0, zr1 = cz * z[0] + sz * z[1], cz * z[1] - sz * z[0]
-    info = graph.factor_info
     omega6 = np.empty((6, info.shape[0]))
     for k, (r, c) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
         omega6[k] = info[:, r, c]

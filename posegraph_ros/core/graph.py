@@ -245,14 +245,26 @@ class PoseGraph:
     def copy(self) -> PoseGraph:
         """Deep copy trimmed to size (a snapshot the solver can work on)."""
         out = PoseGraph()
-        out.add_poses(self.poses_xyt.copy(), self.stamps_ns.copy())
-        out._fixed[: self._n_poses] = self.fixed
-        out.add_factors(
-            self.factor_i, self.factor_j, self.factor_z_xyt, self.factor_info, self.factor_kind
-        )
+        n, m = self._n_poses, self._n_factors
+        # Column by column into arrays of the size add_poses/add_factors would grow
+        # (a snapshot per solve: no per-call conversions, and the indices are known valid).
+        for name, rows in (("_poses", n), ("_stamps", n), ("_fixed", n)):
+            setattr(out, name, _trimmed(getattr(self, name), rows))
+        for name in ("_fi", "_fj", "_z", "_info", "_kind"):
+            setattr(out, name, _trimmed(getattr(self, name), m))
+        # As add_poses stores them: angles wrapped.
+        out._poses[:n, 2] = se2.wrap_angle(self._poses[:n, 2])
+        out._n_poses, out._n_factors = n, m
         out.structure_version = self.structure_version
         return out
 
     def relative_mask(self) -> NDArray[np.bool_]:
         """``(M,)`` True for relative (non-prior) factors."""
         return self.factor_kind != FactorKind.PRIOR
+
+
+def _trimmed(arr: np.ndarray, rows: int) -> np.ndarray:
+    """A copy of ``arr``'s first ``rows`` rows with the capacity a table growing to them gets."""
+    out = np.zeros((max(rows, _INITIAL_CAPACITY), *arr.shape[1:]), dtype=arr.dtype)
+    out[:rows] = arr[:rows]
+    return out

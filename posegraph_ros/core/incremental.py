@@ -67,7 +67,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,6 +76,7 @@ from posegraph_ros.core import factors, incremental_costs, incremental_rows, lin
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.growable import grow
 from posegraph_ros.core.incremental_blocks import linearize_subset, subset_measurements
 from posegraph_ros.core.incremental_costs import FactorCosts, ModelErrors
 
@@ -177,6 +178,20 @@ class _State:
     fixed: NDArray[np.bool_]  # (N,) held poses
     poses_at_rebuild: int
     returned: FloatArray | None = None  # (N, 3) poses of the last result
+    # pose_of_var as a slice when it is a run of consecutive poses (always, unless a
+    # held pose sits between free ones): a slice's gathers and scatters are copies.
+    var_rows: slice | IntArray = field(default_factory=lambda: slice(0, 0))
+    # The growable buffers behind the per-pose and per-factor arrays above (views of
+    # their first rows; doubling, so a tick's appends copy no whole array).
+    buffers: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def extend(self, name: str, lo: int, values: np.ndarray) -> None:
+        """Set array ``name`` to its first ``lo`` rows then ``values`` (a view of its buffer)."""
+        hi = lo + values.shape[0]
+        buf = grow(self.buffers.get(name, getattr(self, name)), hi, 64)
+        buf[lo:hi] = values
+        self.buffers[name] = buf
+        setattr(self, name, buf[:hi])
 
 
 class IncrementalSolver:
@@ -206,6 +221,8 @@ class IncrementalSolver:
         self._marginal_from_batch = False
         self._fi_ext = np.zeros(0, dtype=np.int64)
         self._meas: factors.Measurements | None = None
+        self._meas_cols = np.zeros((10, 0))  # z2, zr0, zr1, neg_zr0, omega6 rows of _meas
+        self._newest: tuple[_State, int, IntArray] | None = None  # (state, tick, variables)
         self._meas_factors = 0
         self._wildfire_now = self.incremental.wildfire
         self._far = False  # the last step lowered the cost by more than far_decrease
@@ -297,33 +314,34 @@ class IncrementalSolver:
         return replace(result, reason=reason)
 
     # -------------------------------------------------------------- helpers
-    def _measurements(self, graph: PoseGraph, extends: bool) -> factors.Measurements:
-        """Measurement columns of all factors; only the appended ones when ``extends``."""
+    def _measurements(self, graph: PoseGraph, extends: bool) -> tuple[factors.Measurements, bool]:
+        """Measurement columns of all factors, and whether the ones computed now are finite.
+
+        When ``extends``, only the appended factors' columns are computed (the
+        others were checked finite by an earlier tick: a non-finite one drops
+        the state, so the next tick computes all). The columns live in one
+        growable ``(10, capacity)`` buffer (no concatenation per tick).
+        """
         m = graph.num_factors
-        meas = self._meas
-        if meas is None or self._meas_factors > m or not extends:
-            meas = factors.measurements_of(graph)
-        elif self._meas_factors < m:
-            sub = PoseGraph()
-            sub.add_poses(np.zeros((graph.num_poses, 3)))
-            lo = self._meas_factors
-            sub.add_factors(
-                graph.factor_i[lo:],
-                graph.factor_j[lo:],
-                graph.factor_z_xyt[lo:],
-                graph.factor_info[lo:],
-                graph.factor_kind[lo:],
+        lo = self._meas_factors
+        if self._meas is None or lo > m or not extends:
+            lo = 0
+        finite = True
+        if lo < m or self._meas is None:
+            new = factors.measurements_from(graph.factor_z_xyt[lo:], graph.factor_info[lo:])
+            finite = new.all_finite()
+            cols = self._meas_cols
+            if m > cols.shape[1]:
+                grown = np.zeros((cols.shape[0], max(m, 2 * cols.shape[1], 64)))
+                grown[:, :lo] = cols[:, :lo]
+                self._meas_cols = cols = grown
+            cols[0, lo:m], cols[1, lo:m], cols[2, lo:m] = new.z2, new.zr0, new.zr1
+            cols[3, lo:m], cols[4:10, lo:m] = new.neg_zr0, new.omega6
+            self._meas = factors.Measurements(
+                cols[0, :m], cols[1, :m], cols[2, :m], cols[3, :m], cols[4:10, :m]
             )
-            new = factors.measurements_of(sub)
-            meas = factors.Measurements(
-                np.concatenate([meas.z2, new.z2]),
-                np.concatenate([meas.zr0, new.zr0]),
-                np.concatenate([meas.zr1, new.zr1]),
-                np.concatenate([meas.neg_zr0, new.neg_zr0]),
-                np.concatenate([meas.omega6, new.omega6], axis=1),
-            )
-        self._meas, self._meas_factors = meas, m
-        return meas
+        self._meas_factors = m
+        return self._meas, finite
 
     def _extends_state(self, graph: PoseGraph, initial: FloatArray) -> bool:
         """True when ``graph`` is the state's graph with poses/factors appended."""
@@ -424,22 +442,24 @@ class IncrementalSolver:
         n_old = state.ref.shape[0] - 1
         n_poses, m = graph.num_poses, graph.num_factors
         if n_poses > n_old:
-            ref = np.zeros((n_poses + 1, 3))
-            ref[:n_old] = state.ref[:n_old]
-            ref[n_old:n_poses] = initial[n_old:]
-            delta = np.zeros((n_poses + 1, 3))
-            delta[:n_old] = state.delta[:n_old]
-            state.ref, state.delta = ref, delta
+            # Rows n_old (the old world row) .. n_poses: the new poses and the world row.
+            ref_new = np.zeros((n_poses + 1 - n_old, 3))
+            ref_new[:-1] = initial[n_old:]
+            state.extend("ref", n_old, ref_new)
+            state.extend("delta", n_old, np.zeros((n_poses + 1 - n_old, 3)))
             if state.fixed.shape[0] < n_poses:
                 grown = np.zeros(n_poses, dtype=bool)
                 grown[: state.fixed.shape[0]] = state.fixed
                 state.fixed = grown
             free_new = np.flatnonzero(~state.fixed[n_old:n_poses]) + n_old
-            var_of = np.full(n_poses + 1, -1, dtype=np.int64)
-            var_of[:n_old] = state.var_of[:n_old]
-            var_of[free_new] = state.tree.add_variables(free_new.shape[0])
-            state.var_of = var_of
-            state.pose_of_var = np.concatenate([state.pose_of_var, free_new])
+            var_new = np.full(n_poses + 1 - n_old, -1, dtype=np.int64)
+            var_new[free_new - n_old] = state.tree.add_variables(free_new.shape[0])
+            state.extend("var_of", n_old, var_new)
+            state.extend("pose_of_var", state.pose_of_var.shape[0], free_new)
+            # Appended poses are newer than all before: pose_of_var ascends.
+            pv = state.pose_of_var
+            consecutive = pv.size and int(pv[-1]) - int(pv[0]) == pv.size - 1
+            state.var_rows = slice(int(pv[0]), int(pv[-1]) + 1) if consecutive else pv
         m_old = state.key_fi.shape[0]
         new = np.arange(m_old, m, dtype=np.int64)
         if new.size:
@@ -455,13 +475,14 @@ class IncrementalSolver:
             state.model.add(pose_a, np.where(b >= 0, state.pose_of_var[np.maximum(b, 0)], pose_a))
             tree_factor = np.full(new.shape[0], -1, dtype=np.int64)
             tree_factor[has] = ids
-            state.tree_factor = np.concatenate([state.tree_factor, tree_factor])
-            state.graph_factor = np.concatenate([state.graph_factor, new[has]])
-            state.lin_weights = np.concatenate([state.lin_weights, np.ones(new.shape[0])])
-            state.lin_chi2 = np.concatenate([state.lin_chi2, np.zeros(new.shape[0])])
-            state.key_fi = graph.factor_i.copy()
-            state.key_fj = graph.factor_j.copy()
-            state.key_kind = graph.factor_kind.copy()
+            state.extend("tree_factor", m_old, tree_factor)
+            state.extend("graph_factor", state.graph_factor.shape[0], new[has])
+            state.extend("lin_weights", m_old, np.ones(new.shape[0]))
+            state.extend("lin_chi2", m_old, np.zeros(new.shape[0]))
+            # The rows before m_old are the graph's already (_extends_state compared them).
+            state.extend("key_fi", m_old, graph.factor_i[m_old:])
+            state.extend("key_fj", m_old, graph.factor_j[m_old:])
+            state.extend("key_kind", m_old, graph.factor_kind[m_old:])
         state.key_fixed = graph.fixed.copy()
         return new
 
@@ -578,11 +599,18 @@ class IncrementalSolver:
         """
         state = self._state
         assert state is not None
+        cached = self._newest
+        # Within a tick the graph is fixed and so is the state's var_of (a rebuild
+        # makes a new state): later rounds reuse the first answer.
+        if cached is not None and cached[0] is state and cached[1] == self.ticks:
+            return cached[2]
         newest = graph.num_poses - 1
         touching = np.flatnonzero((graph.factor_j == newest) | (self._fi_ext == newest))
         poses = np.concatenate([[newest], graph.factor_j[touching], self._fi_ext[touching]])
         variables = state.var_of[poses]
-        return np.unique(variables[variables >= 0])
+        variables = np.unique(variables[variables >= 0])
+        self._newest = (state, self.ticks, variables)
+        return variables
 
     # ---------------------------------------------------------------- rebuild
     def _rebuild(
@@ -609,8 +637,8 @@ class IncrementalSolver:
             raise _BadUpdateError("non-finite or misshaped starting poses")
         extends = self._extends_state(graph, initial)
         why = "no state" if self._state is None else "structure or estimate changed"
-        meas = self._measurements(graph, extends)
-        if not meas.all_finite():
+        meas, finite = self._measurements(graph, extends)
+        if not finite:
             raise _BadUpdateError("non-finite factor values")
         self._fj_graph = graph.factor_j
         prior = graph.factor_kind == FactorKind.PRIOR
@@ -696,7 +724,7 @@ class IncrementalSolver:
                 _, why_now = self._stale_variables(state, weights, threshold, prev_cost)
                 if not why_now:
                     self._count("rise_stop")
-                    state.delta = before
+                    state.delta[:] = before
                     cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
                     prev_cost, reason = cost, "rel_chi2"
                     break
@@ -706,15 +734,15 @@ class IncrementalSolver:
             if retries < opts.max_retries:
                 retries += 1
                 self._count("retry")
-                state.delta = before
+                state.delta[:] = before
                 threshold *= 0.1
                 cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
                 stale, _ = self._stale_variables(state, weights, threshold, cost)
                 continue
-            full = state.delta
+            full = state.delta.copy()
             for fraction in (0.5, 0.25):
                 self._count("short")
-                state.delta = before + fraction * (full - before)
+                state.delta[:] = before + fraction * (full - before)
                 cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
                 if cost <= prev_cost:
                     break
@@ -729,7 +757,7 @@ class IncrementalSolver:
                 break
             if not accepted and cost > prev_cost * (1.0 + 1e-4) + 1e-9:
                 raise _BadUpdateError(f"the step raised chi2 from {prev_cost:.6g} to {cost:.6g}")
-            state.delta = before  # keep the last good point; the next tick goes on
+            state.delta[:] = before  # keep the last good point; the next tick goes on
             cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
             prev_cost, reason = cost, "rel_chi2"
             break
@@ -743,9 +771,12 @@ class IncrementalSolver:
             self.invalidate()
             self._marginal_from_batch = True
             return result
-        poses = (state.ref + state.delta)[:n_poses].copy()
-        free = ~state.fixed[:n_poses]
-        poses[free, 2] = se2.wrap_angle(poses[free, 2])
+        poses = np.add(state.ref[:n_poses], state.delta[:n_poses])
+        # The free poses' angles wrapped (elementwise: wrap all, put the few held back).
+        held = np.flatnonzero(state.fixed[:n_poses])
+        held_angles = poses[held, 2]
+        poses[:, 2] = se2.wrap_angle(poses[:, 2])
+        poses[held, 2] = held_angles
         state.returned = poses.copy()
         return batch.SolveResult(
             poses_xyt=poses,
@@ -768,7 +799,7 @@ class IncrementalSolver:
         state = self._state
         assert state is not None
         tree = state.tree
-        poses = state.pose_of_var
+        poses = state.var_rows
         tree.delta[:] = state.delta[poses]
         tree.update(marked, constrained)
         self.updates += 1
