@@ -265,6 +265,8 @@ class PoseGraph:
 
 def _trimmed(arr: np.ndarray, rows: int) -> np.ndarray:
     """A copy of ``arr``'s first ``rows`` rows with the capacity a table growing to them gets."""
-    out = np.zeros((max(rows, _INITIAL_CAPACITY), *arr.shape[1:]), dtype=arr.dtype)
+    # empty, not zeros: calloc'd pages fault on the first write (2x the time of a copy).
+    out = np.empty((max(rows, _INITIAL_CAPACITY), *arr.shape[1:]), dtype=arr.dtype)
     out[:rows] = arr[:rows]
+    out[rows:] = 0  # rows beyond the count are zeros (growable's convention)
     return out
