@@ -72,12 +72,20 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, incremental_costs, incremental_rows, linear, se2, sparsity
+from posegraph_ros.core import (
+    factors,
+    incremental_blocks,
+    incremental_costs,
+    incremental_rows,
+    linear,
+    se2,
+    sparsity,
+)
 from posegraph_ros.core import solver as batch
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.growable import grow
-from posegraph_ros.core.incremental_blocks import linearize_subset, subset_measurements
+from posegraph_ros.core.incremental_blocks import oriented_blocks, subset_chi2
 from posegraph_ros.core.incremental_costs import FactorCosts, ModelErrors
 
 _LOG = logging.getLogger(__name__)
@@ -236,6 +244,7 @@ class IncrementalSolver:
         self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
         incremental_costs.warm_up()
+        incremental_blocks.warm_up()
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
@@ -491,39 +500,36 @@ class IncrementalSolver:
         graph: PoseGraph,
         meas: factors.Measurements,
         loop_mask: NDArray[np.bool_],
-        factors: IntArray,
+        fs: IntArray,
         state: _State,
     ) -> IntArray:
-        """Linearize graph ``factors`` at their poses' ``ref``; their tree variables."""
-        tf = state.tree_factor[factors]
-        factors, tf = factors[tf >= 0], tf[tf >= 0]
-        if not factors.size:
+        """Linearize graph factors ``fs`` at their poses' ``ref``; their tree variables."""
+        tf = state.tree_factor[fs]
+        fs, tf = fs[tf >= 0], tf[tf >= 0]
+        if not fs.size:
             return np.zeros(0, dtype=np.int64)
-        fi_ext, fj = self._fi_ext[factors], graph.factor_j[factors]
-        lin = linearize_subset(
-            fi_ext,
-            fj,
-            loop_mask[factors],
-            subset_measurements(meas, factors),
-            state.ref,
-            self.options,
-        )
-        if not (np.all(np.isfinite(lin.hii)) and np.all(np.isfinite(lin.gi))):
-            raise _BadUpdateError("non-finite linearization")
-        vi = state.var_of[fi_ext]
+        # Chi2 at the linearization point, then the robust weights, then the blocks in
+        # the tree's orientation (incremental_blocks: factors.evaluate's arithmetic).
+        fi_all, fj_all = self._fi_ext, graph.factor_j
+        subset_chi2(fs, fi_all, fj_all, meas, state.ref, state.lin_chi2)
+        weights = np.ones(fs.shape[0])
+        if self.options.robust_kernel != "none":
+            loops = loop_mask[fs]
+            weights[loops] = factors.robust_weights(
+                state.lin_chi2[fs[loops]],
+                self.options.robust_kernel,
+                self.options.robust_scale,
+            )[0]
+        vi = state.var_of[fi_all[fs]]
         tree = state.tree
         # Orientation in the tree: a = pose i unless i is held (then a = pose j, unary).
         i_first = (vi >= 0) & (tree.fa[tf] == vi)
-        zero = np.zeros_like(lin.hii)
-        haa = np.where(i_first[:, None, None], lin.hii, lin.hjj)
-        hbb = np.where(i_first[:, None, None], lin.hjj, zero)
-        hab = np.where(i_first[:, None, None], lin.hij, zero)
-        ga = np.where(i_first[:, None], lin.gi, lin.gj)
-        gb = np.where(i_first[:, None], lin.gj, 0.0)
-        tree.set_factors(tf, haa, hbb, hab, ga, gb)
+        blocks = oriented_blocks(fs, fi_all, fj_all, meas, state.ref, weights, i_first)
+        if not blocks.finite:
+            raise _BadUpdateError("non-finite linearization")
+        tree.set_factors(tf, blocks.haa, blocks.hbb, blocks.hab, blocks.ga, blocks.gb)
         state.model.relinearized(tf)
-        state.lin_weights[factors] = lin.weights
-        state.lin_chi2[factors] = lin.chi2
+        state.lin_weights[fs] = weights
         return tree.factor_variables(tf)
 
     def _relinearize_poses(

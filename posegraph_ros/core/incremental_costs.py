@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from posegraph_ros.core import factors, incremental_rows
 from posegraph_ros.core.growable import grow
-from posegraph_ros.core.incremental_blocks import subset_measurements
+from posegraph_ros.core.incremental_blocks import subset_chi2
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -49,19 +49,6 @@ def _signed_model_errors(
         out[k] = chi2_now[gf[k]] - m
 
 
-class _Ends:
-    """The structure fields :func:`posegraph_ros.core.factors.evaluate` reads."""
-
-    def __init__(self, fi: IntArray, fj: IntArray, loop_mask: BoolArray) -> None:
-        self.fi, self.fj, self.loop_mask = fi, fj, loop_mask
-
-
-# Above this share of dirty factors the whole graph is evaluated in place: the gathers of
-# the subset's ends and measurements (ten (K,) rows) cost more than the clean rest.
-# Elementwise, so a factor's values do not depend on the batch it is evaluated in.
-_WHOLE_SHARE = 0.75
-
-
 class FactorCosts:
     """Chi2, robust cost and weight of every factor at the last poses evaluated.
 
@@ -72,6 +59,7 @@ class FactorCosts:
 
     def __init__(self, options: factors.KernelOptions) -> None:
         self.options = options
+        self._robust = options.robust_kernel != "none"
         self.m = 0  # factors kept
         self._chi2 = np.zeros(0)
         self._cost = np.zeros(0)
@@ -88,7 +76,7 @@ class FactorCosts:
     @property
     def cost(self) -> FloatArray:
         """``(M,)`` robust rho(chi2) (chi2 without a kernel)."""
-        return self._cost[: self.m]
+        return self._cost[: self.m] if self._robust else self.chi2
 
     @property
     def weights(self) -> FloatArray:
@@ -121,26 +109,15 @@ class FactorCosts:
             self._weights[m_old:m] = 1.0
             self.m = m
         if idx.size:
-            robust = self.options.robust_kernel != "none"
-            whole = idx.size > _WHOLE_SHARE * m
-            if whole:
-                idx = np.arange(m)
-            no_loops = np.zeros(idx.shape[0], dtype=bool)  # the kernel is applied below
-            if whole:
-                ends, sub = _Ends(fi_ext, fj, no_loops), meas
-            else:
-                ends, sub = _Ends(fi_ext[idx], fj[idx], no_loops), subset_measurements(meas, idx)
-            lin = factors.evaluate(ends, sub, poses_ext, self.options)  # type: ignore[arg-type]
-            chi2 = lin.factor_chi2
-            self.chi2[idx] = chi2
-            self.cost[idx] = chi2
-            if robust:
-                loops = loop_mask[idx]
+            subset_chi2(idx, fi_ext, fj, meas, poses_ext, self._chi2)
+            if self._robust:
+                self._cost[idx] = self._chi2[idx]
+                loops = idx[loop_mask[idx]]
                 w, rho = factors.robust_weights(
-                    chi2[loops], self.options.robust_kernel, self.options.robust_scale
+                    self._chi2[loops], self.options.robust_kernel, self.options.robust_scale
                 )
-                self.cost[idx[loops]] = rho
-                self.weights[idx[loops]] = w
+                self._cost[loops] = rho
+                self._weights[loops] = w
             self.evaluated += int(idx.size)
         return float(self.cost.sum())
 

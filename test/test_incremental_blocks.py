@@ -1,0 +1,102 @@
+"""The incremental solver's numba chi2 and block kernels against the numpy evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posegraph_ros.core import factors
+from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.incremental_blocks import (
+    linearize_subset,
+    oriented_blocks,
+    subset_chi2,
+    subset_measurements,
+)
+from posegraph_ros.core.solver import SolverOptions
+
+RTOL = 1e-12  # the same arithmetic operation for operation (bit-equal where libm is numpy's)
+
+
+def _graph(seed: int = 0, n: int = 60, m: int = 150) -> tuple[PoseGraph, np.ndarray]:
+    """Random relative factors, some priors, angles near +-pi; ``(graph, poses_ext)``."""
+    rng = np.random.default_rng(seed)
+    g = PoseGraph()
+    poses = np.column_stack([rng.normal(0, 5, n), rng.normal(0, 5, n), rng.uniform(-20, 20, n)])
+    poses[:5, 2] = [np.pi, -np.pi, np.nextafter(np.pi, 0), 3.0, -3.1]
+    g.add_poses(poses)
+    i = rng.integers(0, n, m)
+    j = rng.integers(0, n, m)
+    kind = np.where(rng.random(m) < 0.1, FactorKind.PRIOR, FactorKind.LOOP).astype(np.int8)
+    j = np.where(kind == FactorKind.PRIOR, i, j)
+    z = np.column_stack([rng.normal(0, 2, m), rng.normal(0, 2, m), rng.uniform(-4, 4, m)])
+    a = rng.normal(size=(m, 3, 3))
+    info = a @ a.transpose(0, 2, 1) + 0.5 * np.eye(3)
+    g.add_factors(i, j, z, info, kind)
+    ext = np.vstack([poses, np.zeros((1, 3))])
+    # The solver's poses: not the graph's wrapped angles, anything the step made.
+    ext[:n, 2] = poses[:, 2]
+    return g, ext
+
+
+def _ends(g: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
+    fi = np.where(g.factor_kind == FactorKind.PRIOR, g.num_poses, g.factor_i).astype(np.int64)
+    return fi, g.factor_j.copy()
+
+
+def test_subset_chi2_is_the_evaluation_of_those_factors():
+    g, ext = _graph()
+    fi, fj = _ends(g)
+    meas = factors.measurements_of(g)
+    options = SolverOptions()
+    idx = np.arange(3, g.num_factors, 4)
+    out = np.full(g.num_factors, -1.0)
+    subset_chi2(idx, fi, fj, meas, ext, out)
+
+    class Ends:
+        fi, fj, loop_mask = _ends(g)[0][idx], _ends(g)[1][idx], np.zeros(idx.size, bool)
+
+    expected = factors.evaluate(Ends(), subset_measurements(meas, idx), ext, options)
+    np.testing.assert_allclose(out[idx], expected.factor_chi2, rtol=RTOL, atol=0)
+    untouched = np.setdiff1d(np.arange(g.num_factors), idx)
+    assert np.all(out[untouched] == -1.0)  # only the subset is written
+
+
+@pytest.mark.parametrize("kernel", ["none", "cauchy", "dcs"])
+def test_oriented_blocks_are_the_numpy_blocks_in_the_tree_orientation(kernel):
+    g, ext = _graph(seed=1)
+    fi, fj = _ends(g)
+    meas = factors.measurements_of(g)
+    options = SolverOptions(robust_kernel=kernel, robust_scale=1.0)
+    fs = np.arange(0, g.num_factors, 2)
+    loops = g.factor_kind[fs] == FactorKind.LOOP
+    ref = linearize_subset(fi[fs], fj[fs], loops, subset_measurements(meas, fs), ext, options)
+    rng = np.random.default_rng(2)
+    i_first = rng.random(fs.size) < 0.7
+    blocks = oriented_blocks(fs, fi, fj, meas, ext, ref.weights, i_first)
+    assert blocks.finite
+    if kernel != "none":
+        assert np.any(ref.weights < 0.99)  # the weights do scale some factors
+    first = i_first[:, None, None]
+    zero = np.zeros_like(ref.hii)
+    for got, expected in (
+        (blocks.haa, np.where(first, ref.hii, ref.hjj)),
+        (blocks.hbb, np.where(first, ref.hjj, zero)),
+        (blocks.hab, np.where(first, ref.hij, zero)),
+        (blocks.ga, np.where(i_first[:, None], ref.gi, ref.gj)),
+        (blocks.gb, np.where(i_first[:, None], ref.gj, 0.0)),
+    ):
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(got, expected, rtol=RTOL, atol=RTOL * scale)
+
+
+def test_oriented_blocks_report_a_non_finite_factor():
+    g, ext = _graph(seed=3)
+    fi, fj = _ends(g)
+    g.factor_info[7, 0, 0] = np.inf
+    meas = factors.measurements_of(g)
+    fs = np.arange(g.num_factors)
+    ones, first = np.ones(fs.size), np.ones(fs.size, dtype=bool)
+    assert not oriented_blocks(fs, fi, fj, meas, ext, ones, first).finite
+    others = fs[fs != 7]
+    assert oriented_blocks(others, fi, fj, meas, ext, ones[1:], first[1:]).finite
