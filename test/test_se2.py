@@ -168,7 +168,7 @@ def test_wrap_angle_range_and_pi():
 
 
 def test_wrap_angle_fast_path_gives_the_bits_of_the_mod_formula():
-    """Arrays already in range skip np.mod; every result is still the formula's, bit for bit."""
+    """Angles already in range skip np.mod; every result is still the formula's, bit for bit."""
 
     def formula(theta):
         wrapped = np.mod(theta + np.pi, 2.0 * np.pi) - np.pi
@@ -183,6 +183,7 @@ def test_wrap_angle_fast_path_gives_the_bits_of_the_mod_formula():
         rng.uniform(-np.pi, np.pi, 5000) * rng.choice([1e-18, 1e-9, 1.0], 5000),
         np.concatenate([rng.uniform(-np.pi, np.pi, 100), edges]),
         np.array([0.5, np.nan, -0.5]),
+        np.concatenate([rng.uniform(-np.pi, np.pi, 3000), [7.0, -9.5, 40.0]]),  # a few out
         rng.uniform(-30.0, 30.0, (40, 3)),
     ]
     for theta in cases:
