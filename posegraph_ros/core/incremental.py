@@ -74,9 +74,8 @@ from numpy.typing import NDArray
 
 from posegraph_ros.core import (
     factors,
-    incremental_blocks,
     incremental_costs,
-    incremental_rows,
+    incremental_kernels,
     linear,
     se2,
     sparsity,
@@ -244,7 +243,6 @@ class IncrementalSolver:
         self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
         incremental_costs.warm_up()
-        incremental_blocks.warm_up()
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
@@ -583,12 +581,12 @@ class IncrementalSolver:
             why = "model" if abs(self.last_model_error) > opts.model_accept_tol else ""
             far = self._far and self.last_model_abs > opts.far_model_tol
             if start or far or threshold < opts.relinearize_threshold:
-                moved = incremental_rows.moved_variables(state.delta, poses, threshold)
+                moved = incremental_kernels.moved_variables(state.delta, poses, threshold)
                 if moved.size:
                     stale = np.union1d(stale, moved)
                     why = why or ("moved" if far else "")
             return stale, why
-        stale = incremental_rows.moved_variables(state.delta, poses, threshold)
+        stale = incremental_kernels.moved_variables(state.delta, poses, threshold)
         if weights is not None:
             changed = np.flatnonzero(np.abs(weights - state.lin_weights) > opts.weight_change)
             if changed.size:

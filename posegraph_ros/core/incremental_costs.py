@@ -12,41 +12,40 @@ evaluation would give.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from posegraph_ros.core import factors, incremental_rows
+from posegraph_ros.core import factors
+from posegraph_ros.core import incremental_kernels as kern
 from posegraph_ros.core.growable import grow
-from posegraph_ros.core.incremental_blocks import subset_chi2
+from posegraph_ros.core.incremental_blocks import measurement_columns
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
-@numba.njit(cache=True, nogil=True)
-def _signed_model_errors(
-    idx, pose_a, pose_b, gf, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab, out
-):
-    """``out[k] = chi2_now - (c + 2 g^T d + d^T H d)`` for the tree factors ``k`` in ``idx``.
+class _Seen:
+    """The ``(R, 3)`` rows of an array as last seen (a growable copy the sweeps keep in sync)."""
 
-    ``pose_a``/``pose_b``: the poses of each tree factor's ends (a unary one's
-    b blocks are zero); ``gf`` its graph factor (indexes ``lin_chi2``,
-    ``chi2_now``); ``delta``: ``(N + 1, 3)``. In place: no gathered copies.
-    """
-    for q in range(idx.shape[0]):
-        k = idx[q]
-        pa, pb = pose_a[k], pose_b[k]
-        m = lin_chi2[gf[k]]
-        for r in range(3):
-            da_r, db_r = delta[pa, r], delta[pb, r]
-            m += 2.0 * (ga[k, r] * da_r + gb[k, r] * db_r)
-            for c in range(3):
-                da_c, db_c = delta[pa, c], delta[pb, c]
-                m += da_r * haa[k, r, c] * da_c + db_r * hbb[k, r, c] * db_c
-                m += 2.0 * da_r * hab[k, r, c] * db_c
-        out[k] = chi2_now[gf[k]] - m
+    def __init__(self) -> None:
+        self.rows_buf = np.zeros((0, 3))
+        self.flags = np.zeros(0, dtype=bool)  # per-row scratch of the sweeps
+        self.idx = np.zeros(0, dtype=np.int64)  # per-factor scratch of the sweeps
+        self.rows = 0  # rows seen (0: nothing yet)
+
+    def prepare(self, rows: int, factors: int) -> int:
+        """Room for ``rows`` rows and ``factors`` factors; the rows to compare (``k``).
+
+        The last row seen is its world row: it and the rows past it count as
+        changed (all of them the first time).
+        """
+        self.rows_buf = grow(self.rows_buf, rows, 64)
+        self.flags = grow(self.flags, rows, 64)
+        self.idx = grow(self.idx, factors, 64)
+        k = min(rows, self.rows) - 1
+        self.rows = rows
+        return k
 
 
 class FactorCosts:
@@ -64,8 +63,7 @@ class FactorCosts:
         self._chi2 = np.zeros(0)
         self._cost = np.zeros(0)
         self._weights = np.ones(0)
-        self._seen = incremental_rows.SeenRows()  # the (N + 1, 3) poses last evaluated
-        self._idx = np.zeros(0, dtype=np.int64)
+        self._seen = _Seen()  # the (N + 1, 3) poses last evaluated
         self.evaluated = 0
 
     @property
@@ -97,19 +95,24 @@ class FactorCosts:
         factors, ``meas`` their measurements; factors past the kept ones are new.
         """
         m, m_old = fi_ext.shape[0], self.m
-        rows_before = self._seen.rows
-        changed = self._seen.changed(poses_ext)
+        rows = poses_ext.shape[0]
+        seen = self._seen
         # The world row (priors' first end) moves when the pose count changes.
-        changed[-1] = rows_before != poses_ext.shape[0]
-        idx, self._idx = incremental_rows.touching(changed, fi_ext, fj, m_old, self._idx)
+        world_changed = seen.rows != rows
+        k = seen.prepare(rows, m)
         if m > m_old:
             self._chi2 = grow(self._chi2, m, 64)
             self._cost = grow(self._cost, m, 64)
             self._weights = grow(self._weights, m, 64)
             self._weights[m_old:m] = 1.0
             self.m = m
-        if idx.size:
-            subset_chi2(idx, fi_ext, fj, meas, poses_ext, self._chi2)
+        z2, zr0, zr1, _, o00, o01, o02, o11, o12, o22 = measurement_columns(meas)
+        count = kern.cost_sweep(
+            poses_ext, seen.rows_buf, k, world_changed, fi_ext, fj, m_old, seen.flags, seen.idx,
+            z2, zr0, zr1, o00, o01, o02, o11, o12, o22, self._chi2,
+        )  # fmt: skip
+        if count:
+            idx = seen.idx[:count]
             if self._robust:
                 self._cost[idx] = self._chi2[idx]
                 loops = idx[loop_mask[idx]]
@@ -118,7 +121,7 @@ class FactorCosts:
                 )
                 self._cost[loops] = rho
                 self._weights[loops] = w
-            self.evaluated += int(idx.size)
+            self.evaluated += count
         return float(self.cost.sum())
 
 
@@ -138,8 +141,7 @@ class ModelErrors:
         self._pose_a = np.zeros(0, dtype=np.int64)
         self._pose_b = np.zeros(0, dtype=np.int64)
         self._dirty = np.zeros(0, dtype=bool)  # (T,) linearized since the last check
-        self._seen = incremental_rows.SeenRows()  # the (N + 1, 3) deltas last checked
-        self._idx = np.zeros(0, dtype=np.int64)
+        self._seen = _Seen()  # the (N + 1, 3) deltas last checked
         self.evaluated = 0
         self.checks = 0
 
@@ -182,27 +184,19 @@ class ModelErrors:
         chi2_now: FloatArray,
     ) -> FloatArray:
         """``(T,)`` signed errors at ``delta`` (``(N + 1, 3)``; ``chi2_now``: ``(M,)`` there)."""
-        changed = self._seen.changed(delta)
-        dirty = self._dirty[: self.t]
-        idx, self._idx = incremental_rows.touching(
-            changed, self.pose_a, self.pose_b, self.t, self._idx, dirty
-        )
-        if idx.size:
-            _signed_model_errors(
-                idx, self.pose_a, self.pose_b, graph_factor, delta, lin_chi2, chi2_now,
-                tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
-            )  # fmt: skip
+        seen, t = self._seen, self.t
+        k = seen.prepare(delta.shape[0], t)
+        count = kern.model_sweep(
+            delta, seen.rows_buf, k, seen.flags, seen.idx, self.pose_a, self.pose_b,
+            self._dirty[:t], graph_factor, lin_chi2, chi2_now,
+            tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
+        )  # fmt: skip
+        if count:
             self.checks += 1
-            self.evaluated += int(idx.size)
-        dirty[:] = False
+            self.evaluated += count
         return self.err
 
 
 def warm_up() -> None:
-    """Load (or compile, the first time) this module's kernels: start-up, not a tick."""
-    incremental_rows.warm_up()
-    one = np.zeros(1, dtype=np.int64)
-    z3, z33 = np.zeros((1, 3)), np.zeros((1, 3, 3))
-    _signed_model_errors(
-        one, one, one, one, z3, np.zeros(1), np.zeros(1), z3, z3, z33, z33, z33, np.zeros(1)
-    )
+    """Load (or compile, the first time) the kernels: start-up, not a tick."""
+    kern.warm_up()

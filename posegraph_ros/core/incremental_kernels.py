@@ -1,0 +1,288 @@
+"""The numba kernels of the incremental solver's per-tick bookkeeping (one module).
+
+A tick asks a few questions of ``(N + 1, 3)`` pose arrays (world row last) and
+of its factors: which rows changed since they were last seen, which factors
+have a changed end, their chi2 there and their models' errors, which tree
+variables moved past a threshold, the blocks of the factors relinearized.
+With numpy each is a chain of whole-array passes and calls
+(``(now != seen).any(axis=1)`` alone took 0.26 ms at 10,000 poses, a
+reduction over an axis of length 3; a subset's linearization some sixty calls
+of a few microseconds); here each is one compiled call that also keeps the
+copy of what was seen up to date in place (only changed and new rows are
+written), so a tick copies no whole pose array to remember it.
+
+The factor arithmetic is :func:`posegraph_ros.core.factors.evaluate`'s
+(``_gradient_values``, ``_hessian_values``) operation for operation: numba
+fuses no multiply-adds and its sin, cos and rint are libm's, as numpy's are
+here, so the values are the same bits (tested against the numpy path).
+
+All kernels live in this one file: numba's on-disk cache of a kernel is not
+invalidated when a kernel it calls in another file changes.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = numba.njit(cache=True, nogil=True)
+_TWO_PI = 2.0 * np.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
+
+
+# ------------------------------------------------------------------ rows
+@_JIT
+def _sync_rows(now, seen, k, changed):
+    """``changed[r]`` for the rows of ``now``; ``seen`` becomes ``now`` (``seen`` has room).
+
+    Rows ``r < k`` changed when a column differs (``!=``: a NaN always
+    differs); rows from ``k`` on are new (True). Only changed and new rows are
+    copied into ``seen``.
+    """
+    rows = now.shape[0]
+    for r in range(min(k, rows)):
+        c = now[r, 0] != seen[r, 0] or now[r, 1] != seen[r, 1] or now[r, 2] != seen[r, 2]
+        changed[r] = c
+        if c:
+            seen[r, 0], seen[r, 1], seen[r, 2] = now[r, 0], now[r, 1], now[r, 2]
+    for r in range(max(k, 0), rows):
+        changed[r] = True
+        seen[r, 0], seen[r, 1], seen[r, 2] = now[r, 0], now[r, 1], now[r, 2]
+
+
+@_JIT
+def _touching(changed, ends_a, ends_b, first_new, forced, out):
+    """Write the factors with a changed end, new or ``forced`` to ``out``; their count.
+
+    Factor ``f`` is taken when ``changed[ends_a[f]] | changed[ends_b[f]]``, ``f >=
+    first_new`` or ``forced[f]`` (``forced`` of length 0: none).
+    """
+    n = 0
+    has_forced = forced.shape[0] > 0
+    for f in range(ends_a.shape[0]):
+        if f >= first_new or changed[ends_a[f]] or changed[ends_b[f]] or (has_forced and forced[f]):
+            out[n] = f
+            n += 1
+    return n
+
+
+@_JIT
+def _moved(delta, pose_of_var, threshold, out):
+    """Write the variables whose pose's ``max |delta|`` exceeds ``threshold`` to ``out``.
+
+    As ``np.abs(delta[pose_of_var]).max(axis=1) > threshold``: a row with a NaN
+    (its maximum NaN) is not moved. Returns the count.
+    """
+    n = 0
+    for v in range(pose_of_var.shape[0]):
+        p = pose_of_var[v]
+        a0, a1, a2 = abs(delta[p, 0]), abs(delta[p, 1]), abs(delta[p, 2])
+        if a0 != a0 or a1 != a1 or a2 != a2:
+            continue
+        if a0 > threshold or a1 > threshold or a2 > threshold:
+            out[n] = v
+            n += 1
+    return n
+
+
+# --------------------------------------------------------------- factors
+@_JIT
+def _residual(f, fi, fj, poses, z2, zr0, zr1):
+    """``(e0, e1, e2, c, s)`` of factor ``f`` as :func:`factors.evaluate` computes them."""
+    pi_, pj = fi[f], fj[f]
+    phi = poses[pi_, 2] + z2[f]
+    c, s = np.cos(phi), np.sin(phi)
+    dx = poses[pj, 0] - poses[pi_, 0]
+    dy = poses[pj, 1] - poses[pi_, 1]
+    e0 = c * dx + s * dy - zr0[f]
+    e1 = c * dy - s * dx - zr1[f]
+    t = poses[pj, 2] - phi
+    e2 = t - _TWO_PI * np.rint(t * _INV_TWO_PI)
+    if e2 <= -np.pi:  # factors._wrap's fix-ups, in its order
+        e2 += _TWO_PI
+    if e2 > np.pi:
+        e2 -= _TWO_PI
+    return e0, e1, e2, c, s
+
+
+@_JIT
+def chi2_into(idx, fi, fj, poses, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, out):
+    """``out[f] = e^T Omega e`` for the factors ``f`` in ``idx``."""
+    for q in range(idx.shape[0]):
+        f = idx[q]
+        e0, e1, e2, _, _ = _residual(f, fi, fj, poses, z2, zr0, zr1)
+        v0 = o00[f] * e0 + o01[f] * e1 + o02[f] * e2
+        v1 = o01[f] * e0 + o11[f] * e1 + o12[f] * e2
+        v2 = o02[f] * e0 + o12[f] * e1 + o22[f] * e2
+        out[f] = e0 * v0 + e1 * v1 + e2 * v2
+
+
+@_JIT
+def blocks_into(
+    fs, fi, fj, poses, z2, zr0, zr1, nzr0, o00_, o01_, o02_, o11_, o12_, o22_,
+    weights, i_first, haa, hbb, hab, ga, gb,
+):  # fmt: skip
+    """Oriented blocks of factors ``fs`` (row ``q`` of the outputs: factor ``fs[q]``).
+
+    :func:`factors.evaluate`, ``_gradient_values`` and ``_hessian_values``
+    for one factor, weighted by ``weights[q]`` (1: the same bits as none).
+    ``i_first[q]``: pose i is the tree factor's first variable (``a``), else
+    pose j is (a unary factor on j: the ``b`` blocks stay zero). Returns
+    whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
+    """
+    finite = True
+    for q in range(fs.shape[0]):
+        f = fs[q]
+        e0, e1, e2, c, s = _residual(f, fi, fj, poses, z2, zr0, zr1)
+        w = weights[q]
+        o00, o01, o02 = o00_[f], o01_[f], o02_[f]
+        o11, o12, o22 = o11_[f], o12_[f], o22_[f]
+        v0 = (o00 * e0 + o01 * e1 + o02 * e2) * w
+        v1 = (o01 * e0 + o11 * e1 + o12 * e2) * w
+        v2 = (o02 * e0 + o12 * e1 + o22 * e2) * w
+        a = e1 + zr1[f]
+        b = nzr0[f] - e0
+        # Gradient: pose j rows g3-g5, pose i rows g0-g2.
+        g3 = c * v0 - s * v1
+        g4 = s * v0 + c * v1
+        g0, g1 = -g3, -g4
+        g2 = a * v0 + b * v1 - v2
+        o00, o01, o02 = o00 * w, o01 * w, o02 * w
+        o11, o12, o22 = o11 * w, o12 * w, o22 * w
+        cc, ss, cs = c * c, s * s, c * s
+        cs2_o01 = 2.0 * cs * o01
+        h0 = cc * o00 - cs2_o01 + ss * o11
+        h1 = (cc - ss) * o01 + (o00 - o11) * cs
+        h2 = ss * o00 + cs2_o01 + cc * o11
+        h3 = c * o02 - s * o12
+        h4 = s * o02 + c * o12
+        h5 = o22
+        q0 = a * o00 + b * o01
+        q1 = a * o01 + b * o11
+        rq2 = a * o02 + b * o12
+        rq0 = c * q0 - s * q1
+        rq1 = s * q0 + c * q1
+        # Hjj lower (00, 10, 11, 20, 21, 22) = h0..h5; Hii lower = h0, h1, h2, i20, i21, i22.
+        i20, i21 = h3 - rq0, h4 - rq1
+        i22 = -2.0 * rq2 + o22 + a * q0 + b * q1
+        for x in (h0, h1, h2, i20, i21, i22, g0, g1, g2):
+            if not np.isfinite(x):
+                finite = False
+        if i_first[q]:
+            _sym(haa, q, h0, h1, h2, i20, i21, i22)
+            _sym(hbb, q, h0, h1, h2, h3, h4, h5)
+            hab[q, 0, 0], hab[q, 0, 1], hab[q, 0, 2] = -h0, -h1, -h3
+            hab[q, 1, 0], hab[q, 1, 1], hab[q, 1, 2] = -h1, -h2, -h4
+            hab[q, 2, 0], hab[q, 2, 1], hab[q, 2, 2] = rq0 - h3, rq1 - h4, rq2 - h5
+            ga[q, 0], ga[q, 1], ga[q, 2] = g0, g1, g2
+            gb[q, 0], gb[q, 1], gb[q, 2] = g3, g4, v2
+        else:
+            _sym(haa, q, h0, h1, h2, h3, h4, h5)
+            for r in range(3):
+                gb[q, r] = 0.0
+                for k in range(3):
+                    hbb[q, r, k] = 0.0
+                    hab[q, r, k] = 0.0
+            ga[q, 0], ga[q, 1], ga[q, 2] = g3, g4, v2
+    return finite
+
+
+@_JIT
+def _sym(h, q, l00, l10, l11, l20, l21, l22):
+    """``h[q]`` = the symmetric 3x3 matrix of lower triangle ``l``."""
+    h[q, 0, 0], h[q, 1, 1], h[q, 2, 2] = l00, l11, l22
+    h[q, 1, 0] = h[q, 0, 1] = l10
+    h[q, 2, 0] = h[q, 0, 2] = l20
+    h[q, 2, 1] = h[q, 1, 2] = l21
+
+
+# ---------------------------------------------------------------- models
+@_JIT
+def model_errors_into(
+    idx, pose_a, pose_b, gf, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab, out
+):
+    """``out[k] = chi2_now - (c + 2 g^T d + d^T H d)`` for the tree factors ``k`` in ``idx``.
+
+    ``pose_a``/``pose_b``: the poses of each tree factor's ends (a unary one's
+    b blocks are zero); ``gf`` its graph factor (indexes ``lin_chi2``,
+    ``chi2_now``); ``delta``: ``(N + 1, 3)``. In place: no gathered copies.
+    """
+    for q in range(idx.shape[0]):
+        k = idx[q]
+        pa, pb = pose_a[k], pose_b[k]
+        m = lin_chi2[gf[k]]
+        for r in range(3):
+            da_r, db_r = delta[pa, r], delta[pb, r]
+            m += 2.0 * (ga[k, r] * da_r + gb[k, r] * db_r)
+            for c in range(3):
+                da_c, db_c = delta[pa, c], delta[pb, c]
+                m += da_r * haa[k, r, c] * da_c + db_r * hbb[k, r, c] * db_c
+                m += 2.0 * da_r * hab[k, r, c] * db_c
+        out[k] = chi2_now[gf[k]] - m
+
+
+# ---------------------------------------------------------------- sweeps
+@_JIT
+def cost_sweep(
+    now, seen, k, world_changed, fi, fj, first_new, flags, idx,
+    z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2,
+):  # fmt: skip
+    """Sync ``seen`` to ``now``, then the chi2 of every factor with a changed end.
+
+    ``flags``: per-row scratch; the world row (last) is flagged
+    ``world_changed``. The factors (ascending, those from ``first_new`` on
+    included) go to ``idx``, their chi2 to ``chi2[f]``. Returns their count.
+    """
+    _sync_rows(now, seen, k, flags)
+    flags[now.shape[0] - 1] = world_changed
+    n = _touching(flags, fi, fj, first_new, np.zeros(0, dtype=np.bool_), idx)
+    chi2_into(idx[:n], fi, fj, now, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2)
+    return n
+
+
+@_JIT
+def model_sweep(
+    delta, seen, k, flags, idx, pose_a, pose_b, dirty, gf, lin_chi2, chi2_now,
+    ga, gb, haa, hbb, hab, err,
+):  # fmt: skip
+    """Sync ``seen`` to ``delta``, then the model errors of the factors that changed.
+
+    A tree factor changed when a row of its poses did or it is ``dirty``
+    (relinearized; cleared here). The factors go to ``idx``; returns their count.
+    """
+    _sync_rows(delta, seen, k, flags)
+    n = _touching(flags, pose_a, pose_b, pose_a.shape[0], dirty, idx)
+    model_errors_into(
+        idx[:n], pose_a, pose_b, gf, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab, err
+    )
+    dirty[:] = False
+    return n
+
+
+# ---------------------------------------------------------------- wrappers
+def moved_variables(delta, pose_of_var, threshold: float):
+    """``(K,)`` ascending variables whose pose's ``max |delta|`` exceeds ``threshold``.
+
+    ``delta``: ``(N + 1, 3)``; ``pose_of_var``: ``(V,)`` pose of each variable.
+    """
+    out = np.empty(pose_of_var.shape[0], dtype=np.int64)
+    return out[: _moved(delta, pose_of_var, float(threshold), out)]
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time) every kernel: start-up, not a tick."""
+    one = np.zeros(1, dtype=np.int64)
+    f1, z3, z33 = np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3, 3))
+    rows, flags = np.zeros((2, 3)), np.zeros(2, dtype=np.bool_)
+    cost_sweep(rows, rows.copy(), 1, True, one, one, 0, flags, one.copy(), *([f1] * 9), f1.copy())
+    model_sweep(
+        rows, rows.copy(), 1, flags, one.copy(), one, one, np.ones(1, dtype=np.bool_), one,
+        f1, f1, z3, z3, z33, z33, z33, f1.copy(),
+    )  # fmt: skip
+    out = np.zeros((1, 3, 3))
+    blocks_into(
+        one, one, one, rows, *([f1] * 10), np.ones(1), np.ones(1, dtype=np.bool_),
+        out, out.copy(), out.copy(), z3.copy(), z3.copy(),
+    )  # fmt: skip
+    chi2_into(one, one, one, rows, *([f1] * 9), f1.copy())
+    moved_variables(rows, one, 0.1)
