@@ -583,7 +583,7 @@ class IncrementalSolver:
             if start or far or threshold < opts.relinearize_threshold:
                 moved = incremental_kernels.moved_variables(state.delta, poses, threshold)
                 if moved.size:
-                    stale = np.union1d(stale, moved)
+                    stale = _sorted_unique(np.concatenate([stale, moved]))
                     why = why or ("moved" if far else "")
             return stale, why
         stale = incremental_kernels.moved_variables(state.delta, poses, threshold)
@@ -592,7 +592,7 @@ class IncrementalSolver:
             if changed.size:
                 ends = np.concatenate([self._fi_ext[changed], state.key_fj[changed]])
                 ends = state.var_of[ends]
-                stale = np.union1d(stale, ends[ends >= 0])
+                stale = _sorted_unique(np.concatenate([stale, ends[ends >= 0]]))
         return stale, "robust" if stale.size else ""
 
     def _newest_variables(self, graph: PoseGraph) -> IntArray:
@@ -612,7 +612,7 @@ class IncrementalSolver:
         touching = np.flatnonzero((graph.factor_j == newest) | (self._fi_ext == newest))
         poses = np.concatenate([[newest], graph.factor_j[touching], self._fi_ext[touching]])
         variables = state.var_of[poses]
-        variables = np.unique(variables[variables >= 0])
+        variables = _sorted_unique(variables[variables >= 0])
         self._newest = (state, self.ticks, variables)
         return variables
 
@@ -680,9 +680,8 @@ class IncrementalSolver:
         stale, _ = self._stale_variables(state, weights, threshold, prev_cost, start=True)
         while True:
             if stale.size:
-                marked = np.union1d(
-                    marked, self._relinearize_poses(graph, meas, loop_mask, stale, state)
-                )
+                relinearized = self._relinearize_poses(graph, meas, loop_mask, stale, state)
+                marked = _sorted_unique(np.concatenate([marked, relinearized]))
             if not marked.size:
                 reason = "rel_chi2"
                 break
@@ -812,6 +811,14 @@ class IncrementalSolver:
         if not np.all(np.isfinite(tree.delta)):
             raise _BadUpdateError("non-finite step")
         state.delta[poses] = tree.delta
+
+
+def _sorted_unique(ids: IntArray) -> IntArray:
+    """``np.unique`` of a small int array (a sort and a mask; numpy's hashing costs more here)."""
+    ids = np.sort(ids)
+    if ids.size > 1:
+        ids = ids[np.concatenate([[True], ids[1:] != ids[:-1]])]
+    return ids
 
 
 class _BadUpdateError(ArithmeticError):
