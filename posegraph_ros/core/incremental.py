@@ -373,15 +373,16 @@ class IncrementalSolver:
         )
 
     def _cost(
-        self, meas: factors.Measurements, poses_ext: FloatArray, loop_mask: NDArray[np.bool_]
+        self, meas: factors.Measurements, state: _State, loop_mask: NDArray[np.bool_]
     ) -> tuple[float, FloatArray | None]:
-        """Robust cost and ``(M,)`` weights (None without a kernel) at ``poses_ext``.
+        """Robust cost and ``(M,)`` weights (None without a kernel) at the state's estimate.
 
         Only the factors on poses that changed since the last evaluation are
-        evaluated (:class:`~posegraph_ros.core.incremental_costs.FactorCosts`).
+        evaluated (:class:`~posegraph_ros.core.incremental_costs.FactorCosts`;
+        ``ref + delta`` is summed there, row by row, not formed here).
         """
         costs = self._costs
-        cost = costs.at(poses_ext, self._fi_ext, self._fj_graph, loop_mask, meas)
+        cost = costs.at(state.ref, state.delta, self._fi_ext, self._fj_graph, loop_mask, meas)
         weights = costs.weights.copy() if self.options.robust_kernel != "none" else None
         return cost, weights
 
@@ -547,13 +548,6 @@ class IncrementalSolver:
         tree_factors = state.tree.factors_of(variables)
         return self._linearize(graph, meas, loop_mask, state.graph_factor[tree_factors], state)
 
-    @staticmethod
-    def _poses_ext(state: _State, n_poses: int) -> FloatArray:
-        """``(N + 1, 3)`` current estimate, world row last."""
-        poses_ext = state.ref + state.delta
-        poses_ext[n_poses] = 0.0
-        return poses_ext
-
     def _stale_variables(
         self,
         state: _State,
@@ -671,7 +665,7 @@ class IncrementalSolver:
         assert state is not None
         # The start is the state's own estimate (``initial`` wraps its angles): the
         # kept per-factor costs stay valid and only the new factors are evaluated.
-        initial_cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+        initial_cost, weights = self._cost(meas, state, loop_mask)
         prev_cost, reason, iterations = initial_cost, "max_iterations", 0
         threshold, accepted, retries = self._threshold(), 0, 0
         self._far = False
@@ -705,7 +699,7 @@ class IncrementalSolver:
             # factors attach there; its marginal is the tail's covariance).
             marked, constrained = np.zeros(0, dtype=np.int64), self._newest_variables(graph)
             iterations += 1
-            cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+            cost, weights = self._cost(meas, state, loop_mask)
             if not math.isfinite(cost):
                 raise _BadUpdateError("non-finite cost after the step")
             if cost <= prev_cost + 1e-12 * prev_cost:
@@ -728,7 +722,7 @@ class IncrementalSolver:
                 if not why_now:
                     self._count("rise_stop")
                     state.delta[:] = before
-                    cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+                    cost, weights = self._cost(meas, state, loop_mask)
                     prev_cost, reason = cost, "rel_chi2"
                     break
             # Else the frozen linearizations are too stale somewhere. Back to
@@ -739,14 +733,14 @@ class IncrementalSolver:
                 self._count("retry")
                 state.delta[:] = before
                 threshold *= 0.1
-                cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+                cost, weights = self._cost(meas, state, loop_mask)
                 stale, _ = self._stale_variables(state, weights, threshold, cost)
                 continue
             full = state.delta.copy()
             for fraction in (0.5, 0.25):
                 self._count("short")
                 state.delta[:] = before + fraction * (full - before)
-                cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+                cost, weights = self._cost(meas, state, loop_mask)
                 if cost <= prev_cost:
                     break
             if cost <= prev_cost:  # a shorter step went down: go on from there
@@ -761,7 +755,7 @@ class IncrementalSolver:
             if not accepted and cost > prev_cost * (1.0 + 1e-4) + 1e-9:
                 raise _BadUpdateError(f"the step raised chi2 from {prev_cost:.6g} to {cost:.6g}")
             state.delta[:] = before  # keep the last good point; the next tick goes on
-            cost, weights = self._cost(meas, self._poses_ext(state, n_poses), loop_mask)
+            cost, weights = self._cost(meas, state, loop_mask)
             prev_cost, reason = cost, "rel_chi2"
             break
         if reason != "rel_chi2":

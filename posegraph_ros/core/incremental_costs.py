@@ -83,19 +83,21 @@ class FactorCosts:
 
     def at(
         self,
-        poses_ext: FloatArray,
+        ref: FloatArray,
+        delta: FloatArray,
         fi_ext: IntArray,
         fj: IntArray,
         loop_mask: BoolArray,
         meas: factors.Measurements,
     ) -> float:
-        """The total robust cost at ``poses_ext`` (``(N + 1, 3)``, world row last).
+        """The total robust cost at the poses ``ref + delta``.
 
+        ``ref``, ``delta``: ``(N + 1, 3)``, world row last (taken as zero);
         ``fi_ext``, ``fj``, ``loop_mask``: ``(M,)`` ends and kinds of all
         factors, ``meas`` their measurements; factors past the kept ones are new.
         """
         m, m_old = fi_ext.shape[0], self.m
-        rows = poses_ext.shape[0]
+        rows = ref.shape[0]
         seen = self._seen
         # The world row (priors' first end) moves when the pose count changes.
         world_changed = seen.rows != rows
@@ -108,7 +110,7 @@ class FactorCosts:
             self.m = m
         z2, zr0, zr1, _, o00, o01, o02, o11, o12, o22 = measurement_columns(meas)
         count = kern.cost_sweep(
-            poses_ext, seen.rows_buf, k, world_changed, fi_ext, fj, m_old, seen.flags, seen.idx,
+            ref, delta, seen.rows_buf, k, world_changed, fi_ext, fj, m_old, seen.flags, seen.idx,
             z2, zr0, zr1, o00, o01, o02, o11, o12, o22, self._chi2,
         )  # fmt: skip
         if count:

@@ -223,20 +223,36 @@ def model_errors_into(
 
 # ---------------------------------------------------------------- sweeps
 @_JIT
+def _sync_estimate(ref, delta, seen, k, changed):
+    """:func:`_sync_rows` of ``now = ref + delta`` (world row, the last, zero), not formed."""
+    rows = ref.shape[0]
+    for r in range(rows):
+        if r == rows - 1:
+            a0 = a1 = a2 = 0.0
+        else:
+            a0, a1, a2 = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1], ref[r, 2] + delta[r, 2]
+        c = r >= k or a0 != seen[r, 0] or a1 != seen[r, 1] or a2 != seen[r, 2]
+        changed[r] = c
+        if c:
+            seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
+
+
+@_JIT
 def cost_sweep(
-    now, seen, k, world_changed, fi, fj, first_new, flags, idx,
+    ref, delta, seen, k, world_changed, fi, fj, first_new, flags, idx,
     z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2,
 ):  # fmt: skip
-    """Sync ``seen`` to ``now``, then the chi2 of every factor with a changed end.
+    """Sync ``seen`` to the estimate ``ref + delta``; the chi2 of the factors that moved.
 
-    ``flags``: per-row scratch; the world row (last) is flagged
+    A factor moved when an end's row changed; it is evaluated at ``seen`` (now
+    the estimate). ``flags``: per-row scratch; the world row (last) is flagged
     ``world_changed``. The factors (ascending, those from ``first_new`` on
     included) go to ``idx``, their chi2 to ``chi2[f]``. Returns their count.
     """
-    _sync_rows(now, seen, k, flags)
-    flags[now.shape[0] - 1] = world_changed
+    _sync_estimate(ref, delta, seen, k, flags)
+    flags[ref.shape[0] - 1] = world_changed
     n = _touching(flags, fi, fj, first_new, np.zeros(0, dtype=np.bool_), idx)
-    chi2_into(idx[:n], fi, fj, now, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2)
+    chi2_into(idx[:n], fi, fj, seen, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2)
     return n
 
 
@@ -274,7 +290,9 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     f1, z3, z33 = np.zeros(1), np.zeros((1, 3)), np.zeros((1, 3, 3))
     rows, flags = np.zeros((2, 3)), np.zeros(2, dtype=np.bool_)
-    cost_sweep(rows, rows.copy(), 1, True, one, one, 0, flags, one.copy(), *([f1] * 9), f1.copy())
+    cost_sweep(
+        rows, rows, rows.copy(), 1, True, one, one, 0, flags, one.copy(), *([f1] * 9), f1.copy()
+    )
     model_sweep(
         rows, rows.copy(), 1, flags, one.copy(), one, one, np.ones(1, dtype=np.bool_), one,
         f1, f1, z3, z3, z33, z33, z33, f1.copy(),
