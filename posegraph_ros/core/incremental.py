@@ -631,7 +631,7 @@ class IncrementalSolver:
         self._marginal_from_batch = False
         self.last_top = 0
         n_poses = graph.num_poses
-        if not (np.all(np.isfinite(initial)) and initial.shape == (n_poses, 3)):
+        if not (factors.all_finite(initial) and initial.shape == (n_poses, 3)):
             raise _BadUpdateError("non-finite or misshaped starting poses")
         extends = self._extends_state(graph, initial)
         why = "no state" if self._state is None else "structure or estimate changed"
@@ -802,7 +802,7 @@ class IncrementalSolver:
         self.updates += 1
         self.last_top += tree.last_top
         tree.solve(self._wildfire_now)
-        if not np.all(np.isfinite(tree.delta)):
+        if not factors.all_finite(tree.delta):
             raise _BadUpdateError("non-finite step")
         state.delta[poses] = tree.delta
 
