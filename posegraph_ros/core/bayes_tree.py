@@ -61,6 +61,13 @@ class _Grow:
             grown[: self.size] = self.data[: self.size]
             self.data = grown
 
+    def grow_to(self, capacity: int) -> None:
+        """Make the capacity ``capacity`` if it is less (the first ``size`` kept)."""
+        if capacity > self.data.shape[0]:
+            grown = np.empty(capacity, dtype=self.data.dtype)
+            grown[: self.size] = self.data[: self.size]
+            self.data = grown
+
 
 class BayesTree:
     """The factorization of ``H d = b`` as a Bayes tree, updated incrementally.
@@ -267,6 +274,8 @@ class BayesTree:
         if n_top == 0:
             self.last_top = 0
             return
+        n_cl = self._reuse_suffix(affected)
+        affected = affected[affected < n_cl]
         (
             var_at, clique_local, nf_new, ns_new, cparent, vptr, vlist, orphan_parent, child_ptr,
             child_ids, fac_ptr, fac_ids,
@@ -350,6 +359,27 @@ class BayesTree:
         ):
             self._compact()
 
+    def _reuse_suffix(self, affected: IntArray) -> int:
+        """Give the new top the ids and pool space of the dead or re-eliminated cliques at the end.
+
+        The last update's top lies at the pools' ends and this one re-eliminates most
+        of it (the root and the cliques near it: about 80 % of its front space on a
+        10,000-pose stream), so its space is taken again instead of turning dead (a
+        compaction copies every live front). Returns the first id of the new cliques.
+        """
+        first, dead_values, dead_cliques = sym.reusable_suffix(
+            self.n_cl, affected, self._alive.data, self._nf.data, self._ns.data
+        )
+        first = int(first)
+        if first < self.n_cl:
+            self._dead_values -= int(dead_values)
+            self._dead_cliques -= int(dead_cliques)
+            self._vpool.size = int(self._voff.data[first])
+            self._pool.size = int(self._off.data[first])
+            self._rpool.size = int(self._roff.data[first])
+            self.n_cl = self._first_new = first
+        return first
+
     def _make_room(
         self,
         front_size: int,
@@ -370,7 +400,14 @@ class BayesTree:
         self._dead_values += int((3 * nv * (3 * nv + 1) // 2).sum())
         self._dead_cliques += affected.shape[0]
         used, dead = self._pool.size, self._dead_values
-        if dead and (used - dead + front_size <= self._pool.data.shape[0] or 4 * dead >= used):
+        capacity = self._pool.data.shape[0]
+        # The capacity this needs: the live fronts and this update's with the growth
+        # headroom, and at least two more updates' worth (else, when the fronts are
+        # large against the live, a compaction that only just makes room comes back
+        # at the next update: every update copied all live fronts).
+        live = used - dead
+        want = max(int(self.pool_growth * (live + front_size)), live + 3 * front_size)
+        if dead and (want <= capacity or 4 * dead >= used):
             new_id = self._compact()
             m = self.n_cl
             orphans = new_id[orphans]
@@ -380,10 +417,10 @@ class BayesTree:
             child_ids[old] = new_id[child_ids[old] + base - m]
             self._first_new = base = m
         need = self._pool.size + front_size
-        if need > self._pool.data.shape[0]:
-            # Half the need as headroom, not a doubled capacity: the dead space of the next
-            # updates is reclaimed by a compaction before the pool grows again.
-            self._pool.reserve(front_size, int(self.pool_growth * need))
+        if want > capacity or need > capacity:
+            # The headroom is a quarter of the need, not a doubled capacity: the dead space
+            # of the next updates is reclaimed by a compaction before the pool grows again.
+            self._pool.grow_to(max(int(self.pool_growth * need), want, need))
         return affected[:0], orphans, orphan_parent, child_ids, base
 
     def _clique_arrays(self) -> tuple[NDArray[np.generic], ...]:
@@ -424,7 +461,9 @@ class BayesTree:
         new_id[live] = np.arange(live.shape[0])
         nf, ns = self._nf.data[live], self._ns.data[live]
         parent = self._parent.data[live]
-        parent = np.where(parent >= 0, new_id[np.maximum(parent, 0)], -1)
+        # An orphan's parent may be a retired clique, even one past ``n`` (its id taken
+        # by the new top): -1 until the new top is installed.
+        parent = np.where((parent >= 0) & (parent < n), new_id[np.clip(parent, 0, n - 1)], -1)
         voff, off, roff, tv, tp, tr = kern.compact_pools(
             live,
             *self._clique_arrays(),
@@ -441,8 +480,10 @@ class BayesTree:
         self._alive.data[:m] = True
         self._voff.data[:m], self._off.data[:m], self._roff.data[:m] = voff, off, roff
         self._vpool.size, self._pool.size, self._rpool.size = int(tv), int(tp), int(tr)
-        has = self.clique_of >= 0
+        # The top's variables may point past ``n`` too (retired ids); the new top sets them.
+        has = (self.clique_of >= 0) & (self.clique_of < n)
         self.clique_of[has] = new_id[self.clique_of[has]]
+        self.clique_of[self.clique_of >= n] = -1
         self._first_new = int(np.searchsorted(live, first_new))
         return new_id
 

@@ -471,6 +471,30 @@ def install_top(
 
 
 @_JIT
+def reusable_suffix(n_cl, affected, alive, nf, ns):
+    """The first id of the longest run of cliques at the end that are dead or ``affected``.
+
+    Those ids (and their pool space, which lies at the pools' ends: offsets
+    ascend with ids) can take the new top. Returns ``(first, dead_values,
+    dead_cliques)``: that id and the front scalars and cliques of the run that
+    were already dead (counted in the tree's dead space).
+    """
+    in_top = np.zeros(n_cl, dtype=np.bool_)
+    for a in affected:
+        in_top[a] = True
+    first = n_cl
+    dead_values = 0
+    dead_cliques = 0
+    while first > 0 and (in_top[first - 1] or not alive[first - 1]):
+        first -= 1
+        if not alive[first]:
+            nv = nf[first] + ns[first]
+            dead_values += 3 * nv * (3 * nv + 1) // 2
+            dead_cliques += 1
+    return first, dead_values, dead_cliques
+
+
+@_JIT
 def link_factors(head, nxt, fac, used, ids, fa, fb):
     """Push factors ``ids`` onto their variables' lists (entries from ``used`` on).
 
