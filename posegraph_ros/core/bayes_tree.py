@@ -402,11 +402,13 @@ class BayesTree:
         used, dead = self._pool.size, self._dead_values
         capacity = self._pool.data.shape[0]
         # The capacity this needs: the live fronts and this update's with the growth
-        # headroom, and at least two more updates' worth (else, when the fronts are
-        # large against the live, a compaction that only just makes room comes back
-        # at the next update: every update copied all live fronts).
+        # headroom, and room for two more such updates, up to the live (else, when the
+        # fronts are large against the live, a compaction that only just makes room
+        # comes back at the next update: every late sim10k update copied all live fronts;
+        # a rebuild, whose fronts are all of the live, gets the growth headroom alone).
         live = used - dead
-        want = max(int(self.pool_growth * (live + front_size)), live + 3 * front_size)
+        headroom = max((self.pool_growth - 1.0) * (live + front_size), min(2 * front_size, live))
+        want = live + front_size + int(headroom)
         if dead and (want <= capacity or 4 * dead >= used):
             new_id = self._compact()
             m = self.n_cl
