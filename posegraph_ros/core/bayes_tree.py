@@ -17,7 +17,7 @@ its children's cached ``U, u``.
 :meth:`BayesTree.update` re-eliminates the cliques that hold a marked
 variable and all their ancestors (the "top"); the subtrees below them
 ("orphans") keep their fronts and hand their cached ``U, u`` to the new top.
-The top's variables are ordered anew by AMD with the constrained ones
+The top's variables are ordered anew by CAMD (:mod:`top_ordering`) with the constrained ones
 (variables of new factors) last, so the newest variables stay near the root.
 :meth:`BayesTree.solve` back-substitutes from the roots, entering an old
 subtree only when its separator's solution moved by more than a threshold
@@ -31,10 +31,10 @@ the symbolic ones (the top, its graph and cliques, the pools' layout)
 from __future__ import annotations
 
 import numpy as np
-from cvxopt import amd, matrix, spmatrix
 from numpy.typing import NDArray
 
 from posegraph_ros.core import front_kernels as kern
+from posegraph_ros.core import top_ordering
 from posegraph_ros.core import tree_symbolic as sym
 
 FloatArray = NDArray[np.float64]
@@ -251,7 +251,7 @@ class BayesTree:
         """
         n_cl = self.n_cl
         self._first_new = n_cl
-        # The top (local ids), its factors and the pattern AMD orders (tree_symbolic).
+        # The top (local ids), its factors and the pattern CAMD orders (tree_symbolic).
         affected, top_vars, orphans, sep_ptr, sep_idx, fids, la, lb, r, c, last = sym.gather_top(
             np.ascontiguousarray(marked, dtype=np.int64),
             np.ascontiguousarray(constrained, dtype=np.int64),
@@ -280,8 +280,8 @@ class BayesTree:
             var_at, clique_local, nf_new, ns_new, cparent, vptr, vlist, orphan_parent, child_ptr,
             child_ids, fac_ptr, fac_ids,
         ) = sym.layout_top(
-            _amd_order(n_top, r, c), last, r, c, top_vars, orphans, sep_ptr, sep_idx, la, lb,
-            fids, n_cl, self.relax, self.max_frontal,
+            top_ordering.order_top(n_top, r, c, last), last, r, c, top_vars, orphans, sep_ptr,
+            sep_idx, la, lb, fids, n_cl, self.relax, self.max_frontal,
         )  # fmt: skip
         n_groups = nf_new.shape[0]
         nv = nf_new + ns_new
@@ -566,11 +566,6 @@ def warm_up() -> None:
     tree.top_poses(np.arange(3))
     tree.factor_variables(tree.factors_of(np.arange(3)))
     tree._compact()
-
-
-def _amd_order(n: int, r: NDArray[np.int32], c: NDArray[np.int32]) -> IntArray:
-    """AMD order (cvxopt) of the ``(n, n)`` pattern with lower-triangle entries ``(r, c)``."""
-    if n <= 3:
-        return np.arange(n, dtype=np.int64)
-    pattern = spmatrix(1.0, matrix(r), matrix(c), (n, n))
-    return np.asarray(amd.order(pattern), dtype=np.int64).ravel()
+    # Tops of up to three variables skip the ordering: order a four-variable chain.
+    chain = np.array([1, 2, 3], dtype=np.int32)
+    top_ordering.order_top(4, chain, chain - 1, np.array([False, False, False, True]))
