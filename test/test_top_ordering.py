@@ -19,7 +19,7 @@ def _random_pattern(rng: np.random.Generator, n: int, m: int) -> tuple[np.ndarra
 def _fill(n: int, r: np.ndarray, c: np.ndarray, order: np.ndarray) -> int:
     """Entries of the Cholesky factor's strict lower triangle (the elimination game)."""
     adj = [set() for _ in range(n)]
-    for a, b in zip(r.tolist(), c.tolist()):
+    for a, b in zip(r.tolist(), c.tolist(), strict=True):
         if a != b:
             adj[a].add(b)
             adj[b].add(a)

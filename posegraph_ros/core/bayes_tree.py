@@ -420,9 +420,10 @@ class BayesTree:
             self._first_new = base = m
         need = self._pool.size + front_size
         if want > capacity or need > capacity:
-            # The headroom is a quarter of the need, not a doubled capacity: the dead space
-            # of the next updates is reclaimed by a compaction before the pool grows again.
-            self._pool.grow_to(max(int(self.pool_growth * need), want, need))
+            # A quarter more than the need or the capacity, not a doubled capacity: the dead
+            # space of the next updates is reclaimed by a compaction before the pool grows
+            # again, and the growths stay geometric (each copies the used part).
+            self._pool.grow_to(max(int(self.pool_growth * max(need, capacity)), want))
         return affected[:0], orphans, orphan_parent, child_ids, base
 
     def _clique_arrays(self) -> tuple[NDArray[np.generic], ...]:
