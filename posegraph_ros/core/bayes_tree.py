@@ -30,6 +30,10 @@ the symbolic ones (the top, its graph and cliques, the pools' layout)
 
 from __future__ import annotations
 
+import mmap
+import os
+import sys
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -40,6 +44,9 @@ from posegraph_ros.core import tree_symbolic as sym
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+# Linux's MAP_NORESERVE (the mmap module does not export it).
+_MAP_NORESERVE = getattr(mmap, "MAP_NORESERVE", 0x4000)
+
 
 class NotPositiveDefiniteFrontError(ArithmeticError):
     """A clique's frontal block is not positive definite."""
@@ -47,6 +54,8 @@ class NotPositiveDefiniteFrontError(ArithmeticError):
 
 class _Grow:
     """A growable 1-D array (capacity doubles unless told)."""
+
+    reserved = False  # a copying pool (see _ReservedPool)
 
     def __init__(self, dtype: type, capacity: int = 16) -> None:
         self.data = np.zeros(capacity, dtype=dtype)
@@ -67,6 +76,63 @@ class _Grow:
             grown = np.empty(capacity, dtype=self.data.dtype)
             grown[: self.size] = self.data[: self.size]
             self.data = grown
+
+
+class _ReservedPool(_Grow):
+    """A float64 pool on an anonymous mapping as large as the machine's RAM (Linux).
+
+    The mapping reserves address space only (``MAP_NORESERVE``): a page takes
+    memory when first written, so the pool never grows by copying (a growth
+    copied the whole pool and held the old and the new buffer at once: on a
+    100,000-pose stream that was the peak RSS, and 1.6 s a growth at 60,000
+    poses). After a compaction the pages past the live are handed back
+    (``MADV_DONTNEED``).
+    """
+
+    def __init__(self, mapping: mmap.mmap) -> None:
+        self._mapping = mapping
+        self.data = np.frombuffer(mapping, dtype=np.float64)
+        self.size = 0
+        self.touched = 0  # the highest size written since the last release
+        self.reserved = True
+
+    @classmethod
+    def create(cls) -> _ReservedPool | None:
+        """The pool, or None where the mapping is refused (then a copying pool is used)."""
+        try:
+            ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+            flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE
+            return cls(mmap.mmap(-1, int(ram) // 8 * 8, flags=flags))
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def reserve(self, extra: int, capacity: int = 0) -> None:
+        """Room for ``extra`` more (no copy); MemoryError past the machine's RAM."""
+        if self.size + extra > self.data.shape[0]:
+            raise MemoryError("the Bayes tree's fronts exceed the machine's memory")
+        self.touched = max(self.touched, self.size + extra)
+
+    def grow_to(self, capacity: int) -> None:
+        """Nothing to do: the capacity is the whole mapping."""
+        self.reserve(capacity - self.size)
+
+    def release(self) -> None:
+        """Hand back the pages written past ``size`` (zero when touched again)."""
+        page = mmap.PAGESIZE
+        start = -(-self.size * 8 // page) * page
+        end = self.touched * 8
+        if end > start:
+            self._mapping.madvise(mmap.MADV_DONTNEED, start, end - start)
+        self.touched = self.size
+
+
+def _front_pool(values: int) -> _Grow:
+    """The fronts' pool: reserved address space where the OS gives it, else a copying one."""
+    if sys.platform.startswith("linux"):
+        pool = _ReservedPool.create()
+        if pool is not None:
+            return pool
+    return _Grow(np.float64, values)
 
 
 class BayesTree:
@@ -136,7 +202,7 @@ class BayesTree:
         self._roff = _Grow(np.int64, cliques)
         self._alive = _Grow(np.bool_, cliques)
         self._vpool = _Grow(np.int64, values // 8)
-        self._pool = _Grow(np.float64, values)
+        self._pool = _front_pool(values)
         self._rpool = _Grow(np.float64, values // 8)
         self._dead_values = 0
         self._dead_cliques = 0
@@ -351,12 +417,16 @@ class BayesTree:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
         self.last_top = n_groups
         live = self.n_cl - self._dead_cliques
-        # Compact (in place) once the dead space exceeds the live: the pools' touched
-        # size stays within twice the live plus one update's new cliques, and each
-        # cycle copies the live once.
-        if self._dead_values > max(self._pool.size - self._dead_values, 1 << 16) or (
-            self._dead_cliques > max(live, 1024)
-        ):
+        # Compact (in place) once the dead space exceeds the live (a reserved pool: a
+        # quarter of it, or two updates' fronts): the pools' touched size stays within
+        # twice (1.25 times) the live plus one update's new cliques, and each cycle
+        # copies the live once.
+        live_values = self._pool.size - self._dead_values
+        if self._pool.reserved:
+            limit = max(int((self.pool_growth - 1.0) * live_values), 2 * front_size, 1 << 16)
+        else:
+            limit = max(live_values, 1 << 16)
+        if self._dead_values > limit or self._dead_cliques > max(live, 1024):
             self._compact()
 
     def _reuse_suffix(self, affected: IntArray) -> int:
@@ -483,6 +553,8 @@ class BayesTree:
         self._alive.data[:m] = True
         self._voff.data[:m], self._off.data[:m], self._roff.data[:m] = voff, off, roff
         self._vpool.size, self._pool.size, self._rpool.size = int(tv), int(tp), int(tr)
+        if self._pool.reserved:
+            self._pool.release()
         # The top's variables may point past ``n`` too (retired ids); the new top sets them.
         has = (self.clique_of >= 0) & (self.clique_of < n)
         self.clique_of[has] = new_id[self.clique_of[has]]
