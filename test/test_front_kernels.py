@@ -9,7 +9,17 @@ from posegraph_ros.core import front_kernels as fk
 
 # (scalars in the front, frontal scalars): small fronts up to the 300-450-row fronts near the
 # root of the 10,000-pose stream.
-SIZES = [(6, 3), (24, 6), (60, 9), (150, 30), (330, 90), (450, 150), (450, 447)]
+SIZES = [
+    (6, 3),
+    (24, 6),
+    (60, 9),
+    (150, 30),
+    (200, 65),
+    (330, 90),
+    (450, 150),
+    (700, 333),
+    (450, 447),
+]
 
 
 def _spd(rng: np.random.Generator, d: int) -> np.ndarray:

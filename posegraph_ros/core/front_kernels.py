@@ -42,6 +42,16 @@ def unpack_lower(packed: np.ndarray, d: int) -> np.ndarray:
     return h
 
 
+# Large fronts are factored in panels of PANEL columns: every row below a panel is read
+# once per panel for the update from the columns left of it (the panel's rows stay in
+# cache), instead of once per two columns. Only fronts of BLOCKED_ROWS rows or more: the
+# smaller ones fit in the L2 cache and ran slower in panels (a 414-row root 0.97 -> 1.41 ms;
+# an 800-row one 15.1 -> 8.7 ms in panels). The Schur complement goes by panels only when
+# the frontal part is wide too (a 24-column one read its rows more often than it saved).
+PANEL = 32
+BLOCKED_ROWS = 600
+
+
 @_DENSE
 def partial_cholesky(h, b, nf):
     """Eliminate the first ``nf`` scalars of the packed front ``h`` in place; False if not PD.
@@ -53,69 +63,16 @@ def partial_cholesky(h, b, nf):
     ``b[nf:]`` the separator's right-hand side ``u``.
     """
     d = b.shape[0]
-    # Left-looking, two columns at a time: rows are contiguous, so every dot product
-    # is stride-1, and two rows by two columns share their loads.
-    k = 0
-    while k + 1 < nf:
-        rk = k * (k + 1) // 2
-        hk = h[rk : rk + k + 1]  # row k (views: their indices are provably >= 0, so the
-        hk1 = h[rk + k + 1 : rk + 2 * k + 3]  # loops vectorize without wraparound checks)
-        p0, t, p1 = hk[k], hk1[k], hk1[k + 1]
-        for j in range(k):
-            a, c = hk[j], hk1[j]
-            p0 -= a * a
-            t -= c * a
-            p1 -= c * c
-        if not p0 > 0.0:  # also catches NaN
+    blocked = d >= BLOCKED_ROWS
+    panel = PANEL if blocked else max(nf, 1)
+    # Left-looking by panels: the columns left of a panel update it in one pass over the
+    # rows below (a cache-blocked product), then the panel is factored on its own columns.
+    for k0 in range(0, nf, panel):
+        k1 = min(k0 + panel, nf)
+        if k0 > 0:
+            _update_columns(h, d, k0, k0, k1)
+        if not _factor_panel(h, d, k0, k1):
             return False
-        l00 = np.sqrt(p0)
-        i0 = 1.0 / l00
-        l10 = t * i0
-        p1 -= l10 * l10
-        if not p1 > 0.0:
-            return False
-        l11 = np.sqrt(p1)
-        i1 = 1.0 / l11
-        hk[k], hk1[k], hk1[k + 1] = l00, l10, l11
-        i = k + 2
-        while i < d:
-            two = i + 1 < d
-            r1 = i + 1 if two else i  # an odd last row is done twice (same values)
-            ri = i * (i + 1) // 2
-            rr = r1 * (r1 + 1) // 2
-            hi = h[ri : ri + i + 1]
-            hr = h[rr : rr + r1 + 1]
-            s00, s01, s10, s11 = hi[k], hi[k + 1], hr[k], hr[k + 1]
-            for j in range(k):
-                x0, x1, y0, y1 = hi[j], hr[j], hk[j], hk1[j]
-                s00 -= x0 * y0
-                s01 -= x0 * y1
-                s10 -= x1 * y0
-                s11 -= x1 * y1
-            a0 = s00 * i0
-            a1 = s10 * i0
-            hi[k], hi[k + 1] = a0, (s01 - a0 * l10) * i1
-            hr[k], hr[k + 1] = a1, (s11 - a1 * l10) * i1
-            i += 2
-        k += 2
-    if k < nf:  # an odd last frontal column
-        rk = k * (k + 1) // 2
-        hk = h[rk : rk + k + 1]
-        pivot = hk[k]
-        for j in range(k):
-            pivot -= hk[j] * hk[j]
-        if not pivot > 0.0:
-            return False
-        lkk = np.sqrt(pivot)
-        hk[k] = lkk
-        inv = 1.0 / lkk
-        for i in range(k + 1, d):
-            ri = i * (i + 1) // 2
-            hi = h[ri : ri + i + 1]
-            s = hi[k]
-            for j in range(k):
-                s -= hi[j] * hk[j]
-            hi[k] = s * inv
     for k in range(nf):
         rk = k * (k + 1) // 2
         hk = h[rk : rk + k + 1]
@@ -130,31 +87,112 @@ def partial_cholesky(h, b, nf):
         for j in range(nf):
             s -= hi[j] * b[j]
         b[i] = s
-    # U = H_SS - L_SF L_SF^T, lower triangle only. Plain loops, no BLAS: at these sizes
-    # (ns <= a few hundred, nf <= ~300) they run as fast as single-threaded OpenBLAS, and a
-    # threaded BLAS call on the shared 2 cores took 20-40 ms instead of 0.2.
-    _schur_lower(h, d, nf)
+    # U = H_SS - L_SF L_SF^T, lower triangle only, by column panels too. Plain loops, no
+    # BLAS: at these sizes they run as fast as single-threaded OpenBLAS, and a threaded BLAS
+    # call on the shared 2 cores took 20-40 ms instead of 0.2.
+    cpanel = PANEL if blocked and nf >= 2 * PANEL else max(d - nf, 1)
+    for c0 in range(nf, d, cpanel):
+        _update_columns(h, d, nf, c0, min(c0 + cpanel, d))
     return True
 
 
 @_DENSE
-def _schur_lower(h, d, nf):
-    """``h[i, c] -= h[i, :nf] . h[c, :nf]`` for ``nf <= c <= i`` (packed): 2x2 entries per pass.
+def _factor_panel(h, d, k0, k1):
+    """Factor columns ``k0..k1-1`` (all rows below), those left of ``k0`` already applied.
 
-    Four dot products share each pair of row loads (1.7x the one-at-a-time loop).
+    Two columns at a time: rows are contiguous, so every dot product is
+    stride-1, and two rows by two columns share their loads. False if a pivot
+    is not positive (also NaN).
     """
-    i = nf
+    k = k0
+    while k + 1 < k1:
+        rk = k * (k + 1) // 2
+        w = k - k0  # the panel's columns left of k
+        # Views from column k0 on: their indices start at 0 and are provably >= 0, so the
+        # dot products vectorize without wraparound checks.
+        hk = h[rk + k0 : rk + k + 1]  # row k
+        hk1 = h[rk + k + 1 + k0 : rk + 2 * k + 3]  # row k + 1
+        p0, t, p1 = hk[w], hk1[w], hk1[w + 1]
+        for j in range(w):
+            a, c = hk[j], hk1[j]
+            p0 -= a * a
+            t -= c * a
+            p1 -= c * c
+        if not p0 > 0.0:  # also catches NaN
+            return False
+        l00 = np.sqrt(p0)
+        i0 = 1.0 / l00
+        l10 = t * i0
+        p1 -= l10 * l10
+        if not p1 > 0.0:
+            return False
+        l11 = np.sqrt(p1)
+        i1 = 1.0 / l11
+        hk[w], hk1[w], hk1[w + 1] = l00, l10, l11
+        i = k + 2
+        while i < d:
+            two = i + 1 < d
+            r1 = i + 1 if two else i  # an odd last row is done twice (same values)
+            ri = i * (i + 1) // 2
+            rr = r1 * (r1 + 1) // 2
+            hi = h[ri + k0 : ri + i + 1]
+            hr = h[rr + k0 : rr + r1 + 1]
+            s00, s01, s10, s11 = hi[w], hi[w + 1], hr[w], hr[w + 1]
+            for j in range(w):
+                x0, x1, y0, y1 = hi[j], hr[j], hk[j], hk1[j]
+                s00 -= x0 * y0
+                s01 -= x0 * y1
+                s10 -= x1 * y0
+                s11 -= x1 * y1
+            a0 = s00 * i0
+            a1 = s10 * i0
+            hi[w], hi[w + 1] = a0, (s01 - a0 * l10) * i1
+            hr[w], hr[w + 1] = a1, (s11 - a1 * l10) * i1
+            i += 2
+        k += 2
+    if k < k1:  # an odd last column
+        rk = k * (k + 1) // 2
+        w = k - k0
+        hk = h[rk + k0 : rk + k + 1]
+        pivot = hk[w]
+        for j in range(w):
+            pivot -= hk[j] * hk[j]
+        if not pivot > 0.0:
+            return False
+        lkk = np.sqrt(pivot)
+        hk[w] = lkk
+        inv = 1.0 / lkk
+        for i in range(k + 1, d):
+            ri = i * (i + 1) // 2
+            hi = h[ri + k0 : ri + i + 1]
+            s = hi[w]
+            for j in range(w):
+                s -= hi[j] * hk[j]
+            hi[w] = s * inv
+    return True
+
+
+@_DENSE
+def _update_columns(h, d, jn, c0, c1):
+    """``h[i, c] -= h[i, :jn] . h[c, :jn]`` for ``c0 <= c < c1``, ``c <= i`` (packed; ``jn <= c0``).
+
+    2x2 entries per pass: four dot products share each pair of row loads
+    (1.7x the one-at-a-time loop); the rows of columns ``c0..c1`` stay in cache
+    while the rows below stream past once.
+    """
+    i = c0
     while i + 1 < d:
         ri = i * (i + 1) // 2
         hi = h[ri : ri + i + 1]
         hi1 = h[ri + i + 1 : ri + 2 * i + 3]  # row i + 1
-        c = nf
-        while c + 1 <= i:
+        c = c0
+        last = min(c1 - 1, i)  # the last column both rows take
+        while c + 1 <= last:
             rc = c * (c + 1) // 2
             hc = h[rc : rc + c + 1]
             hc1 = h[rc + c + 1 : rc + 2 * c + 3]
             a00 = a01 = a10 = a11 = 0.0
-            for j in range(nf):
+            for j in range(jn):
                 x0, x1, y0, y1 = hi[j], hi1[j], hc[j], hc1[j]
                 a00 += x0 * y0
                 a01 += x0 * y1
@@ -165,11 +203,11 @@ def _schur_lower(h, d, nf):
             hi1[c] -= a10
             hi1[c + 1] -= a11
             c += 2
-        for cc in range(c, i + 2):  # the diagonal's remaining one or two columns
+        for cc in range(c, min(c1, i + 2)):  # the remaining one or two columns
             rc = cc * (cc + 1) // 2
             hc = h[rc : rc + cc + 1]
             a0 = a1 = 0.0
-            for j in range(nf):
+            for j in range(jn):
                 y = hc[j]
                 a0 += hi[j] * y
                 a1 += hi1[j] * y
@@ -180,11 +218,11 @@ def _schur_lower(h, d, nf):
     if i < d:  # an odd last row
         ri = i * (i + 1) // 2
         hi = h[ri : ri + i + 1]
-        for c in range(nf, i + 1):
+        for c in range(c0, min(c1, i + 1)):
             rc = c * (c + 1) // 2
             hc = h[rc : rc + c + 1]
             a = 0.0
-            for j in range(nf):
+            for j in range(jn):
                 a += hi[j] * hc[j]
             hi[c] -= a
 
