@@ -418,12 +418,13 @@ class BayesTree:
         self.last_top = n_groups
         live = self.n_cl - self._dead_cliques
         # Compact (in place) once the dead space exceeds the live (a reserved pool: a
-        # quarter of it, or two updates' fronts): the pools' touched size stays within
-        # twice (1.25 times) the live plus one update's new cliques, and each cycle
-        # copies the live once.
+        # quarter of it): the pools' touched size stays within twice (1.25 times) the live
+        # plus one update's new cliques, and each cycle copies the live once. (Two updates'
+        # fronts as a floor let the rounds after a rebuild, whose fronts are most of the
+        # tree, touch three times the live: 2.3 GB peak RSS on the 100,000-pose stream.)
         live_values = self._pool.size - self._dead_values
         if self._pool.reserved:
-            limit = max(int((self.pool_growth - 1.0) * live_values), 2 * front_size, 1 << 16)
+            limit = max(int((self.pool_growth - 1.0) * live_values), 1 << 16)
         else:
             limit = max(live_values, 1 << 16)
         if self._dead_values > limit or self._dead_cliques > max(live, 1024):
