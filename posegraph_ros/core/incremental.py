@@ -761,11 +761,14 @@ class IncrementalSolver:
         if reason != "rel_chi2":
             # Still moving after the round cap (a long loop closed): the batch
             # solver finishes from here; the state is rebuilt at the next tick.
-            result = self.batch.solve(graph, (state.ref + state.delta)[:n_poses])
+            start = (state.ref + state.delta)[:n_poses]
+            # The tree goes first: its fronts need not be held while the batch factor is made.
+            self.invalidate()
+            del state
+            result = self.batch.solve(graph, start)
             result = replace(
                 result, initial_chi2=initial_cost, iterations=result.iterations + iterations
             )
-            self.invalidate()
             self._marginal_from_batch = True
             return result
         poses = np.add(state.ref[:n_poses], state.delta[:n_poses])
