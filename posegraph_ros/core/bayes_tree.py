@@ -116,14 +116,14 @@ class _ReservedPool(_Grow):
         """Nothing to do: the capacity is the whole mapping."""
         self.reserve(capacity - self.size)
 
-    def release(self) -> None:
-        """Hand back the pages written past ``size`` (zero when touched again)."""
+    def release(self, keep: int = 0) -> None:
+        """Hand back the pages written past ``size + keep`` (zero when touched again)."""
         page = mmap.PAGESIZE
-        start = -(-self.size * 8 // page) * page
+        start = -(-(self.size + keep) * 8 // page) * page
         end = self.touched * 8
         if end > start:
             self._mapping.madvise(mmap.MADV_DONTNEED, start, end - start)
-        self.touched = self.size
+        self.touched = min(self.touched, self.size + keep)
 
 
 def _front_pool(values: int) -> _Grow:
@@ -353,7 +353,16 @@ class BayesTree:
         nv = nf_new + ns_new
         front_size = int((3 * nv * (3 * nv + 1) // 2).sum())
         rhs_size = int(3 * nv.sum())
-        if self._pool.size + front_size > self._pool.data.shape[0]:
+        capacity = self._pool.data.shape[0]
+        if self._pool.reserved:
+            # Room already touched is free; beyond it, a top that would leave more than the
+            # growth headroom over the fronts that stay (the rounds after a rebuild
+            # re-eliminate most of the tree) makes room first, as a copying pool does: else it
+            # lands past the fronts it replaces and the pages touched reach twice the live.
+            nva = self._nf.data[affected] + self._ns.data[affected]
+            kept = self._pool.size - self._dead_values - int((3 * nva * (3 * nva + 1) // 2).sum())
+            capacity = max(self._pool.touched, int(self.pool_growth * (kept + front_size)))
+        if self._pool.size + front_size > capacity:
             # The fronts do not fit: retire the old top now, so that a compaction frees
             # its space too, and compact before growing (the ids renumber, so the top's
             # arrays are remapped; no new clique id is in use yet).
@@ -481,7 +490,7 @@ class BayesTree:
         headroom = max((self.pool_growth - 1.0) * (live + front_size), min(2 * front_size, live))
         want = live + front_size + int(headroom)
         if dead and (want <= capacity or 4 * dead >= used):
-            new_id = self._compact()
+            new_id = self._compact(keep=front_size)
             m = self.n_cl
             orphans = new_id[orphans]
             orphan_parent = orphan_parent - base + m
@@ -490,7 +499,7 @@ class BayesTree:
             child_ids[old] = new_id[child_ids[old] + base - m]
             self._first_new = base = m
         need = self._pool.size + front_size
-        if want > capacity or need > capacity:
+        if not self._pool.reserved and (want > capacity or need > capacity):
             # A quarter more than the need or the capacity, not a doubled capacity: the dead
             # space of the next updates is reclaimed by a compaction before the pool grows
             # again, and the growths stay geometric (each copies the used part).
@@ -523,7 +532,7 @@ class BayesTree:
             arr.reserve(count)
             arr.size = self.n_cl + count
 
-    def _compact(self) -> IntArray:
+    def _compact(self, keep: int = 0) -> IntArray:
         """Slide the live cliques down in the pools (ids renumbered, order kept).
 
         Returns the new id of every old one (-1: dead).
@@ -555,7 +564,7 @@ class BayesTree:
         self._voff.data[:m], self._off.data[:m], self._roff.data[:m] = voff, off, roff
         self._vpool.size, self._pool.size, self._rpool.size = int(tv), int(tp), int(tr)
         if self._pool.reserved:
-            self._pool.release()
+            self._pool.release(keep)
         # The top's variables may point past ``n`` too (retired ids); the new top sets them.
         has = (self.clique_of >= 0) & (self.clique_of < n)
         self.clique_of[has] = new_id[self.clique_of[has]]
