@@ -146,3 +146,17 @@ def test_bench_replay_options_carry_the_solver_mode(tmp_path) -> None:
     default = bench_replay._options(bag, tmp_path, "node").config
     assert default.solver_mode == "incremental"
     assert default.optimize_period_sec == 1.0  # the default schedule, as posegraph-replay's
+
+
+def test_bench_online_reports_the_ticks_peak_apart_from_the_warm_up() -> None:
+    record = bench_online.run_graph(
+        "mit", per_tick=50, samples=0, factorization=None, use_isam=False, first_tick_poses=700
+    )
+    # The whole run's peak includes the warm-up's; the 10-pose ticks' own is at most that.
+    assert record["ticks_peak_rss_mb"] is not None
+    assert 0 < record["ticks_peak_rss_mb"] <= record["peak_rss_mb"]
+    assert "after the warm-up)" in bench_online.format_row(record)
+    plain = bench_online.run_graph(
+        "mit", per_tick=400, samples=0, factorization=None, use_isam=False
+    )
+    assert plain["ticks_peak_rss_mb"] is None

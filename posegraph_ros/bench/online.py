@@ -189,6 +189,32 @@ class Isam2Feed:
         return np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(k) for k in range(n))])
 
 
+def _maxrss_mb() -> float:
+    """This process's peak RSS (MiB; since the last reset on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _reset_peak_rss() -> None:
+    """Reset the kernel's peak-RSS mark of this process (Linux ``clear_refs`` 5; else nothing)."""
+    try:
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def _peak_rss_mb() -> float | None:
+    """Peak RSS since the last reset (``VmHWM``, MiB), or None where /proc has none."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def _stats_ms(values: list[float]) -> dict[str, float]:
     if not values:
         return {"median_ms": float("nan"), "max_ms": float("nan")}
@@ -243,6 +269,7 @@ def run_graph(
         if samples > 0
         else set()
     )
+    warm_peak = 0.0  # the peak RSS before the reset after the warm-up (MiB)
     ours_t: list[float] = []
     theirs_t: list[float] = []
     estimate_t: list[float] = []  # iSAM2's calculateEstimate() after each update
@@ -256,6 +283,11 @@ def run_graph(
             break  # at least one tick, so the record has something to report
         hi = ticks[t_index + 1] if t_index + 1 < len(ticks) else n
         streamed = hi
+        if warm and t_index == len(warm):
+            # The per_tick ticks' own peak, apart from the warm-up's (the reset also lowers
+            # ru_maxrss: the warm-up's peak is kept here for the whole run's).
+            warm_peak = _maxrss_mb()
+            _reset_peak_rss()
         feed(backend, stream, lo, hi)
         start = time.perf_counter()
         backend.optimize(skip_if_settled=True)
@@ -274,6 +306,7 @@ def run_graph(
             if isam is not None:
                 isam_chi2 = chi2(graph, isam.estimate(graph.num_poses))
                 gaps_isam.append((isam_chi2 - optimum) / floor)
+    ticks_peak = _peak_rss_mb() if warm and len(ours_t) > len(warm) else None
     final = backend.graph_snapshot()
     backend.optimize()  # the exact final solve
     exact = backend.graph_snapshot()
@@ -297,7 +330,9 @@ def run_graph(
         # A batch solver keeps no incremental state: its counts print as "–".
         "rebuilds": solver.rebuilds if solver.supports_exact else None,
         "fallbacks": solver.fallbacks if solver.supports_exact else None,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mb": max(_maxrss_mb(), warm_peak),
+        # With a warm-up: the peak of the per_tick ticks alone (the final solve apart), Linux.
+        "ticks_peak_rss_mb": ticks_peak,
         "wall_s": time.perf_counter() - wall_start,
     }
     if isam is not None:
@@ -412,7 +447,12 @@ def format_row(r: dict[str, Any]) -> str:
         f"{r['ours_final_chi2']:.3f} ({r['exact_final_chi2']:.3f}) / "
         + (f"{r['isam_final_chi2']:.3f}" if isam else "–"),
         "–" if r["rebuilds"] is None else f"{r['rebuilds']} / {r['fallbacks']}",
-        f"{r['peak_rss_mb']:.0f} MB",
+        f"{r['peak_rss_mb']:.0f} MB"
+        + (
+            f" ({r['ticks_peak_rss_mb']:.0f} MB after the warm-up)"
+            if r.get("ticks_peak_rss_mb")
+            else ""
+        ),
     ]
     return "| " + " | ".join(cells) + " |"
 
