@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from posegraph_ros.core import bayes_tree
 from posegraph_ros.core import tree_symbolic as sym
 from posegraph_ros.core.bayes_tree import BayesTree
 
@@ -262,3 +263,38 @@ def test_separator_covariance_and_root_path():
     parent = np.array([2, 2, 4, -1, -1])
     assert sym.root_path(0, parent).tolist() == [4, 2, 0]
     assert sym.root_path(3, parent).tolist() == [3]
+
+
+@pytest.mark.parametrize("copying", [False, True])
+def test_long_run_with_compactions_equals_a_dense_solve_with_either_pool(copying, monkeypatch):
+    # Many updates with compactions (the floor lowered), on the reserved front pool and on the
+    # copying one it falls back to: the pools' bookkeeping must keep every front in place.
+    if copying:
+        monkeypatch.setattr(bayes_tree._ReservedPool, "create", classmethod(lambda cls: None))
+    monkeypatch.setattr(BayesTree, "compact_floor", 64)
+    compactions = []
+    original = BayesTree._compact
+    monkeypatch.setattr(
+        BayesTree, "_compact", lambda self, keep=0: compactions.append(1) or original(self, keep)
+    )
+    rng = np.random.default_rng(31)
+    graph = _Graph(rng, 40, 10)
+    tree = graph.tree
+    assert tree._pool.reserved is (not copying)
+    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    for step in range(60):
+        if step % 4 == 3:
+            ids = rng.choice(len(graph.fa), 6, replace=False)
+            tree.set_factors(ids, *_factor_values(rng, 6))
+            marked, constrained = tree.factor_variables(ids), np.zeros(0, dtype=np.int64)
+        else:
+            v = int(tree.add_variables(1)[0])
+            ids = graph.add(np.array([v - 1, int(rng.integers(0, v - 1))]), np.array([v, v]))
+            marked = constrained = tree.factor_variables(ids)
+        tree.update(marked, constrained)
+        tree.solve(0.0)
+        if tree._pool.reserved:
+            assert tree._pool.touched >= tree._pool.size  # written pages are accounted for
+    h, g = graph.dense()
+    np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)
+    assert len(compactions) >= 3

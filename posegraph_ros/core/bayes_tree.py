@@ -158,6 +158,8 @@ class BayesTree:
     # between compactions (1.5 peaked at 1.54 GB RSS on a 100,000-pose stream, 1.25 at
     # 1.24 GB, sim10k's time the same within the noise).
     pool_growth = 1.25
+    # Dead front scalars below which no compaction runs (a small tree never pays for one).
+    compact_floor = 1 << 16
 
     def __init__(self, relax: int = 2, max_frontal: int = 8) -> None:
         # A variable joins its parent's clique when its column holds all of the
@@ -433,9 +435,9 @@ class BayesTree:
         # tree, touch three times the live: 2.3 GB peak RSS on the 100,000-pose stream.)
         live_values = self._pool.size - self._dead_values
         if self._pool.reserved:
-            limit = max(int((self.pool_growth - 1.0) * live_values), 1 << 16)
+            limit = max(int((self.pool_growth - 1.0) * live_values), self.compact_floor)
         else:
-            limit = max(live_values, 1 << 16)
+            limit = max(live_values, self.compact_floor)
         if self._dead_values > limit or self._dead_cliques > max(live, 1024):
             self._compact()
 
