@@ -37,6 +37,12 @@ from msg_adapters.definitions import (
     LOOP_CLOSURE_DECISION,
     register_posegraph_types,
 )
+from msg_adapters.estimate_cdr import (
+    encode_diagnostic_array_cdr,
+    encode_pose_with_covariance_cdr,
+    encode_tf_message_cdr,
+    encode_transform_cdr,
+)
 from msg_adapters.inputs import (
     LoopClosure,
     OdometrySample,
@@ -103,9 +109,13 @@ __all__ = [
     "build_tf_message",
     "build_transform",
     "decode_odometry_cdr",
+    "encode_diagnostic_array_cdr",
     "encode_graph_markers_cdr",
     "encode_path_cdr",
     "encode_pose_graph_markers_cdr",
+    "encode_pose_with_covariance_cdr",
+    "encode_tf_message_cdr",
+    "encode_transform_cdr",
     "field_class",
     "fill_pose",
     "flatten_values",

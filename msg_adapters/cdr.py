@@ -55,18 +55,20 @@ def _pose_stamped_dtype(start_offset: int, frame_len: int) -> np.dtype:
     return np.dtype(fields)
 
 
-def _elements(
-    frame: bytes, secs: np.ndarray, nanosecs: np.ndarray, pose7: np.ndarray, start: int
-) -> bytes:
-    """Serialized PoseStamped elements from ``start`` (payload offset)."""
-    dtype = _pose_stamped_dtype(start, len(frame))
-    arr = np.zeros(len(secs), dtype=dtype)
-    arr["sec"] = secs
-    arr["nanosec"] = nanosecs
-    arr["frame_len"] = len(frame)
-    arr["frame"] = frame
-    arr["pose"] = pose7
-    return arr.tobytes()
+def _fill_elements(
+    elements: np.ndarray, frame: bytes, secs: np.ndarray, nanosecs: np.ndarray, poses: np.ndarray
+) -> None:
+    """Write PoseStamped elements into a zeroed structured view (``_pose_stamped_dtype``)."""
+    elements["sec"] = secs
+    elements["nanosec"] = nanosecs
+    elements["frame_len"] = len(frame)
+    elements["frame"] = frame
+    pose7 = elements["pose"]  # position x, y, z, orientation x, y, z, w; z, qx, qy stay 0
+    pose7[:, 0] = poses[:, 0]
+    pose7[:, 1] = poses[:, 1]
+    half = 0.5 * poses[:, 2]
+    pose7[:, 5] = np.sin(half)
+    pose7[:, 6] = np.cos(half)
 
 
 def encode_path_cdr(
@@ -76,6 +78,9 @@ def encode_path_cdr(
     header_stamp_ns: int | None = None,
 ) -> bytes:
     """Serialize a planar ``nav_msgs/Path`` to CDR bytes.
+
+    The message is laid out in one zeroed numpy buffer and its poses are
+    written as strided columns (no per-pose Python work, one copy out).
 
     Args:
         frame_id: frame of the path and of every pose.
@@ -91,30 +96,28 @@ def encode_path_cdr(
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     poses = np.asarray(poses_xyt, dtype=np.float64).reshape(-1, 3)
+    n = len(stamps)
     if header_stamp_ns is None:
-        header_stamp_ns = int(stamps[-1]) if stamps.size else 0
+        header_stamp_ns = int(stamps[-1]) if n else 0
     frame = _cdr_string(frame_id)
     head_sec, head_nanosec = ns_to_sec_nanosec(header_stamp_ns)
-    payload = bytearray(np.array([head_sec], "<i4").tobytes())
-    payload += np.array([head_nanosec, len(frame)], "<u4").tobytes()
-    payload += frame
-    payload += b"\x00" * (-len(payload) % 4)
-    payload += np.array([len(stamps)], "<u4").tobytes()
-
+    head = struct.pack("<iII", head_sec, head_nanosec, len(frame)) + frame
+    head += b"\x00" * (-len(head) % 4) + struct.pack("<I", n)
     secs, nanosecs = np.divmod(stamps, NS_PER_SEC)
-    if secs.size and (secs.min() < -(2**31) or secs.max() > 2**31 - 1):
+    if n and (secs.min() < -(2**31) or secs.max() > 2**31 - 1):
         raise ValueError("a pose stamp is outside builtin_interfaces/Time (int32 seconds)")
-    pose7 = np.zeros((len(stamps), 7))
-    pose7[:, 0:2] = poses[:, :2]
-    pose7[:, 5] = np.sin(0.5 * poses[:, 2])
-    pose7[:, 6] = np.cos(0.5 * poses[:, 2])
-    if len(stamps):
-        # The first element may start 4 bytes off 8-alignment; every element
-        # ends 8-aligned, so all later ones share one layout.
-        start = len(payload)
-        payload += _elements(frame, secs[:1], nanosecs[:1], pose7[:1], start)
-        payload += _elements(frame, secs[1:], nanosecs[1:], pose7[1:], len(payload))
-    return _CDR_LE_HEADER + bytes(payload)
+    # The first element may start 4 bytes off 8-alignment; every element
+    # ends 8-aligned, so all later ones share one layout.
+    first = _pose_stamped_dtype(len(head), len(frame))
+    rest = _pose_stamped_dtype(len(head) + first.itemsize, len(frame))
+    begin = len(_CDR_LE_HEADER) + len(head)
+    out = np.zeros(begin + (first.itemsize + (n - 1) * rest.itemsize if n else 0), np.uint8)
+    out[:begin] = np.frombuffer(_CDR_LE_HEADER + head, np.uint8)
+    if n:
+        split = begin + first.itemsize
+        _fill_elements(out[begin:split].view(first), frame, secs[:1], nanosecs[:1], poses[:1])
+        _fill_elements(out[split:].view(rest), frame, secs[1:], nanosecs[1:], poses[1:])
+    return out.tobytes()
 
 
 class _Quaternion:

@@ -192,6 +192,66 @@ def test_writer_refuses_existing_path_and_conflicting_types(tmp_path):
         bags.BagWriter(path)
 
 
+def _writer_records(rng: np.random.Generator) -> list[tuple[str, int, bytes]]:
+    """Messages of three topics spanning several 1 MiB chunks, some larger than a chunk."""
+    out = []
+    for k in range(400):
+        topic = ("/a", "/b", "/c")[k % 3]
+        size = int(rng.choice([7, 300, 60_000, 1_300_000], p=[0.3, 0.3, 0.38, 0.02]))
+        out.append(
+            (topic, T0_NS + 10 * k - 15 * (k % 4), rng.integers(0, 4, size, np.uint8).tobytes())
+        )
+    return out
+
+
+def test_threaded_mcap_storage_writes_the_bytes_rosbags_writes(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+
+    records = _writer_records(np.random.default_rng(4))
+    topics = {"/a": bags.PATH, "/b": bags.DIAGNOSTIC_ARRAY, "/c": bags.TF_MESSAGE}
+    reference = Writer(tmp_path / "ref" / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+    reference.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with reference:
+        conns = {
+            t: reference.add_connection(t, m, typestore=bags.TYPESTORE) for t, m in topics.items()
+        }
+        for topic, t, data in records:
+            reference.write(conns[topic], t, data)
+    with bags.BagWriter(tmp_path / "ours" / "bag") as writer:
+        writer.add_topics(topics)
+        for topic, t, data in records:
+            writer.write_raw(topic, t, data)
+    # The same directory name: metadata.yaml, also embedded in the MCAP, names the file.
+    ours, ref = tmp_path / "ours" / "bag", tmp_path / "ref" / "bag"
+    data = (ours / "bag.mcap").read_bytes()
+    assert len(data) > 3 * 2**20 // 10  # several chunks, compressed
+    assert data == (ref / "bag.mcap").read_bytes()
+    assert (ours / "metadata.yaml").read_text() == (ref / "metadata.yaml").read_text()
+    with open(ours / "bag.mcap", "rb") as f:
+        read = [
+            (c.topic, m.log_time, m.data)
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+    assert read == records
+
+
+def test_threaded_mcap_storage_raises_a_failed_chunk_write(tmp_path, monkeypatch):
+    from posegraph_ros.offline import mcap_storage
+
+    def failing(data):
+        raise OSError("No space left on device")
+
+    writer = bags.BagWriter(tmp_path / "bag").open()
+    writer.add_topic("/a", bags.PATH)
+    monkeypatch.setattr(writer._writer.storage, "_compress", failing)
+    with pytest.raises(OSError, match="No space left on device"):
+        for k in range(20):  # the error comes back at a later chunk or at close
+            writer.write_raw("/a", T0_NS + k, bytes(mcap_storage.CHUNK_BYTES // 4))
+        writer.close()
+    writer.close()  # closing again after the failure is a no-op
+
+
 def test_pose_priors_stream(tmp_path):
     path = tmp_path / "priors"
     poses = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, -3.1]])

@@ -416,6 +416,92 @@ def test_encode_path_cdr_matches_serializers(n: int, frame: str) -> None:
     assert decoded == ma.build_path(Path, frame, stamps, poses)
 
 
+def _rosbags_cdr(msg, name: str) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(msg, TYPE_NAMES[name]))
+
+
+@pytest.mark.parametrize(("frame", "child"), [("map", "odom"), ("", ""), ("m", "base_link_x")])
+def test_estimate_encoders_equal_rosbags_serialization_of_the_builders(frame, child) -> None:
+    types = {name: TYPESTORE.types[t] for name, t in TYPE_NAMES.items()}
+    rng = np.random.default_rng(len(frame) + 3 * len(child))
+    for k in range(40):
+        stamp = int(rng.integers(-(2**31), 2**31 - 1)) * ma.NS_PER_SEC + int(rng.integers(1e9))
+        pose = rng.normal(size=3) * 50
+        cov = None if k % 5 == 0 else rng.normal(size=(3, 3))
+        msg = ma.build_pose_with_covariance(
+            types["PoseWithCovarianceStamped"], stamp, frame, pose, cov
+        )
+        assert ma.encode_pose_with_covariance_cdr(stamp, frame, pose, cov) == _rosbags_cdr(
+            msg, "PoseWithCovarianceStamped"
+        )
+        transform = ma.build_transform(types["TransformStamped"], stamp, frame, child, pose)
+        assert ma.encode_transform_cdr(stamp, frame, child, pose) == _rosbags_cdr(
+            transform, "TransformStamped"
+        )
+        tf = ma.build_tf_message(types["TFMessage"], [transform])
+        assert ma.encode_tf_message_cdr(stamp, frame, child, pose) == _rosbags_cdr(tf, "TFMessage")
+    with pytest.raises(ValueError, match="int32"):
+        ma.encode_transform_cdr(2**31 * ma.NS_PER_SEC, frame, child, np.zeros(3))
+
+
+@pytest.mark.parametrize("level", [0, 1, 3])
+def test_encode_diagnostic_array_cdr_equals_rosbags_serialization(level: int) -> None:
+    cls = TYPESTORE.types[TYPE_NAMES["DiagnosticArray"]]
+    values = {
+        "poses": 12,
+        "changed": False,
+        "last_solve": {"final_chi2": 0.123456789123, "reason": "rel_chi2", "applied": True},
+        "rejected": {"loop_closure": {"chi2_gate": 2}, "odometry": {}},
+        "mode": "mapping" * level,
+        "ratio": np.float64(1.5e-7),
+    }
+    stamp = 1_700_000_000_123_456_789
+    message = "last solve not applied: x" if level else ""
+    msg = ma.build_diagnostic_array(
+        cls, stamp, "posegraph_node: pose graph", values, level, message
+    )
+    raw = ma.encode_diagnostic_array_cdr(
+        stamp, "posegraph_node: pose graph", values, level, message
+    )
+    assert raw == _rosbags_cdr(msg, "DiagnosticArray")
+    decoded = TYPESTORE.deserialize_cdr(raw, TYPE_NAMES["DiagnosticArray"])
+    assert decoded.status[0].values[2].key == "last_solve.final_chi2"
+
+
+@pytest.mark.parametrize(("poses", "accepted", "rejected"), [(0, 0, 0), (1, 0, 2), (30, 9, 4)])
+def test_pose_graph_markers_cdr_equals_rosbags_serialization(poses, accepted, rejected) -> None:
+    rng = np.random.default_rng(poses + accepted)
+    path = rng.normal(size=(poses, 3)) * 20
+    edges = SimpleNamespace(
+        accepted_xyt_i=rng.normal(size=(accepted, 3)),
+        accepted_xyt_j=rng.normal(size=(accepted, 3)),
+        rejected_xyt_i=rng.normal(size=(rejected, 3)),
+        rejected_xyt_j=rng.normal(size=(rejected, 3)),
+    )
+    if rejected:  # a rejected closure outside the chain has NaN poses: its segment is dropped
+        edges.rejected_xyt_j[0] = np.nan
+    if poses > 2:
+        path[1, 0] = np.nan  # drops both odometry segments at pose 1
+
+    def segments(a, b) -> np.ndarray:
+        seg = np.stack([a[:, :2], b[:, :2]], axis=1)
+        return seg[np.isfinite(seg).all(axis=(1, 2))]
+
+    reference = ma.build_graph_markers(
+        TYPESTORE.types[TYPE_NAMES["MarkerArray"]],
+        77,
+        "map",
+        path,
+        segments(path[:-1], path[1:]),
+        segments(edges.accepted_xyt_i, edges.accepted_xyt_j),
+        segments(edges.rejected_xyt_i, edges.rejected_xyt_j),
+    )
+    raw = ma.encode_pose_graph_markers_cdr(77, "map", path, edges)
+    assert raw == _rosbags_cdr(reference, "MarkerArray")
+    lines = TYPESTORE.deserialize_cdr(raw, TYPE_NAMES["MarkerArray"]).markers
+    assert len(lines[1].points) == 2 * max(poses - 1 - 2 * (poses > 2), 0)
+
+
 # -------------------------------------------------------------------- bulk
 def test_odometry_arrays_match_single_conversion(types) -> None:
     rng = np.random.default_rng(5)

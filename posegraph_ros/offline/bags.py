@@ -37,7 +37,6 @@ import yaml
 from numpy.typing import ArrayLike, NDArray
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Qos
-from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
@@ -45,6 +44,7 @@ import msg_adapters as ma
 from posegraph_ros.backend import covariance as cv
 from posegraph_ros.core import se2
 from posegraph_ros.core.g2o import compose_chain
+from posegraph_ros.offline.mcap_storage import McapBagWriter
 from posegraph_ros.offline.topics import absolute_topic
 
 FloatArray = NDArray[np.float64]
@@ -270,7 +270,7 @@ class BagWriter:
                 MCAP reader).
         """
         self.path = Path(path)
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer = McapBagWriter(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         if compress:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._connections: dict[str, Any] = {}

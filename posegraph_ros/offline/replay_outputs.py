@@ -3,10 +3,11 @@
 The ``session.Outputs`` of a replay: the same messages as
 ``node_outputs.NodeOutputs`` (topics under ``/posegraph_node``, plus ``/tf`` and
 ``/diagnostics``), built from the same estimate snapshots with the
-``msg_adapters`` builders on rosbags classes, and logged at the bag time at
-which the node would have published them. The
-Path is written as raw CDR from numpy (``msg_adapters.encode_path_cdr``), as
-the node publishes it. No rclpy here.
+``msg_adapters`` builders, and logged at the bag time at which the node would
+have published them. What is written after every solve goes in as raw CDR
+encoded without message objects (``msg_adapters.encode_path_cdr``, the
+markers', pose's, transforms' and diagnostics' encoders: the bytes rosbags
+would serialize); the loop-closure echoes are rosbags objects. No rclpy here.
 """
 
 from __future__ import annotations
@@ -111,21 +112,15 @@ class OutputBag:
         if estimate.latest is None:
             return
         stamp_ns, pose_xyt, cov_xyt = estimate.latest
-        pose = ma.build_pose_with_covariance(
-            _TYPES[bags.POSE_WITH_COVARIANCE_STAMPED], stamp_ns, cfg.map_frame, pose_xyt, cov_xyt
+        self._write_raw(
+            POSE_TOPIC,
+            now_ns,
+            ma.encode_pose_with_covariance_cdr(stamp_ns, cfg.map_frame, pose_xyt, cov_xyt),
         )
-        self._write(POSE_TOPIC, now_ns, pose)
-        transform = ma.build_transform(
-            _TYPES[bags.TRANSFORM_STAMPED],
-            stamp_ns,
-            cfg.map_frame,
-            cfg.odom_frame,
-            estimate.map_to_odom_xyt,
-        )
-        self._write(MAP_TO_ODOM_TOPIC, now_ns, transform)
+        frames = (stamp_ns, cfg.map_frame, cfg.odom_frame, estimate.map_to_odom_xyt)
+        self._write_raw(MAP_TO_ODOM_TOPIC, now_ns, ma.encode_transform_cdr(*frames))
         if cfg.publish_tf:
-            tf = ma.build_tf_message(_TYPES[bags.TF_MESSAGE], [transform])
-            self._write(TF_TOPIC, now_ns, tf)
+            self._write_raw(TF_TOPIC, now_ns, ma.encode_tf_message_cdr(*frames))
 
     def path_pending(self, version: int) -> bool:
         """Never: every estimate is written with its Path."""
@@ -167,10 +162,8 @@ class OutputBag:
         level, message = 0, "paused" if values.get("paused") else "ok"
         if last and not last.get("applied", True):
             level, message = 1, f"last solve not applied: {last.get('reason', '')}"
-        diag = ma.build_diagnostic_array(
-            _TYPES[bags.DIAGNOSTIC_ARRAY], now_ns, DIAGNOSTICS_NAME, values, level, message
-        )
-        self._write(DIAGNOSTICS_TOPIC, now_ns, diag)
+        diag = ma.encode_diagnostic_array_cdr(now_ns, DIAGNOSTICS_NAME, values, level, message)
+        self._write_raw(DIAGNOSTICS_TOPIC, now_ns, diag)
 
     # --------------------------------------------------------------- echoes
     def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
