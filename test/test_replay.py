@@ -663,3 +663,40 @@ def test_marker_cdr_equals_rosbags_serialization_of_the_node_markers(poses, acce
         bags.TYPESTORE.types[bags.MARKER_ARRAY], stamp, "map", poses_xyt, *segments
     )
     assert encode_graph_markers_cdr(stamp, "map", poses_xyt, *segments) == bags.serialize(msg)
+
+
+def test_output_bag_process_raises_what_failed_in_the_child(tmp_path):
+    from posegraph_ros.offline.output_process import OutputBagError, OutputBagProcess
+
+    taken = tmp_path / "taken"
+    taken.mkdir()  # the child's writer refuses an existing directory
+    out = OutputBagProcess(taken, Config()).__enter__()
+    for k in range(40):  # more than one batch: the sends must not block on a failed child
+        out.publish_empty_path(1_700_000_000_000_000_000 + k)
+    with pytest.raises(OutputBagError, match="exists already"):
+        out.close()
+    out.close()  # idempotent
+
+
+def test_output_bag_process_writes_the_calls_in_order(tmp_path):
+    from posegraph_ros.offline.output_process import OutputBagProcess
+
+    stamps = 1_700_000_000_000_000_000 + np.arange(3) * 10**8
+    with OutputBagProcess(tmp_path / "bag", Config(), markers=False) as out:
+        for k, t in enumerate(stamps):
+            out.publish_empty_path(int(t))
+            out.publish_diagnostics({"poses": k, "ok": True}, int(t))
+    assert out.counts[PATH_TOPIC] == 3 and out.counts["/diagnostics"] == 3
+    with AnyReader([tmp_path / "bag"], default_typestore=bags.TYPESTORE) as reader:
+        got = [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    assert [(topic, t) for topic, t, _ in got] == [
+        (topic, int(t)) for t in stamps for topic in (PATH_TOPIC, "/diagnostics")
+    ]
+    values = [m.status[0].values for topic, _, m in got if topic == "/diagnostics"]
+    assert [[(v.key, v.value) for v in vs] for vs in values] == [
+        [("poses", str(k)), ("ok", "true")] for k in range(3)
+    ]
+    paths = [m for topic, _, m in got if topic == PATH_TOPIC]
+    assert [(p.header.stamp.sec, p.header.stamp.nanosec, len(p.poses)) for p in paths] == [
+        (int(t) // 10**9, int(t) % 10**9, 0) for t in stamps
+    ]

@@ -42,8 +42,8 @@ from posegraph_ros.driver import ingest
 from posegraph_ros.driver.gnss_input import GnssInput
 from posegraph_ros.driver.session import LIVE_PUBLISH_PERIOD_SEC, Session
 from posegraph_ros.offline import bags, trajectory_io
+from posegraph_ros.offline.output_process import OutputBagProcess
 from posegraph_ros.offline.progress import ProgressBar
-from posegraph_ros.offline.replay_outputs import OutputBag
 from posegraph_ros.offline.replay_types import (  # noqa: F401 (replay.X kept)
     CLOSURE_TYPES,
     EXIT_NOTHING_ACCEPTED,
@@ -108,7 +108,7 @@ class _Replayer:
         self.solves: list[SolveEntry] = []
         self.warnings: list[str] = []
         self._gt_msgs: list[Any] = []
-        self._out: OutputBag | None = None
+        self._out: OutputBagProcess | None = None
         self._logged_codes: set[tuple[str, str]] = set()
         self.read_error: str | None = None
         # One topic may serve several roles (e.g. odometry also used as ground truth).
@@ -131,7 +131,8 @@ class _Replayer:
         started = time.perf_counter()
         if opts.output_bag:
             out_path = opts.out_dir / OUTPUT_BAG_DIR
-            self._out = OutputBag(out_path, self._cfg, markers=opts.markers).__enter__()
+            # Written by a child process: encoding and compressing it overlap the solves.
+            self._out = OutputBagProcess(out_path, self._cfg, markers=opts.markers).__enter__()
         self.session = Session(
             self.backend,
             self._out,

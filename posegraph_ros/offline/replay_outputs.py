@@ -177,7 +177,16 @@ class OutputBag:
 
     def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
         """Echo a closure the adapters refused (either convention) with the reason."""
-        decision_cls = _TYPES[bags.LOOP_CLOSURE_DECISION]
-        self._write(
-            REJECTED_TOPIC, now_ns, ma.refused_loop_closure_decision_msg(decision_cls, msg, reason)
-        )
+        topic, data = rejected_echo(msg, reason)
+        self.write_raw_message(topic, now_ns, data)
+
+    def write_raw_message(self, topic: str, now_ns: int, data: bytes) -> None:
+        """Write serialized bytes on one of the output topics (counted)."""
+        self._write_raw(topic, now_ns, data)
+
+
+def rejected_echo(msg: Any, reason: str) -> tuple[str, bytes]:
+    """``(topic, CDR)`` of the rejected echo of a closure the adapters refused."""
+    decision_cls = _TYPES[bags.LOOP_CLOSURE_DECISION]
+    decision = ma.refused_loop_closure_decision_msg(decision_cls, msg, reason)
+    return REJECTED_TOPIC, bags.serialize(decision, bags.LOOP_CLOSURE_DECISION)

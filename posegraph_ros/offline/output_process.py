@@ -1,0 +1,181 @@
+"""The replay's output bag written by a child process, so encoding it overlaps the solves.
+
+Writing what the node would publish (a Path and the graph markers after every
+solve: about 1 GB of CDR for the M3500 bag, zstd-compressed) costs about as
+much as the solves themselves. :class:`OutputBagProcess` has the interface of
+:class:`~posegraph_ros.offline.replay_outputs.OutputBag` but only pickles each
+call's arguments (the estimate's arrays, the diagnostics' values) into a pipe;
+a forked child runs the same ``OutputBag`` on them in the same order, so the
+bag holds the same messages at the same log times. Closures echoed as
+received are serialized here (their message objects need not pickle).
+
+A failure in the child (a full disk) is raised by :meth:`OutputBagProcess.close`
+(or by the call that finds the child gone), as the in-process writer's would be.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import traceback
+from collections.abc import Mapping
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from posegraph_ros.backend.config import Config
+from posegraph_ros.backend.outputs import Estimate
+from posegraph_ros.backend.status import LoopEvent
+from posegraph_ros.offline import replay_outputs
+from posegraph_ros.offline.replay_outputs import OutputBag
+
+# Calls are sent in batches: one pickle and one pipe write per batch.
+_BATCH_CALLS = 16
+# Wait this long for the child to finish the bag after the last call (s).
+_CLOSE_TIMEOUT_S = 600.0
+
+
+class OutputBagError(OSError):
+    """The child writing the output bag failed or died."""
+
+
+def _serve(conn: Connection, path: Path, config: Config, markers: bool) -> None:
+    """The child: open the bag, run every batch of calls in order, close, report the counts."""
+    # Ctrl-C goes to the whole process group: the parent stops the replay and
+    # closes the bag through the pipe, so what was written stays readable.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    error = None
+    out: OutputBag | None = None
+    try:
+        out = OutputBag(path, config, markers=markers).__enter__()
+        while (batch := conn.recv()) is not None:
+            for name, args in batch:
+                getattr(out, name)(*args)
+    except BaseException as exc:  # reported to the parent, which raises it
+        error = f"{type(exc).__name__}: {exc}"
+        traceback.print_exc()
+        # Keep reading until the parent closes, so its sends do not block.
+        try:
+            while conn.recv() is not None:
+                pass
+        except EOFError:
+            pass
+    finally:
+        try:
+            if out is not None:
+                out.close()
+        except BaseException as exc:
+            error = error or f"{type(exc).__name__}: {exc}"
+    conn.send((error, dict(out.counts) if out is not None else {}))
+    conn.close()
+
+
+class OutputBagProcess:
+    """:class:`OutputBag` in a forked child; open with ``with OutputBagProcess(...) as out:``.
+
+    Attributes:
+        counts: messages written per topic (known after :meth:`close`).
+    """
+
+    def __init__(self, path: str | Path, config: Config, *, markers: bool = True) -> None:
+        """Prepare the bag (the directory must not exist); see :class:`OutputBag`."""
+        self.path = Path(path)
+        self._config = config
+        self._markers = markers
+        self.counts: dict[str, int] = {}
+        self._batch: list[tuple[str, tuple[Any, ...]]] = []
+        self._conn: Connection | None = None
+        self._process: multiprocessing.process.BaseProcess | None = None
+
+    def __enter__(self) -> OutputBagProcess:
+        # fork: the child has every module and the configuration already (no re-import).
+        ctx = multiprocessing.get_context("fork")
+        parent, child = ctx.Pipe()
+        self._process = ctx.Process(
+            target=_serve,
+            args=(child, self.path, self._config, self._markers),
+            name="posegraph-replay-output-bag",
+            daemon=True,
+        )
+        self._process.start()
+        child.close()
+        self._conn = parent
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Send what is left, wait for the child to finish the bag (idempotent).
+
+        Raises:
+            OutputBagError: the child failed (the bag may be incomplete).
+        """
+        conn, self._conn = self._conn, None
+        if conn is None:
+            return
+        try:
+            self._flush(conn)
+            conn.send(None)
+            if not conn.poll(_CLOSE_TIMEOUT_S):
+                raise OutputBagError(f"the output bag {self.path} was not finished in time")
+            error, self.counts = conn.recv()
+        except (EOFError, OSError) as exc:
+            raise OutputBagError(f"writing the output bag {self.path} failed: {exc}") from exc
+        finally:
+            conn.close()
+            assert self._process is not None
+            self._process.join(5.0)
+        if error is not None:
+            raise OutputBagError(f"writing the output bag {self.path} failed: {error}")
+
+    # ------------------------------------------------------------ calls
+    def _call(self, name: str, *args: Any) -> None:
+        self._batch.append((name, args))
+        if len(self._batch) >= _BATCH_CALLS:
+            conn = self._conn
+            if conn is None:
+                raise OutputBagError(f"the output bag {self.path} is closed")
+            self._flush(conn)
+
+    def _flush(self, conn: Connection) -> None:
+        if self._batch:
+            batch, self._batch = self._batch, []
+            try:
+                conn.send(batch)
+            except OSError as exc:  # the child died: its report, if any, comes at close
+                raise OutputBagError(f"writing the output bag {self.path} failed: {exc}") from exc
+
+    def publish_estimate(self, estimate: Estimate, now_ns: int) -> None:
+        """Path, latest pose and map->odom (see :meth:`OutputBag.publish_estimate`)."""
+        self._call("publish_estimate", estimate, now_ns)
+
+    def path_pending(self, version: int) -> bool:
+        """Never: every estimate is written with its Path."""
+        return False
+
+    def publish_empty_path(self, now_ns: int) -> None:
+        """An empty Path (after a reset), so viewers drop the old trajectory."""
+        self._call("publish_empty_path", now_ns)
+
+    def wants_markers(self) -> bool:
+        """True unless the bag was opened with ``markers=False``."""
+        return self._markers
+
+    def publish_markers(self, estimate: Estimate, now_ns: int) -> None:
+        """Graph markers (see :meth:`OutputBag.publish_markers`)."""
+        if self._markers and estimate.loop_edges is not None:
+            self._call("publish_markers", estimate, now_ns)
+
+    def publish_diagnostics(self, values: Mapping[str, Any], now_ns: int) -> None:
+        """One DiagnosticStatus of the values (see :meth:`OutputBag.publish_diagnostics`)."""
+        self._call("publish_diagnostics", values, now_ns)
+
+    def publish_loop_events(self, events: list[LoopEvent], now_ns: int) -> None:
+        """Echo decided loop closures as ``LoopClosureDecision`` (priors are only counted)."""
+        self._call("publish_loop_events", events, now_ns)
+
+    def echo_rejected(self, msg: Any, now_ns: int, reason: str) -> None:
+        """Echo a closure the adapters refused, serialized here (the message may not pickle)."""
+        topic, data = replay_outputs.rejected_echo(msg, reason)
+        self._call("write_raw_message", topic, now_ns, data)
