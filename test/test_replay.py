@@ -700,3 +700,32 @@ def test_output_bag_process_writes_the_calls_in_order(tmp_path):
     assert [(p.header.stamp.sec, p.header.stamp.nanosec, len(p.poses)) for p in paths] == [
         (int(t) // 10**9, int(t) % 10**9, 0) for t in stamps
     ]
+
+
+def _plot_data():
+    from posegraph_ros.offline.plot_process import PlotData
+
+    t = np.arange(20, dtype=np.int64) * 10**8
+    opt = np.column_stack([np.cos(t / 1e9), np.sin(t / 1e9), t / 1e9])
+    seg = np.array([[[0.0, 0.0], [1.0, 1.0]]])
+    return PlotData(t, opt, opt * 1.1, t, opt + 0.01, seg, np.zeros((0, 2, 2)))
+
+
+def test_plot_process_draws_a_png_and_raises_a_failure(tmp_path):
+    from posegraph_ros.offline.plot_process import PlotProcess
+
+    report = {
+        "bag": {"name": "b"},
+        "graph": {"poses": 20},
+        "inputs": {"loop_closure": {"accepted": 1, "rejected_total": 0}},
+        "metrics": None,
+    }
+    plotter = PlotProcess()
+    plotter.draw(tmp_path / "p.png", _plot_data(), report)
+    plotter.wait()
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    plotter = PlotProcess()
+    plotter.draw(tmp_path / "missing" / "p.png", _plot_data(), report)
+    with pytest.raises(RuntimeError, match="No such file or directory"):
+        plotter.wait()
+    PlotProcess().close()  # unused: stops without a picture

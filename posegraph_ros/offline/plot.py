@@ -21,8 +21,8 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from numpy.typing import NDArray
 
-from msg_adapters import segments_xy
 from posegraph_ros.offline import metrics
+from posegraph_ros.offline.plot_process import PlotData
 
 if TYPE_CHECKING:
     from posegraph_ros.offline.replay_types import ReplayResult
@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 
 
-def ground_truth_aligned(result: ReplayResult) -> FloatArray:
+def ground_truth_aligned(result: ReplayResult | PlotData) -> FloatArray:
     """``(G, 2)`` ground-truth positions moved onto the optimized keyframes (SE(2) Umeyama).
 
     Unaligned when fewer than 2 keyframes fall inside the ground truth's time span.
@@ -55,9 +55,14 @@ def plot_trajectories(path: str | Path, result: ReplayResult, report: dict[str, 
         result: the replay result.
         report: its report (title numbers).
     """
+    draw_png(path, PlotData.of(result), report)
+
+
+def draw_png(path: str | Path, data: PlotData, report: dict[str, Any]) -> None:
+    """Draw the picture of ``data`` into a PNG (``report``: the title numbers)."""
     fig, ax = plt.subplots(figsize=(8, 8), dpi=100)
     try:
-        _draw(ax, result)
+        _draw(ax, data)
         ax.set_title(_title(report), fontsize=10)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
@@ -70,11 +75,9 @@ def plot_trajectories(path: str | Path, result: ReplayResult, report: dict[str, 
         plt.close(fig)
 
 
-def _draw(ax: Any, result: ReplayResult) -> None:
-    odom, opt = result.odometry_xyt, result.optimized_xyt
-    edges = result.backend.loop_edges()
-    accepted = segments_xy(edges.accepted_xyt_i, edges.accepted_xyt_j)
-    rejected = segments_xy(edges.rejected_xyt_i, edges.rejected_xyt_j)
+def _draw(ax: Any, data: PlotData) -> None:
+    odom, opt = data.odometry_xyt, data.optimized_xyt
+    accepted, rejected = data.accepted_xy, data.rejected_xy
     if len(accepted):
         ax.add_collection(
             LineCollection(
@@ -98,7 +101,7 @@ def _draw(ax: Any, result: ReplayResult) -> None:
                 label=f"loop closures rejected ({len(rejected)})",
             )
         )
-    gt = ground_truth_aligned(result)
+    gt = ground_truth_aligned(data)
     if len(gt):
         ax.plot(
             gt[:, 0],

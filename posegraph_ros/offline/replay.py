@@ -43,6 +43,7 @@ from posegraph_ros.driver.gnss_input import GnssInput
 from posegraph_ros.driver.session import LIVE_PUBLISH_PERIOD_SEC, Session
 from posegraph_ros.offline import bags, trajectory_io
 from posegraph_ros.offline.output_process import OutputBagProcess
+from posegraph_ros.offline.plot_process import PlotData, PlotProcess
 from posegraph_ros.offline.progress import ProgressBar
 from posegraph_ros.offline.replay_types import (  # noqa: F401 (replay.X kept)
     CLOSURE_TYPES,
@@ -425,22 +426,36 @@ def replay(options: ReplayOptions) -> ReplayResult:
     return _Replayer(options, summary).run()
 
 
-def write_outputs(options: ReplayOptions, result: ReplayResult) -> dict[str, Any]:
-    """Write the trajectories, graph, report and picture; returns the report dict."""
+def write_outputs(
+    options: ReplayOptions, result: ReplayResult, plotter: PlotProcess | None = None
+) -> dict[str, Any]:
+    """Write the trajectories, graph, report and picture; returns the report dict.
+
+    ``plotter``: a :class:`PlotProcess` forked before the replay (matplotlib
+    imported meanwhile) draws the picture while the other files are written;
+    without one it is drawn here. It is used up either way.
+    """
     from posegraph_ros.offline import report as report_mod
 
     out = options.out_dir
+    report = report_mod.build_report(options, result)
+    if options.plot and plotter is not None:
+        plotter.draw(out / PLOT_FILE, PlotData.of(result), report)
+    elif plotter is not None:
+        plotter.close()
     trajectory_io.write_tum(out / TRAJECTORY_FILE, result.stamps_ns, result.optimized_xyt)
     trajectory_io.write_tum(out / TRAJECTORY_FULL_FILE, *full_rate.of_replay(result))
     trajectory_io.write_tum(out / ODOMETRY_FILE, result.stamps_ns, result.odometry_xyt)
     if options.topics.get(GROUND_TRUTH):
         trajectory_io.write_tum(out / GROUND_TRUTH_FILE, result.gt_stamps_ns, result.gt_xyt)
     g2o.write_g2o(out / GRAPH_FILE, result.graph)
-    report = report_mod.build_report(options, result)
     if options.plot:
-        from posegraph_ros.offline import plot
+        if plotter is not None:
+            plotter.wait()
+        else:
+            from posegraph_ros.offline import plot
 
-        plot.plot_trajectories(out / PLOT_FILE, result, report)
+            plot.plot_trajectories(out / PLOT_FILE, result, report)
         report["outputs"]["plot"] = PLOT_FILE
     report_mod.write_report(out / REPORT_FILE, report)
     return report
@@ -591,13 +606,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    plotter = None
     try:
         options = options_from_args(args)
+        # Forked first: it imports matplotlib while the replay runs.
+        plotter = PlotProcess() if options.plot else None
         result = replay(options)
     except ReplayError as exc:
+        if plotter is not None:
+            plotter.close()
         print(f"posegraph-replay: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    report = write_outputs(options, result)
+    except BaseException:
+        if plotter is not None:
+            plotter.close()
+        raise
+    report = write_outputs(options, result, plotter)
     print(report_mod.summary_text(report, options.out_dir))
     if result.read_error is not None:
         print(f"posegraph-replay: error: the bag is damaged: {result.read_error}", file=sys.stderr)
