@@ -31,6 +31,8 @@ from posegraph_ros.offline.replay_outputs import OutputBag
 
 # Calls are sent in batches: one pickle and one pipe write per batch.
 _BATCH_CALLS = 16
+# Pipe buffer asked for (Linux's default limit, /proc/sys/fs/pipe-max-size).
+_PIPE_BYTES = 2**20
 # Wait this long for the child to finish the bag after the last call (s).
 _CLOSE_TIMEOUT_S = 600.0
 
@@ -39,7 +41,7 @@ class OutputBagError(OSError):
     """The child writing the output bag failed or died."""
 
 
-def _serve(conn: Connection, path: Path, config: Config, markers: bool) -> None:
+def _serve(conn: Connection, reply: Connection, path: Path, config: Config, markers: bool) -> None:
     """The child: open the bag, run every batch of calls in order, close, report the counts."""
     # Ctrl-C goes to the whole process group: the parent stops the replay and
     # closes the bag through the pipe, so what was written stays readable.
@@ -66,8 +68,18 @@ def _serve(conn: Connection, path: Path, config: Config, markers: bool) -> None:
                 out.close()
         except BaseException as exc:
             error = error or f"{type(exc).__name__}: {exc}"
-    conn.send((error, dict(out.counts) if out is not None else {}))
-    conn.close()
+    reply.send((error, dict(out.counts) if out is not None else {}))
+    reply.close()
+
+
+def _enlarge_pipe(fd: int) -> None:
+    """Give a pipe a 1 MiB buffer where Linux allows it: fewer blocking writes per batch."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), _PIPE_BYTES)
+    except (ImportError, OSError):
+        pass  # the default buffer works, with more context switches
 
 
 class OutputBagProcess:
@@ -85,21 +97,26 @@ class OutputBagProcess:
         self.counts: dict[str, int] = {}
         self._batch: list[tuple[str, tuple[Any, ...]]] = []
         self._conn: Connection | None = None
+        self._reply: Connection | None = None
         self._process: multiprocessing.process.BaseProcess | None = None
 
     def __enter__(self) -> OutputBagProcess:
         # fork: the child has every module and the configuration already (no re-import).
         ctx = multiprocessing.get_context("fork")
-        parent, child = ctx.Pipe()
+        # One-way pipes (calls down, the result up): a pipe's buffer can be enlarged.
+        calls_in, calls_out = ctx.Pipe(duplex=False)
+        reply_in, reply_out = ctx.Pipe(duplex=False)
+        _enlarge_pipe(calls_out.fileno())
         self._process = ctx.Process(
             target=_serve,
-            args=(child, self.path, self._config, self._markers),
+            args=(calls_in, reply_out, self.path, self._config, self._markers),
             name="posegraph-replay-output-bag",
             daemon=True,
         )
         self._process.start()
-        child.close()
-        self._conn = parent
+        calls_in.close()
+        reply_out.close()
+        self._conn, self._reply = calls_out, reply_in
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -114,17 +131,19 @@ class OutputBagProcess:
         conn, self._conn = self._conn, None
         if conn is None:
             return
+        reply = self._reply
+        assert reply is not None and self._process is not None
         try:
             self._flush(conn)
             conn.send(None)
-            if not conn.poll(_CLOSE_TIMEOUT_S):
+            if not reply.poll(_CLOSE_TIMEOUT_S):
                 raise OutputBagError(f"the output bag {self.path} was not finished in time")
-            error, self.counts = conn.recv()
+            error, self.counts = reply.recv()
         except (EOFError, OSError) as exc:
             raise OutputBagError(f"writing the output bag {self.path} failed: {exc}") from exc
         finally:
             conn.close()
-            assert self._process is not None
+            reply.close()
             self._process.join(5.0)
         if error is not None:
             raise OutputBagError(f"writing the output bag {self.path} failed: {error}")
