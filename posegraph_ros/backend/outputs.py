@@ -63,11 +63,17 @@ def path(
     Returns:
         ``(stamps_ns (K,), poses_xyt (K, 3))`` in the map frame.
     """
-    stamps = chain.stamps_ns.copy()
-    poses = poses_xyt[chain.indices]
-    if latest is not None and latest[0] > (stamps[-1] if len(stamps) else 0):
-        stamps = np.append(stamps, latest[0])
-        poses = np.vstack([poses, latest[1]])
+    chain_stamps, n = chain.stamps_ns, len(chain)
+    extra = latest is not None and latest[0] > (chain_stamps[-1] if n else 0)
+    # One allocation each, the latest pose written in place (no append/vstack copies).
+    stamps = np.empty(n + extra, dtype=np.int64)
+    poses = np.empty((n + extra, 3))
+    stamps[:n] = chain_stamps
+    np.take(poses_xyt, chain.indices, axis=0, out=poses[:n])
+    if extra:
+        assert latest is not None
+        stamps[n] = latest[0]
+        poses[n] = latest[1]
     return stamps, poses
 
 
@@ -154,10 +160,11 @@ def loop_edges(
     odom_i = np.array([e[1] for e in entries]).reshape(-1, 3)
     odom_j = np.array([e[2] for e in entries]).reshape(-1, 3)
     return LoopEdges(
-        accepted_ij=np.column_stack([fi, fj]).astype(np.int64),
-        accepted_stamps_ns=np.column_stack([stamps[fi], stamps[fj]]).astype(np.int64),
-        accepted_xyt_i=poses[fi].copy(),
-        accepted_xyt_j=poses[fj].copy(),
+        # Fancy indexing and column_stack copy already: no further copies.
+        accepted_ij=np.column_stack([fi, fj]).astype(np.int64, copy=False),
+        accepted_stamps_ns=np.column_stack([stamps[fi], stamps[fj]]).astype(np.int64, copy=False),
+        accepted_xyt_i=poses[fi],
+        accepted_xyt_j=poses[fj],
         rejected_stamps_ns=rej_stamps,
         rejected_xyt_i=odom_to_map(chain, poses, odom_xyt, rej_stamps[:, 0], odom_i),
         rejected_xyt_j=odom_to_map(chain, poses, odom_xyt, rej_stamps[:, 1], odom_j),
