@@ -249,7 +249,14 @@ def test_threaded_mcap_storage_raises_a_failed_chunk_write(tmp_path, monkeypatch
         for k in range(20):  # the error comes back at a later chunk or at close
             writer.write_raw("/a", T0_NS + k, bytes(mcap_storage.CHUNK_BYTES // 4))
         writer.close()
-    writer.close()  # closing again after the failure is a no-op
+    # Closing afterwards reports the failure again, or is a no-op once closed; the bag
+    # never gets a summary or metadata.yaml over its missing chunks.
+    try:
+        writer.close()
+    except OSError as exc:
+        assert "No space left on device" in str(exc)
+    writer.close()
+    assert not (tmp_path / "bag" / "metadata.yaml").exists()
 
 
 def test_pose_priors_stream(tmp_path):

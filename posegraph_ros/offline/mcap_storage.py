@@ -100,11 +100,17 @@ class ThreadedMcapWriter(McapWriter):
         self._queue.put(chunk)
 
     def close(self, version: int, metadata: str) -> None:
-        """Write the last chunk, wait for the worker, then rosbags' summary and footer."""
-        if self.chunk.bio.tell():
+        """Write the last chunk, wait for the worker, then rosbags' summary and footer.
+
+        After a failed chunk the file is closed without a summary (it lacks chunks)
+        and the failure raised.
+        """
+        if self.chunk.bio.tell() and self._error is None:
             self.close_chunk()
         self._stop_worker()
-        self._raise_worker_error()
+        if self._error is not None:
+            self.bio.close()
+            self._raise_worker_error()
         super().close(version, metadata)
 
     def abort(self) -> None:
@@ -119,8 +125,9 @@ class ThreadedMcapWriter(McapWriter):
             self._worker.join()
 
     def _raise_worker_error(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
+        """Raise the worker's failure (it stays failed: every later chunk is dropped)."""
+        error = self._error
+        if error is not None:
             raise OSError(f"writing the bag {self.path} failed: {error}") from error
 
     def _drain(self) -> None:
@@ -128,7 +135,7 @@ class ThreadedMcapWriter(McapWriter):
             if self._error is None:  # after a failure the rest is dropped, not written
                 try:
                     self._write_chunk(chunk)
-                except BaseException as exc:  # re-raised on the caller's thread
+                except BaseException as exc:  # raised on the caller's thread
                     self._error = exc
 
     def _write_chunk(self, chunk: PendingChunk) -> None:
