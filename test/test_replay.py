@@ -703,7 +703,7 @@ def test_output_bag_process_writes_the_calls_in_order(tmp_path):
 
 
 def _plot_data():
-    from posegraph_ros.offline.plot_process import PlotData
+    from posegraph_ros.offline.plot_data import PlotData
 
     t = np.arange(20, dtype=np.int64) * 10**8
     opt = np.column_stack([np.cos(t / 1e9), np.sin(t / 1e9), t / 1e9])

@@ -114,10 +114,10 @@ def latest_pose(
     """
     tail = chain.tail_index
     tail_map = poses_xyt[tail].copy()
-    rel = se2.between(odom_xyt[tail], latest_odom_xyt)
     stamp = int(latest_stamp_ns)
-    if stamp <= chain.tail_stamp_ns:
+    if stamp <= chain.tail_stamp_ns:  # the newest odometry is the newest keyframe
         return stamp, tail_map, tail_cov.copy()
+    rel = se2.between(odom_xyt[tail], latest_odom_xyt)
     cov = cv.compound_covariance(tail_map, tail_cov, rel, open_cov)
     return stamp, se2.compose(tail_map, rel), cov
 

@@ -362,10 +362,13 @@ class Trajectory:
         """``(stamp_ns, pose_xyt (3,), cov_xyt (3, 3))`` of the newest odometry, None when empty."""
         if not len(self.chain):
             return None
-        tail_travel = self._travel[self.chain.tail_index]
-        open_cov = outputs.open_covariance(
-            self.config, self._open_cov, self._latest_travel, tail_travel
-        )
+        if int(self.latest_stamp_ns) <= self.chain.tail_stamp_ns:
+            open_cov = self._open_cov  # unused: the newest odometry is the newest keyframe
+        else:
+            tail_travel = self._travel[self.chain.tail_index]
+            open_cov = outputs.open_covariance(
+                self.config, self._open_cov, self._latest_travel, tail_travel
+            )
         return outputs.latest_pose(
             self.chain,
             self.graph.poses_xyt,

@@ -22,7 +22,7 @@ from matplotlib.collections import LineCollection
 from numpy.typing import NDArray
 
 from posegraph_ros.offline import metrics
-from posegraph_ros.offline.plot_process import PlotData
+from posegraph_ros.offline.plot_data import PlotData
 
 if TYPE_CHECKING:
     from posegraph_ros.offline.replay_types import ReplayResult

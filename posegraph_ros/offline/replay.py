@@ -43,7 +43,8 @@ from posegraph_ros.driver.gnss_input import GnssInput
 from posegraph_ros.driver.session import LIVE_PUBLISH_PERIOD_SEC, Session
 from posegraph_ros.offline import bags, trajectory_io
 from posegraph_ros.offline.output_process import OutputBagProcess
-from posegraph_ros.offline.plot_process import PlotData, PlotProcess
+from posegraph_ros.offline.plot_data import PlotData
+from posegraph_ros.offline.plot_process import PlotProcess
 from posegraph_ros.offline.progress import ProgressBar
 from posegraph_ros.offline.replay_types import (  # noqa: F401 (replay.X kept)
     CLOSURE_TYPES,
