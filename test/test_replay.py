@@ -729,3 +729,33 @@ def test_plot_process_draws_a_png_and_raises_a_failure(tmp_path):
     with pytest.raises(RuntimeError, match="No such file or directory"):
         plotter.wait()
     PlotProcess().close()  # unused: stops without a picture
+
+
+def test_path_delta_gives_back_the_new_path_bit_for_bit():
+    from posegraph_ros.offline.output_process import apply_path_delta, path_delta
+
+    rng = np.random.default_rng(9)
+    stamps = np.arange(50, dtype=np.int64) * 10**8
+    xyt = rng.normal(size=(50, 3))
+    zero = np.zeros(3)
+    cases = []
+    moved = xyt.copy()
+    moved[[3, 7]] += 1e-12  # two poses moved a little
+    moved[10] = -zero  # -0.0 where 0.0 was: other bits, other bytes
+    moved[11, 2] = np.nan
+    cases.append((stamps, moved))
+    cases.append((np.append(stamps, 5 * 10**9), np.vstack([moved, [1.0, 2.0, 3.0]])))  # grown
+    cases.append((stamps[:20], moved[:20]))  # shrunk (a reset)
+    inserted = np.insert(stamps, 30, stamps[29] + 5)  # an interpolated pose in the middle
+    cases.append((inserted, np.insert(moved, 30, [9.0, 9.0, 9.0], axis=0)))
+    cases.append((np.zeros(0, np.int64), np.zeros((0, 3))))
+    previous = (stamps, np.where(np.arange(50)[:, None] == 10, zero, xyt))
+    for new_stamps, new_xyt in cases:
+        delta = path_delta(*previous, new_stamps, new_xyt)
+        got_stamps, got_xyt = apply_path_delta(*previous, delta)
+        assert got_stamps.dtype == np.int64 and np.array_equal(got_stamps, new_stamps)
+        assert got_xyt.tobytes() == np.ascontiguousarray(new_xyt).tobytes()
+        previous = (new_stamps, new_xyt)
+    small = path_delta(stamps, xyt, stamps, moved)
+    assert set(np.frombuffer(small.rows, np.int64).tolist()) == {3, 7, 10, 11}
+    assert small.keep == 50 and len(small.tail_xyt) == 0
