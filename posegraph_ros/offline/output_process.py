@@ -151,8 +151,19 @@ class _Receiver:
         return getattr(self.out, name)
 
 
-def _serve(conn: Connection, reply: Connection, path: Path, config: Config, markers: bool) -> None:
+def _serve(
+    conn: Connection,
+    reply: Connection,
+    parent_ends: tuple[Connection, ...],
+    path: Path,
+    config: Config,
+    markers: bool,
+) -> None:
     """The child: open the bag, run every batch of calls in order, close, report the counts."""
+    # The parent's ends came along with the fork: closed, so a parent that dies
+    # without closing is an end of file here, not a child waiting for ever.
+    for end in parent_ends:
+        end.close()
     # Ctrl-C goes to the whole process group: the parent stops the replay and
     # closes the bag through the pipe, so what was written stays readable.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -224,7 +235,14 @@ class OutputBagProcess:
         _enlarge_pipe(calls_out.fileno())
         self._process = ctx.Process(
             target=_serve,
-            args=(calls_in, reply_out, self.path, self._config, self._markers),
+            args=(
+                calls_in,
+                reply_out,
+                (calls_out, reply_in),
+                self.path,
+                self._config,
+                self._markers,
+            ),
             name="posegraph-replay-output-bag",
             daemon=True,
         )

@@ -18,8 +18,9 @@ from typing import Any
 from posegraph_ros.offline.plot_data import PlotData
 
 
-def _serve(conn: Connection) -> None:
+def _serve(conn: Connection, parent_end: Connection) -> None:
     """The child: import matplotlib, then draw the one picture asked for (or none)."""
+    parent_end.close()  # came with the fork: a parent that dies is an end of file here
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sends None to stop
     try:
         from posegraph_ros.offline import plot
@@ -44,7 +45,7 @@ class PlotProcess:
         ctx = multiprocessing.get_context("fork")
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(
-            target=_serve, args=(child,), name="posegraph-replay-plot", daemon=True
+            target=_serve, args=(child, self._conn), name="posegraph-replay-plot", daemon=True
         )
         self._process.start()
         child.close()
