@@ -663,3 +663,99 @@ def test_marker_cdr_equals_rosbags_serialization_of_the_node_markers(poses, acce
         bags.TYPESTORE.types[bags.MARKER_ARRAY], stamp, "map", poses_xyt, *segments
     )
     assert encode_graph_markers_cdr(stamp, "map", poses_xyt, *segments) == bags.serialize(msg)
+
+
+def test_output_bag_process_raises_what_failed_in_the_child(tmp_path):
+    from posegraph_ros.offline.output_process import OutputBagError, OutputBagProcess
+
+    taken = tmp_path / "taken"
+    taken.mkdir()  # the child's writer refuses an existing directory
+    out = OutputBagProcess(taken, Config()).__enter__()
+    for k in range(40):  # more than one batch: the sends must not block on a failed child
+        out.publish_empty_path(1_700_000_000_000_000_000 + k)
+    with pytest.raises(OutputBagError, match="exists already"):
+        out.close()
+    out.close()  # idempotent
+
+
+def test_output_bag_process_writes_the_calls_in_order(tmp_path):
+    from posegraph_ros.offline.output_process import OutputBagProcess
+
+    stamps = 1_700_000_000_000_000_000 + np.arange(3) * 10**8
+    with OutputBagProcess(tmp_path / "bag", Config(), markers=False) as out:
+        for k, t in enumerate(stamps):
+            out.publish_empty_path(int(t))
+            out.publish_diagnostics({"poses": k, "ok": True}, int(t))
+    assert out.counts[PATH_TOPIC] == 3 and out.counts["/diagnostics"] == 3
+    with AnyReader([tmp_path / "bag"], default_typestore=bags.TYPESTORE) as reader:
+        got = [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    assert [(topic, t) for topic, t, _ in got] == [
+        (topic, int(t)) for t in stamps for topic in (PATH_TOPIC, "/diagnostics")
+    ]
+    values = [m.status[0].values for topic, _, m in got if topic == "/diagnostics"]
+    assert [[(v.key, v.value) for v in vs] for vs in values] == [
+        [("poses", str(k)), ("ok", "true")] for k in range(3)
+    ]
+    paths = [m for topic, _, m in got if topic == PATH_TOPIC]
+    assert [(p.header.stamp.sec, p.header.stamp.nanosec, len(p.poses)) for p in paths] == [
+        (int(t) // 10**9, int(t) % 10**9, 0) for t in stamps
+    ]
+
+
+def _plot_data():
+    from posegraph_ros.offline.plot_data import PlotData
+
+    t = np.arange(20, dtype=np.int64) * 10**8
+    opt = np.column_stack([np.cos(t / 1e9), np.sin(t / 1e9), t / 1e9])
+    seg = np.array([[[0.0, 0.0], [1.0, 1.0]]])
+    return PlotData(t, opt, opt * 1.1, t, opt + 0.01, seg, np.zeros((0, 2, 2)))
+
+
+def test_plot_process_draws_a_png_and_raises_a_failure(tmp_path):
+    from posegraph_ros.offline.plot_process import PlotProcess
+
+    report = {
+        "bag": {"name": "b"},
+        "graph": {"poses": 20},
+        "inputs": {"loop_closure": {"accepted": 1, "rejected_total": 0}},
+        "metrics": None,
+    }
+    plotter = PlotProcess()
+    plotter.draw(tmp_path / "p.png", _plot_data(), report)
+    plotter.wait()
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    plotter = PlotProcess()
+    plotter.draw(tmp_path / "missing" / "p.png", _plot_data(), report)
+    with pytest.raises(RuntimeError, match="No such file or directory"):
+        plotter.wait()
+    PlotProcess().close()  # unused: stops without a picture
+
+
+def test_path_delta_gives_back_the_new_path_bit_for_bit():
+    from posegraph_ros.offline.output_process import apply_path_delta, path_delta
+
+    rng = np.random.default_rng(9)
+    stamps = np.arange(50, dtype=np.int64) * 10**8
+    xyt = rng.normal(size=(50, 3))
+    zero = np.zeros(3)
+    cases = []
+    moved = xyt.copy()
+    moved[[3, 7]] += 1e-12  # two poses moved a little
+    moved[10] = -zero  # -0.0 where 0.0 was: other bits, other bytes
+    moved[11, 2] = np.nan
+    cases.append((stamps, moved))
+    cases.append((np.append(stamps, 5 * 10**9), np.vstack([moved, [1.0, 2.0, 3.0]])))  # grown
+    cases.append((stamps[:20], moved[:20]))  # shrunk (a reset)
+    inserted = np.insert(stamps, 30, stamps[29] + 5)  # an interpolated pose in the middle
+    cases.append((inserted, np.insert(moved, 30, [9.0, 9.0, 9.0], axis=0)))
+    cases.append((np.zeros(0, np.int64), np.zeros((0, 3))))
+    previous = (stamps, np.where(np.arange(50)[:, None] == 10, zero, xyt))
+    for new_stamps, new_xyt in cases:
+        delta = path_delta(*previous, new_stamps, new_xyt)
+        got_stamps, got_xyt = apply_path_delta(*previous, delta)
+        assert got_stamps.dtype == np.int64 and np.array_equal(got_stamps, new_stamps)
+        assert got_xyt.tobytes() == np.ascontiguousarray(new_xyt).tobytes()
+        previous = (new_stamps, new_xyt)
+    small = path_delta(stamps, xyt, stamps, moved)
+    assert set(np.frombuffer(small.rows, np.int64).tolist()) == {3, 7, 10, 11}
+    assert small.keep == 50 and len(small.tail_xyt) == 0
