@@ -20,9 +20,12 @@ $(DEPS_STAMP): requirements.txt constraints.txt requirements-gen.txt tools/inter
 # The package is installed non-editable (so share/ data lands) every time:
 # the sources may have changed since the last install. build/ goes first: setuptools
 # would otherwise ship modules since moved or deleted (still in build/lib) in the wheel.
+# Then the installed copy's numba kernels are compiled (run from .venv so that the installed
+# package is the one imported): the first replay or node start does not wait for them.
 install: $(DEPS_STAMP)
 	rm -rf build
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+	cd $(VENV) && bin/python -m posegraph_ros.bench.compile_kernels
 
 # Replays the bundled TurtleBot bag (real Nav2 run, loop closures from AMCL revisits) through
 # the back end and prints the report summary and where the picture is.

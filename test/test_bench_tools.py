@@ -160,3 +160,10 @@ def test_bench_online_reports_the_ticks_peak_apart_from_the_warm_up() -> None:
         "mit", per_tick=400, samples=0, factorization=None, use_isam=False
     )
     assert plain["ticks_peak_rss_mb"] is None
+
+
+def test_compile_kernels_streams_through_the_back_end_and_says_so(capsys) -> None:
+    from posegraph_ros.bench import compile_kernels
+
+    assert compile_kernels.main([]) == 0
+    assert "numba kernels compiled and cached" in capsys.readouterr().out

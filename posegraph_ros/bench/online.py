@@ -330,7 +330,7 @@ def run_graph(
         # A batch solver keeps no incremental state: its counts print as "–".
         "rebuilds": solver.rebuilds if solver.supports_exact else None,
         "fallbacks": solver.fallbacks if solver.supports_exact else None,
-        "peak_rss_mb": max(_maxrss_mb(), warm_peak),
+        "peak_rss_mb": max(_maxrss_mb(), warm_peak, ticks_peak or 0.0),
         # With a warm-up: the peak of the per_tick ticks alone (the final solve apart), Linux.
         "ticks_peak_rss_mb": ticks_peak,
         "wall_s": time.perf_counter() - wall_start,
