@@ -6,7 +6,7 @@ much as the solves themselves. :class:`OutputBagProcess` has the interface of
 :class:`~posegraph_ros.offline.replay_outputs.OutputBag` but only pickles each
 call's arguments (the diagnostics' values, the estimate with its Path as the
 rows that changed since the last one: :func:`path_delta`) into a pipe;
-a forked child runs the same ``OutputBag`` on them in the same order, so the
+a child process runs the same ``OutputBag`` on them in the same order, so the
 bag holds the same messages at the same log times. Closures echoed as
 received are serialized here (their message objects need not pickle).
 
@@ -160,7 +160,7 @@ def _serve(
     markers: bool,
 ) -> None:
     """The child: open the bag, run every batch of calls in order, close, report the counts."""
-    # The parent's ends came along with the fork: closed, so a parent that dies
+    # The parent's ends are handed over too: closed, so a parent that dies
     # without closing is an end of file here, not a child waiting for ever.
     for end in parent_ends:
         end.close()
@@ -205,7 +205,7 @@ def _enlarge_pipe(fd: int) -> None:
 
 
 class OutputBagProcess:
-    """:class:`OutputBag` in a forked child; open with ``with OutputBagProcess(...) as out:``.
+    """:class:`OutputBag` in a child process; open with ``with OutputBagProcess(...) as out:``.
 
     Attributes:
         counts: messages written per topic (known after :meth:`close`).
@@ -227,8 +227,10 @@ class OutputBagProcess:
         self._process: multiprocessing.process.BaseProcess | None = None
 
     def __enter__(self) -> OutputBagProcess:
-        # fork: the child has every module and the configuration already (no re-import).
-        ctx = multiprocessing.get_context("fork")
+        # spawn, not fork: a fork of a process with other threads (DDS, BLAS, a test run's)
+        # can deadlock or crash in the child (a forked child segfaulted importing matplotlib in
+        # the test suite); the child imports what it needs while the replay starts.
+        ctx = multiprocessing.get_context("spawn")
         # One-way pipes (calls down, the result up): a pipe's buffer can be enlarged.
         calls_in, calls_out = ctx.Pipe(duplex=False)
         reply_in, reply_out = ctx.Pipe(duplex=False)

@@ -1,7 +1,7 @@
-"""``trajectory.png`` drawn by a forked child that imports matplotlib while the replay runs.
+"""``trajectory.png`` drawn by a child process that imports matplotlib while the replay runs.
 
 Importing matplotlib and drawing the picture take about a second at the end
-of a replay. :class:`PlotProcess` forks before the replay starts; the child
+of a replay. :class:`PlotProcess` starts it before the replay; the child
 imports :mod:`posegraph_ros.offline.plot` meanwhile and waits for the arrays
 to draw (a picklable ``plot_data.PlotData``), while the parent writes the
 other outputs. The picture is the one :func:`plot.plot_trajectories` draws in-process.
@@ -20,7 +20,7 @@ from posegraph_ros.offline.plot_data import PlotData
 
 def _serve(conn: Connection, parent_end: Connection) -> None:
     """The child: import matplotlib, then draw the one picture asked for (or none)."""
-    parent_end.close()  # came with the fork: a parent that dies is an end of file here
+    parent_end.close()  # handed over: closed, a parent that dies is an end of file here
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it sends None to stop
     try:
         from posegraph_ros.offline import plot
@@ -38,11 +38,13 @@ def _serve(conn: Connection, parent_end: Connection) -> None:
 
 
 class PlotProcess:
-    """A forked child ready to draw ``trajectory.png``: :meth:`draw`, then :meth:`wait`."""
+    """A child process ready to draw ``trajectory.png``: :meth:`draw`, then :meth:`wait`."""
 
     def __init__(self) -> None:
-        """Fork the child (it starts importing matplotlib at once)."""
-        ctx = multiprocessing.get_context("fork")
+        """Start the child (it starts importing matplotlib at once)."""
+        # spawn, not fork: a forked child of a process with other threads segfaulted
+        # importing matplotlib (in the test suite); a spawned one imports it from scratch.
+        ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(
             target=_serve, args=(child, self._conn), name="posegraph-replay-plot", daemon=True

@@ -432,7 +432,7 @@ def write_outputs(
 ) -> dict[str, Any]:
     """Write the trajectories, graph, report and picture; returns the report dict.
 
-    ``plotter``: a :class:`PlotProcess` forked before the replay (matplotlib
+    ``plotter``: a :class:`PlotProcess` started before the replay (matplotlib
     imported meanwhile) draws the picture while the other files are written;
     without one it is drawn here. It is used up either way.
     """
