@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros.core import front_kernels as kern
-from posegraph_ros.core import top_ordering
+from posegraph_ros.core import growable, top_ordering
 from posegraph_ros.core import tree_symbolic as sym
 
 FloatArray = NDArray[np.float64]
@@ -112,10 +112,6 @@ class _ReservedPool(_Grow):
             raise MemoryError("the Bayes tree's fronts exceed the machine's memory")
         self.touched = max(self.touched, self.size + extra)
 
-    def grow_to(self, capacity: int) -> None:
-        """Nothing to do: the capacity is the whole mapping."""
-        self.reserve(capacity - self.size)
-
     def release(self, keep: int = 0) -> None:
         """Hand back the pages written past ``size + keep`` (zero when touched again)."""
         page = mmap.PAGESIZE
@@ -169,12 +165,17 @@ class BayesTree:
         self.relax = relax
         self.max_frontal = max_frontal
         self.n_vars = 0
-        self.delta = np.zeros((0, 3))
-        self.clique_of = np.zeros(0, dtype=np.int64)
-        # Factors of each variable as linked lists: head[v] -> entry, nxt[entry].
-        self._head = np.zeros(0, dtype=np.int64)
-        # Per-variable scratch of the kernels, all -1 between calls (each restores it).
-        self._scratch = np.zeros(0, dtype=np.int64)
+        # Per-variable arrays with spare capacity (views of their first n_vars rows below):
+        # the solution, each variable's clique (-1: none yet), the head of its factor list
+        # (head[v] -> entry, nxt[entry]) and the kernels' scratch (all -1 between calls,
+        # each kernel restores it).
+        self._vcap = {
+            "delta": np.zeros((0, 3)),
+            "clique_of": np.zeros(0, dtype=np.int64),
+            "_head": np.zeros(0, dtype=np.int64),
+            "_scratch": np.zeros(0, dtype=np.int64),
+        }
+        self._var_views()
         self._nxt = _Grow(np.int64)
         self._fac = _Grow(np.int64)
         self.n_factors = 0
@@ -194,7 +195,10 @@ class BayesTree:
         self.last_solved = 0  # cliques back-substituted by the last solve
         self._first_new = 0  # cliques from here on were made by the last update
 
-    def _clear_cliques(self, cliques: int = 16, values: int = 1024) -> None:
+    def _clear_cliques(
+        self, cliques: int = 16, values: int = 1024, pools: tuple[_Grow, ...] | None = None
+    ) -> None:
+        """Empty per-clique arrays; the ``pools`` (variables, fronts, right-hand sides) if given."""
         self.n_cl = 0
         self._nf = _Grow(np.int64, cliques)
         self._ns = _Grow(np.int64, cliques)
@@ -203,9 +207,13 @@ class BayesTree:
         self._off = _Grow(np.int64, cliques)
         self._roff = _Grow(np.int64, cliques)
         self._alive = _Grow(np.bool_, cliques)
-        self._vpool = _Grow(np.int64, values // 8)
-        self._pool = _front_pool(values)
-        self._rpool = _Grow(np.float64, values // 8)
+        if pools is None:
+            pools = (
+                _Grow(np.int64, values // 8),
+                _front_pool(values),
+                _Grow(np.float64, values // 8),
+            )
+        self._vpool, self._pool, self._rpool = pools
         self._dead_values = 0
         self._dead_cliques = 0
 
@@ -214,11 +222,20 @@ class BayesTree:
         """Append ``count`` variables (solution 0, in no clique yet); their ids."""
         lo = self.n_vars
         self.n_vars += count
-        self.delta = np.concatenate([self.delta, np.zeros((count, 3))])
-        self.clique_of = np.concatenate([self.clique_of, np.full(count, -1, dtype=np.int64)])
-        self._head = np.concatenate([self._head, np.full(count, -1, dtype=np.int64)])
-        self._scratch = np.concatenate([self._scratch, np.full(count, -1, dtype=np.int64)])
+        # Capacity doubles: a tick's few new variables do not copy every variable's rows.
+        for name, arr in self._vcap.items():
+            self._vcap[name] = growable.grow(arr, self.n_vars, 64)
+        self._var_views()
+        self.delta[lo:] = 0.0
+        self.clique_of[lo:] = -1
+        self._head[lo:] = -1
+        self._scratch[lo:] = -1
         return np.arange(lo, self.n_vars, dtype=np.int64)
+
+    def _var_views(self) -> None:
+        n, cap = self.n_vars, self._vcap
+        self.delta, self.clique_of = cap["delta"][:n], cap["clique_of"][:n]
+        self._head, self._scratch = cap["_head"][:n], cap["_scratch"][:n]
 
     def add_factors(self, fa: IntArray, fb: IntArray) -> IntArray:
         """Append factors on ``(fa, fb)`` (``fb`` -1: unary), values zero; their ids."""
@@ -226,12 +243,8 @@ class BayesTree:
         lo = self.n_factors
         self.n_factors += k
         cap = self._fcap
-        if self.n_factors > cap["fa"].shape[0]:
-            size = max(self.n_factors, 2 * cap["fa"].shape[0], 64)
-            for name, arr in cap.items():
-                grown = np.zeros((size, *arr.shape[1:]), dtype=arr.dtype)
-                grown[:lo] = arr[:lo]
-                cap[name] = grown
+        for name, arr in cap.items():
+            cap[name] = growable.grow(arr, self.n_factors, 64)
         cap["fa"][lo : self.n_factors] = fa
         cap["fb"][lo : self.n_factors] = fb
         self._views()
@@ -556,9 +569,7 @@ class BayesTree:
         m = live.shape[0]
         # The pools keep their buffers (compacted in place, their capacity kept for
         # the next cycle); only the per-clique arrays are made anew.
-        pools = (self._vpool, self._pool, self._rpool)
-        self._clear_cliques(2 * m + 16, 16)
-        self._vpool, self._pool, self._rpool = pools
+        self._clear_cliques(2 * m + 16, pools=(self._vpool, self._pool, self._rpool))
         self._reserve_cliques(m)
         self.n_cl = m
         self._nf.data[:m], self._ns.data[:m], self._parent.data[:m] = nf, ns, parent
