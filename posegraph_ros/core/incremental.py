@@ -81,6 +81,7 @@ from posegraph_ros.core import (
     sparsity,
 )
 from posegraph_ros.core import solver as batch
+from posegraph_ros.core import tree_symbolic as sym
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.growable import grow
@@ -811,11 +812,8 @@ class IncrementalSolver:
 
 
 def _sorted_unique(ids: IntArray) -> IntArray:
-    """``np.unique`` of a small int array (a sort and a mask; numpy's hashing costs more here)."""
-    ids = np.sort(ids)
-    if ids.size > 1:
-        ids = ids[np.concatenate([[True], ids[1:] != ids[:-1]])]
-    return ids
+    """``np.unique`` of a small int array (the tree's kernel; numpy's hashing costs more here)."""
+    return sym.sorted_distinct(np.array(ids, dtype=np.int64))
 
 
 class _BadUpdateError(ArithmeticError):

@@ -534,7 +534,7 @@ def distinct_factors(variables, head, nxt, fac):
             out[n] = fac[e]
             n += 1
             e = nxt[e]
-    return _sorted_distinct(out)
+    return sorted_distinct(out)
 
 
 @_JIT
@@ -548,11 +548,11 @@ def distinct_variables(ids, fa, fb):
         if fb[f] >= 0:
             out[n] = fb[f]
             n += 1
-    return _sorted_distinct(out[:n])
+    return sorted_distinct(out[:n])
 
 
 @_JIT
-def _sorted_distinct(values):
+def sorted_distinct(values):
     """``values`` sorted with repeats dropped (``values`` is sorted in place)."""
     values.sort()
     n = 0
