@@ -183,12 +183,34 @@ class RosEnv:
         except Exception:
             pass
 
-    def call(self, client: Any, request: Any, timeout_sec: float = WAIT_SEC) -> Any:
-        """Call a service and spin until the response arrives."""
+    def call(
+        self,
+        client: Any,
+        request: Any,
+        timeout_sec: float = WAIT_SEC,
+        resend_sec: float | None = None,
+    ) -> Any:
+        """Call a service and spin until the response arrives.
+
+        ``resend_sec``: send the request again each time that many seconds pass
+        without a response (the first response wins). Only for requests that are
+        safe to repeat. The reason: ``wait_for_service`` sees the server from the
+        client's side, but Fast DDS's server waits only 100 ms for its response
+        writer to match this client's response reader and otherwise drops the
+        response (the server prints "failed to send response (timeout)"); across
+        processes on a loaded machine that endpoint discovery can take longer.
+        """
         assert client.wait_for_service(timeout_sec=timeout_sec), f"{client.srv_name} not up"
-        future = client.call_async(request)
-        assert self.spin_until(future.done, timeout_sec), f"{client.srv_name} timed out"
-        return future.result()
+        deadline = time.monotonic() + timeout_sec
+        futures = [client.call_async(request)]
+        while True:
+            left = deadline - time.monotonic()
+            slice_sec = left if resend_sec is None else min(left, resend_sec)
+            answered = self.spin_until(lambda: any(f.done() for f in futures), max(slice_sec, 0.0))
+            if answered:
+                return next(f for f in futures if f.done()).result()
+            assert time.monotonic() < deadline, f"{client.srv_name} timed out"
+            futures.append(client.call_async(request))
 
     def close(self) -> None:
         """Stop spinning, destroy the nodes, shut the context down."""

@@ -44,6 +44,10 @@ KEYFRAME_EACH = {"min_translation_m": 0.0, "min_rotation_rad": 0.0, "covariance_
 # Bound of the waits on the node process (start-up, discovery, transitions over DDS):
 # several times their unloaded time on a loaded 2-core machine; it only ends a hang.
 PROCESS_WAIT_SEC = 90.0
+# Requests safe to repeat are sent again after this long without a response
+# (RosEnv.call: a server may drop the response while it has not yet discovered
+# the client's response reader).
+RESEND_SEC = 5.0
 # Topics and services the node creates on activation (relative to its namespace).
 OUTPUT_TOPICS = ("path", "pose", "map_to_odom", "graph_markers")
 ACTING_SERVICES = (
@@ -455,7 +459,9 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
             )
 
             def state() -> str:
-                return env.call(get, GetState.Request(), PROCESS_WAIT_SEC).current_state.label
+                return env.call(
+                    get, GetState.Request(), PROCESS_WAIT_SEC, RESEND_SEC
+                ).current_state.label
 
             def transition(transition_id: int) -> bool:
                 request = ChangeState.Request()
@@ -463,6 +469,10 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
                 return env.call(change, request, PROCESS_WAIT_SEC).success
 
             assert state() == "unconfigured"
+            # A refused request, repeated until answered, proves the server answers this
+            # client before the first transition (which must not be sent twice).
+            never = change_request(*NEVER_VALID[0])
+            assert not env.call(change, never, PROCESS_WAIT_SEC, RESEND_SEC).success
             assert transition(Transition.TRANSITION_CONFIGURE)
 
             def stream() -> None:
@@ -497,6 +507,8 @@ def test_managed_process_goes_through_cycles_while_odometry_streams() -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate()
+        # Shown by pytest when the test fails (also when an assertion above failed first).
+        print(out)
     assert proc.returncode == 0, out
     assert "Traceback" not in out and "callback failed" not in out, out
 
@@ -518,16 +530,23 @@ def test_managed_process_refuses_invalid_transitions_and_keeps_serving() -> None
             )
 
             def state() -> str:
-                return env.call(get, GetState.Request(), PROCESS_WAIT_SEC).current_state.label
-
-            def request(transition_id: int, label: str = "") -> bool:
                 return env.call(
-                    change, change_request(transition_id, label), PROCESS_WAIT_SEC
+                    get, GetState.Request(), PROCESS_WAIT_SEC, RESEND_SEC
+                ).current_state.label
+
+            def request(transition_id: int, label: str = "", resend: bool = False) -> bool:
+                return env.call(
+                    change,
+                    change_request(transition_id, label),
+                    PROCESS_WAIT_SEC,
+                    RESEND_SEC if resend else None,
                 ).success
 
             assert state() == "active"
+            # Refused requests are safe to repeat: the first ones prove the server
+            # answers this client before a valid transition is sent (only once).
             for transition_id, label in [*INVALID_IN["active"], *NEVER_VALID]:
-                assert not request(transition_id, label), (transition_id, label)
+                assert not request(transition_id, label, resend=True), (transition_id, label)
             assert state() == "active"
             assert env.spin_until(lambda: odom.get_subscription_count() == 1, PROCESS_WAIT_SEC)
             send(env, odom, 0, 3)
@@ -546,6 +565,8 @@ def test_managed_process_refuses_invalid_transitions_and_keeps_serving() -> None
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate()
+        # Shown by pytest when the test fails (also when an assertion above failed first).
+        print(out)
     assert proc.returncode == 0, out
     assert "Traceback" not in out and "callback failed" not in out, out
     # The first refusal's warning names the state and what it allows (later ones are throttled).

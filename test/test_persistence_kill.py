@@ -584,7 +584,9 @@ def test_sigkill_mid_stream_then_resume_loses_nothing_and_matches_uninterrupted(
             assert env.spin_until(
                 lambda: _node_counts(diagnostics) == (N_PROCESS, len(loops)), PROCESS_WAIT_SEC
             ), f"the node's graph holds {_node_counts(diagnostics)} (poses, loop factors)"
-            response = env.call(client, Trigger.Request(), PROCESS_WAIT_SEC)
+            # ~/optimize is safe to repeat (a second one finds nothing new); repeating it
+            # covers a response dropped before the node discovered this client.
+            response = env.call(client, Trigger.Request(), PROCESS_WAIT_SEC, resend_sec=5.0)
             assert response.success, response.message
             expected = _uninterrupted_path(stamps, odom, loops)
 
