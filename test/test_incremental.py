@@ -271,3 +271,28 @@ def test_tail_marginal_matches_the_exact_marginal():
     rel = np.linalg.norm(ours - exact) / np.linalg.norm(exact)
     assert rel <= 2e-3, rel
     assert np.all(np.linalg.eigvalsh(ours) > 0)
+
+
+def test_a_fresh_ordering_comes_once_the_updates_cost_reorder_factor_rebuilds():
+    graph = simulate_manhattan(1200, seed=3).to_graph()
+    counts = {}
+    for factor in (3.0, 1e9):
+        solver = IncrementalSolver(EXACT, IncrementalOptions(reorder_factor=factor))
+        rebuild_work, spent = [], []
+        original = solver._reordering_pays
+
+        def pays(state, original=original, rebuild_work=rebuild_work, spent=spent):
+            answer = original(state)
+            if answer:  # the account that made it rebuild
+                rebuild_work.append(state.rebuild_work)
+                spent.append(state.work_since)
+            return answer
+
+        solver._reordering_pays = pays
+        worst, _, _ = _stream(graph, solver, 25)
+        assert worst <= TICK_BOUND
+        counts[factor] = solver.rebuild_reasons.get("reordering pays", 0)
+        for done, cost in zip(spent, rebuild_work, strict=True):
+            assert done > factor * cost > 0.0
+    assert counts[3.0] >= 3
+    assert counts[1e9] == 0

@@ -131,6 +131,18 @@ def _front_pool(values: int) -> _Grow:
     return _Grow(np.float64, values)
 
 
+def elimination_flops(nf: IntArray, ns: IntArray) -> float:
+    """Multiply-adds of eliminating cliques with ``nf`` frontal and ``ns`` separator poses.
+
+    Per front of ``f = 3 nf`` frontal and ``s = 3 ns`` separator rows: the
+    frontal Cholesky ``f^3 / 6``, the separator rows' solve ``s f^2 / 2`` and
+    the Schur complement ``s^2 f / 2``.
+    """
+    f = 3.0 * nf.astype(np.float64)
+    s = 3.0 * ns.astype(np.float64)
+    return float((f * (f * f / 6.0 + s * f / 2.0 + s * s / 2.0)).sum())
+
+
 class BayesTree:
     """The factorization of ``H d = b`` as a Bayes tree, updated incrementally.
 
@@ -192,6 +204,7 @@ class BayesTree:
         self._views()
         self._clear_cliques()
         self.last_top = 0  # cliques re-eliminated by the last update
+        self.last_flops = 0.0  # multiply-adds of the last update's dense eliminations
         self.last_solved = 0  # cliques back-substituted by the last solve
         self._first_new = 0  # cliques from here on were made by the last update
 
@@ -353,7 +366,7 @@ class BayesTree:
         )
         n_top = top_vars.shape[0]
         if n_top == 0:
-            self.last_top = 0
+            self.last_top, self.last_flops = 0, 0.0
             return
         n_cl = self._reuse_suffix(affected)
         affected = affected[affected < n_cl]
@@ -440,6 +453,7 @@ class BayesTree:
         if bad >= 0:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
         self.last_top = n_groups
+        self.last_flops = elimination_flops(nf_new, ns_new)
         live = self.n_cl - self._dead_cliques
         # Compact (in place) once the dead space exceeds the live (a reserved pool: a
         # quarter of it): the pools' touched size stays within twice (1.25 times) the live

@@ -52,8 +52,10 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
 * A **rebuild** (new tree from the whole graph, one AMD ordering of all of
   it) happens at the first tick, when the structure changed other than by
   appending (reset, load, removed factors, new fixed poses), when the
-  estimate handed in is not the one returned, after ``max_new_poses`` new
-  poses (a fresh ordering) or when a tick's re-eliminated top would hold
+  estimate handed in is not the one returned, once the updates since the
+  last rebuild cost ``reorder_factor`` rebuilds (a fresh ordering pays: the
+  tops CAMD orders one at a time degrade; at the latest after
+  ``max_new_poses`` new poses) or when a tick's re-eliminated top would hold
   more than ``max_touched_poses`` poses (then a fresh ordering is cheaper).
 * Safety: a non-positive-definite front, a non-finite value or a step that
   raises the cost falls back to the batch :class:`~posegraph_ros.core.solver.Solver`
@@ -131,11 +133,9 @@ class IncrementalOptions:
             separator value moved by more than this (m, rad; iSAM2 uses
             0.001, which left INTEL ticks 0.14 % above their optimum here).
             A retried step back-substitutes everything.
-        max_new_poses: rebuild (a fresh ordering of the whole graph) once
-            this many poses were added since the last rebuild (on the
-            10,000-pose stream every 1000 poses took the last 10 % median
-            tick from 65 to 52 ms of CPU and the longest from 553 to 255 ms;
-            every 300: 67 ms, no gain).
+        max_new_poses: rebuild (a fresh ordering of the whole graph) at the
+            latest once this many poses were added since the last rebuild
+            (``reorder_factor`` mostly rebuilds sooner).
         max_touched_poses: rebuild when a tick changes the factors of more
             than this many poses already in the tree (closures to old poses,
             relinearized poses): their paths to the root make the top.
@@ -148,6 +148,24 @@ class IncrementalOptions:
         max_retries: a step that raised the cost is redone this many times,
             each with a ten times tighter relinearization threshold, before
             a shorter step is tried.
+        reorder_factor: rebuild (a fresh AMD ordering of the whole graph) once
+            the tree updates since the last rebuild cost this many times that
+            rebuild, both in the cost model below. The tops that CAMD orders
+            one update at a time degrade fast: on the 10,000-pose stream a
+            late update eliminated 14 M multiply-adds right after a rebuild and
+            50 M ten ticks later, when the rebuild itself took 90 M (46 ms).
+            Measured on the streams (median tick of the last 10 %, total),
+            against a rebuild every 1000 poses: sim10k 15.5 -> 8.7-8.9 ms,
+            5.8-6.1 -> 4.6 s (factor 2: 10.4 ms; 6: 14.1 ms); a 30,000-pose
+            stream's last 10 % 206 -> 101 ms; M3500 0.64 -> 0.69-0.70 s (its
+            updates are overhead, not fill).
+        reorder_min_ticks: ticks on a tree before the rule may rebuild it.
+        clique_work, update_work, pose_work: the cost model, in multiply-adds:
+            an update costs its dense eliminations' multiply-adds, plus
+            ``clique_work`` per clique and ``update_work``; a rebuild that
+            plus ``pose_work`` per pose (its set-up). Fitted on the sim10k and
+            M3500 streams (4.8 G multiply-adds/s, 4.4 us a clique, 0.32 ms an
+            update, 0.66 us a pose); a rebuild tick took 1.0-1.3x the model.
     """
 
     relinearize_threshold: float = 0.1
@@ -162,6 +180,11 @@ class IncrementalOptions:
     max_tick_iterations: int = 8
     far_decrease: float = 0.01
     max_retries: int = 2
+    reorder_factor: float = 3.0
+    reorder_min_ticks: int = 5
+    clique_work: float = 21_000.0
+    update_work: float = 1.5e6
+    pose_work: float = 3_200.0
 
 
 @dataclass
@@ -192,6 +215,12 @@ class _State:
     # The growable buffers behind the per-pose and per-factor arrays above (views of
     # their first rows; doubling, so a tick's appends copy no whole array).
     buffers: dict[str, np.ndarray] = field(default_factory=dict)
+    # The reordering rule's account (IncrementalOptions.reorder_factor), in modelled
+    # multiply-adds: the rebuild that made this tree, the updates since.
+    fresh: bool = True  # the next update is the rebuild's elimination of everything
+    rebuild_work: float = 0.0
+    work_since: float = 0.0  # the updates after the rebuild's own
+    ticks_since: int = 0  # ticks finished on this tree
 
     def extend(self, name: str, lo: int, values: np.ndarray) -> None:
         """Set array ``name`` to its first ``lo`` rows then ``values`` (a view of its buffer)."""
@@ -590,6 +619,13 @@ class IncrementalSolver:
                 stale = _sorted_unique(np.concatenate([stale, ends[ends >= 0]]))
         return stale, "robust" if stale.size else ""
 
+    def _reordering_pays(self, state: _State) -> bool:
+        """Whether the updates since the last rebuild cost ``reorder_factor`` rebuilds."""
+        opts = self.incremental
+        if state.ticks_since < opts.reorder_min_ticks:
+            return False
+        return state.work_since > opts.reorder_factor * state.rebuild_work
+
     def _newest_variables(self, graph: PoseGraph) -> IntArray:
         """Tree variables of the newest pose and its factors' poses (ordered last at a rebuild).
 
@@ -650,6 +686,8 @@ class IncrementalSolver:
             assert state is not None
             if n_poses - state.poses_at_rebuild > opts.max_new_poses:
                 extends, why = False, "new poses limit"
+            elif self._reordering_pays(state):
+                extends, why = False, "reordering pays"
             else:
                 new = self._append(graph, initial, state)
                 marked = self._linearize(graph, meas, loop_mask, new, state)
@@ -730,13 +768,19 @@ class IncrementalSolver:
             # the last point, relinearize more of it (a tighter threshold) and
             # step again; after that a shorter step.
             if retries < opts.max_retries:
-                retries += 1
-                self._count("retry")
+                rejected, cost_r, weights_r = state.delta.copy(), cost, weights
                 state.delta[:] = before
-                threshold *= 0.1
                 cost, weights = self._cost(meas, state, loop_mask)
-                stale, _ = self._stale_variables(state, weights, threshold, cost)
-                continue
+                stale, _ = self._stale_variables(state, weights, 0.1 * threshold, cost)
+                if stale.size:
+                    retries += 1
+                    self._count("retry")
+                    threshold *= 0.1
+                    continue
+                # Nothing to relinearize (every model exact at the last point, as right
+                # after a rebuild): the same step would come back. Shorten it instead.
+                state.delta[:] = rejected
+                cost, weights = cost_r, weights_r
             full = state.delta.copy()
             for fraction in (0.5, 0.25):
                 self._count("short")
@@ -779,6 +823,7 @@ class IncrementalSolver:
         poses[:, 2] = se2.wrap_angle(poses[:, 2])
         poses[held, 2] = held_angles
         state.returned = poses.copy()
+        state.ticks_since += 1
         return batch.SolveResult(
             poses_xyt=poses,
             iterations=iterations,
@@ -805,6 +850,14 @@ class IncrementalSolver:
         tree.update(marked, constrained)
         self.updates += 1
         self.last_top += tree.last_top
+        opts = self.incremental
+        # The update's modelled cost (IncrementalOptions.clique_work).
+        work = tree.last_flops + opts.clique_work * tree.last_top + opts.update_work
+        if state.fresh:  # the rebuild's elimination of everything, and its set-up
+            state.fresh = False
+            state.rebuild_work = work + opts.pose_work * tree.n_vars
+        else:
+            state.work_since += work
         tree.solve(self._wildfire_now)
         if not factors.all_finite(tree.delta):
             raise _BadUpdateError("non-finite step")
