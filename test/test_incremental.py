@@ -296,3 +296,27 @@ def test_a_fresh_ordering_comes_once_the_updates_cost_reorder_factor_rebuilds():
             assert done > factor * cost > 0.0
     assert counts[3.0] >= 3
     assert counts[1e9] == 0
+
+
+def test_a_reordering_that_did_not_pay_doubles_the_factor_and_one_that_paid_resets_it():
+    graph = simulate_manhattan(300, seed=4).to_graph()
+    solver = IncrementalSolver(EXACT, IncrementalOptions(reorder_factor=3.0, reorder_min_ticks=5))
+    _stream(graph, solver, 1000)
+    state = solver._state
+    assert state is not None
+    solver._reorder_factor = 3.0  # whatever the stream's rebuilds made of it
+    for before, after, expect in ((10.0, 12.0, 6.0), (10.0, 11.0, 12.0), (10.0, 4.0, 3.0)):
+        state.reordered, state.tick_work = True, []
+        solver._work_before = before
+        for _ in range(5):
+            solver._account_tick(state, after)
+        assert solver._reorder_factor == expect, (before, after)
+    # Ticks on a tree the rule did not make (a rebuild for another reason) judge nothing.
+    state.reordered, state.tick_work = False, []
+    for _ in range(5):
+        solver._account_tick(state, 50.0)
+    assert solver._reorder_factor == 3.0
+    # Only the first and the latest ticks are kept.
+    for _ in range(40):
+        solver._account_tick(state, 1.0)
+    assert len(state.tick_work) <= 15 and state.tick_work[:5] == [50.0] * 5

@@ -154,11 +154,15 @@ class IncrementalOptions:
             one update at a time degrade fast: on the 10,000-pose stream a
             late update eliminated 14 M multiply-adds right after a rebuild and
             50 M ten ticks later, when the rebuild itself took 90 M (46 ms).
-            Measured on the streams (median tick of the last 10 %, total),
-            against a rebuild every 1000 poses: sim10k 15.5 -> 8.7-8.9 ms,
-            5.8-6.1 -> 4.6 s (factor 2: 10.4 ms; 6: 14.1 ms); a 30,000-pose
-            stream's last 10 % 206 -> 101 ms; M3500 0.64 -> 0.69-0.70 s (its
-            updates are overhead, not fill).
+            A rebuild that did not pay (the median work of the first
+            ``reorder_min_ticks`` ticks after it not below that of the last
+            ones before it) doubles the factor until one pays again: where a
+            fresh ordering lowers nothing (M3500, whose updates are overhead;
+            100,000 poses, where the ticks after a rebuild cost what those
+            before it did) it stops rebuilding. Measured against a rebuild
+            every 1000 poses (doc/incremental.md): sim10k last 10 % median
+            tick 15.5 -> 9.8-10.3 ms, total 5.8-6.1 -> 4.6-5.0 s; M3500 and
+            INTEL unchanged (0.64 / 0.16 s).
         reorder_min_ticks: ticks on a tree before the rule may rebuild it.
         clique_work, update_work, pose_work: the cost model, in multiply-adds:
             an update costs its dense eliminations' multiply-adds, plus
@@ -221,6 +225,8 @@ class _State:
     rebuild_work: float = 0.0
     work_since: float = 0.0  # the updates after the rebuild's own
     ticks_since: int = 0  # ticks finished on this tree
+    tick_work: list[float] = field(default_factory=list)  # the first and the latest ticks'
+    reordered: bool = False  # this tree came from the reordering rule
 
     def extend(self, name: str, lo: int, values: np.ndarray) -> None:
         """Set array ``name`` to its first ``lo`` rows then ``values`` (a view of its buffer)."""
@@ -265,6 +271,9 @@ class IncrementalSolver:
         self._far = False  # the last step lowered the cost by more than far_decrease
         self._costs = FactorCosts(self.options)
         self.updates = 0  # tree updates (lifetime; one per round)
+        # The reordering rule's factor now, and the median tick work before its last rebuild.
+        self._reorder_factor = self.incremental.reorder_factor
+        self._work_before = 0.0
         # At the last model check: summed signed and absolute model errors / cost.
         self.last_model_error = 0.0
         self.last_model_abs = 0.0
@@ -620,11 +629,34 @@ class IncrementalSolver:
         return stale, "robust" if stale.size else ""
 
     def _reordering_pays(self, state: _State) -> bool:
-        """Whether the updates since the last rebuild cost ``reorder_factor`` rebuilds."""
-        opts = self.incremental
-        if state.ticks_since < opts.reorder_min_ticks:
+        """Whether the updates since the last rebuild cost ``reorder_factor`` rebuilds.
+
+        The factor doubles after each reordering that did not pay (see
+        :meth:`_account_tick`) and is back at ``reorder_factor`` after one that did.
+        """
+        n = self.incremental.reorder_min_ticks
+        if state.ticks_since < n or state.work_since <= self._reorder_factor * state.rebuild_work:
             return False
-        return state.work_since > opts.reorder_factor * state.rebuild_work
+        self._work_before = float(np.median(state.tick_work[-n:]))
+        return True
+
+    def _account_tick(self, state: _State, work: float) -> None:
+        """Keep a tick's update work; judge the last reordering once its first ticks are in.
+
+        A reordering paid when the median of the first ``reorder_min_ticks``
+        ticks on the new tree is under the median of the last ones before it
+        (at 100,000 poses the ticks after a rebuild cost what those before it
+        did, 220 ms either way; on the 10,000-pose stream a third).
+        """
+        n = self.incremental.reorder_min_ticks
+        ticks = state.tick_work
+        ticks.append(work)
+        if len(ticks) == n and state.reordered and self._work_before > 0.0:
+            paid = float(np.median(ticks)) < self._work_before
+            base = self.incremental.reorder_factor
+            self._reorder_factor = base if paid else 2.0 * self._reorder_factor
+        if len(ticks) > 3 * n:  # the first n and the latest n are all the rule reads
+            del ticks[n : len(ticks) - n]
 
     def _newest_variables(self, graph: PoseGraph) -> IntArray:
         """Tree variables of the newest pose and its factors' poses (ordered last at a rebuild).
@@ -681,6 +713,7 @@ class IncrementalSolver:
         loop_mask = graph.factor_kind == FactorKind.LOOP
         opts = self.incremental
         marked = constrained = np.zeros(0, dtype=np.int64)
+        reordered = False
         if extends:
             state = self._state
             assert state is not None
@@ -688,6 +721,7 @@ class IncrementalSolver:
                 extends, why = False, "new poses limit"
             elif self._reordering_pays(state):
                 extends, why = False, "reordering pays"
+                reordered = True
             else:
                 new = self._append(graph, initial, state)
                 marked = self._linearize(graph, meas, loop_mask, new, state)
@@ -700,12 +734,15 @@ class IncrementalSolver:
             sparsity.check_connected(graph)
             marked = self._rebuild(graph, initial, meas, loop_mask)
             constrained = self._newest_variables(graph)
+            assert self._state is not None
+            self._state.reordered = reordered
         state = self._state
         assert state is not None
         # The start is the state's own estimate (``initial`` wraps its angles): the
         # kept per-factor costs stay valid and only the new factors are evaluated.
         initial_cost, weights = self._cost(meas, state, loop_mask)
         prev_cost, reason, iterations = initial_cost, "max_iterations", 0
+        tick_state, work_at_start = state, state.work_since
         threshold, accepted, retries = self._threshold(), 0, 0
         self._far = False
         # iSAM2's order: what the last tick left stale is relinearized in this
@@ -824,6 +861,8 @@ class IncrementalSolver:
         poses[held, 2] = held_angles
         state.returned = poses.copy()
         state.ticks_since += 1
+        own = state.work_since - (work_at_start if state is tick_state else 0.0)
+        self._account_tick(state, own)
         return batch.SolveResult(
             poses_xyt=poses,
             iterations=iterations,
