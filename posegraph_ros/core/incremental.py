@@ -633,6 +633,8 @@ class IncrementalSolver:
 
         The factor doubles after each reordering that did not pay (see
         :meth:`_account_tick`) and is back at ``reorder_factor`` after one that did.
+        A yes is acted on at once (a rebuild follows): it keeps the median work
+        of the last ticks, which the verdict on that rebuild compares with.
         """
         n = self.incremental.reorder_min_ticks
         if state.ticks_since < n or state.work_since <= self._reorder_factor * state.rebuild_work:
