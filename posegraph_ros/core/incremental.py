@@ -224,8 +224,8 @@ class _State:
     fresh: bool = True  # the next update is the rebuild's elimination of everything
     rebuild_work: float = 0.0
     work_since: float = 0.0  # the updates after the rebuild's own
-    ticks_since: int = 0  # ticks finished on this tree
-    tick_work: list[float] = field(default_factory=list)  # the first and the latest ticks'
+    # Each finished tick's update work: the first ticks and the latest (at least 2n kept).
+    tick_work: list[float] = field(default_factory=list)
     reordered: bool = False  # this tree came from the reordering rule
 
     def extend(self, name: str, lo: int, values: np.ndarray) -> None:
@@ -636,10 +636,10 @@ class IncrementalSolver:
         A yes is acted on at once (a rebuild follows): it keeps the median work
         of the last ticks, which the verdict on that rebuild compares with.
         """
-        n = self.incremental.reorder_min_ticks
-        if state.ticks_since < n or state.work_since <= self._reorder_factor * state.rebuild_work:
+        n, ticks = self.incremental.reorder_min_ticks, state.tick_work
+        if len(ticks) < n or state.work_since <= self._reorder_factor * state.rebuild_work:
             return False
-        self._work_before = float(np.median(state.tick_work[-n:]))
+        self._work_before = float(np.median(ticks[-n:]))
         return True
 
     def _account_tick(self, state: _State, work: float) -> None:
@@ -862,7 +862,6 @@ class IncrementalSolver:
         poses[:, 2] = se2.wrap_angle(poses[:, 2])
         poses[held, 2] = held_angles
         state.returned = poses.copy()
-        state.ticks_since += 1
         own = state.work_since - (work_at_start if state is tick_state else 0.0)
         self._account_tick(state, own)
         return batch.SolveResult(
