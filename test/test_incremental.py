@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import logging
+import weakref
 
 import numpy as np
 import pytest
 
 from posegraph_ros.bench.solver import load_dataset
-from posegraph_ros.core import factors, front_kernels, linear, marginals
+from posegraph_ros.core import bayes_tree, factors, front_kernels, linear, marginals
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental import IncrementalOptions, IncrementalSolver
 from posegraph_ros.core.solver import Solver, SolverOptions
@@ -227,6 +228,34 @@ def test_structure_changes_rebuild_the_state():
     solver.invalidate()
     solver.solve(graph, graph.poses_xyt.copy())
     assert solver.rebuilds == before + 3
+
+
+def test_a_dropped_tree_is_freed_before_the_next_one_is_built(monkeypatch):
+    """No reference keeps an old tree (its fronts: 800 MB at 100,000 poses) alive."""
+    graph, solver = _grown()
+    old = weakref.ref(solver._state.tree)
+    solver.invalidate()
+    assert old() is None, "invalidate() left the tree referenced"
+    solver.solve(graph, graph.poses_xyt.copy())  # a rebuild
+    # A rebuild on a structure change: the old tree is gone when the new one starts.
+    old = weakref.ref(solver._state.tree)
+    alive_at_build = []
+    real_init = bayes_tree.BayesTree.__init__
+
+    def init(tree, *args, **kwargs):
+        alive_at_build.append(old() is not None)
+        real_init(tree, *args, **kwargs)
+
+    monkeypatch.setattr(bayes_tree.BayesTree, "__init__", init)
+    keep = np.ones(graph.num_factors, dtype=bool)
+    keep[np.flatnonzero(graph.factor_kind == FactorKind.LOOP)[-1]] = False
+    graph.remove_factors(keep)
+    solver.solve(graph, graph.poses_xyt.copy())
+    assert alive_at_build == [False]
+    # The final exact solve of a replay: the batch factor is not made next to the tree.
+    old = weakref.ref(solver._state.tree)
+    solver.solve(graph, graph.poses_xyt.copy(), exact=True)
+    assert old() is None
 
 
 @pytest.mark.parametrize("kernel", ["dcs", "cauchy", "huber"])

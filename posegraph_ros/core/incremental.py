@@ -227,6 +227,10 @@ class _State:
     # Each finished tick's update work: the first ticks and the latest (at least 2n kept).
     tick_work: list[float] = field(default_factory=list)
     reordered: bool = False  # this tree came from the reordering rule
+    # The newest pose's variables, with the tick they were found in (a tick's rounds
+    # reuse them). Kept here, not on the solver: a reference there kept a dropped
+    # tree alive through the next rebuild (at 100,000 poses, 800 MB held twice).
+    newest: tuple[int, IntArray] | None = None
 
     def extend(self, name: str, lo: int, values: np.ndarray) -> None:
         """Set array ``name`` to its first ``lo`` rows then ``values`` (a view of its buffer)."""
@@ -265,7 +269,6 @@ class IncrementalSolver:
         self._fi_ext = np.zeros(0, dtype=np.int64)
         self._meas: factors.Measurements | None = None
         self._meas_cols = np.zeros((10, 0))  # z2, zr0, zr1, neg_zr0, omega6 rows of _meas
-        self._newest: tuple[_State, int, IntArray] | None = None  # (state, tick, variables)
         self._meas_factors = 0
         self._wildfire_now = self.incremental.wildfire
         self._far = False  # the last step lowered the cost by more than far_decrease
@@ -282,6 +285,9 @@ class IncrementalSolver:
         self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
         incremental_costs.warm_up()
+        # Called from Python here only (the tree's kernels inline it): its own load
+        # took 10 ms of the first tick, a quarter of the MIT stream's solve time.
+        _sorted_unique(np.zeros(2, dtype=np.int64))
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:
@@ -668,17 +674,17 @@ class IncrementalSolver:
         """
         state = self._state
         assert state is not None
-        cached = self._newest
+        cached = state.newest
         # Within a tick the graph is fixed and so is the state's var_of (a rebuild
         # makes a new state): later rounds reuse the first answer.
-        if cached is not None and cached[0] is state and cached[1] == self.ticks:
-            return cached[2]
+        if cached is not None and cached[0] == self.ticks:
+            return cached[1]
         newest = graph.num_poses - 1
         touching = np.flatnonzero((graph.factor_j == newest) | (self._fi_ext == newest))
         poses = np.concatenate([[newest], graph.factor_j[touching], self._fi_ext[touching]])
         variables = state.var_of[poses]
         variables = _sorted_unique(variables[variables >= 0])
-        self._newest = (state, self.ticks, variables)
+        state.newest = (self.ticks, variables)
         return variables
 
     # ---------------------------------------------------------------- rebuild
@@ -691,6 +697,7 @@ class IncrementalSolver:
     ) -> IntArray:
         """A new tree with every pose and factor (linearized at ``initial``); all variables."""
         self.rebuilds += 1
+        self._state = None  # the old tree goes before the new one is built (peak memory)
         state = self._new_state(graph, initial)
         self._state = state
         self._append(graph, initial, state)
@@ -734,6 +741,7 @@ class IncrementalSolver:
             self._costs = FactorCosts(self.options)  # the factors' indices may have changed
             self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
             sparsity.check_connected(graph)
+            state = None  # no reference to the old tree while the new one is built
             marked = self._rebuild(graph, initial, meas, loop_mask)
             constrained = self._newest_variables(graph)
             assert self._state is not None
@@ -744,7 +752,7 @@ class IncrementalSolver:
         # kept per-factor costs stay valid and only the new factors are evaluated.
         initial_cost, weights = self._cost(meas, state, loop_mask)
         prev_cost, reason, iterations = initial_cost, "max_iterations", 0
-        tick_state, work_at_start = state, state.work_since
+        rebuilds_at_start, work_at_start = self.rebuilds, state.work_since
         threshold, accepted, retries = self._threshold(), 0, 0
         self._far = False
         # iSAM2's order: what the last tick left stale is relinearized in this
@@ -766,6 +774,7 @@ class IncrementalSolver:
                     self.rebuild_reasons.get("touched poses limit", 0) + 1
                 )
                 current = (state.ref + state.delta)[:n_poses]
+                state = None
                 marked = self._rebuild(graph, current, meas, loop_mask)
                 constrained = self._newest_variables(graph)
                 state = self._state
@@ -862,7 +871,7 @@ class IncrementalSolver:
         poses[:, 2] = se2.wrap_angle(poses[:, 2])
         poses[held, 2] = held_angles
         state.returned = poses.copy()
-        own = state.work_since - (work_at_start if state is tick_state else 0.0)
+        own = state.work_since - (work_at_start if self.rebuilds == rebuilds_at_start else 0.0)
         self._account_tick(state, own)
         return batch.SolveResult(
             poses_xyt=poses,
