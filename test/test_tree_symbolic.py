@@ -298,3 +298,26 @@ def test_long_run_with_compactions_equals_a_dense_solve_with_either_pool(copying
     h, g = graph.dense()
     np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)
     assert len(compactions) >= 3
+
+
+def test_a_reserved_pool_holds_at_most_compact_slack_dead_values(monkeypatch):
+    # The dead space a reserved pool keeps between compactions is a quarter of the live
+    # fronts or compact_slack, whichever is less (at 100,000 poses a quarter was 200 MB).
+    monkeypatch.setattr(BayesTree, "compact_floor", 16)
+    monkeypatch.setattr(BayesTree, "compact_slack", 300)
+    rng = np.random.default_rng(32)
+    graph = _Graph(rng, 40, 10)
+    tree = graph.tree
+    assert tree._pool.reserved
+    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    most_dead, quarter_above_slack = 0, False
+    for _ in range(40):
+        v = int(tree.add_variables(1)[0])
+        ids = graph.add(np.array([v - 1, int(rng.integers(0, v - 1))]), np.array([v, v]))
+        marked = tree.factor_variables(ids)
+        tree.update(marked, marked)
+        live = tree._pool.size - tree._dead_values
+        quarter_above_slack |= 0.25 * live > 300
+        most_dead = max(most_dead, tree._dead_values)
+    assert quarter_above_slack  # the cap, not the quarter, was the limit
+    assert 0 < most_dead <= 300

@@ -168,6 +168,11 @@ class BayesTree:
     pool_growth = 1.25
     # Dead front scalars below which no compaction runs (a small tree never pays for one).
     compact_floor = 1 << 16
+    # A reserved pool compacts once its dead space reaches a quarter of the live or this
+    # many scalars (32 MiB), whichever is less: on the 100,000-pose stream a quarter of
+    # the live fronts was 200 MB of dead pages held between compactions (peak RSS 1,527
+    # MiB; a 64 MiB cap 1,431, 32 MiB 1,389, 16 MiB 1,388). Smaller trees keep the quarter.
+    compact_slack = 4 << 20
 
     def __init__(self, relax: int = 2, max_frontal: int = 8) -> None:
         # A variable joins its parent's clique when its column holds all of the
@@ -462,7 +467,8 @@ class BayesTree:
         # tree, touch three times the live: 2.3 GB peak RSS on the 100,000-pose stream.)
         live_values = self._pool.size - self._dead_values
         if self._pool.reserved:
-            limit = max(int((self.pool_growth - 1.0) * live_values), self.compact_floor)
+            limit = int((self.pool_growth - 1.0) * live_values)
+            limit = max(min(limit, self.compact_slack), self.compact_floor)
         else:
             limit = max(live_values, self.compact_floor)
         if self._dead_values > limit or self._dead_cliques > max(live, 1024):
