@@ -165,13 +165,16 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     child_ids = np.array([0], dtype=np.int64)
     slot = np.full(n, -1, dtype=np.int64)
     bad = fk.eliminate_cliques(
-        0, 2, nf, ns, voff, off, roff, vpool, pool, rpool, child_ptr, child_ids,
+        np.arange(2), nf, ns, voff, off, roff, vpool, pool, rpool, child_ptr, child_ids,
         fac_ptr, fac_ids, fa, fb, haa, hbb, hab, ga, gb, slot,
     )  # fmt: skip
     assert bad == -1
     assert (slot == -1).all()
     delta = np.zeros((n, 3))
     alive = np.ones(2, dtype=np.bool_)
-    solved = fk.solve_tree(2, 0, alive, nf, ns, voff, off, roff, vpool, pool, rpool, delta, 1e-4)
+    forced = np.zeros(2, dtype=np.bool_)
+    solved = fk.solve_tree(
+        2, 0, alive, nf, ns, voff, off, roff, vpool, pool, rpool, delta, 1e-4, forced
+    )
     assert solved == 2
     np.testing.assert_allclose(delta, expected, rtol=0, atol=1e-9 * np.abs(expected).max())

@@ -65,6 +65,7 @@ def test_dataset_streams_stay_within_a_tenth_percent(
     assert solver.ticks > 0 and solver.rebuilds < 0.9 * solver.ticks
     assert solver.fallbacks == 0
     assert solver.updates <= updates_per_tick * solver.ticks, (solver.updates, solver.ticks)
+    assert solver.refactors > 0  # later rounds refactored the tree in place
 
 
 @pytest.mark.parametrize("kernel", ["none", "cauchy"])

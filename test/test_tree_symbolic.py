@@ -321,3 +321,52 @@ def test_a_reserved_pool_holds_at_most_compact_slack_dead_values(monkeypatch):
         most_dead = max(most_dead, tree._dead_values)
     assert quarter_above_slack  # the cap, not the quarter, was the limit
     assert 0 < most_dead <= 300
+
+
+def test_refactor_in_place_equals_a_dense_solve_and_an_update():
+    # New values on an unchanged structure: refactor() re-eliminates the cliques of the
+    # changed factors' variables and their ancestors where they are; solve() then gives
+    # the dense solution, and the same fronts as an update() of a twin tree would.
+    rng = np.random.default_rng(41)
+    graph = _Graph(rng, 60, 25)
+    tree = graph.tree
+    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    tree.solve(0.0)
+    cliques_before = tree.clique_count()
+    dead_before = tree._dead_values
+    for step in range(8):
+        ids = rng.choice(len(graph.fa), 3 + step, replace=False)
+        tree.set_factors(ids, *_factor_values(rng, ids.shape[0]))
+        marked = tree.factor_variables(ids)
+        tree.refactor(marked)
+        assert 0 < tree.last_top <= tree.clique_count()
+        assert tree.last_solved >= 0 and tree.solve(1e-4) >= tree.last_top
+        h, g = graph.dense()
+        exact = np.linalg.solve(h, -g)
+        # The wildfire (1e-4) may leave a clique whose separator barely moved.
+        np.testing.assert_allclose(tree.delta.ravel(), exact, rtol=0, atol=1e-3)
+        tree.solve(0.0)
+        np.testing.assert_allclose(tree.delta.ravel(), exact, rtol=1e-9, atol=1e-9)
+        # In place: no clique made, none retired, no dead front space.
+        assert tree.clique_count() == cliques_before and tree._dead_values == dead_before
+        v = int(rng.integers(0, tree.n_vars))
+        cov = np.linalg.inv(h)[3 * v : 3 * v + 3, 3 * v : 3 * v + 3]
+        np.testing.assert_allclose(tree.marginal(v), cov, rtol=1e-8, atol=1e-10)
+
+
+def test_refactor_refuses_a_changed_structure():
+    rng = np.random.default_rng(42)
+    graph = _Graph(rng, 10, 3)
+    tree = graph.tree
+    with pytest.raises(ValueError, match="update"):
+        tree.refactor(np.arange(3))  # nothing factored yet
+    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    tree.refactor(np.arange(3))
+    graph.add(np.array([2]), np.array([7]))
+    with pytest.raises(ValueError, match="update"):
+        tree.refactor(np.arange(3))
+    tree.update(np.array([2, 7]), np.zeros(0, dtype=np.int64))
+    tree.refactor(np.array([2, 7]))
+    tree.add_variables(1)
+    with pytest.raises(ValueError, match="update"):
+        tree.refactor(np.array([2]))

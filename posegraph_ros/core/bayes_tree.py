@@ -212,6 +212,10 @@ class BayesTree:
         self.last_flops = 0.0  # multiply-adds of the last update's dense eliminations
         self.last_solved = 0  # cliques back-substituted by the last solve
         self._first_new = 0  # cliques from here on were made by the last update
+        # Cliques refactored in place by the last refactor(), solved whatever moved.
+        self._refactored = np.zeros(0, dtype=np.int64)
+        # Variables and factors added since the last update: refactor() needs none.
+        self.structure_changed = True
 
     def _clear_cliques(
         self, cliques: int = 16, values: int = 1024, pools: tuple[_Grow, ...] | None = None
@@ -244,6 +248,7 @@ class BayesTree:
         for name, arr in self._vcap.items():
             self._vcap[name] = growable.grow(arr, self.n_vars, 64)
         self._var_views()
+        self.structure_changed = True
         self.delta[lo:] = 0.0
         self.clique_of[lo:] = -1
         self._head[lo:] = -1
@@ -257,6 +262,7 @@ class BayesTree:
 
     def add_factors(self, fa: IntArray, fb: IntArray) -> IntArray:
         """Append factors on ``(fa, fb)`` (``fb`` -1: unary), values zero; their ids."""
+        self.structure_changed = True
         k = fa.shape[0]
         lo = self.n_factors
         self.n_factors += k
@@ -439,8 +445,7 @@ class BayesTree:
         self._rpool.size += rhs_size
         self.n_cl = n_cl + n_groups
         bad = kern.eliminate_cliques(
-            n_cl,
-            n_groups,
+            np.arange(n_cl, n_cl + n_groups, dtype=np.int64),
             *self._clique_arrays(),
             child_ptr,
             child_ids,
@@ -459,6 +464,8 @@ class BayesTree:
             raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
         self.last_top = n_groups
         self.last_flops = elimination_flops(nf_new, ns_new)
+        self.structure_changed = False
+        self._refactored = self._refactored[:0]
         live = self.n_cl - self._dead_cliques
         # Compact (in place) once the dead space exceeds the live (a reserved pool: a
         # quarter of it): the pools' touched size stays within twice (1.25 times) the live
@@ -605,14 +612,75 @@ class BayesTree:
         self._first_new = int(np.searchsorted(live, first_new))
         return new_id
 
+    def refactor(self, marked: IntArray) -> None:
+        """Re-eliminate the cliques of ``marked`` variables and their ancestors in place.
+
+        For new factor values on an unchanged structure (a tick's later rounds
+        relinearize; no variable or factor was added since the last
+        :meth:`update`): the cliques keep their variables, order and pool space,
+        so no top is gathered, ordered (CAMD) or laid out, and no front turns
+        dead. The same fronts as an :meth:`update` of the same cliques in this
+        order.
+
+        Raises:
+            ValueError: variables or factors were added since the last update.
+            NotPositiveDefiniteFrontError: as :meth:`update`.
+        """
+        if self.structure_changed:
+            raise ValueError("refactor() after added variables or factors: update() them first")
+        ids, child_ptr, child_ids, fac_ptr, fac_ids = sym.refactor_plan(
+            np.ascontiguousarray(marked, dtype=np.int64),
+            self.n_cl,
+            self.clique_of,
+            self._parent.data,
+            self._alive.data,
+            self._nf.data,
+            self._voff.data,
+            self._vpool.data,
+            self._head,
+            self._nxt.data,
+            self._fac.data,
+            self.fa,
+            self.fb,
+        )
+        self._first_new = self.n_cl
+        self._refactored = ids
+        if not ids.shape[0]:
+            self.last_top, self.last_flops = 0, 0.0
+            return
+        bad = kern.eliminate_cliques(
+            ids,
+            *self._clique_arrays(),
+            child_ptr,
+            child_ids,
+            fac_ptr,
+            fac_ids,
+            self.fa,
+            self.fb,
+            self.haa,
+            self.hbb,
+            self.hab,
+            self.ga,
+            self.gb,
+            self._scratch,
+        )
+        if bad >= 0:
+            raise NotPositiveDefiniteFrontError(
+                f"front of {int(self._nf.data[ids[bad]])} variables"
+            )
+        self.last_top = int(ids.shape[0])
+        self.last_flops = elimination_flops(self._nf.data[ids], self._ns.data[ids])
+
     # -------------------------------------------------------------- solve
     def solve(self, wildfire: float) -> int:
         """Back-substitute into ``delta``; returns the cliques solved.
 
-        The last update's cliques are always solved; an old clique only when
+        The last update's (or refactor's) cliques are always solved; another only when
         a separator variable's solution changed by more than ``wildfire`` in
         this pass.
         """
+        forced = np.zeros(self.n_cl, dtype=np.bool_)
+        forced[self._refactored] = True
         solved = kern.solve_tree(
             self.n_cl,
             self._first_new,
@@ -620,8 +688,10 @@ class BayesTree:
             *self._clique_arrays(),
             self.delta,
             wildfire,
+            forced,
         )
         self._first_new = self.n_cl
+        self._refactored = self._refactored[:0]
         self.last_solved = int(solved)
         return self.last_solved
 
@@ -675,6 +745,8 @@ def warm_up() -> None:
     eye = np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
     tree.set_factors(ids, eye, eye, -eye, np.zeros((3, 3)), np.zeros((3, 3)))
     tree.update(np.arange(3), np.array([2]))
+    tree.solve(0.0)
+    tree.refactor(np.arange(3))
     tree.solve(0.0)
     tree.marginal(0)
     tree.marginal(2)

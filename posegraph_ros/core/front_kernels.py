@@ -354,8 +354,7 @@ def front_covariance(front, nf, s_ss):
 
 @_JIT
 def eliminate_cliques(
-    first,
-    count,
+    ids,
     nf,
     ns,
     voff,
@@ -377,16 +376,17 @@ def eliminate_cliques(
     gb,
     slot,
 ):
-    """Assemble and factor the fronts of cliques ``first..first+count-1`` (children first).
+    """Assemble and factor the fronts of cliques ``ids`` (ascending: children first).
 
-    A stored front is its lower triangle packed by rows (see :func:`partial_cholesky`).
+    Clique ``ids[g]``'s factors are ``fac_ids[fac_ptr[g]:fac_ptr[g + 1]]`` and its
+    children ``child_ids[child_ptr[g]:child_ptr[g + 1]]``. A stored front is its
+    lower triangle packed by rows (see :func:`partial_cholesky`).
 
-    Returns the index (0-based among the new ones) of a clique whose front is
-    not positive definite, or -1.
+    Returns the index ``g`` of a clique whose front is not positive definite, or -1.
     """
     target = np.empty(slot.shape[0], dtype=np.int64)  # a child's separator slots (x3)
-    for g in range(count):
-        c = first + g
+    for g in range(ids.shape[0]):
+        c = ids[g]
         nv = nf[c] + ns[c]
         d = 3 * nv
         vo = voff[c]
@@ -485,11 +485,13 @@ def solve_tree(
     rpool,
     delta,
     wildfire,
+    forced,
 ):
     """Back-substitution from the roots (ids descending: parents before children).
 
-    An old clique is solved only when one of its separator variables moved
-    by more than ``wildfire`` in this pass. Returns the cliques solved.
+    A clique from ``first_new`` on, or ``forced``, is always solved; another
+    only when one of its separator variables moved by more than ``wildfire``
+    in this pass. Returns the cliques solved.
     """
     moved = np.zeros(delta.shape[0], dtype=np.bool_)
     solved = 0
@@ -504,7 +506,7 @@ def solve_tree(
             continue
         vo = voff[c]
         nfc, nsc = nf[c], ns[c]
-        if c < first_new:
+        if c < first_new and not forced[c]:
             need = False
             for p in range(nsc):
                 if moved[vpool[vo + nfc + p]]:

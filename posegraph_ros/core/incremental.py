@@ -163,6 +163,10 @@ class IncrementalOptions:
             every 1000 poses (doc/incremental.md): sim10k last 10 % median
             tick 15.5 -> 9.8-10.3 ms, total 5.8-6.1 -> 4.6-5.0 s; M3500 and
             INTEL unchanged (0.64 / 0.16 s).
+        refactor_rounds: a round that adds nothing (a tick's later rounds, which
+            relinearize) refactors the cliques of the relinearized poses and their
+            ancestors in place (:meth:`BayesTree.refactor`) instead of a tree
+            update: the structure is the one the tick's first update ordered.
         reorder_min_ticks: ticks on a tree before the rule may rebuild it.
         clique_work, update_work, pose_work: the cost model, in multiply-adds:
             an update costs its dense eliminations' multiply-adds, plus
@@ -184,6 +188,7 @@ class IncrementalOptions:
     max_tick_iterations: int = 8
     far_decrease: float = 0.01
     max_retries: int = 2
+    refactor_rounds: bool = True
     reorder_factor: float = 3.0
     reorder_min_ticks: int = 5
     clique_work: float = 21_000.0
@@ -261,6 +266,7 @@ class IncrementalSolver:
         self.batch = batch.Solver(self.options)
         self.fallbacks = 0
         self.rebuilds = 0
+        self.refactors = 0  # tree updates that refactored in place (IncrementalOptions)
         self.ticks = 0
         self.rebuild_reasons: dict[str, int] = {}
         self.last_top = 0  # cliques re-eliminated in the last tick (all rounds)
@@ -896,10 +902,20 @@ class IncrementalSolver:
         tree = state.tree
         poses = state.var_rows
         tree.delta[:] = state.delta[poses]
-        tree.update(marked, constrained)
+        opts = self.incremental
+        # A round that only relinearized (no pose or factor added since the last
+        # update) refactors the same cliques in place: no top to gather, order
+        # and lay out. Its modelled cost stays an update's: without the update
+        # constant the rule rebuilt less often and the sim10k stream's late ticks
+        # took 12.2 ms against 11.0.
+        refactor = opts.refactor_rounds and not tree.structure_changed
+        if refactor:
+            tree.refactor(marked)
+            self.refactors += 1
+        else:
+            tree.update(marked, constrained)
         self.updates += 1
         self.last_top += tree.last_top
-        opts = self.incremental
         # The update's modelled cost (IncrementalOptions.clique_work).
         work = tree.last_flops + opts.clique_work * tree.last_top + opts.update_work
         if state.fresh:  # the rebuild's elimination of everything, and its set-up

@@ -211,6 +211,71 @@ def gather_top(
 
 
 @_JIT
+def _assembled_factors(ids, clique_of, nf, voff, vpool, head, nxt, fac, fa, fb, counting, put, out):
+    """Count (``counting``: into ``put[k + 1]``) or list (at ``put[k]``) each clique's factors."""
+    for k in range(ids.shape[0]):
+        c = ids[k]
+        for p in range(nf[c]):
+            v = vpool[voff[c] + p]
+            e = head[v]
+            while e >= 0:
+                f = fac[e]
+                e = nxt[e]
+                other = fb[f] if fa[f] == v else fa[f]
+                if other >= 0 and other != v:
+                    co = clique_of[other]
+                    if co < c or (co == c and other < v):
+                        continue  # assembled below, or taken from its lower variable
+                if counting:
+                    put[k + 1] += 1
+                else:
+                    out[put[k]] = f
+                    put[k] += 1
+
+
+@_JIT
+def refactor_plan(marked, n_cl, clique_of, parent, alive, nf, voff, vpool, head, nxt, fac, fa, fb):
+    """What re-eliminating the cliques of ``marked`` in their places takes (same structure).
+
+    Returns ``(ids, child_ptr, child_ids, fac_ptr, fac_ids)``: the cliques holding
+    a marked variable and their ancestors, ascending (children first); per clique
+    in CSR, all its live children and the factors assembled into it. A factor
+    belongs to the clique of its first-eliminated variable: the one of its two
+    variables' cliques with the lower id (a descendant's id is lower), or both
+    frontal in one clique (taken once, from its lower variable).
+    """
+    flag = np.zeros(n_cl, dtype=np.bool_)
+    buf = np.empty(n_cl, dtype=np.int64)
+    na = _mark_paths(np.sort(marked), clique_of, parent, flag, buf)
+    ids = np.sort(buf[:na])
+    pos = np.full(n_cl, -1, dtype=np.int64)
+    for k in range(na):
+        pos[ids[k]] = k
+    child_ptr = np.zeros(na + 1, dtype=np.int64)
+    for c in range(n_cl):
+        if alive[c] and parent[c] >= 0 and pos[parent[c]] >= 0:
+            child_ptr[pos[parent[c]] + 1] += 1
+    for k in range(na):
+        child_ptr[k + 1] += child_ptr[k]
+    child_ids = np.empty(child_ptr[na], dtype=np.int64)
+    put = child_ptr[:na].copy()
+    for c in range(n_cl):  # ascending: each clique's children in id order
+        if alive[c] and parent[c] >= 0 and pos[parent[c]] >= 0:
+            k = pos[parent[c]]
+            child_ids[put[k]] = c
+            put[k] += 1
+    fac_ptr = np.zeros(na + 1, dtype=np.int64)
+    lists = (clique_of, nf, voff, vpool, head, nxt, fac, fa, fb)
+    _assembled_factors(ids, *lists, True, fac_ptr, fac_ptr)
+    for k in range(na):
+        fac_ptr[k + 1] += fac_ptr[k]
+    fac_ids = np.empty(fac_ptr[na], dtype=np.int64)
+    put = fac_ptr[:na].copy()
+    _assembled_factors(ids, *lists, False, put, fac_ids)
+    return ids, child_ptr, child_ids, fac_ptr, fac_ids
+
+
+@_JIT
 def symbolic_cliques(n, low_ptr, low_idx, relax, max_frontal):
     """Elimination tree, column structures and cliques of a graph in elimination order.
 
