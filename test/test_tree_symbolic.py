@@ -370,3 +370,43 @@ def test_refactor_refuses_a_changed_structure():
     tree.add_variables(1)
     with pytest.raises(ValueError, match="update"):
         tree.refactor(np.array([2]))
+
+
+def test_a_reserved_pool_compacts_before_a_top_that_would_need_it_after(monkeypatch):
+    # When an update's retired fronts push the dead space past the limit, the compaction
+    # runs before the new top is written (its pages then replace the retired ones): after
+    # the update no more than the limit is dead and the pool holds live + limit at most.
+    monkeypatch.setattr(BayesTree, "compact_floor", 16)
+    monkeypatch.setattr(BayesTree, "compact_slack", 200)
+    rng = np.random.default_rng(33)
+    graph = _Graph(rng, 40, 10)
+    tree = graph.tree
+    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    compactions_before_elimination = []
+    original = BayesTree._compact
+    eliminated = [False]
+
+    def compact(self, keep=0):
+        compactions_before_elimination.append(not eliminated[0])
+        return original(self, keep)
+
+    monkeypatch.setattr(BayesTree, "_compact", compact)
+    real_eliminate = bayes_tree.kern.eliminate_cliques
+
+    def eliminate(*args):
+        eliminated[0] = True
+        return real_eliminate(*args)
+
+    monkeypatch.setattr(bayes_tree.kern, "eliminate_cliques", eliminate)
+    for _ in range(30):
+        eliminated[0] = False
+        ids = rng.choice(len(graph.fa), 4, replace=False)
+        tree.set_factors(ids, *_factor_values(rng, 4))
+        marked = tree.factor_variables(ids)
+        tree.update(marked, marked[-1:])
+        assert tree._dead_values <= 200
+        assert tree._pool.touched <= tree._pool.size + 200 + 16
+    assert compactions_before_elimination and all(compactions_before_elimination)
+    tree.solve(0.0)
+    h, g = graph.dense()
+    np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)

@@ -399,8 +399,15 @@ class BayesTree:
             # re-eliminate most of the tree) makes room first, as a copying pool does: else it
             # lands past the fronts it replaces and the pages touched reach twice the live.
             nva = self._nf.data[affected] + self._ns.data[affected]
-            kept = self._pool.size - self._dead_values - int((3 * nva * (3 * nva + 1) // 2).sum())
+            retired = int((3 * nva * (3 * nva + 1) // 2).sum())
+            kept = self._pool.size - self._dead_values - retired
             capacity = max(self._pool.touched, int(self.pool_growth * (kept + front_size)))
+            if self._dead_values + retired > self._compact_limit(kept + front_size):
+                # A compaction follows this update anyway: make it first, so that the new
+                # top's pages take the place of the retired fronts instead of adding to
+                # them (at 100,000 poses a late top wrote 150 MiB past 830 MiB of live
+                # fronts: the peak RSS, 1,436 MiB).
+                capacity = 0
         if self._pool.size + front_size > capacity:
             # The fronts do not fit: retire the old top now, so that a compaction frees
             # its space too, and compact before growing (the ids renumber, so the top's
@@ -472,14 +479,16 @@ class BayesTree:
         # plus one update's new cliques, and each cycle copies the live once. (Two updates'
         # fronts as a floor let the rounds after a rebuild, whose fronts are most of the
         # tree, touch three times the live: 2.3 GB peak RSS on the 100,000-pose stream.)
-        live_values = self._pool.size - self._dead_values
-        if self._pool.reserved:
-            limit = int((self.pool_growth - 1.0) * live_values)
-            limit = max(min(limit, self.compact_slack), self.compact_floor)
-        else:
-            limit = max(live_values, self.compact_floor)
+        limit = self._compact_limit(self._pool.size - self._dead_values)
         if self._dead_values > limit or self._dead_cliques > max(live, 1024):
             self._compact()
+
+    def _compact_limit(self, live_values: int) -> int:
+        """Dead front scalars past which the pools are compacted, given the live ones."""
+        if self._pool.reserved:
+            limit = int((self.pool_growth - 1.0) * live_values)
+            return max(min(limit, self.compact_slack), self.compact_floor)
+        return max(live_values, self.compact_floor)
 
     def _reuse_suffix(self, affected: IntArray) -> int:
         """Give the new top the ids and pool space of the dead or re-eliminated cliques at the end.
