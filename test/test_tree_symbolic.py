@@ -300,16 +300,22 @@ def test_long_run_with_compactions_equals_a_dense_solve_with_either_pool(copying
     assert len(compactions) >= 3
 
 
-def test_a_reserved_pool_holds_at_most_compact_slack_dead_values(monkeypatch):
-    # The dead space a reserved pool keeps between compactions is a quarter of the live
-    # fronts or compact_slack, whichever is less (at 100,000 poses a quarter was 200 MB).
+def _factored_with_limits(monkeypatch, seed: int, slack: int):
+    """A factored 40-variable tree on the reserved pool, compaction floor 16 and ``slack``."""
     monkeypatch.setattr(BayesTree, "compact_floor", 16)
-    monkeypatch.setattr(BayesTree, "compact_slack", 300)
-    rng = np.random.default_rng(32)
+    monkeypatch.setattr(BayesTree, "compact_slack", slack)
+    rng = np.random.default_rng(seed)
     graph = _Graph(rng, 40, 10)
     tree = graph.tree
     assert tree._pool.reserved
     tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    return rng, graph, tree
+
+
+def test_a_reserved_pool_holds_at_most_compact_slack_dead_values(monkeypatch):
+    # The dead space a reserved pool keeps between compactions is a quarter of the live
+    # fronts or compact_slack, whichever is less (at 100,000 poses a quarter was 200 MB).
+    rng, graph, tree = _factored_with_limits(monkeypatch, 32, slack=300)
     most_dead, quarter_above_slack = 0, False
     for _ in range(40):
         v = int(tree.add_variables(1)[0])
@@ -376,12 +382,7 @@ def test_a_reserved_pool_compacts_before_a_top_that_would_need_it_after(monkeypa
     # When an update's retired fronts push the dead space past the limit, the compaction
     # runs before the new top is written (its pages then replace the retired ones): after
     # the update no more than the limit is dead and the pool holds live + limit at most.
-    monkeypatch.setattr(BayesTree, "compact_floor", 16)
-    monkeypatch.setattr(BayesTree, "compact_slack", 200)
-    rng = np.random.default_rng(33)
-    graph = _Graph(rng, 40, 10)
-    tree = graph.tree
-    tree.update(np.arange(tree.n_vars), np.array([tree.n_vars - 1]))
+    rng, graph, tree = _factored_with_limits(monkeypatch, 33, slack=200)
     compactions_before_elimination = []
     original = BayesTree._compact
     eliminated = [False]

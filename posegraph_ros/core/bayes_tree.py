@@ -451,26 +451,9 @@ class BayesTree:
         self._pool.size += front_size
         self._rpool.size += rhs_size
         self.n_cl = n_cl + n_groups
-        bad = kern.eliminate_cliques(
-            np.arange(n_cl, n_cl + n_groups, dtype=np.int64),
-            *self._clique_arrays(),
-            child_ptr,
-            child_ids,
-            fac_ptr,
-            fac_ids,
-            self.fa,
-            self.fb,
-            self.haa,
-            self.hbb,
-            self.hab,
-            self.ga,
-            self.gb,
-            self._scratch,
+        self._eliminate(
+            np.arange(n_cl, n_cl + n_groups, dtype=np.int64), child_ptr, child_ids, fac_ptr, fac_ids
         )
-        if bad >= 0:
-            raise NotPositiveDefiniteFrontError(f"front of {int(nf_new[bad])} variables")
-        self.last_top = n_groups
-        self.last_flops = elimination_flops(nf_new, ns_new)
         self.structure_changed = False
         self._refactored = self._refactored[:0]
         live = self.n_cl - self._dead_cliques
@@ -657,6 +640,17 @@ class BayesTree:
         if not ids.shape[0]:
             self.last_top, self.last_flops = 0, 0.0
             return
+        self._eliminate(ids, child_ptr, child_ids, fac_ptr, fac_ids)
+
+    def _eliminate(
+        self,
+        ids: IntArray,
+        child_ptr: IntArray,
+        child_ids: IntArray,
+        fac_ptr: IntArray,
+        fac_ids: IntArray,
+    ) -> None:
+        """Assemble and factor cliques ``ids`` (ascending; their children and factors in CSR)."""
         bad = kern.eliminate_cliques(
             ids,
             *self._clique_arrays(),
@@ -673,12 +667,11 @@ class BayesTree:
             self.gb,
             self._scratch,
         )
+        nf, ns = self._nf.data[ids], self._ns.data[ids]
         if bad >= 0:
-            raise NotPositiveDefiniteFrontError(
-                f"front of {int(self._nf.data[ids[bad]])} variables"
-            )
+            raise NotPositiveDefiniteFrontError(f"front of {int(nf[bad])} variables")
         self.last_top = int(ids.shape[0])
-        self.last_flops = elimination_flops(self._nf.data[ids], self._ns.data[ids])
+        self.last_flops = elimination_flops(nf, ns)
 
     # -------------------------------------------------------------- solve
     def solve(self, wildfire: float) -> int:
