@@ -18,7 +18,9 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
   relinearized factors and their ancestors, ordered anew (AMD, the newest
   pose's variables last: in the root); the subtrees below keep their cached Schur
   complements. Back-substitution enters an old subtree only where its
-  separator moved by more than ``wildfire`` ("wildfire" updates).
+  separator moved by more than ``wildfire`` ("wildfire" updates). A tick's
+  later rounds add nothing, so they refactor the same cliques in place
+  (``refactor_rounds``): no new ordering, a third of an update's time on M3500.
 * **When a tick is done.** The step ``x`` minimizes the tree's model
   ``q`` (the sum of the factors' frozen models), so ``q(x) <= q(x*)`` at the
   tick's optimum ``x*`` and the gap is
