@@ -306,6 +306,25 @@ def test_disconnected_graph_raises_quickly():
     assert Solver().solve(graph).success
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_component_roots_partition_as_scipy_does(seed):
+    # The union-find behind check_connected against scipy's connected_components: the same
+    # partition of the nodes (labels differ, so compare which nodes share one).
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(seed)
+    n, m = 300, 240  # sparse enough for many components, with self-loops and repeats
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    roots = sparsity.component_roots(n, a.astype(np.int64), b.astype(np.int64))
+    adjacency = sp.coo_matrix((np.ones(m), (a, b)), shape=(n, n)).tocsr()
+    count, labels = connected_components(adjacency, directed=False)
+    assert np.unique(roots).size == count > 1
+    same_ours = roots[:, None] == roots[None, :]
+    same_scipy = labels[:, None] == labels[None, :]
+    assert np.array_equal(same_ours, same_scipy)
+    assert np.all(roots[roots] == roots)  # each representative is its own
+
+
 def _overshooting_graph() -> PoseGraph:
     """Pose 1 between two fixed poses, heading -2.5 rad off (see the LM test below)."""
     truth = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])

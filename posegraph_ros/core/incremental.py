@@ -296,6 +296,8 @@ class IncrementalSolver:
         # Called from Python here only (the tree's kernels inline it): its own load
         # took 10 ms of the first tick, a quarter of the MIT stream's solve time.
         _sorted_unique(np.zeros(2, dtype=np.int64))
+        # The connectivity check every rebuild makes (the first tick is one).
+        sparsity.component_roots(2, np.zeros(1, dtype=np.int64), np.ones(1, dtype=np.int64))
 
     # ------------------------------------------------------------ public
     def invalidate(self) -> None:

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import connected_components
 
 from posegraph_ros.core import linear
 from posegraph_ros.core.factors import (
@@ -51,6 +50,28 @@ def anchor_mask(graph: PoseGraph) -> tuple[BoolArray, bool]:
     return fixed, True
 
 
+@numba.njit(cache=True, nogil=True)
+def component_roots(n, a, b):
+    """``(n,)`` a representative of each node's component, nodes joined by edges ``(a, b)``."""
+    root = np.arange(n)
+    for e in range(a.shape[0]):
+        x, y = a[e], b[e]
+        while root[x] != x:  # path halving
+            root[x] = root[root[x]]
+            x = root[x]
+        while root[y] != y:
+            root[y] = root[root[y]]
+            y = root[y]
+        if x != y:
+            root[max(x, y)] = min(x, y)
+    for v in range(n):  # every node straight to its representative
+        r = v
+        while root[r] != r:
+            r = root[r]
+        root[v] = r
+    return root
+
+
 def check_connected(graph: PoseGraph, fixed: BoolArray | None = None) -> None:
     """Raise DisconnectedGraphError if some pose cannot reach an anchor.
 
@@ -64,12 +85,11 @@ def check_connected(graph: PoseGraph, fixed: BoolArray | None = None) -> None:
     if fixed is None:
         fixed, _ = anchor_mask(graph)
     world = n
-    fi = np.where(prior_mask(graph), world, graph.factor_i)
-    adjacency = sp.coo_matrix(
-        (np.ones(fi.shape[0]), (fi, graph.factor_j)), shape=(n + 1, n + 1)
-    ).tocsr()
-    _, labels = connected_components(adjacency, directed=False)
-    anchored_labels = np.zeros(labels.max() + 1, dtype=bool)
+    fi = np.where(prior_mask(graph), world, graph.factor_i).astype(np.int64)
+    # Union-find in one compiled pass: scipy's sparse adjacency and connected_components
+    # took 0.2-0.5 ms here, at every rebuild of the incremental solver.
+    labels = component_roots(n + 1, fi, graph.factor_j.astype(np.int64))
+    anchored_labels = np.zeros(n + 1, dtype=bool)
     anchored_labels[labels[np.flatnonzero(fixed)]] = True
     if prior_mask(graph).any():
         anchored_labels[labels[world]] = True
