@@ -411,3 +411,41 @@ def test_a_reserved_pool_compacts_before_a_top_that_would_need_it_after(monkeypa
     tree.solve(0.0)
     h, g = graph.dense()
     np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)
+
+
+def test_a_whole_tree_of_nd_min_vars_is_ordered_by_nested_dissection(monkeypatch):
+    # A rebuild's ordering from ND_MIN_VARS variables on: METIS's nested dissection with the
+    # constrained variables moved last, the same order every time (replays stay reproducible),
+    # and the tree solves as a dense solve does.
+    from posegraph_ros.core import top_ordering
+
+    rng = np.random.default_rng(44)
+    n = 60
+    a = np.concatenate([np.arange(n - 1), rng.integers(0, n, 30)]).astype(np.int32)
+    b = np.concatenate([np.arange(1, n), rng.integers(0, n, 30)]).astype(np.int32)
+    last = np.zeros(n, dtype=bool)
+    last[[n - 1, 7]] = True
+    order = top_ordering.nested_dissection(n, np.maximum(a, b), np.minimum(a, b), last)
+    assert sorted(order.tolist()) == list(range(n))
+    assert set(order[-2:].tolist()) == {7, n - 1}
+    again = top_ordering.nested_dissection(n, np.maximum(a, b), np.minimum(a, b), last)
+    assert np.array_equal(order, again)
+    calls = []
+    real = top_ordering.nested_dissection
+    monkeypatch.setattr(top_ordering, "ND_MIN_VARS", 50)
+    monkeypatch.setattr(
+        top_ordering, "nested_dissection", lambda *args: calls.append(1) or real(*args)
+    )
+    graph = _Graph(rng, n, 30)
+    tree = graph.tree
+    tree.update(np.arange(n), np.array([n - 1]))
+    assert calls == [1]  # the whole tree; a later top is CAMD's
+    tree.set_factors(np.array([5]), *_factor_values(rng, 1))
+    v = int(tree.add_variables(1)[0])
+    graph.add(np.array([n - 1]), np.array([v]))
+    marked = np.array([n - 1, v, *tree.factor_variables(np.array([5])).tolist()])
+    tree.update(marked, np.array([v]))
+    assert calls == [1]
+    tree.solve(0.0)
+    h, g = graph.dense()
+    np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)

@@ -385,7 +385,8 @@ class BayesTree:
             var_at, clique_local, nf_new, ns_new, cparent, vptr, vlist, orphan_parent, child_ptr,
             child_ids, fac_ptr, fac_ids,
         ) = sym.layout_top(
-            top_ordering.order_top(n_top, r, c, last), last, r, c, top_vars, orphans, sep_ptr,
+            top_ordering.order_top(n_top, r, c, last, whole=n_top == self.n_vars), last, r, c,
+            top_vars, orphans, sep_ptr,
             sep_idx, la, lb, fids, n_cl, self.relax, self.max_frontal,
         )  # fmt: skip
         n_groups = nf_new.shape[0]
@@ -759,3 +760,4 @@ def warm_up() -> None:
     # Tops of up to three variables skip the ordering: order a four-variable chain.
     chain = np.array([1, 2, 3], dtype=np.int32)
     top_ordering.order_top(4, chain, chain - 1, np.array([False, False, False, True]))
+    top_ordering.nested_dissection(4, chain, chain - 1, np.array([False, False, False, True]))

@@ -22,6 +22,7 @@ import os
 
 import numba
 import numpy as np
+import pymetis
 from numpy.typing import NDArray
 
 IntArray = NDArray[np.int64]
@@ -106,17 +107,33 @@ def pattern_columns(n, r, c):
     return count, rowind
 
 
+# A whole tree's ordering (a rebuild) of this many variables or more is METIS's nested
+# dissection, the constrained ones moved last. On the simulated Manhattan streams, against
+# CAMD: 30,000 poses, last 10 % median tick 158 -> 36 ms (the root 426 -> 185 poses), peak RSS
+# 565 -> 456 MB; 10,000 poses 10.9 -> 8.6-9.2 ms. The tops of updates stay CAMD's (small,
+# constrained, ordered every tick: METIS everywhere made M3500 slower).
+ND_MIN_VARS = 5000
+
+
 def order_top(
-    n: int, r: NDArray[np.int32], c: NDArray[np.int32], last: NDArray[np.bool_]
+    n: int,
+    r: NDArray[np.int32],
+    c: NDArray[np.int32],
+    last: NDArray[np.bool_],
+    whole: bool = False,
 ) -> IntArray:
     """A fill-reducing order of the ``(n, n)`` pattern ``(r, c)``, the ``last`` ones at its end.
 
     Returns ``(n,)`` positions: entry ``k`` is the variable eliminated ``k``-th.
-    With the CAMD library the constraint is part of the ordering; without it
-    the order is AMD's and the caller moves the ``last`` ones to the end.
+    ``whole``: the pattern is a whole tree's (a rebuild); from ``ND_MIN_VARS``
+    variables on it is ordered by nested dissection. With the CAMD library the
+    constraint is part of the ordering; without it the order is AMD's and the
+    caller moves the ``last`` ones to the end.
     """
     if n <= 3:
         return np.arange(n, dtype=np.int64)
+    if whole and n >= ND_MIN_VARS:
+        return nested_dissection(n, r, c, last)
     if _CAMD is None:
         return _cvxopt_amd(n, r, c)
     colptr, rowind = pattern_columns(n, r, c)
@@ -134,6 +151,46 @@ def order_top(
     if status < 0:  # CAMD_OUT_OF_MEMORY / CAMD_INVALID: the fallback orders it
         return _cvxopt_amd(n, r, c)
     return perm
+
+
+def nested_dissection(
+    n: int, r: NDArray[np.int32], c: NDArray[np.int32], last: NDArray[np.bool_]
+) -> IntArray:
+    """METIS's nested-dissection order of the pattern ``(r, c)``, the ``last`` ones moved last.
+
+    The top separators of a large map are what every tick re-eliminates (the root
+    and the path cliques under it); nested dissection makes them the smallest
+    cuts of the graph, where minimum degree leaves a large last clique. The move
+    of the constrained variables keeps the others' order (a stable partition).
+    """
+    colptr, rowind = pattern_columns(n, r, c)
+    xadj, adjncy = _symmetric_adjacency(n, colptr, rowind)
+    perm, _ = pymetis.nested_dissection(adjacency=pymetis.CSRAdjacency(xadj, adjncy))
+    order = np.asarray(perm, dtype=np.int64)
+    at_end = last[order]
+    return np.concatenate([order[~at_end], order[at_end]])
+
+
+@numba.njit(cache=True, nogil=True)
+def _symmetric_adjacency(n, colptr, rowind):
+    """Both triangles of a column-compressed lower pattern, without the diagonal (CSR)."""
+    xadj = np.zeros(n + 1, dtype=np.int64)
+    for j in range(n):
+        for q in range(colptr[j], colptr[j + 1]):
+            xadj[j + 1] += 1
+            xadj[rowind[q] + 1] += 1
+    for i in range(n):
+        xadj[i + 1] += xadj[i]
+    adjncy = np.empty(xadj[n], dtype=np.int64)
+    put = xadj[:n].copy()
+    for j in range(n):
+        for q in range(colptr[j], colptr[j + 1]):
+            i = rowind[q]
+            adjncy[put[j]] = i
+            put[j] += 1
+            adjncy[put[i]] = j
+            put[i] += 1
+    return xadj, adjncy
 
 
 def _cvxopt_amd(n: int, r: NDArray[np.int32], c: NDArray[np.int32]) -> IntArray:
