@@ -51,7 +51,9 @@ MODULE_KEYS = {
     "yaml": "python3-yaml",
 }
 # Imported only by `posegraph-bench` behind the optional [bench] extra (pip), not a ROS dependency.
-OPTIONAL_MODULES = {"gtsam"}
+# pymetis: a pip wheel (requirements.txt) with no rosdep key; without it a large rebuild is
+# ordered by CAMD instead of METIS (core/top_ordering.py, doc/dependencies.md).
+OPTIONAL_MODULES = {"gtsam", "pymetis"}
 # The wings of the package, lowest first: a module imports only from its own wing and the ones
 # before it (bench -> ros -> offline -> driver -> backend -> core).
 WINGS = ("core", "backend", "driver", "offline", "ros", "bench")

@@ -760,4 +760,5 @@ def warm_up() -> None:
     # Tops of up to three variables skip the ordering: order a four-variable chain.
     chain = np.array([1, 2, 3], dtype=np.int32)
     top_ordering.order_top(4, chain, chain - 1, np.array([False, False, False, True]))
-    top_ordering.nested_dissection(4, chain, chain - 1, np.array([False, False, False, True]))
+    if top_ordering.pymetis is not None:
+        top_ordering.nested_dissection(4, chain, chain - 1, np.array([False, False, False, True]))

@@ -52,13 +52,14 @@ Method (:mod:`posegraph_ros.core.bayes_tree` holds the linear algebra):
   recomputed only for factors on poses that moved
   (:mod:`posegraph_ros.core.incremental_costs`).
 * A **rebuild** (new tree from the whole graph, one AMD ordering of all of
-  it) happens at the first tick, when the structure changed other than by
-  appending (reset, load, removed factors, new fixed poses), when the
-  estimate handed in is not the one returned, once the updates since the
-  last rebuild cost ``reorder_factor`` rebuilds (a fresh ordering pays: the
-  tops CAMD orders one at a time degrade; at the latest after
-  ``max_new_poses`` new poses) or when a tick's re-eliminated top would hold
-  more than ``max_touched_poses`` poses (then a fresh ordering is cheaper).
+  it; nested dissection from ``top_ordering.ND_MIN_VARS`` variables) happens
+  at the first tick, when the structure changed other than by appending
+  (reset, load, removed factors, new fixed poses), when the estimate handed
+  in is not the one returned, once the updates since the last rebuild cost
+  ``reorder_factor`` rebuilds (a fresh ordering pays: the tops CAMD orders
+  one at a time degrade; at the latest after ``max_new_poses`` new poses) or
+  when a tick's re-eliminated top would hold more than ``max_touched_poses``
+  poses (then a fresh ordering is cheaper).
 * Safety: a non-positive-definite front, a non-finite value or a step that
   raises the cost falls back to the batch :class:`~posegraph_ros.core.solver.Solver`
   on the whole graph (a warning and ``fallbacks`` counted); the state is

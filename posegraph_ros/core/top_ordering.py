@@ -22,8 +22,12 @@ import os
 
 import numba
 import numpy as np
-import pymetis
 from numpy.typing import NDArray
+
+try:  # pip (requirements.txt); rosdep has no key for it: without it rebuilds use CAMD
+    import pymetis
+except ImportError:  # pragma: no cover - the pinned install has it
+    pymetis = None
 
 IntArray = NDArray[np.int64]
 
@@ -132,7 +136,7 @@ def order_top(
     """
     if n <= 3:
         return np.arange(n, dtype=np.int64)
-    if whole and n >= ND_MIN_VARS:
+    if whole and n >= ND_MIN_VARS and pymetis is not None:
         return nested_dissection(n, r, c, last)
     if _CAMD is None:
         return _cvxopt_amd(n, r, c)
