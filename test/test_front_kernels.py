@@ -173,8 +173,11 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     delta = np.zeros((n, 3))
     alive = np.ones(2, dtype=np.bool_)
     forced = np.zeros(2, dtype=np.bool_)
-    solved = fk.solve_tree(
-        2, 0, alive, nf, ns, voff, off, roff, vpool, pool, rpool, delta, 1e-4, forced
+    changed = np.full(n, -1, dtype=np.int64)
+    solved, n_changed = fk.solve_tree(
+        2, 0, alive, nf, ns, voff, off, roff, vpool, pool, rpool, delta, 1e-4, forced, changed
     )
     assert solved == 2
+    # Every variable moved from zero, each listed once.
+    assert sorted(changed[:n_changed].tolist()) == list(range(n))
     np.testing.assert_allclose(delta, expected, rtol=0, atol=1e-9 * np.abs(expected).max())

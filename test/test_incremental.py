@@ -9,9 +9,17 @@ import numpy as np
 import pytest
 
 from posegraph_ros.bench.solver import load_dataset
-from posegraph_ros.core import bayes_tree, factors, front_kernels, linear, marginals
+from posegraph_ros.core import (
+    bayes_tree,
+    factors,
+    front_kernels,
+    incremental_kernels,
+    linear,
+    marginals,
+)
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental import IncrementalOptions, IncrementalSolver
+from posegraph_ros.core.incremental_blocks import measurement_columns
 from posegraph_ros.core.solver import Solver, SolverOptions
 from posegraph_ros.offline.online_stream import stream_ticks
 from posegraph_ros.offline.simulate import simulate_manhattan
@@ -107,6 +115,58 @@ def test_kept_costs_and_model_errors_equal_full_evaluations(graphs_dir, kernel):
         np.testing.assert_allclose(kept, expected, rtol=1e-7, atol=1e-10)
         checked += 1
     assert checked >= 5
+
+
+@pytest.mark.parametrize(("name", "poses"), [("intel.g2o", None), ("m3500.g2o", 1500)])
+def test_listed_sweeps_keep_the_values_of_a_full_evaluation_bit_for_bit(graphs_dir, name, poses):
+    """After every tick, the kept chi2 and model errors are exactly a full recomputation's.
+
+    The sweeps compare only the rows the solver noted as written; a write it did
+    not note would leave a stale value here.
+    """
+    graph = load_dataset(graphs_dir / name)
+    if poses is not None:
+        graph = _first_poses(graph, poses)
+    solver = IncrementalSolver(EXACT)
+    for tick in stream_ticks(graph, 10):
+        g = tick.graph
+        if not g.num_factors:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        g.set_poses(result.poses_xyt)
+        state, costs = solver._state, solver._costs
+        if state is None:
+            continue
+        fi = solver._fi_ext
+        now = np.vstack([state.ref[:-1] + state.delta[:-1], np.zeros((1, 3))])
+        z2, zr0, zr1, _, *omega = measurement_columns(solver._meas)
+        full = np.zeros(fi.shape[0])
+        incremental_kernels.chi2_into(
+            np.arange(fi.shape[0]), fi, g.factor_j, now, z2, zr0, zr1, *omega, full
+        )
+        np.testing.assert_array_equal(costs.chi2, full)
+        tree, model = state.tree, state.model
+        kept = model.check(
+            tree, state.graph_factor, state.delta, state.lin_chi2, costs.chi2, state.var_of
+        ).copy()
+        recomputed = np.zeros(model.t)
+        incremental_kernels.model_errors_into(
+            np.arange(model.t), model.pose_a, model.pose_b, state.graph_factor, state.delta,
+            state.lin_chi2, costs.chi2, tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab,
+            recomputed,
+        )  # fmt: skip
+        np.testing.assert_array_equal(kept, recomputed)
+    # The listed sweeps ran (closure-free stretches move only the new end of the map).
+    assert solver._costs.listed > 0 and solver._state.model.listed > 0
+
+
+def _first_poses(graph: PoseGraph, n: int) -> PoseGraph:
+    """The subgraph of poses ``0..n-1`` and the factors among them."""
+    keep = np.zeros(graph.num_poses, dtype=bool)
+    keep[:n] = True
+    out = graph.copy()
+    out.remove_poses(keep)
+    return out
 
 
 def solver_structure(graph: PoseGraph):

@@ -211,6 +211,7 @@ class BayesTree:
         self.last_top = 0  # cliques re-eliminated by the last update
         self.last_flops = 0.0  # multiply-adds of the last update's dense eliminations
         self.last_solved = 0  # cliques back-substituted by the last solve
+        self.changed = np.zeros(0, dtype=np.int64)  # variables the last solve changed
         self._first_new = 0  # cliques from here on were made by the last update
         # Cliques refactored in place by the last refactor(), solved whatever moved.
         self._refactored = np.zeros(0, dtype=np.int64)
@@ -314,6 +315,10 @@ class BayesTree:
     def factor_variables(self, ids: IntArray) -> IntArray:
         """The distinct variables of factors ``ids``."""
         return sym.distinct_variables(np.ascontiguousarray(ids, dtype=np.int64), self.fa, self.fb)
+
+    def incidence(self) -> tuple[IntArray, IntArray, IntArray]:
+        """Each variable's factors as a chain: ``(head (V,), next, factor)`` (-1 ends one)."""
+        return self._head, self._nxt.data, self._fac.data
 
     def factors_of(self, variables: IntArray) -> IntArray:
         """The distinct factors on any of ``variables``."""
@@ -680,11 +685,12 @@ class BayesTree:
 
         The last update's (or refactor's) cliques are always solved; another only when
         a separator variable's solution changed by more than ``wildfire`` in
-        this pass.
+        this pass. :attr:`changed` lists the variables whose value changed.
         """
         forced = np.zeros(self.n_cl, dtype=np.bool_)
         forced[self._refactored] = True
-        solved = kern.solve_tree(
+        changed = np.empty(self.n_vars, dtype=np.int64)
+        solved, n_changed = kern.solve_tree(
             self.n_cl,
             self._first_new,
             self._alive.data,
@@ -692,10 +698,12 @@ class BayesTree:
             self.delta,
             wildfire,
             forced,
+            changed,
         )
         self._first_new = self.n_cl
         self._refactored = self._refactored[:0]
         self.last_solved = int(solved)
+        self.changed = changed[:n_changed]
         return self.last_solved
 
     # ---------------------------------------------------------- marginals

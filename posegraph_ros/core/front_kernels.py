@@ -486,15 +486,19 @@ def solve_tree(
     delta,
     wildfire,
     forced,
+    changed,
 ):
     """Back-substitution from the roots (ids descending: parents before children).
 
     A clique from ``first_new`` on, or ``forced``, is always solved; another
     only when one of its separator variables moved by more than ``wildfire``
-    in this pass. Returns the cliques solved.
+    in this pass. The variables whose solution changed at all (``!=``) go to
+    ``changed`` (room for every variable): the solver re-evaluates only their
+    factors. Returns ``(cliques solved, variables changed)``.
     """
     moved = np.zeros(delta.shape[0], dtype=np.bool_)
     solved = 0
+    n_changed = 0
     width = 0
     for c in range(n_cliques):
         if alive[c]:
@@ -525,12 +529,18 @@ def solve_tree(
         for p in range(nfc):
             v = vpool[vo + p]
             change = 0.0
+            differs = False
             for r in range(3):
-                change = max(change, abs(x[3 * p + r] - delta[v, r]))
-                delta[v, r] = x[3 * p + r]
+                xr = x[3 * p + r]
+                change = max(change, abs(xr - delta[v, r]))
+                differs = differs or xr != delta[v, r]
+                delta[v, r] = xr
             moved[v] = change > wildfire
+            if differs:
+                changed[n_changed] = v
+                n_changed += 1
         solved += 1
-    return solved
+    return solved, n_changed
 
 
 @_JIT

@@ -91,7 +91,12 @@ from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontErr
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.growable import grow
 from posegraph_ros.core.incremental_blocks import oriented_blocks, subset_chi2
-from posegraph_ros.core.incremental_costs import FactorCosts, ModelErrors
+from posegraph_ros.core.incremental_costs import (
+    LISTED_MAX_FRACTION,
+    FactorCosts,
+    ModelErrors,
+    TreeLinks,
+)
 
 _LOG = logging.getLogger(__name__)
 
@@ -438,7 +443,10 @@ class IncrementalSolver:
         ``ref + delta`` is summed there, row by row, not formed here).
         """
         costs = self._costs
-        cost = costs.at(state.ref, state.delta, self._fi_ext, self._fj_graph, loop_mask, meas)
+        links = TreeLinks(state.var_of, *state.tree.incidence(), state.graph_factor)
+        cost = costs.at(
+            state.ref, state.delta, self._fi_ext, self._fj_graph, loop_mask, meas, links
+        )
         weights = costs.weights.copy() if self.options.robust_kernel != "none" else None
         return cost, weights
 
@@ -460,7 +468,7 @@ class IncrementalSolver:
             self.last_model_error = self.last_model_abs = 0.0
             return np.zeros(0, dtype=np.int64)
         err = state.model.check(
-            tree, state.graph_factor, state.delta, state.lin_chi2, self._costs.chi2
+            tree, state.graph_factor, state.delta, state.lin_chi2, self._costs.chi2, state.var_of
         )
         size = np.abs(err)
         signed = float(err.sum())
@@ -601,6 +609,7 @@ class IncrementalSolver:
         poses = state.pose_of_var[variables]
         state.ref[poses] += state.delta[poses]
         state.delta[poses] = 0.0
+        self._written(state, poses)
         tree_factors = state.tree.factors_of(variables)
         return self._linearize(graph, meas, loop_mask, state.graph_factor[tree_factors], state)
 
@@ -711,6 +720,7 @@ class IncrementalSolver:
         self._state = None  # the old tree goes before the new one is built (peak memory)
         state = self._new_state(graph, initial)
         self._state = state
+        self._costs.note_all()  # a new ref and delta everywhere
         self._append(graph, initial, state)
         return self._linearize(graph, meas, loop_mask, np.arange(graph.num_factors), state)
 
@@ -820,6 +830,7 @@ class IncrementalSolver:
                 if not why_now:
                     self._count("rise_stop")
                     state.delta[:] = before
+                    self._written(state)
                     cost, weights = self._cost(meas, state, loop_mask)
                     prev_cost, reason = cost, "rel_chi2"
                     break
@@ -829,6 +840,7 @@ class IncrementalSolver:
             if retries < opts.max_retries:
                 rejected, cost_r, weights_r = state.delta.copy(), cost, weights
                 state.delta[:] = before
+                self._written(state)
                 cost, weights = self._cost(meas, state, loop_mask)
                 stale, _ = self._stale_variables(state, weights, 0.1 * threshold, cost)
                 if stale.size:
@@ -839,11 +851,13 @@ class IncrementalSolver:
                 # Nothing to relinearize (every model exact at the last point, as right
                 # after a rebuild): the same step would come back. Shorten it instead.
                 state.delta[:] = rejected
+                self._written(state)
                 cost, weights = cost_r, weights_r
             full = state.delta.copy()
             for fraction in (0.5, 0.25):
                 self._count("short")
                 state.delta[:] = before + fraction * (full - before)
+                self._written(state)
                 cost, weights = self._cost(meas, state, loop_mask)
                 if cost <= prev_cost:
                     break
@@ -859,6 +873,7 @@ class IncrementalSolver:
             if not accepted and cost > prev_cost * (1.0 + 1e-4) + 1e-9:
                 raise _BadUpdateError(f"the step raised chi2 from {prev_cost:.6g} to {cost:.6g}")
             state.delta[:] = before  # keep the last good point; the next tick goes on
+            self._written(state)
             cost, weights = self._cost(meas, state, loop_mask)
             prev_cost, reason = cost, "rel_chi2"
             break
@@ -897,6 +912,18 @@ class IncrementalSolver:
             anchored_pose0=state.anchored_pose0,
         )
 
+    def _written(self, state: _State, rows: IntArray | None = None) -> None:
+        """Rows of ``state.ref``/``state.delta`` just written (None: any of them).
+
+        The cost and model sweeps then compare only those rows (every write
+        must be reported here: a row written and not noted keeps a stale value).
+        """
+        for keeper in (self._costs, state.model):
+            if rows is None:
+                keeper.note_all()
+            else:
+                keeper.note(rows)
+
     def _count(self, cause: str) -> None:
         self.round_causes[cause] = self.round_causes.get(cause, 0) + 1
 
@@ -929,9 +956,20 @@ class IncrementalSolver:
         else:
             state.work_since += work
         tree.solve(self._wildfire_now)
-        if not factors.all_finite(tree.delta):
+        changed = tree.changed
+        if changed.shape[0] > LISTED_MAX_FRACTION * tree.n_vars:
+            # Most moved (a closure shifts the whole map): whole-array passes are cheaper.
+            if not factors.all_finite(tree.delta):
+                raise _BadUpdateError("non-finite step")
+            state.delta[poses] = tree.delta
+            self._written(state)
+            return
+        if not factors.all_finite(tree.delta[changed]):
             raise _BadUpdateError("non-finite step")
-        state.delta[poses] = tree.delta
+        # Only the variables the solve changed are written (the others equal state.delta).
+        rows = state.pose_of_var[changed]
+        state.delta[rows] = tree.delta[changed]
+        self._written(state, rows)
 
 
 def _sorted_unique(ids: IntArray) -> IntArray:

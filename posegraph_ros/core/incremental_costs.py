@@ -12,6 +12,8 @@ evaluation would give.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,14 +27,67 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
+class TreeLinks(NamedTuple):
+    """The tree's variable -> factor chains, for the sweeps that visit only listed rows.
+
+    ``var_of``: ``(N + 1,)`` tree variable of each pose row (-1 held or world);
+    ``head``, ``nxt``, ``fac``: :meth:`BayesTree.incidence`; ``graph_factor``:
+    ``(T,)`` graph factor of each tree factor.
+    """
+
+    var_of: IntArray
+    head: IntArray
+    nxt: IntArray
+    fac: IntArray
+    graph_factor: IntArray
+
+
+# A sweep lists rows only while they are fewer than this fraction of all rows (beyond it
+# comparing every row in order is as cheap as chasing the chains).
+LISTED_MAX_FRACTION = 0.25
+
+
 class _Seen:
-    """The ``(R, 3)`` rows of an array as last seen (a growable copy the sweeps keep in sync)."""
+    """The ``(R, 3)`` rows of an array as last seen (a growable copy the sweeps keep in sync).
+
+    The owner of the array notes the rows it writes (:meth:`note`; :meth:`note_all`
+    for a write it cannot list): the next sweep then compares only those. Until
+    the first sweep every row counts as written.
+    """
 
     def __init__(self) -> None:
         self.rows_buf = np.zeros((0, 3))
         self.flags = np.zeros(0, dtype=bool)  # per-row scratch of the sweeps
         self.idx = np.zeros(0, dtype=np.int64)  # per-factor scratch of the sweeps
+        self.marks = np.zeros(0, dtype=bool)  # per-factor scratch of the listed sweeps
         self.rows = 0  # rows seen (0: nothing yet)
+        self._noted = np.zeros(0, dtype=np.int64)  # rows written since the last sweep
+        self._n_noted = 0
+        self._all = True  # a write that was not listed: compare every row
+
+    def note(self, rows: IntArray) -> None:
+        """Rows (``(K,)`` indices) that may have changed since the last sweep."""
+        if self._all:
+            return
+        lo, hi = self._n_noted, self._n_noted + rows.shape[0]
+        self._noted = grow(self._noted, hi, 64)
+        self._noted[lo:hi] = rows
+        self._n_noted = hi
+
+    def note_all(self) -> None:
+        """Any row may have changed."""
+        self._all = True
+
+    def candidates(self) -> IntArray | None:
+        """The rows the next sweep must compare (new rows apart), or None for all of them."""
+        if self._all or self._n_noted > LISTED_MAX_FRACTION * self.rows:
+            return None
+        return self._noted[: self._n_noted]
+
+    def swept(self) -> None:
+        """A sweep compared what it had to: nothing is noted any more."""
+        self._all = False
+        self._n_noted = 0
 
     def prepare(self, rows: int, factors: int) -> int:
         """Room for ``rows`` rows and ``factors`` factors; the rows to compare (``k``).
@@ -43,6 +98,7 @@ class _Seen:
         self.rows_buf = grow(self.rows_buf, rows, 64)
         self.flags = grow(self.flags, rows, 64)
         self.idx = grow(self.idx, factors, 64)
+        self.marks = grow(self.marks, factors, 64)
         k = min(rows, self.rows) - 1
         self.rows = rows
         return k
@@ -65,6 +121,15 @@ class FactorCosts:
         self._weights = np.ones(0)
         self._seen = _Seen()  # the (N + 1, 3) poses last evaluated
         self.evaluated = 0
+        self.listed = 0  # evaluations that compared only the rows noted
+
+    def note(self, rows: IntArray) -> None:
+        """Pose rows whose ``ref`` or ``delta`` was written since the last evaluation."""
+        self._seen.note(rows)
+
+    def note_all(self) -> None:
+        """Any row may have been written: the next evaluation compares every row."""
+        self._seen.note_all()
 
     @property
     def chi2(self) -> FloatArray:
@@ -89,12 +154,15 @@ class FactorCosts:
         fj: IntArray,
         loop_mask: BoolArray,
         meas: factors.Measurements,
+        links: TreeLinks | None = None,
     ) -> float:
         """The total robust cost at the poses ``ref + delta``.
 
         ``ref``, ``delta``: ``(N + 1, 3)``, world row last (taken as zero);
         ``fi_ext``, ``fj``, ``loop_mask``: ``(M,)`` ends and kinds of all
         factors, ``meas`` their measurements; factors past the kept ones are new.
+        With ``links``, only the rows noted since the last call (:meth:`note`)
+        are compared, and their factors found through the tree's chains.
         """
         m, m_old = fi_ext.shape[0], self.m
         rows = ref.shape[0]
@@ -109,10 +177,23 @@ class FactorCosts:
             self._weights[m_old:m] = 1.0
             self.m = m
         z2, zr0, zr1, _, o00, o01, o02, o11, o12, o22 = measurement_columns(meas)
-        count = kern.cost_sweep(
-            ref, delta, seen.rows_buf, k, world_changed, fi_ext, fj, m_old, seen.flags, seen.idx,
-            z2, zr0, zr1, o00, o01, o02, o11, o12, o22, self._chi2,
-        )  # fmt: skip
+        cand = seen.candidates() if links is not None else None
+        count = -1
+        if cand is not None and links is not None:
+            count = kern.cost_sweep_listed(
+                ref, delta, seen.rows_buf, k, cand, links.var_of, links.head, links.nxt,
+                links.fac, links.graph_factor, fi_ext, fj, m_old, seen.marks, seen.idx,
+                z2, zr0, zr1, o00, o01, o02, o11, o12, o22, self._chi2,
+            )  # fmt: skip
+        self.listed += int(count >= 0)
+        if count < 0:
+            # Every row compared (a held row moved: every factor evaluated).
+            first = m_old if cand is None else 0
+            count = kern.cost_sweep(
+                ref, delta, seen.rows_buf, k, world_changed, fi_ext, fj, first, seen.flags,
+                seen.idx, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, self._chi2,
+            )  # fmt: skip
+        seen.swept()
         if count:
             idx = seen.idx[:count]
             if self._robust:
@@ -143,9 +224,12 @@ class ModelErrors:
         self._pose_a = np.zeros(0, dtype=np.int64)
         self._pose_b = np.zeros(0, dtype=np.int64)
         self._dirty = np.zeros(0, dtype=bool)  # (T,) linearized since the last check
+        self._dirty_list = np.zeros(0, dtype=np.int64)  # the same as a list (may repeat)
+        self._n_dirty = 0
         self._seen = _Seen()  # the (N + 1, 3) deltas last checked
         self.evaluated = 0
         self.checks = 0
+        self.listed = 0  # checks that compared only the rows noted
 
     @property
     def err(self) -> FloatArray:
@@ -170,12 +254,24 @@ class ModelErrors:
         self._pose_a[lo:hi] = pose_a
         self._pose_b[lo:hi] = pose_b
         self._err[lo:hi] = 0.0
-        self._dirty[lo:hi] = True
         self.t = hi
+        self.relinearized(np.arange(lo, hi, dtype=np.int64))
 
     def relinearized(self, tree_factors: IntArray) -> None:
         """Tree factors whose blocks were set anew (their errors are recomputed)."""
         self._dirty[tree_factors] = True
+        lo, hi = self._n_dirty, self._n_dirty + tree_factors.shape[0]
+        self._dirty_list = grow(self._dirty_list, hi, 64)
+        self._dirty_list[lo:hi] = tree_factors
+        self._n_dirty = hi
+
+    def note(self, rows: IntArray) -> None:
+        """Pose rows whose ``delta`` was written since the last check."""
+        self._seen.note(rows)
+
+    def note_all(self) -> None:
+        """Any row may have been written: the next check compares every row."""
+        self._seen.note_all()
 
     def check(
         self,
@@ -184,15 +280,39 @@ class ModelErrors:
         delta: FloatArray,
         lin_chi2: FloatArray,
         chi2_now: FloatArray,
+        var_of: IntArray | None = None,
     ) -> FloatArray:
-        """``(T,)`` signed errors at ``delta`` (``(N + 1, 3)``; ``chi2_now``: ``(M,)`` there)."""
+        """``(T,)`` signed errors at ``delta`` (``(N + 1, 3)``; ``chi2_now``: ``(M,)`` there).
+
+        With ``var_of`` (``(N + 1,)`` tree variable of each row), only the rows
+        noted since the last check are compared (:meth:`note`).
+        """
         seen, t = self._seen, self.t
         k = seen.prepare(delta.shape[0], t)
-        count = kern.model_sweep(
-            delta, seen.rows_buf, k, seen.flags, seen.idx, self.pose_a, self.pose_b,
-            self._dirty[:t], graph_factor, lin_chi2, chi2_now,
-            tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
-        )  # fmt: skip
+        cand = seen.candidates() if var_of is not None else None
+        dirty = self._dirty_list[: self._n_dirty]
+        count, tried = -1, False
+        if cand is not None and var_of is not None and self._n_dirty <= LISTED_MAX_FRACTION * t:
+            tried = True
+            head, nxt, fac = tree.incidence()
+            count = kern.model_sweep_listed(
+                delta, seen.rows_buf, k, cand, var_of, head, nxt, fac, dirty, seen.marks,
+                seen.idx, self.pose_a, self.pose_b, graph_factor, lin_chi2, chi2_now,
+                tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
+            )  # fmt: skip
+            if count >= 0:
+                self._dirty[dirty] = False
+                self.listed += 1
+        if count < 0:
+            if tried:  # a held row moved: every factor recomputed
+                self._dirty[:t] = True
+            count = kern.model_sweep(
+                delta, seen.rows_buf, k, seen.flags, seen.idx, self.pose_a, self.pose_b,
+                self._dirty[:t], graph_factor, lin_chi2, chi2_now,
+                tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
+            )  # fmt: skip
+        self._n_dirty = 0
+        seen.swept()
         if count:
             self.checks += 1
             self.evaluated += count

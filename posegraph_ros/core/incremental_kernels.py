@@ -275,6 +275,120 @@ def model_sweep(
     return n
 
 
+# ------------------------------------------------------- listed sweeps
+# The sweeps above compare every row and scan every factor. Where the solver knows which
+# rows it may have written (back-substitution lists the variables it changed), these
+# compare only those rows and reach the factors through the tree's variable -> factor
+# chains: O(what changed), not O(N + M). The exact comparison stays, so a listed row that
+# did not change costs nothing, and a kept value is still what a full evaluation gives.
+@_JIT
+def _take_chain(v, head, nxt, fac, to_graph, limit, mark, idx, n):
+    """Append variable ``v``'s unmarked factors below ``limit`` to ``idx``; the new count.
+
+    A chain entry ``t`` is factor ``to_graph[t]`` (``t`` itself when ``to_graph``
+    is empty); each one taken is ``mark``ed.
+    """
+    e = head[v]
+    mapped = to_graph.shape[0] > 0
+    while e >= 0:
+        f = to_graph[fac[e]] if mapped else fac[e]
+        if f < limit and not mark[f]:
+            mark[f] = True
+            idx[n] = f
+            n += 1
+        e = nxt[e]
+    return n
+
+
+@_JIT
+def cost_sweep_listed(
+    ref, delta, seen, k, cand, var_of, head, nxt, fac, graph_factor, fi, fj, first_new,
+    mark, idx, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2,
+):  # fmt: skip
+    """:func:`cost_sweep` when only rows ``cand`` (and new ones, from ``k``) may have changed.
+
+    A changed row's factors come from its tree variable's chain (``var_of``;
+    ``graph_factor`` maps tree to graph factors); factors from ``first_new``
+    on are all taken. ``mark``: per-factor scratch, left all False. Returns
+    the count, or -1 when a changed row has no variable (a held pose moved:
+    the caller evaluates everything).
+    """
+    rows = ref.shape[0]
+    n = 0
+    for q in range(cand.shape[0]):
+        r = cand[q]
+        if r >= k or r >= rows - 1:
+            continue  # new rows and the world row: below
+        a0, a1, a2 = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1], ref[r, 2] + delta[r, 2]
+        if a0 == seen[r, 0] and a1 == seen[r, 1] and a2 == seen[r, 2]:
+            continue
+        seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
+        v = var_of[r]
+        if v < 0:
+            for q2 in range(n):
+                mark[idx[q2]] = False
+            return -1
+        n = _take_chain(v, head, nxt, fac, graph_factor, first_new, mark, idx, n)
+    for r in range(max(k, 0), rows):
+        if r == rows - 1:
+            seen[r, 0] = seen[r, 1] = seen[r, 2] = 0.0
+        else:
+            seen[r, 0], seen[r, 1] = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1]
+            seen[r, 2] = ref[r, 2] + delta[r, 2]
+    for q in range(n):
+        mark[idx[q]] = False
+    for f in range(first_new, fi.shape[0]):
+        idx[n] = f
+        n += 1
+    chi2_into(idx[:n], fi, fj, seen, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2)
+    return n
+
+
+@_JIT
+def model_sweep_listed(
+    delta, seen, k, cand, var_of, head, nxt, fac, dirty, mark, idx, pose_a, pose_b, gf,
+    lin_chi2, chi2_now, ga, gb, haa, hbb, hab, err,
+):  # fmt: skip
+    """:func:`model_sweep` when only rows ``cand`` (and new ones) may have changed.
+
+    The tree factors of the changed rows' variables and those in ``dirty``
+    (relinearized or new, a list) get their errors recomputed. ``mark``:
+    per-tree-factor scratch, left all False. Returns the count, or -1 as
+    :func:`cost_sweep_listed`.
+    """
+    rows = delta.shape[0]
+    n = 0
+    none = np.zeros(0, dtype=np.int64)
+    for q in range(cand.shape[0]):
+        r = cand[q]
+        if r >= k:
+            continue
+        a0, a1, a2 = delta[r, 0], delta[r, 1], delta[r, 2]
+        if a0 == seen[r, 0] and a1 == seen[r, 1] and a2 == seen[r, 2]:
+            continue
+        seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
+        v = var_of[r]
+        if v < 0:
+            for q2 in range(n):
+                mark[idx[q2]] = False
+            return -1
+        n = _take_chain(v, head, nxt, fac, none, pose_a.shape[0], mark, idx, n)
+    for r in range(max(k, 0), rows):
+        seen[r, 0], seen[r, 1], seen[r, 2] = delta[r, 0], delta[r, 1], delta[r, 2]
+    for q in range(dirty.shape[0]):
+        t = dirty[q]
+        if not mark[t]:
+            mark[t] = True
+            idx[n] = t
+            n += 1
+    for q in range(n):
+        mark[idx[q]] = False
+    model_errors_into(
+        idx[:n], pose_a, pose_b, gf, delta, lin_chi2, chi2_now, ga, gb, haa, hbb, hab, err
+    )
+    return n
+
+
 # ---------------------------------------------------------------- wrappers
 def moved_variables(delta, pose_of_var, threshold: float):
     """``(K,)`` ascending variables whose pose's ``max |delta|`` exceeds ``threshold``.
@@ -295,6 +409,15 @@ def warm_up() -> None:
     )
     model_sweep(
         rows, rows.copy(), 1, flags, one.copy(), one, one, np.ones(1, dtype=np.bool_), one,
+        f1, f1, z3, z3, z33, z33, z33, f1.copy(),
+    )  # fmt: skip
+    marks = np.zeros(1, dtype=np.bool_)
+    cost_sweep_listed(
+        rows, rows, rows.copy(), 1, one, one, one, -one, one, one, one, one, 0, marks,
+        one.copy(), *([f1] * 9), f1.copy(),
+    )  # fmt: skip
+    model_sweep_listed(
+        rows, rows.copy(), 1, one, one, one, -one, one, one, marks, one.copy(), one, one, one,
         f1, f1, z3, z3, z33, z33, z33, f1.copy(),
     )  # fmt: skip
     out = np.zeros((1, 3, 3))
