@@ -101,9 +101,9 @@ def test_zero_information_direction_never_gives_nan_or_higher_chi2(caplog):
     assert b.add_loop_closure(int(stamps[3]), int(stamps[9]), np.zeros(3)).accepted
     with b._lock:
         # No factor informs any heading: the yaw directions have zero information.
-        info = b._graph.factor_info
-        info[:, 2, :] = 0.0
-        info[:, :, 2] = 0.0
+        for f, info in enumerate(b._graph.factor_info.copy()):
+            info[2, :] = info[:, 2] = 0.0
+            b._graph.set_factor(f, info=info)
         b._touch_structure()
     chi2_before = chi2(b.graph_snapshot())
     before = graph_arrays(b)

@@ -93,7 +93,9 @@ def test_oriented_blocks_are_the_numpy_blocks_in_the_tree_orientation(kernel):
 def test_oriented_blocks_report_a_non_finite_factor():
     g, ext = _graph(seed=3)
     fi, fj = _ends(g)
-    g.factor_info[7, 0, 0] = np.inf
+    info = g.factor_info[7].copy()
+    info[0, 0] = np.inf
+    g.set_factor(7, info=info)
     meas = factors.measurements_of(g)
     fs = np.arange(g.num_factors)
     ones, first = np.ones(fs.size), np.ones(fs.size, dtype=bool)

@@ -136,7 +136,7 @@ def test_first_pose_prior_does_not_bias_the_gps_solution(gps_run):
     np.testing.assert_array_equal(g.factor_info[0], prior_axes.released_gauge_information())
     # Reference: the same graph without any first-pose prior (the fixes hold all 3 dof).
     ref = g.copy()
-    ref.factor_info[0] = np.zeros((3, 3))
+    ref.set_factor(0, info=np.zeros((3, 3)))
     result = Solver(SolverOptions(max_iterations=100, rel_chi2_tol=1e-14)).solve(ref)
     assert result.success
     diff = result.poses_xyt - g.poses_xyt
@@ -150,7 +150,7 @@ def test_strong_first_pose_prior_would_have_fought_the_fixes():
     b, truth = run(GPS_COV_YAW_UNKNOWN)
     g = b.graph_snapshot().copy()
     pinned = g.copy()
-    pinned.factor_info[0] = np.diag([1e6, 1e6, 1e6])  # first_pose_prior_sigma_* = 1 mm
+    pinned.set_factor(0, info=np.diag([1e6, 1e6, 1e6]))  # first_pose_prior_sigma_* = 1 mm
     result = Solver(SolverOptions(max_iterations=100)).solve(pinned)
     est, ref = result.poses_xyt, truth[((g.stamps_ns - T0) // (10**9 // HZ)).astype(int)]
     assert np.sqrt(np.mean(np.sum((est[:, :2] - ref[:, :2]) ** 2, axis=1))) > 5.0

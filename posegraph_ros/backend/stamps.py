@@ -226,10 +226,8 @@ def split_odometry_factor(
         int(graph.stamps_ns[b]),
     )
     cov_ap, cov_pb = cv.split_covariance(cov_ab, z_ap, fraction)
-    # Rewrite a->b in place as a->p (the views are the graph's storage).
-    graph.factor_j[factor] = p
-    graph.factor_z_xyt[factor] = z_ap
-    graph.factor_info[factor] = cv.information_from_covariance(cov_ap, z_ap[2])
+    # Rewrite a->b in place as a->p.
+    graph.set_factor(factor, j=p, z_xyt=z_ap, info=cv.information_from_covariance(cov_ap, z_ap[2]))
     factor_pb = graph.add_factor(
         p, b, z_pb, cv.information_from_covariance(cov_pb, z_pb[2]), FactorKind.ODOMETRY
     )

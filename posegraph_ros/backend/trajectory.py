@@ -256,7 +256,7 @@ class Trajectory:
         released = prior_axes.released_gauge_information()
         if np.array_equal(graph.factor_info[0], released):
             return False
-        graph.factor_info[0] = released
+        graph.set_factor(0, info=released)
         self._touch()
         return True
 

@@ -51,6 +51,9 @@ class PoseGraph:
         self._z = np.zeros((0, 3))
         self._info = np.zeros((0, 3, 3))
         self._kind = np.zeros(0, dtype=np.int8)
+        # The factor columns may be shared with copies (copy() hands out views): a
+        # method that rewrites existing rows takes private ones first (_own_factors).
+        self._factors_shared = False
         self.structure_version = 0
 
     # ----------------------------------------------------------------- sizes
@@ -85,28 +88,32 @@ class PoseGraph:
 
     @property
     def factor_i(self) -> IntArray:
-        """``(M,)`` index of the older pose of each factor."""
-        return self._fi[: self._n_factors]
+        """``(M,)`` index of the older pose of each factor.
+
+        The factor views are read-only (copies may share their storage):
+        :meth:`set_factor` rewrites a factor.
+        """
+        return _read_only(self._fi[: self._n_factors])
 
     @property
     def factor_j(self) -> IntArray:
         """``(M,)`` index of the newer pose (equals ``factor_i`` for priors)."""
-        return self._fj[: self._n_factors]
+        return _read_only(self._fj[: self._n_factors])
 
     @property
     def factor_z_xyt(self) -> FloatArray:
         """``(M, 3)`` measurements."""
-        return self._z[: self._n_factors]
+        return _read_only(self._z[: self._n_factors])
 
     @property
     def factor_info(self) -> FloatArray:
         """``(M, 3, 3)`` information matrices."""
-        return self._info[: self._n_factors]
+        return _read_only(self._info[: self._n_factors])
 
     @property
     def factor_kind(self) -> NDArray[np.int8]:
         """``(M,)`` FactorKind codes."""
-        return self._kind[: self._n_factors]
+        return _read_only(self._kind[: self._n_factors])
 
     # --------------------------------------------------------------- appends
     def add_poses(self, poses_xyt: ArrayLike, stamps_ns: ArrayLike | None = None) -> IntArray:
@@ -196,6 +203,27 @@ class PoseGraph:
         return self.add_factor(i, i, z_xyt, info, FactorKind.PRIOR)
 
     # ------------------------------------------------------------- mutations
+    def set_factor(
+        self,
+        f: int,
+        j: int | None = None,
+        z_xyt: ArrayLike | None = None,
+        info: ArrayLike | None = None,
+    ) -> None:
+        """Rewrite factor ``f``'s newer pose, measurement or information in place."""
+        if not 0 <= f < self._n_factors:
+            raise IndexError(f"factor index {f} out of range [0, {self._n_factors})")
+        if j is not None and not 0 <= j < self._n_poses:
+            raise IndexError(f"factor pose index out of range [0, {self._n_poses})")
+        self._own_factors()
+        if j is not None:
+            self._fj[f] = j
+            self.structure_version += 1
+        if z_xyt is not None:
+            self._z[f] = np.asarray(z_xyt, dtype=np.float64).reshape(3)
+        if info is not None:
+            self._info[f] = np.asarray(info, dtype=np.float64).reshape(3, 3)
+
     def set_poses(self, poses_xyt: ArrayLike) -> None:
         """Overwrite all pose estimates (shape ``(N, 3)``); structure unchanged."""
         poses = np.asarray(poses_xyt, dtype=np.float64).reshape(self._n_poses, 3)
@@ -209,6 +237,7 @@ class PoseGraph:
     def remove_factors(self, keep_mask: ArrayLike) -> None:
         """Keep only the factors where ``keep_mask`` (``(M,)`` bool) is True."""
         keep = np.asarray(keep_mask, dtype=bool).reshape(self._n_factors)
+        self._own_factors()
         for name in ("_fi", "_fj", "_z", "_info", "_kind"):
             arr = getattr(self, name)
             kept = arr[: self._n_factors][keep]
@@ -229,7 +258,7 @@ class PoseGraph:
         keep = np.asarray(keep_mask, dtype=bool).reshape(self._n_poses)
         new_index = np.where(keep, np.cumsum(keep) - 1, -1).astype(np.int64)
         factor_kept = keep[self.factor_i] & keep[self.factor_j]
-        self.remove_factors(factor_kept)
+        self.remove_factors(factor_kept)  # takes private factor columns
         m = self._n_factors
         self._fi[:m] = new_index[self._fi[:m]]
         self._fj[:m] = new_index[self._fj[:m]]
@@ -243,24 +272,44 @@ class PoseGraph:
 
     # ---------------------------------------------------------------- copies
     def copy(self) -> PoseGraph:
-        """Deep copy trimmed to size (a snapshot the solver can work on)."""
+        """A copy trimmed to size (a snapshot the solver can work on).
+
+        The poses are copied. The factor columns are shared until either graph
+        rewrites an existing factor (copy on write): appends go past the rows a
+        copy sees, and the views handed out are read-only. A snapshot per solve
+        then costs O(N), not O(M): 113 bytes a factor were 4 ms at 200,000.
+        """
         out = PoseGraph()
         n, m = self._n_poses, self._n_factors
-        # Column by column into arrays of the size add_poses/add_factors would grow
-        # (a snapshot per solve: no per-call conversions, and the indices are known valid).
+        # Column by column into arrays of the size add_poses would grow.
         for name, rows in (("_poses", n), ("_stamps", n), ("_fixed", n)):
             setattr(out, name, _trimmed(getattr(self, name), rows))
+        # Views of exactly m rows: an append to the copy grows (reallocates) them.
         for name in ("_fi", "_fj", "_z", "_info", "_kind"):
-            setattr(out, name, _trimmed(getattr(self, name), m))
+            setattr(out, name, getattr(self, name)[:m])
+        self._factors_shared = out._factors_shared = True
         # As add_poses stores them: angles wrapped.
         out._poses[:n, 2] = se2.wrap_angle(self._poses[:n, 2])
         out._n_poses, out._n_factors = n, m
         out.structure_version = self.structure_version
         return out
 
+    def _own_factors(self) -> None:
+        """Private factor columns before existing rows are rewritten (see :meth:`copy`)."""
+        if self._factors_shared:
+            for name in ("_fi", "_fj", "_z", "_info", "_kind"):
+                setattr(self, name, _trimmed(getattr(self, name), self._n_factors))
+            self._factors_shared = False
+
     def relative_mask(self) -> NDArray[np.bool_]:
         """``(M,)`` True for relative (non-prior) factors."""
         return self.factor_kind != FactorKind.PRIOR
+
+
+def _read_only(view: np.ndarray) -> np.ndarray:
+    """``view`` marked read-only (its base stays writable for the graph's own methods)."""
+    view.flags.writeable = False
+    return view
 
 
 def _trimmed(arr: np.ndarray, rows: int) -> np.ndarray:
