@@ -155,9 +155,10 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     d = 3 * (nf + ns)
     size = d * (d + 1) // 2  # packed lower triangles
     off = np.array([0, size[0]], dtype=np.int64)
-    roff = np.array([0, d[0]], dtype=np.int64)
+    span = np.array([fk.rhs_span(int(a), int(b)) for a, b in zip(nf, nf + ns, strict=True)])
+    roff = np.array([0, span[0]], dtype=np.int64)  # each right-hand side, then its conditional
     pool = np.full(int(size.sum()), np.nan)  # stale values must be overwritten
-    rpool = np.full(int(d.sum()), np.nan)
+    rpool = np.full(int(span.sum()), np.nan)
     in_child = (fa < n_child) | ((fb >= 0) & (fb < n_child))
     fac_ids = np.concatenate([np.flatnonzero(in_child), np.flatnonzero(~in_child)]).astype(np.int64)
     fac_ptr = np.array([0, in_child.sum(), t], dtype=np.int64)

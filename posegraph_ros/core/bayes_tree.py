@@ -155,7 +155,9 @@ class BayesTree:
     ``vpool[voff[c]:]`` (frontal first, in elimination order), its factored
     ``(d, d)`` front's lower triangle, packed by rows (``d (d + 1) / 2``
     scalars), at ``pool[off[c]:]`` and right-hand side at
-    ``rpool[roff[c]:]`` (``d = 3 (nf + ns)``). Ids only grow and a parent's id
+    ``rpool[roff[c]:]`` (``d = 3 (nf + ns)``), followed there by a copy of its
+    conditional (the factored front's first ``3 nf`` columns, which
+    back-substitution reads; ``front_kernels.rhs_span``). Ids only grow and a parent's id
     is larger than its children's, so descending ids run top-down. Replaced
     cliques leave dead space; the pools are compacted before they grow and when
     it exceeds the live.
@@ -397,7 +399,8 @@ class BayesTree:
         n_groups = nf_new.shape[0]
         nv = nf_new + ns_new
         front_size = int((3 * nv * (3 * nv + 1) // 2).sum())
-        rhs_size = int(3 * nv.sum())
+        f, d = 3 * nf_new, 3 * nv
+        rhs_size = int((d + f * (f + 1) // 2 + (d - f) * f).sum())  # kern.rhs_span
         capacity = self._pool.data.shape[0]
         if self._pool.reserved:
             # Room already touched is free; beyond it, a top that would leave more than the

@@ -525,7 +525,10 @@ def install_top(
         off[c] = po
         roff[c] = ro
         po += 3 * nv * (3 * nv + 1) // 2
-        ro += 3 * nv
+        # front_kernels.rhs_span (written out: numba's cache of a kernel does not follow a
+        # change in another file): the right-hand side, then the conditional.
+        f, d = 3 * new_nf[g], 3 * nv
+        ro += d + f * (f + 1) // 2 + (d - f) * f
     for q in range(vlist.shape[0]):
         vpool[v_used + q] = var_at[vlist[q]]
     for k in range(var_at.shape[0]):
