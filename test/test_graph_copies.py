@@ -37,13 +37,6 @@ def test_a_copy_shares_the_factor_columns_and_copies_the_poses():
     assert not np.shares_memory(c.poses_xyt, g.poses_xyt)
 
 
-def test_factor_views_are_read_only():
-    g = _chain()
-    for view in (g.factor_i, g.factor_j, g.factor_z_xyt, g.factor_info, g.factor_kind):
-        with pytest.raises(ValueError, match="read-only"):
-            view[0] = 0
-
-
 @pytest.mark.parametrize(
     "change",
     [

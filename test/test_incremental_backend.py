@@ -226,3 +226,49 @@ def test_an_online_tick_runs_with_one_blas_thread():
     assert report["linear_solver"] == "incremental"
     assert report["counts"], "no OpenBLAS found in the process"
     assert set(report["counts"].values()) == {1}, report["counts"]
+
+
+_NO_COMPILE_SCRIPT = """
+import json
+from numba.core import dispatcher
+from posegraph_ros.backend import Backend
+from posegraph_ros.backend.config import Config
+from posegraph_ros.bench.online import feed, stream_from_graph
+from posegraph_ros.offline.simulate import simulate_manhattan
+
+stream = stream_from_graph("sim", simulate_manhattan(1500, seed=4).to_graph())
+b = Backend(Config.from_dict({"min_translation_m": 0.0, "min_rotation_rad": 0.0,
+                              "optimize_on_loop_closure": False}))
+b._get_solver()  # start-up: every kernel is loaded here
+compiled = []
+original = dispatcher.Dispatcher._compile_for_args
+def spy(self, *args, **kwargs):
+    compiled.append(self.py_func.__name__)
+    return original(self, *args, **kwargs)
+dispatcher.Dispatcher._compile_for_args = spy
+for lo in range(0, 1500, 10):
+    feed(b, stream, lo, lo + 10)
+    b.optimize(skip_if_settled=True)
+b.optimize()  # the exact final solve
+print(json.dumps({"compiled": compiled, "rebuilds": b._get_solver().rebuilds}))
+"""
+
+
+def test_no_kernel_is_compiled_or_loaded_inside_a_solve():
+    """Every tick's arrays have the types start-up loaded the kernels for.
+
+    A new type (a read-only or non-contiguous view, another dtype) makes numba
+    compile, or load from its cache, another version inside a tick: tens of
+    milliseconds, once per process (a fresh one here: this one has others).
+    """
+    out = subprocess.run(
+        [sys.executable, "-c", _NO_COMPILE_SCRIPT],
+        cwd=Path(__file__).resolve().parents[1],  # this tree's sources
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["rebuilds"] > 1  # the stream exercised rebuilds and updates
+    assert report["compiled"] == []

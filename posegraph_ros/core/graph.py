@@ -90,30 +90,32 @@ class PoseGraph:
     def factor_i(self) -> IntArray:
         """``(M,)`` index of the older pose of each factor.
 
-        The factor views are read-only (copies may share their storage):
-        :meth:`set_factor` rewrites a factor.
+        The factor views are storage that copies may share (:meth:`copy`):
+        do not write into them; :meth:`set_factor` rewrites a factor. (They are
+        not marked read-only: numba compiles a separate kernel for read-only
+        arrays, which loaded inside the first ticks.)
         """
-        return _read_only(self._fi[: self._n_factors])
+        return self._fi[: self._n_factors]
 
     @property
     def factor_j(self) -> IntArray:
         """``(M,)`` index of the newer pose (equals ``factor_i`` for priors)."""
-        return _read_only(self._fj[: self._n_factors])
+        return self._fj[: self._n_factors]
 
     @property
     def factor_z_xyt(self) -> FloatArray:
         """``(M, 3)`` measurements."""
-        return _read_only(self._z[: self._n_factors])
+        return self._z[: self._n_factors]
 
     @property
     def factor_info(self) -> FloatArray:
         """``(M, 3, 3)`` information matrices."""
-        return _read_only(self._info[: self._n_factors])
+        return self._info[: self._n_factors]
 
     @property
     def factor_kind(self) -> NDArray[np.int8]:
         """``(M,)`` FactorKind codes."""
-        return _read_only(self._kind[: self._n_factors])
+        return self._kind[: self._n_factors]
 
     # --------------------------------------------------------------- appends
     def add_poses(self, poses_xyt: ArrayLike, stamps_ns: ArrayLike | None = None) -> IntArray:
@@ -276,7 +278,7 @@ class PoseGraph:
 
         The poses are copied. The factor columns are shared until either graph
         rewrites an existing factor (copy on write): appends go past the rows a
-        copy sees, and the views handed out are read-only. A snapshot per solve
+        copy sees, and nothing writes into the views handed out. A snapshot per solve
         then costs O(N), not O(M): 113 bytes a factor were 4 ms at 200,000.
         """
         out = PoseGraph()
@@ -304,12 +306,6 @@ class PoseGraph:
     def relative_mask(self) -> NDArray[np.bool_]:
         """``(M,)`` True for relative (non-prior) factors."""
         return self.factor_kind != FactorKind.PRIOR
-
-
-def _read_only(view: np.ndarray) -> np.ndarray:
-    """``view`` marked read-only (its base stays writable for the graph's own methods)."""
-    view.flags.writeable = False
-    return view
 
 
 def _trimmed(arr: np.ndarray, rows: int) -> np.ndarray:
