@@ -169,6 +169,29 @@ def _first_poses(graph: PoseGraph, n: int) -> PoseGraph:
     return out
 
 
+@pytest.mark.parametrize("far", [False, True])  # all angles in range; some far out of it
+def test_the_returned_estimate_wraps_free_angles_as_wrap_angle_does(far):
+    from posegraph_ros.core import se2
+
+    rng = np.random.default_rng(5)
+    ref, delta = rng.uniform(-3.0, 3.0, (41, 3)), rng.uniform(-0.1, 0.1, (41, 3))
+    ref[5, 2], delta[5, 2] = -np.pi, 0.0  # -pi is wrapped to +pi
+    if far:
+        ref[9, 2] = 25.0
+    fixed = np.zeros(40, dtype=bool)
+    fixed[[0, 7]] = True
+    poses, returned = np.empty((40, 3)), np.empty((40, 3))
+    in_range = incremental_kernels.estimate_into(ref, delta, fixed, poses, returned)
+    assert in_range == (not far)
+    if far:
+        return  # the solver wraps the column with se2.wrap_angle then
+    expected = ref[:40] + delta[:40]
+    wrapped = se2.wrap_angle(expected[:, 2])
+    expected[~fixed, 2] = wrapped[~fixed]  # held poses keep their angle
+    np.testing.assert_array_equal(poses, expected)
+    np.testing.assert_array_equal(returned, expected)
+
+
 def solver_structure(graph: PoseGraph):
     """The factor ends the kernels read (priors on the world row ``N``)."""
 

@@ -470,14 +470,13 @@ class IncrementalSolver:
         err = state.model.check(
             tree, state.graph_factor, state.delta, state.lin_chi2, self._costs.chi2, state.var_of
         )
-        size = np.abs(err)
-        signed = float(err.sum())
+        signed, size = incremental_kernels.error_sums(err)
         self.last_model_error = signed / max(cost, 1e-300)
-        self.last_model_abs = float(size.sum()) / max(cost, 1e-300)
+        self.last_model_abs = size / max(cost, 1e-300)
         allowed = self.incremental.model_tol * cost + 1e-9
         if abs(signed) <= allowed:
             return np.zeros(0, dtype=np.int64)
-        return tree.factor_variables(np.flatnonzero(size > 0.3 * allowed))
+        return tree.factor_variables(np.flatnonzero(np.abs(err) > 0.3 * allowed))
 
     def _threshold(self) -> float:
         opts = self.incremental
@@ -890,13 +889,17 @@ class IncrementalSolver:
             )
             self._marginal_from_batch = True
             return result
-        poses = np.add(state.ref[:n_poses], state.delta[:n_poses])
-        # The free poses' angles wrapped (elementwise: wrap all, put the few held back).
-        held = np.flatnonzero(state.fixed[:n_poses])
-        held_angles = poses[held, 2]
-        poses[:, 2] = se2.wrap_angle(poses[:, 2])
-        poses[held, 2] = held_angles
-        state.returned = poses.copy()
+        # The estimate with the free poses' angles wrapped, and the copy the next tick
+        # compares its start with (one pass; se2.wrap_angle for an angle out of range).
+        poses, state.returned = np.empty((n_poses, 3)), np.empty((n_poses, 3))
+        fixed = state.fixed[:n_poses]
+        if not incremental_kernels.estimate_into(
+            state.ref, state.delta, fixed, poses, state.returned
+        ):
+            free = ~fixed
+            raw = state.ref[:n_poses, 2] + state.delta[:n_poses, 2]
+            poses[free, 2] = se2.wrap_angle(raw[free])
+            state.returned[:] = poses
         own = state.work_since - (work_at_start if self.rebuilds == rebuilds_at_start else 0.0)
         self._account_tick(state, own)
         return batch.SolveResult(

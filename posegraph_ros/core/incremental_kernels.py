@@ -389,6 +389,44 @@ def model_sweep_listed(
     return n
 
 
+# ------------------------------------------------------------- per tick
+@_JIT
+def error_sums(err):
+    """``(sum(err), sum(|err|))`` of ``(T,)`` model errors in one pass."""
+    signed = 0.0
+    size = 0.0
+    for k in range(err.shape[0]):
+        signed += err[k]
+        size += abs(err[k])
+    return signed, size
+
+
+@_JIT
+def estimate_into(ref, delta, fixed, poses, returned):
+    """``poses = ref + delta`` (``(N, 3)``; the held rows' angles as they are), twice.
+
+    Free angles are wrapped to (-pi, pi] with :func:`se2.wrap_angle`'s
+    arithmetic (``(a + pi) - pi``, then ``-pi`` to ``+pi``). Returns False when
+    one was outside ``[-pi, pi)`` (the caller wraps the column with
+    :func:`se2.wrap_angle` then; its ``np.mod`` is not repeated here).
+    """
+    in_range = True
+    for r in range(poses.shape[0]):
+        x, y = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1]
+        t = ref[r, 2] + delta[r, 2]
+        if not fixed[r]:
+            shifted = t + np.pi
+            if shifted >= 0.0 and shifted < _TWO_PI:
+                t = shifted - np.pi
+                if t <= -np.pi:
+                    t += _TWO_PI
+            else:
+                in_range = False
+        poses[r, 0], poses[r, 1], poses[r, 2] = x, y, t
+        returned[r, 0], returned[r, 1], returned[r, 2] = x, y, t
+    return in_range
+
+
 # ---------------------------------------------------------------- wrappers
 def moved_variables(delta, pose_of_var, threshold: float):
     """``(K,)`` ascending variables whose pose's ``max |delta|`` exceeds ``threshold``.
@@ -420,6 +458,8 @@ def warm_up() -> None:
         rows, rows.copy(), 1, one, one, one, -one, one, one, marks, one.copy(), one, one, one,
         f1, f1, z3, z3, z33, z33, z33, f1.copy(),
     )  # fmt: skip
+    error_sums(f1)
+    estimate_into(rows, rows, np.zeros(2, dtype=np.bool_), rows.copy(), rows.copy())
     out = np.zeros((1, 3, 3))
     blocks_into(
         one, one, one, rows, *([f1] * 10), np.ones(1), np.ones(1, dtype=np.bool_),
