@@ -433,3 +433,20 @@ def test_a_reordering_that_did_not_pay_doubles_the_factor_and_one_that_paid_rese
     for _ in range(40):
         solver._account_tick(state, 1.0)
     assert len(state.tick_work) <= 15 and state.tick_work[:5] == [50.0] * 5
+
+
+def test_the_marginal_check_agrees_with_the_eigenvalues():
+    from posegraph_ros.core.incremental import _positive_definite
+
+    rng = np.random.default_rng(11)
+    for _ in range(2000):
+        a = rng.normal(size=(3, 3))
+        block = a @ a.T + rng.choice([-1.0, 0.0, 0.5]) * np.eye(3)
+        lowest = np.linalg.eigvalsh(block).min()
+        if abs(lowest) < 1e-9:
+            continue  # at the boundary either answer is a rounding
+        assert _positive_definite(block) == (lowest > 0.0)
+    nan = np.eye(3)
+    nan[2, 1] = np.nan
+    assert not _positive_definite(nan)
+    assert not _positive_definite(np.diag([1.0, -1e-12, 1.0]))

@@ -329,7 +329,7 @@ class IncrementalSolver:
             return self._batch_solve(graph, initial)
         t_start = time.perf_counter()
         try:
-            result = self._tick(graph, initial, t_start)
+            return self._tick(graph, initial, t_start)  # its timers cover the whole tick
         except batch.SolverError:
             raise  # a graph error (disconnected): the batch solver says the same
         except (
@@ -359,7 +359,7 @@ class IncrementalSolver:
         if var < 0:
             return None
         block = state.tree.marginal(var)
-        if block is None or not np.all(np.isfinite(block)) or np.linalg.eigvalsh(block).min() <= 0:
+        if block is None or not _positive_definite(block):
             return None
         return block
 
@@ -885,7 +885,10 @@ class IncrementalSolver:
             del state
             result = self.batch.solve(graph, start)
             result = replace(
-                result, initial_chi2=initial_cost, iterations=result.iterations + iterations
+                result,
+                initial_chi2=initial_cost,
+                iterations=result.iterations + iterations,
+                timers=replace(result.timers, total_s=time.perf_counter() - t_start),
             )
             self._marginal_from_batch = True
             return result
@@ -973,6 +976,21 @@ class IncrementalSolver:
         rows = state.pose_of_var[changed]
         state.delta[rows] = tree.delta[changed]
         self._written(state, rows)
+
+
+def _positive_definite(block: FloatArray) -> bool:
+    """Whether the symmetric ``(3, 3)`` ``block`` (its lower triangle) is finite and PD.
+
+    Sylvester's criterion on the leading minors: a tick asks it of every tail
+    marginal, where ``eigvalsh`` cost 50 us (2 % of an M3500 stream).
+    """
+    a, b, c = float(block[0, 0]), float(block[1, 0]), float(block[2, 0])
+    d, e, f = float(block[1, 1]), float(block[2, 1]), float(block[2, 2])
+    if not all(map(math.isfinite, (a, b, c, d, e, f))):
+        return False
+    minor = a * d - b * b
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    return a > 0.0 and minor > 0.0 and det > 0.0
 
 
 def _sorted_unique(ids: IntArray) -> IntArray:
