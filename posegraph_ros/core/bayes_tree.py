@@ -702,6 +702,7 @@ class BayesTree:
             wildfire,
             forced,
             changed,
+            self._parent.data,
         )
         self._first_new = self.n_cl
         self._refactored = self._refactored[:0]
