@@ -177,14 +177,11 @@ def test_the_returned_estimate_wraps_free_angles_as_wrap_angle_does(far):
     ref, delta = rng.uniform(-3.0, 3.0, (41, 3)), rng.uniform(-0.1, 0.1, (41, 3))
     ref[5, 2], delta[5, 2] = -np.pi, 0.0  # -pi is wrapped to +pi
     if far:
-        ref[9, 2] = 25.0
+        ref[9, 2], ref[12, 2], ref[20, 2] = 25.0, -40.0, 3.0 * np.pi
     fixed = np.zeros(40, dtype=bool)
     fixed[[0, 7]] = True
     poses, returned = np.empty((40, 3)), np.empty((40, 3))
-    in_range = incremental_kernels.estimate_into(ref, delta, fixed, poses, returned)
-    assert in_range == (not far)
-    if far:
-        return  # the solver wraps the column with se2.wrap_angle then
+    incremental_kernels.estimate_into(ref, delta, fixed, poses, returned)
     expected = ref[:40] + delta[:40]
     wrapped = se2.wrap_angle(expected[:, 2])
     expected[~fixed, 2] = wrapped[~fixed]  # held poses keep their angle

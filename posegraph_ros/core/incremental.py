@@ -82,7 +82,6 @@ from posegraph_ros.core import (
     incremental_costs,
     incremental_kernels,
     linear,
-    se2,
     sparsity,
 )
 from posegraph_ros.core import solver as batch
@@ -893,16 +892,11 @@ class IncrementalSolver:
             self._marginal_from_batch = True
             return result
         # The estimate with the free poses' angles wrapped, and the copy the next tick
-        # compares its start with (one pass; se2.wrap_angle for an angle out of range).
+        # compares its start with, in one pass.
         poses, state.returned = np.empty((n_poses, 3)), np.empty((n_poses, 3))
-        fixed = state.fixed[:n_poses]
-        if not incremental_kernels.estimate_into(
-            state.ref, state.delta, fixed, poses, state.returned
-        ):
-            free = ~fixed
-            raw = state.ref[:n_poses, 2] + state.delta[:n_poses, 2]
-            poses[free, 2] = se2.wrap_angle(raw[free])
-            state.returned[:] = poses
+        incremental_kernels.estimate_into(
+            state.ref, state.delta, state.fixed[:n_poses], poses, state.returned
+        )
         own = state.work_since - (work_at_start if self.rebuilds == rebuilds_at_start else 0.0)
         self._account_tick(state, own)
         return batch.SolveResult(

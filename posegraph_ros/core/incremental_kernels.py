@@ -406,25 +406,23 @@ def estimate_into(ref, delta, fixed, poses, returned):
     """``poses = ref + delta`` (``(N, 3)``; the held rows' angles as they are), twice.
 
     Free angles are wrapped to (-pi, pi] with :func:`se2.wrap_angle`'s
-    arithmetic (``(a + pi) - pi``, then ``-pi`` to ``+pi``). Returns False when
-    one was outside ``[-pi, pi)`` (the caller wraps the column with
-    :func:`se2.wrap_angle` then; its ``np.mod`` is not repeated here).
+    arithmetic: ``(a + pi) - pi``, ``np.mod`` first for one outside
+    ``[-pi, pi)`` (numba's gives numpy's bits: checked on a million values),
+    then ``-pi`` to ``+pi``. The linearization points are not wrapped, so a
+    map that turned has angles out of range every tick.
     """
-    in_range = True
     for r in range(poses.shape[0]):
         x, y = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1]
         t = ref[r, 2] + delta[r, 2]
         if not fixed[r]:
             shifted = t + np.pi
-            if shifted >= 0.0 and shifted < _TWO_PI:
-                t = shifted - np.pi
-                if t <= -np.pi:
-                    t += _TWO_PI
-            else:
-                in_range = False
+            if not (shifted >= 0.0 and shifted < _TWO_PI):
+                shifted = np.mod(shifted, _TWO_PI)
+            t = shifted - np.pi
+            if t <= -np.pi:
+                t += _TWO_PI
         poses[r, 0], poses[r, 1], poses[r, 2] = x, y, t
         returned[r, 0], returned[r, 1], returned[r, 2] = x, y, t
-    return in_range
 
 
 # ---------------------------------------------------------------- wrappers
