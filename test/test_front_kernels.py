@@ -176,7 +176,7 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     forced = np.zeros(2, dtype=np.bool_)
     changed = np.full(n, -1, dtype=np.int64)
     solved, n_changed = fk.solve_tree(
-        2, 0, alive, nf, ns, voff, off, roff, vpool, pool, rpool, delta, 1e-4, forced, changed,
+        2, 0, alive, nf, ns, voff, roff, vpool, rpool, delta, 1e-4, forced, changed,
         np.array([1, -1], dtype=np.int64),
     )  # fmt: skip
     assert solved == 2

@@ -181,6 +181,20 @@ def test_bench_stream_reproduces_the_graph_in_the_back_end():
     np.testing.assert_allclose(source.factor_info[a] / scale, g.factor_info[c] / scale, atol=1e-9)
 
 
+def _run_fresh(script: str, env: dict[str, str] | None = None) -> dict:
+    """Run ``script`` in a fresh interpreter on this tree's sources; its last line as JSON."""
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=Path(__file__).resolve().parents[1],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 _BLAS_THREADS_SCRIPT = """
 import ctypes, json, os
 from posegraph_ros.backend import Backend
@@ -213,16 +227,7 @@ def test_an_online_tick_runs_with_one_blas_thread():
     env = {
         k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
     }
-    out = subprocess.run(
-        [sys.executable, "-c", _BLAS_THREADS_SCRIPT],
-        cwd=Path(__file__).resolve().parents[1],  # this tree's sources
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=300,
-    )
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+    report = _run_fresh(_BLAS_THREADS_SCRIPT, env)
     assert report["linear_solver"] == "incremental"
     assert report["counts"], "no OpenBLAS found in the process"
     assert set(report["counts"].values()) == {1}, report["counts"]
@@ -261,14 +266,6 @@ def test_no_kernel_is_compiled_or_loaded_inside_a_solve():
     compile, or load from its cache, another version inside a tick: tens of
     milliseconds, once per process (a fresh one here: this one has others).
     """
-    out = subprocess.run(
-        [sys.executable, "-c", _NO_COMPILE_SCRIPT],
-        cwd=Path(__file__).resolve().parents[1],  # this tree's sources
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=300,
-    )
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+    report = _run_fresh(_NO_COMPILE_SCRIPT)
     assert report["rebuilds"] > 1  # the stream exercised rebuilds and updates
     assert report["compiled"] == []

@@ -693,11 +693,17 @@ class BayesTree:
         forced = np.zeros(self.n_cl, dtype=np.bool_)
         forced[self._refactored] = True
         changed = np.empty(self.n_vars, dtype=np.int64)
+        # The conditionals in rpool are what it reads (not the fronts).
         solved, n_changed = kern.solve_tree(
             self.n_cl,
             self._first_new,
             self._alive.data,
-            *self._clique_arrays(),
+            self._nf.data,
+            self._ns.data,
+            self._voff.data,
+            self._roff.data,
+            self._vpool.data,
+            self._rpool.data,
             self.delta,
             wildfire,
             forced,

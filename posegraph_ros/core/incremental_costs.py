@@ -223,8 +223,8 @@ class ModelErrors:
         self._err = np.zeros(0)
         self._pose_a = np.zeros(0, dtype=np.int64)
         self._pose_b = np.zeros(0, dtype=np.int64)
-        self._dirty = np.zeros(0, dtype=bool)  # (T,) linearized since the last check
-        self._dirty_list = np.zeros(0, dtype=np.int64)  # the same as a list (may repeat)
+        # Tree factors linearized since the last check (may repeat).
+        self._dirty = np.zeros(0, dtype=np.int64)
         self._n_dirty = 0
         self._seen = _Seen()  # the (N + 1, 3) deltas last checked
         self.evaluated = 0
@@ -249,7 +249,7 @@ class ModelErrors:
     def add(self, pose_a: IntArray, pose_b: IntArray) -> None:
         """Append tree factors on poses ``pose_a``, ``pose_b`` (``(K,)``)."""
         lo, hi = self.t, self.t + pose_a.shape[0]
-        for name in ("_err", "_pose_a", "_pose_b", "_dirty"):
+        for name in ("_err", "_pose_a", "_pose_b"):
             setattr(self, name, grow(getattr(self, name), hi, 64))
         self._pose_a[lo:hi] = pose_a
         self._pose_b[lo:hi] = pose_b
@@ -259,10 +259,9 @@ class ModelErrors:
 
     def relinearized(self, tree_factors: IntArray) -> None:
         """Tree factors whose blocks were set anew (their errors are recomputed)."""
-        self._dirty[tree_factors] = True
         lo, hi = self._n_dirty, self._n_dirty + tree_factors.shape[0]
-        self._dirty_list = grow(self._dirty_list, hi, 64)
-        self._dirty_list[lo:hi] = tree_factors
+        self._dirty = grow(self._dirty, hi, 64)
+        self._dirty[lo:hi] = tree_factors
         self._n_dirty = hi
 
     def note(self, rows: IntArray) -> None:
@@ -290,7 +289,7 @@ class ModelErrors:
         seen, t = self._seen, self.t
         k = seen.prepare(delta.shape[0], t)
         cand = seen.candidates() if var_of is not None else None
-        dirty = self._dirty_list[: self._n_dirty]
+        dirty = self._dirty[: self._n_dirty]
         count, tried = -1, False
         if cand is not None and var_of is not None and self._n_dirty <= LISTED_MAX_FRACTION * t:
             tried = True
@@ -300,15 +299,14 @@ class ModelErrors:
                 seen.idx, self.pose_a, self.pose_b, graph_factor, lin_chi2, chi2_now,
                 tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
             )  # fmt: skip
-            if count >= 0:
-                self._dirty[dirty] = False
-                self.listed += 1
+            self.listed += int(count >= 0)
         if count < 0:
-            if tried:  # a held row moved: every factor recomputed
-                self._dirty[:t] = True
+            # Every row compared; the linearized factors (all when a held row moved) as flags.
+            flags = np.full(t, tried)
+            flags[dirty] = True
             count = kern.model_sweep(
                 delta, seen.rows_buf, k, seen.flags, seen.idx, self.pose_a, self.pose_b,
-                self._dirty[:t], graph_factor, lin_chi2, chi2_now,
+                flags, graph_factor, lin_chi2, chi2_now,
                 tree.ga, tree.gb, tree.haa, tree.hbb, tree.hab, self.err,
             )  # fmt: skip
         self._n_dirty = 0

@@ -301,6 +301,39 @@ def _take_chain(v, head, nxt, fac, to_graph, limit, mark, idx, n):
 
 
 @_JIT
+def _changed_row_factors(
+    ref, delta, with_ref, seen, k, cand, var_of, head, nxt, fac, to_graph, limit, mark, idx
+):  # fmt: skip
+    """The factors on the rows of ``cand`` whose value changed, into ``idx`` (marked).
+
+    A row's value is ``ref + delta`` (``with_ref``) or ``delta``; a changed one
+    is copied into ``seen`` and its variable's chain taken (:func:`_take_chain`).
+    Rows from ``k`` on (new) and the world row (last) are left to the caller.
+    Returns the count, or -1 with the marks cleared when a changed row has no
+    variable (a held pose moved: the caller evaluates everything).
+    """
+    rows = delta.shape[0]
+    n = 0
+    for q in range(cand.shape[0]):
+        r = cand[q]
+        if r >= k or r >= rows - 1:
+            continue
+        a0, a1, a2 = delta[r, 0], delta[r, 1], delta[r, 2]
+        if with_ref:
+            a0, a1, a2 = ref[r, 0] + a0, ref[r, 1] + a1, ref[r, 2] + a2
+        if a0 == seen[r, 0] and a1 == seen[r, 1] and a2 == seen[r, 2]:
+            continue
+        seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
+        v = var_of[r]
+        if v < 0:
+            for q2 in range(n):
+                mark[idx[q2]] = False
+            return -1
+        n = _take_chain(v, head, nxt, fac, to_graph, limit, mark, idx, n)
+    return n
+
+
+@_JIT
 def cost_sweep_listed(
     ref, delta, seen, k, cand, var_of, head, nxt, fac, graph_factor, fi, fj, first_new,
     mark, idx, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, chi2,
@@ -313,22 +346,12 @@ def cost_sweep_listed(
     the count, or -1 when a changed row has no variable (a held pose moved:
     the caller evaluates everything).
     """
+    n = _changed_row_factors(
+        ref, delta, True, seen, k, cand, var_of, head, nxt, fac, graph_factor, first_new, mark, idx
+    )
+    if n < 0:
+        return -1
     rows = ref.shape[0]
-    n = 0
-    for q in range(cand.shape[0]):
-        r = cand[q]
-        if r >= k or r >= rows - 1:
-            continue  # new rows and the world row: below
-        a0, a1, a2 = ref[r, 0] + delta[r, 0], ref[r, 1] + delta[r, 1], ref[r, 2] + delta[r, 2]
-        if a0 == seen[r, 0] and a1 == seen[r, 1] and a2 == seen[r, 2]:
-            continue
-        seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
-        v = var_of[r]
-        if v < 0:
-            for q2 in range(n):
-                mark[idx[q2]] = False
-            return -1
-        n = _take_chain(v, head, nxt, fac, graph_factor, first_new, mark, idx, n)
     for r in range(max(k, 0), rows):
         if r == rows - 1:
             seen[r, 0] = seen[r, 1] = seen[r, 2] = 0.0
@@ -356,24 +379,14 @@ def model_sweep_listed(
     per-tree-factor scratch, left all False. Returns the count, or -1 as
     :func:`cost_sweep_listed`.
     """
-    rows = delta.shape[0]
-    n = 0
-    none = np.zeros(0, dtype=np.int64)
-    for q in range(cand.shape[0]):
-        r = cand[q]
-        if r >= k:
-            continue
-        a0, a1, a2 = delta[r, 0], delta[r, 1], delta[r, 2]
-        if a0 == seen[r, 0] and a1 == seen[r, 1] and a2 == seen[r, 2]:
-            continue
-        seen[r, 0], seen[r, 1], seen[r, 2] = a0, a1, a2
-        v = var_of[r]
-        if v < 0:
-            for q2 in range(n):
-                mark[idx[q2]] = False
-            return -1
-        n = _take_chain(v, head, nxt, fac, none, pose_a.shape[0], mark, idx, n)
-    for r in range(max(k, 0), rows):
+    none = np.zeros(0, dtype=np.int64)  # tree factors: no mapping
+    n = _changed_row_factors(
+        delta, delta, False, seen, k, cand, var_of, head, nxt, fac, none, pose_a.shape[0],
+        mark, idx,
+    )  # fmt: skip
+    if n < 0:
+        return -1
+    for r in range(max(k, 0), delta.shape[0]):
         seen[r, 0], seen[r, 1], seen[r, 2] = delta[r, 0], delta[r, 1], delta[r, 2]
     for q in range(dirty.shape[0]):
         t = dirty[q]
