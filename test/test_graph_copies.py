@@ -75,3 +75,30 @@ def test_set_factor_rewrites_one_factor_and_checks_its_indices():
         g.set_factor(9, info=np.eye(3))
     with pytest.raises(IndexError):
         g.set_factor(0, j=6)
+
+
+def test_a_copy_wraps_the_angles_as_wrap_angle_does_bit_for_bit():
+    # The copy wraps in one compiled pass; its bits must be se2.wrap_angle's, in range
+    # (where (a + pi) - pi may still round) and out of it, at -pi and +pi, NaN and inf.
+    from posegraph_ros.core import se2
+
+    rng = np.random.default_rng(5)
+    angles = np.concatenate(
+        [
+            rng.uniform(-np.pi, np.pi, 200_000),
+            rng.uniform(-60.0, 60.0, 200_000),
+            rng.normal(0.0, 1e-12, 1000),
+            [np.pi, -np.pi, np.nextafter(-np.pi, 0.0), np.nextafter(np.pi, 4.0), 0.0, -0.0],
+            [3 * np.pi, -3 * np.pi, 1e12, -1e12, np.nan, np.inf, -np.inf],
+        ]
+    )
+    g = _chain(angles.shape[0])
+    xy = rng.normal(size=(angles.shape[0], 2))
+    g.poses_xyt[:, :2] = xy
+    g.poses_xyt[:, 2] = angles  # through the view: unwrapped, as a solver result may be
+    with np.errstate(invalid="ignore"):
+        want = se2.wrap_angle(angles)
+    c = g.copy()
+    np.testing.assert_array_equal(c.poses_xyt[:, 2], want)
+    np.testing.assert_array_equal(c.poses_xyt[:, :2], xy)
+    assert np.isnan(c.poses_xyt[-3, 2])  # a NaN stays NaN (and inf becomes NaN), not 0

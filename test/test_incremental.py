@@ -447,3 +447,50 @@ def test_the_marginal_check_agrees_with_the_eigenvalues():
     nan[2, 1] = np.nan
     assert not _positive_definite(nan)
     assert not _positive_definite(np.diag([1.0, -1e-12, 1.0]))
+
+
+def _appended(case: str) -> bool:
+    """incremental_kernels.appended_to on a seen state and a graph edited as ``case`` says."""
+    rng = np.random.default_rng(3)
+    n, m = 8, 10
+    key_fi, key_fj = rng.integers(0, n, m), rng.integers(0, n, m)
+    key_kind = np.zeros(m, dtype=np.int8)
+    key_fixed = np.zeros(n, dtype=bool)
+    returned = rng.normal(size=(n, 3))
+    fi, fj = np.append(key_fi, [7, 8]), np.append(key_fj, [8, 9])  # two factors appended
+    kind, fixed = np.append(key_kind, [0, 1]).astype(np.int8), np.zeros(n + 2, dtype=bool)
+    initial = np.vstack([returned, rng.normal(size=(2, 3))])  # two poses appended
+    anchored = case.startswith("anchored")
+    if case == "fi":
+        fi[3] += 1
+    elif case == "fj":
+        fj[9] += 1
+    elif case == "kind":
+        kind[0] = 1
+    elif case == "initial":
+        initial[4, 2] = np.nextafter(initial[4, 2], 9.0)  # one bit
+    elif case in ("fixed old", "anchored fixed"):
+        fixed[2] = True
+    elif case == "fixed new":
+        fixed[n] = True
+    elif case == "anchored prior":
+        kind[-1] = int(FactorKind.PRIOR)
+    elif case == "fewer factors":
+        fi, fj, kind = fi[: m - 1], fj[: m - 1], kind[: m - 1]
+    elif case == "fewer poses":
+        fixed, initial = fixed[: n - 1], initial[: n - 1]
+    return bool(
+        incremental_kernels.appended_to(
+            fi, fj, kind, fixed, initial, key_fi, key_fj, key_kind, key_fixed, returned,
+            anchored, int(FactorKind.PRIOR),
+        )
+    )  # fmt: skip
+
+
+def test_appended_to_accepts_appends_and_rejects_every_edit():
+    assert _appended("appended") and _appended("anchored appended")
+    for case in (
+        "fi", "fj", "kind", "initial", "fixed old", "fixed new", "anchored fixed",
+        "anchored prior", "fewer factors", "fewer poses",
+    ):  # fmt: skip
+        assert not _appended(case), case

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posegraph_ros.backend.config import BackendConfig
-from posegraph_ros.core import marginals, se2
+from posegraph_ros.core import factors, marginals, se2
 from posegraph_ros.core.graph import PoseGraph
 
 if TYPE_CHECKING:  # the solver (and CHOLMOD) loads only when a solve is first needed
@@ -135,7 +135,7 @@ def result_problem(result: SolveResult | None, num_poses: int) -> str:
     poses = np.asarray(result.poses_xyt, dtype=np.float64)
     if poses.shape != (num_poses, 3):
         return f"solver returned poses of shape {poses.shape}, expected ({num_poses}, 3)"
-    if not np.all(np.isfinite(poses)):
+    if not factors.all_finite(poses):
         return "solver returned non-finite poses"
     initial, final = float(result.initial_chi2), float(result.final_chi2)
     if not math.isfinite(final):

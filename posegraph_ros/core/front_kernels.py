@@ -59,11 +59,14 @@ def unpack_lower(packed: np.ndarray, d: int) -> np.ndarray:
 # Large fronts are factored in panels of PANEL columns: every row below a panel is read
 # once per panel for the update from the columns left of it (the panel's rows stay in
 # cache), instead of once per two columns. Only fronts of BLOCKED_ROWS rows or more: the
-# smaller ones fit in the L2 cache and ran slower in panels (a 414-row root 0.97 -> 1.41 ms;
-# an 800-row one 15.1 -> 8.7 ms in panels). The Schur complement goes by panels only when
-# the frontal part is wide too (a 24-column one read its rows more often than it saved).
+# smaller ones fit in the L2 cache and ran slower in panels (with the two-by-two update: a
+# 414-row root 0.97 -> 1.41 ms; an 800-row one 15.1 -> 8.7 ms in panels). With the
+# two-by-four update panels pay from about 300 rows (the 100,000-pose stream's five largest
+# late fronts, 450-500 rows: 4.8 -> 4.0 ms; 600 rows as before: 4.3 ms). The Schur
+# complement goes by panels only when the frontal part is wide too (a 24-column one read its
+# rows more often than it saved).
 PANEL = 32
-BLOCKED_ROWS = 600
+BLOCKED_ROWS = 300
 
 
 @_DENSE
@@ -190,44 +193,74 @@ def _factor_panel(h, d, k0, k1):
 def _update_columns(h, d, jn, c0, c1):
     """``h[i, c] -= h[i, :jn] . h[c, :jn]`` for ``c0 <= c < c1``, ``c <= i`` (packed; ``jn <= c0``).
 
-    2x2 entries per pass: four dot products share each pair of row loads
-    (1.7x the one-at-a-time loop); the rows of columns ``c0..c1`` stay in cache
-    while the rows below stream past once.
+    Two rows by four columns a pass: eight dot products share six row loads
+    (eight independent sums keep both FMA units busy; two by two, four sums
+    waited on the FMA latency: 23 against 29 GFLOP/s on a 498-row front). The
+    rows of columns ``c0..c1`` stay in cache while the rows below stream past once.
     """
     i = c0
     while i + 1 < d:
         ri = i * (i + 1) // 2
-        hi = h[ri : ri + i + 1]
-        hi1 = h[ri + i + 1 : ri + 2 * i + 3]  # row i + 1
+        hi = h[ri : ri + jn]
+        hi1 = h[ri + i + 1 : ri + i + 1 + jn]  # row i + 1
+        wi = h[ri : ri + i + 1]
+        wi1 = h[ri + i + 1 : ri + 2 * i + 3]
         c = c0
         last = min(c1 - 1, i)  # the last column both rows take
-        while c + 1 <= last:
+        while c + 3 <= last:
             rc = c * (c + 1) // 2
-            hc = h[rc : rc + c + 1]
-            hc1 = h[rc + c + 1 : rc + 2 * c + 3]
+            ha = h[rc : rc + jn]
+            hb = h[rc + c + 1 : rc + c + 1 + jn]
+            hc = h[rc + 2 * c + 3 : rc + 2 * c + 3 + jn]
+            hd = h[rc + 3 * c + 6 : rc + 3 * c + 6 + jn]
+            a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = 0.0
+            for j in range(jn):
+                x0, x1 = hi[j], hi1[j]
+                y0, y1, y2, y3 = ha[j], hb[j], hc[j], hd[j]
+                a0 += x0 * y0
+                a1 += x0 * y1
+                a2 += x0 * y2
+                a3 += x0 * y3
+                b0 += x1 * y0
+                b1 += x1 * y1
+                b2 += x1 * y2
+                b3 += x1 * y3
+            wi[c] -= a0
+            wi[c + 1] -= a1
+            wi[c + 2] -= a2
+            wi[c + 3] -= a3
+            wi1[c] -= b0
+            wi1[c + 1] -= b1
+            wi1[c + 2] -= b2
+            wi1[c + 3] -= b3
+            c += 4
+        if c + 1 <= last:
+            rc = c * (c + 1) // 2
+            ha = h[rc : rc + jn]
+            hb = h[rc + c + 1 : rc + c + 1 + jn]
             a00 = a01 = a10 = a11 = 0.0
             for j in range(jn):
-                x0, x1, y0, y1 = hi[j], hi1[j], hc[j], hc1[j]
+                x0, x1, y0, y1 = hi[j], hi1[j], ha[j], hb[j]
                 a00 += x0 * y0
                 a01 += x0 * y1
                 a10 += x1 * y0
                 a11 += x1 * y1
-            hi[c] -= a00
-            hi[c + 1] -= a01
-            hi1[c] -= a10
-            hi1[c + 1] -= a11
+            wi[c] -= a00
+            wi[c + 1] -= a01
+            wi1[c] -= a10
+            wi1[c + 1] -= a11
             c += 2
         for cc in range(c, min(c1, i + 2)):  # the remaining one or two columns
             rc = cc * (cc + 1) // 2
-            hc = h[rc : rc + cc + 1]
+            hc = h[rc : rc + jn]
             a0 = a1 = 0.0
             for j in range(jn):
                 y = hc[j]
                 a0 += hi[j] * y
                 a1 += hi1[j] * y
             if cc <= i:
-                hi[cc] -= a0
-            hi1[cc] -= a1
+                wi[cc] -= a0
+            wi1[cc] -= a1
         i += 2
     if i < d:  # an odd last row
         ri = i * (i + 1) // 2

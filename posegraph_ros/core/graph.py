@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -284,14 +285,16 @@ class PoseGraph:
         out = PoseGraph()
         n, m = self._n_poses, self._n_factors
         # Column by column into arrays of the size add_poses would grow.
-        for name, rows in (("_poses", n), ("_stamps", n), ("_fixed", n)):
+        for name, rows in (("_stamps", n), ("_fixed", n)):
             setattr(out, name, _trimmed(getattr(self, name), rows))
+        # As add_poses stores them: angles wrapped.
+        out._poses = np.empty((max(n, _INITIAL_CAPACITY), 3))
+        _copy_wrapped(self._poses, out._poses, n)
+        out._poses[n:] = 0.0
         # Views of exactly m rows: an append to the copy grows (reallocates) them.
         for name in ("_fi", "_fj", "_z", "_info", "_kind"):
             setattr(out, name, getattr(self, name)[:m])
         self._factors_shared = out._factors_shared = True
-        # As add_poses stores them: angles wrapped.
-        out._poses[:n, 2] = se2.wrap_angle(self._poses[:n, 2])
         out._n_poses, out._n_factors = n, m
         out.structure_version = self.structure_version
         return out
@@ -306,6 +309,34 @@ class PoseGraph:
     def relative_mask(self) -> NDArray[np.bool_]:
         """``(M,)`` True for relative (non-prior) factors."""
         return self.factor_kind != FactorKind.PRIOR
+
+
+_TWO_PI = 2.0 * np.pi
+
+
+@numba.njit(cache=True, nogil=True)
+def _copy_wrapped(src: FloatArray, dst: FloatArray, n: int) -> None:
+    """``dst[:n] = src[:n]`` (``(*, 3)`` poses) with the angles wrapped to (-pi, pi].
+
+    :func:`se2.wrap_angle`'s arithmetic, the same bits: ``(a + pi) - pi``,
+    ``np.mod`` first for an angle outside ``[-pi, pi)`` (numba's is numpy's),
+    then ``-pi`` to ``+pi``. One pass: numpy's wrap of a strided column was
+    0.6 ms of each snapshot at 100,000 poses.
+    """
+    for r in range(n):
+        dst[r, 0], dst[r, 1] = src[r, 0], src[r, 1]
+        shifted = src[r, 2] + np.pi
+        if not (shifted >= 0.0 and shifted < _TWO_PI):
+            shifted = np.mod(shifted, _TWO_PI)
+        t = shifted - np.pi
+        if t <= -np.pi:
+            t += _TWO_PI
+        dst[r, 2] = t
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time) the copy's kernel: a solver's start-up, not a tick."""
+    _copy_wrapped(np.zeros((1, 3)), np.zeros((1, 3)), 1)
 
 
 def _trimmed(arr: np.ndarray, rows: int) -> np.ndarray:

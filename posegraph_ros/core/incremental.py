@@ -88,6 +88,7 @@ from posegraph_ros.core import solver as batch
 from posegraph_ros.core import tree_symbolic as sym
 from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontError, warm_up
 from posegraph_ros.core.graph import FactorKind, PoseGraph
+from posegraph_ros.core.graph import warm_up as graph_warm_up
 from posegraph_ros.core.growable import grow
 from posegraph_ros.core.incremental_blocks import oriented_blocks, subset_chi2
 from posegraph_ros.core.incremental_costs import (
@@ -280,6 +281,11 @@ class IncrementalSolver:
         self._state: _State | None = None
         self._marginal_from_batch = False
         self._fi_ext = np.zeros(0, dtype=np.int64)
+        # _fi_ext's and the loop mask's buffers, the factors they hold, the priors among them.
+        self._fi_buf = np.zeros(0, dtype=np.int64)
+        self._loop_buf = np.zeros(0, dtype=np.bool_)
+        self._ends_factors = 0
+        self._priors = np.zeros(0, dtype=np.int64)
         self._meas: factors.Measurements | None = None
         self._meas_cols = np.zeros((10, 0))  # z2, zr0, zr1, neg_zr0, omega6 rows of _meas
         self._meas_factors = 0
@@ -297,6 +303,7 @@ class IncrementalSolver:
         # (another round), "retry" (a step redone), "short" (a shortened step tried).
         self.round_causes: dict[str, int] = {}
         warm_up()  # the compiled kernels' load belongs to start-up, not a tick
+        graph_warm_up()  # the back end's snapshot of the graph before each tick
         incremental_costs.warm_up()
         # Called from Python here only (the tree's kernels inline it): its own load
         # took 10 ms of the first tick, a quarter of the MIT stream's solve time.
@@ -410,26 +417,54 @@ class IncrementalSolver:
         self._meas_factors = m
         return self._meas, finite
 
+    def _factor_ends(self, graph: PoseGraph, extends: bool) -> NDArray[np.bool_]:
+        """Set ``_fi_ext`` (``(M,)`` first ends, priors at the world row ``N``); the loop mask.
+
+        When ``extends``, only the appended factors' entries are computed (and
+        the priors' world row moved to the new ``N``): two whole passes over the
+        factors were 0.4 ms a tick at 100,000 poses.
+        """
+        m, n_poses = graph.num_factors, graph.num_poses
+        lo = self._ends_factors if extends and self._ends_factors <= m else 0
+        if m > self._fi_buf.shape[0]:
+            self._fi_buf = grow(self._fi_buf, m, 64)
+            self._loop_buf = grow(self._loop_buf, m, 64)
+        kind = graph.factor_kind[lo:]
+        prior = kind == FactorKind.PRIOR
+        new_priors = np.flatnonzero(prior) + lo
+        self._priors = np.concatenate([self._priors, new_priors]) if lo else new_priors
+        self._fi_buf[lo:m] = graph.factor_i[lo:]
+        self._fi_buf[self._priors] = n_poses
+        self._loop_buf[lo:m] = kind == FactorKind.LOOP
+        self._ends_factors = m
+        self._fi_ext = self._fi_buf[:m]
+        return self._loop_buf[:m]
+
     def _extends_state(self, graph: PoseGraph, initial: FloatArray) -> bool:
-        """True when ``graph`` is the state's graph with poses/factors appended."""
+        """True when ``graph`` is the state's graph with poses/factors appended.
+
+        Also false when the estimate handed in is not the one returned (then it
+        is all re-linearized) or when the gauge changed (a prior or a held pose
+        arrived while pose 0 was held for it).
+        """
         state = self._state
         if state is None or state.returned is None:
             return False
-        n, m = state.returned.shape[0], state.key_fi.shape[0]
-        if graph.num_poses < n or graph.num_factors < m:
-            return False
-        if graph.fixed[n:].any() or not np.array_equal(graph.fixed[:n], state.key_fixed):
-            return False
-        if state.anchored_pose0 and (
-            bool((graph.factor_kind == FactorKind.PRIOR).any()) or graph.fixed.any()
-        ):
-            return False  # the gauge changed: pose 0 no longer needs holding
-        return (
-            np.array_equal(graph.factor_i[:m], state.key_fi)
-            and np.array_equal(graph.factor_j[:m], state.key_fj)
-            and np.array_equal(graph.factor_kind[:m], state.key_kind)
-            # The estimate handed in must be the one returned (else re-linearize it all).
-            and np.array_equal(initial[:n], state.returned)
+        return bool(
+            incremental_kernels.appended_to(
+                graph.factor_i,
+                graph.factor_j,
+                graph.factor_kind,
+                graph.fixed,
+                initial,
+                state.key_fi,
+                state.key_fj,
+                state.key_kind,
+                state.key_fixed,
+                state.returned,
+                state.anchored_pose0,
+                int(FactorKind.PRIOR),
+            )
         )
 
     def _cost(
@@ -698,7 +733,14 @@ class IncrementalSolver:
         if cached is not None and cached[0] == self.ticks:
             return cached[1]
         newest = graph.num_poses - 1
-        touching = np.flatnonzero((graph.factor_j == newest) | (self._fi_ext == newest))
+        v = int(state.var_of[newest])
+        if v >= 0:
+            # Its factors from the tree's variable -> factor chain (every factor on a free
+            # pose is in the tree but a self-loop, which adds no pose): a scan of all
+            # factors was 0.3 ms a tick at 100,000 poses.
+            touching = state.graph_factor[state.tree.factors_of(np.array([v]))]
+        else:
+            touching = np.flatnonzero((graph.factor_j == newest) | (self._fi_ext == newest))
         poses = np.concatenate([[newest], graph.factor_j[touching], self._fi_ext[touching]])
         variables = state.var_of[poses]
         variables = _sorted_unique(variables[variables >= 0])
@@ -736,9 +778,7 @@ class IncrementalSolver:
         if not finite:
             raise _BadUpdateError("non-finite factor values")
         self._fj_graph = graph.factor_j
-        prior = graph.factor_kind == FactorKind.PRIOR
-        self._fi_ext = np.where(prior, n_poses, graph.factor_i).astype(np.int64)
-        loop_mask = graph.factor_kind == FactorKind.LOOP
+        loop_mask = self._factor_ends(graph, extends)
         opts = self.incremental
         marked = constrained = np.zeros(0, dtype=np.int64)
         reordered = False

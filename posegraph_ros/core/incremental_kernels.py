@@ -438,6 +438,42 @@ def estimate_into(ref, delta, fixed, poses, returned):
         returned[r, 0], returned[r, 1], returned[r, 2] = x, y, t
 
 
+@_JIT
+def appended_to(fi, fj, kind, fixed, initial, key_fi, key_fj, key_kind, key_fixed, returned,
+                anchored, prior_kind):  # fmt: skip
+    """Whether a graph is the state's with poses and factors appended, in one pass.
+
+    ``fi``, ``fj``, ``kind`` (``(M,)``) and ``fixed`` (``(N,)``) are the graph's,
+    ``initial`` its ``(N, 3)`` starting poses; ``key_*`` and ``returned`` what the
+    state saw (``m``, ``n`` rows). The first ``m`` factors and ``n`` poses must be
+    those (``initial`` bit for bit the estimate returned), no new pose held, and
+    with ``anchored`` (pose 0 held for the gauge) no prior and no held pose at all.
+    Stops at the first difference (numpy's comparisons took 0.7 ms a tick at
+    100,000 poses, each a whole pass and a temporary).
+    """
+    n, m = returned.shape[0], key_fi.shape[0]
+    if fixed.shape[0] < n or fi.shape[0] < m:
+        return False
+    for r in range(fixed.shape[0]):
+        if fixed[r] if (r >= n or anchored) else fixed[r] != key_fixed[r]:
+            return False
+    for f in range(m):
+        if fi[f] != key_fi[f] or fj[f] != key_fj[f] or kind[f] != key_kind[f]:
+            return False
+    if anchored:
+        for f in range(kind.shape[0]):
+            if kind[f] == prior_kind:
+                return False
+    for r in range(n):
+        if (
+            initial[r, 0] != returned[r, 0]
+            or initial[r, 1] != returned[r, 1]
+            or initial[r, 2] != returned[r, 2]
+        ):
+            return False
+    return True
+
+
 # ---------------------------------------------------------------- wrappers
 def moved_variables(delta, pose_of_var, threshold: float):
     """``(K,)`` ascending variables whose pose's ``max |delta|`` exceeds ``threshold``.
@@ -478,3 +514,6 @@ def warm_up() -> None:
     )  # fmt: skip
     chi2_into(one, one, one, rows, *([f1] * 9), f1.copy())
     moved_variables(rows, one, 0.1)
+    flags1 = np.zeros(1, dtype=np.bool_)
+    kinds = np.zeros(1, dtype=np.int8)
+    appended_to(one, one, kinds, flags1, rows, one, one, kinds, flags1, rows, True, 0)
