@@ -494,3 +494,35 @@ def test_appended_to_accepts_appends_and_rejects_every_edit():
         "anchored prior", "fewer factors", "fewer poses",
     ):  # fmt: skip
         assert not _appended(case), case
+
+
+def _moved_and_relinearized(skip: int) -> tuple[int, int]:
+    """(moved poses relinearized by the next tick, moved poses left) over a stream.
+
+    A pose moved when its delta exceeds ``relinearize_threshold`` after a tick;
+    it was relinearized when the next tick (no rebuild) moved its ``ref``.
+    """
+    graph = simulate_manhattan(800, seed=2).to_graph()
+    solver = IncrementalSolver(EXACT, IncrementalOptions(relinearize_skip=skip))
+    taken = left = 0
+    for tick in stream_ticks(graph, 10):
+        if not tick.graph.num_factors:
+            continue
+        state, rebuilds = solver._state, solver.rebuilds
+        if state is not None:
+            n = state.ref.shape[0] - 1
+            moved = np.flatnonzero(np.abs(state.delta[:n]).max(axis=1) > 0.1)
+            ref = state.ref[moved].copy()
+        result = solver.solve(tick.graph, tick.graph.poses_xyt.copy())
+        tick.graph.set_poses(result.poses_xyt)
+        if state is not None and solver.rebuilds == rebuilds and solver._state is state:
+            redone = (state.ref[moved] != ref).any(axis=1)
+            taken, left = taken + int(redone.sum()), left + int((~redone).sum())
+    return taken, left
+
+
+def test_relinearize_skip_sets_when_moved_poses_are_relinearized_at_a_ticks_start():
+    taken, left = _moved_and_relinearized(1)  # every tick, as iSAM2 with relinearizeSkip 1
+    assert taken > 0 and left == 0
+    taken, left = _moved_and_relinearized(0)  # the default: the model test alone
+    assert left > 0
