@@ -447,9 +447,10 @@ def format_row(r: dict[str, Any]) -> str:
         f"{r['ours_final_chi2']:.3f} ({r['exact_final_chi2']:.3f}) / "
         + (f"{r['isam_final_chi2']:.3f}" if isam else "–"),
         "–" if r["rebuilds"] is None else f"{r['rebuilds']} / {r['fallbacks']}",
-        f"{r['peak_rss_mb']:.0f} MB"
+        # The *_mb fields are MiB (ru_maxrss / 1024, VmHWM in kB / 1024).
+        f"{r['peak_rss_mb']:.0f} MiB"
         + (
-            f" ({r['ticks_peak_rss_mb']:.0f} MB after the warm-up)"
+            f" ({r['ticks_peak_rss_mb']:.0f} MiB after the warm-up)"
             if r.get("ticks_peak_rss_mb")
             else ""
         ),
