@@ -276,36 +276,26 @@ def _update_columns(h, d, jn, c0, c1):
 
 @_DENSE
 def back_substitute(front, rhs, nf, x_s):
-    """``x_F = L_FF^-T (y_F - L_SF^T x_S)`` of a packed front: the frontal solution, ``(nf,)``."""
+    """``x_F = L_FF^-T (y_F - L_SF^T x_S)`` of a packed front: the frontal solution, ``(nf,)``.
+
+    Through the conditional copy that back-substitution in the tree reads
+    (:func:`_copy_conditional`, :func:`_back_substitute_conditional`).
+    """
+    d = rhs.shape[0]
+    cond = np.empty(nf * (nf + 1) // 2 + (d - nf) * nf)
+    _copy_conditional(front, cond, 0, nf, d)
     x = np.empty(nf)
-    _back_substitute_into(front, rhs, nf, x_s, x)
+    _back_substitute_conditional(cond, 0, rhs, nf, x_s, x)
     return x
 
 
 @_DENSE
-def _back_substitute_into(front, rhs, nf, x_s, x):
-    """:func:`back_substitute` into ``x[:nf]``; both passes walk ``front`` by rows (stride-1)."""
-    d = rhs.shape[0]
-    for k in range(nf):
-        x[k] = rhs[k]
-    for i in range(nf, d):
-        ri = i * (i + 1) // 2
-        fi = front[ri : ri + nf]
-        xi = x_s[i - nf]
-        for k in range(nf):
-            x[k] -= fi[k] * xi
-    for i in range(nf - 1, -1, -1):
-        ri = i * (i + 1) // 2
-        fi = front[ri : ri + i + 1]
-        xi = x[i] / fi[i]
-        x[i] = xi
-        for k in range(i):
-            x[k] -= fi[k] * xi
-
-
-@_DENSE
 def _back_substitute_conditional(cond, q, rhs, nf, x_s, x):
-    """:func:`_back_substitute_into` from a clique's conditional at ``cond[q:]`` (see rhs_span)."""
+    """The frontal solution ``x[:nf]`` from a clique's conditional at ``cond[q:]`` (rhs_span).
+
+    ``x_F = L_FF^-T (y_F - L_SF^T x_S)``, ``y_F = rhs[:nf]``; both passes read
+    the conditional by rows (stride-1).
+    """
     d = rhs.shape[0]
     for k in range(nf):
         x[k] = rhs[k]

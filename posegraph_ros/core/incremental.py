@@ -291,10 +291,10 @@ class IncrementalSolver:
         self._state: _State | None = None
         self._marginal_from_batch = False
         self._fi_ext = np.zeros(0, dtype=np.int64)
-        # _fi_ext's and the loop mask's buffers, the factors they hold, the priors among them.
+        # _fi_ext's and the loop mask's buffers (_fi_ext's length: the factors they hold) and
+        # the priors among those factors.
         self._fi_buf = np.zeros(0, dtype=np.int64)
         self._loop_buf = np.zeros(0, dtype=np.bool_)
-        self._ends_factors = 0
         self._priors = np.zeros(0, dtype=np.int64)
         self._meas: factors.Measurements | None = None
         self._meas_cols = np.zeros((10, 0))  # z2, zr0, zr1, neg_zr0, omega6 rows of _meas
@@ -435,7 +435,8 @@ class IncrementalSolver:
         factors were 0.4 ms a tick at 100,000 poses.
         """
         m, n_poses = graph.num_factors, graph.num_poses
-        lo = self._ends_factors if extends and self._ends_factors <= m else 0
+        held = self._fi_ext.shape[0]
+        lo = held if extends and held <= m else 0
         if m > self._fi_buf.shape[0]:
             self._fi_buf = grow(self._fi_buf, m, 64)
             self._loop_buf = grow(self._loop_buf, m, 64)
@@ -446,7 +447,6 @@ class IncrementalSolver:
         self._fi_buf[lo:m] = graph.factor_i[lo:]
         self._fi_buf[self._priors] = n_poses
         self._loop_buf[lo:m] = kind == FactorKind.LOOP
-        self._ends_factors = m
         self._fi_ext = self._fi_buf[:m]
         return self._loop_buf[:m]
 

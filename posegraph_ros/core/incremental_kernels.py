@@ -455,7 +455,9 @@ def appended_to(fi, fj, kind, fixed, initial, key_fi, key_fj, key_kind, key_fixe
     if fixed.shape[0] < n or fi.shape[0] < m:
         return False
     for r in range(fixed.shape[0]):
-        if fixed[r] if (r >= n or anchored) else fixed[r] != key_fixed[r]:
+        # Held as before; a new pose, or any with pose 0 anchored, not held at all.
+        held_before = key_fixed[r] if r < n and not anchored else False
+        if fixed[r] != held_before:
             return False
     for f in range(m):
         if fi[f] != key_fi[f] or fj[f] != key_fj[f] or kind[f] != key_kind[f]:
