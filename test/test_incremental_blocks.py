@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from posegraph_ros.core import factors
+from posegraph_ros.core import factors, incremental_kernels
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.incremental_blocks import (
     linearize_subset,
-    oriented_blocks,
+    measurement_columns,
     subset_chi2,
     subset_measurements,
 )
@@ -62,8 +62,28 @@ def test_subset_chi2_is_the_evaluation_of_those_factors():
     assert np.all(out[untouched] == -1.0)  # only the subset is written
 
 
+class _Linearized:
+    """``linearize_into`` of factors ``fs`` into the rows ``tf`` of a 2k-row tree store."""
+
+    def __init__(self, fs, fi, fj, meas, ext, weights, i_first, tf):
+        k, m = fs.size, fi.size
+        n_rows = 2 * k
+        self.values = [np.full((n_rows, 3, 3), -7.0) for _ in range(3)]
+        self.values += [np.full((n_rows, 3), -7.0) for _ in range(2)]
+        self.chi2, self.weights = np.full(m, -1.0), np.full(m, -1.0)
+        # Every pose its own variable; a tree factor's first variable is pose i where
+        # i_first, else a variable no pose has (the factor is then unary on pose j).
+        var_of = np.arange(ext.shape[0], dtype=np.int64)
+        fa = np.full(n_rows, -5, dtype=np.int64)
+        fa[tf] = np.where(i_first, fi[fs], -5)
+        self.finite = incremental_kernels.linearize_into(
+            fs, tf, fi, fj, var_of, fa, ext, *measurement_columns(meas), weights,
+            self.chi2, self.weights, *self.values,
+        )  # fmt: skip
+
+
 @pytest.mark.parametrize("kernel", ["none", "cauchy", "dcs"])
-def test_oriented_blocks_are_the_numpy_blocks_in_the_tree_orientation(kernel):
+def test_linearize_into_writes_the_numpy_blocks_in_the_tree_orientation(kernel):
     g, ext = _graph(seed=1)
     fi, fj = _ends(g)
     meas = factors.measurements_of(g)
@@ -73,24 +93,45 @@ def test_oriented_blocks_are_the_numpy_blocks_in_the_tree_orientation(kernel):
     ref = linearize_subset(fi[fs], fj[fs], loops, subset_measurements(meas, fs), ext, options)
     rng = np.random.default_rng(2)
     i_first = rng.random(fs.size) < 0.7
-    blocks = oriented_blocks(fs, fi, fj, meas, ext, ref.weights, i_first)
-    assert blocks.finite
+    tf = rng.permutation(2 * fs.size)[: fs.size]  # the tree rows, in no order
+    got = _Linearized(fs, fi, fj, meas, ext, ref.weights, i_first, tf)
+    assert got.finite
     if kernel != "none":
         assert np.any(ref.weights < 0.99)  # the weights do scale some factors
     first = i_first[:, None, None]
     zero = np.zeros_like(ref.hii)
-    for got, expected in (
-        (blocks.haa, np.where(first, ref.hii, ref.hjj)),
-        (blocks.hbb, np.where(first, ref.hjj, zero)),
-        (blocks.hab, np.where(first, ref.hij, zero)),
-        (blocks.ga, np.where(i_first[:, None], ref.gi, ref.gj)),
-        (blocks.gb, np.where(i_first[:, None], ref.gj, 0.0)),
+    haa, hbb, hab, ga, gb = (v[tf] for v in got.values)
+    for value, expected in (
+        (haa, np.where(first, ref.hii, ref.hjj)),
+        (hbb, np.where(first, ref.hjj, zero)),
+        (hab, np.where(first, ref.hij, zero)),
+        (ga, np.where(i_first[:, None], ref.gi, ref.gj)),
+        (gb, np.where(i_first[:, None], ref.gj, 0.0)),
     ):
         scale = np.abs(expected).max()
-        np.testing.assert_allclose(got, expected, rtol=RTOL, atol=RTOL * scale)
+        np.testing.assert_allclose(value, expected, rtol=RTOL, atol=RTOL * scale)
+    # The chi2 at the poses (unweighted) and the weights, at the graph factors' rows.
+    np.testing.assert_allclose(got.chi2[fs], ref.chi2, rtol=RTOL, atol=0)
+    assert np.array_equal(got.weights[fs], ref.weights)
+    others = np.setdiff1d(np.arange(fi.size), fs)
+    assert np.all(got.chi2[others] == -1.0) and np.all(got.weights[others] == -1.0)
+    untouched = np.setdiff1d(np.arange(2 * fs.size), tf)
+    assert all(np.all(v[untouched] == -7.0) for v in got.values)  # only rows tf written
 
 
-def test_oriented_blocks_report_a_non_finite_factor():
+def test_linearize_into_without_weights_is_unweighted():
+    g, ext = _graph(seed=4)
+    fi, fj = _ends(g)
+    meas = factors.measurements_of(g)
+    fs = np.arange(g.num_factors)
+    first, tf = np.ones(fs.size, dtype=bool), np.arange(fs.size)
+    weighted = _Linearized(fs, fi, fj, meas, ext, np.ones(fs.size), first, tf)
+    plain = _Linearized(fs, fi, fj, meas, ext, np.zeros(0), first, tf)
+    assert all(np.array_equal(a, b) for a, b in zip(weighted.values, plain.values))
+    assert np.all(plain.weights == 1.0)
+
+
+def test_linearize_into_reports_a_non_finite_factor():
     g, ext = _graph(seed=3)
     fi, fj = _ends(g)
     info = g.factor_info[7].copy()
@@ -99,6 +140,6 @@ def test_oriented_blocks_report_a_non_finite_factor():
     meas = factors.measurements_of(g)
     fs = np.arange(g.num_factors)
     ones, first = np.ones(fs.size), np.ones(fs.size, dtype=bool)
-    assert not oriented_blocks(fs, fi, fj, meas, ext, ones, first).finite
+    assert not _Linearized(fs, fi, fj, meas, ext, ones, first, fs).finite
     others = fs[fs != 7]
-    assert oriented_blocks(others, fi, fj, meas, ext, ones[1:], first[1:]).finite
+    assert _Linearized(others, fi, fj, meas, ext, ones[1:], first[1:], others).finite

@@ -314,6 +314,14 @@ class BayesTree:
         self.haa[ids], self.hbb[ids], self.hab[ids] = haa, hbb, hab
         self.ga[ids], self.gb[ids] = ga, gb
 
+    def factor_values(self) -> tuple[FloatArray, ...]:
+        """The factors' values, writable in place: ``(haa, hbb, hab, ga, gb)``.
+
+        ``(T, 3, 3)`` blocks and ``(T, 3)`` gradients as :meth:`set_factors` takes
+        them (a kernel that linearizes factors writes their rows here directly).
+        """
+        return self.haa, self.hbb, self.hab, self.ga, self.gb
+
     def factor_variables(self, ids: IntArray) -> IntArray:
         """The distinct variables of factors ``ids``."""
         return sym.distinct_variables(np.ascontiguousarray(ids, dtype=np.int64), self.fa, self.fb)

@@ -91,7 +91,7 @@ from posegraph_ros.core.bayes_tree import BayesTree, NotPositiveDefiniteFrontErr
 from posegraph_ros.core.graph import FactorKind, PoseGraph
 from posegraph_ros.core.graph import warm_up as graph_warm_up
 from posegraph_ros.core.growable import grow
-from posegraph_ros.core.incremental_blocks import oriented_blocks, subset_chi2
+from posegraph_ros.core.incremental_blocks import measurement_columns, subset_chi2
 from posegraph_ros.core.incremental_costs import (
     LISTED_MAX_FRACTION,
     FactorCosts,
@@ -100,6 +100,8 @@ from posegraph_ros.core.incremental_costs import (
 )
 
 _LOG = logging.getLogger(__name__)
+# No robust weights: every factor's is 1 (incremental_kernels.linearize_into).
+_NO_WEIGHTS = np.zeros(0)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -614,28 +616,29 @@ class IncrementalSolver:
         fs, tf = fs[tf >= 0], tf[tf >= 0]
         if not fs.size:
             return np.zeros(0, dtype=np.int64)
-        # Chi2 at the linearization point, then the robust weights, then the blocks in
-        # the tree's orientation (incremental_blocks: factors.evaluate's arithmetic).
+        # Chi2 at the linearization point, the robust weights from it, then the chi2 and
+        # the blocks in the tree's orientation written in place, in one compiled pass
+        # (incremental_kernels.linearize_into: factors.evaluate's arithmetic).
         fi_all, fj_all = self._fi_ext, graph.factor_j
-        subset_chi2(fs, fi_all, fj_all, meas, state.ref, state.lin_chi2)
-        weights = np.ones(fs.shape[0])
+        weights = _NO_WEIGHTS
         if self.options.robust_kernel != "none":
+            subset_chi2(fs, fi_all, fj_all, meas, state.ref, state.lin_chi2)
+            weights = np.ones(fs.shape[0])
             loops = loop_mask[fs]
             weights[loops] = factors.robust_weights(
                 state.lin_chi2[fs[loops]],
                 self.options.robust_kernel,
                 self.options.robust_scale,
             )[0]
-        vi = state.var_of[fi_all[fs]]
         tree = state.tree
-        # Orientation in the tree: a = pose i unless i is held (then a = pose j, unary).
-        i_first = (vi >= 0) & (tree.fa[tf] == vi)
-        blocks = oriented_blocks(fs, fi_all, fj_all, meas, state.ref, weights, i_first)
-        if not blocks.finite:
+        finite = incremental_kernels.linearize_into(
+            fs, tf, fi_all, fj_all, state.var_of, tree.fa, state.ref,
+            *measurement_columns(meas), weights, state.lin_chi2, state.lin_weights,
+            *tree.factor_values(),
+        )  # fmt: skip
+        if not finite:
             raise _BadUpdateError("non-finite linearization")
-        tree.set_factors(tf, blocks.haa, blocks.hbb, blocks.hab, blocks.ga, blocks.gb)
         state.model.relinearized(tf)
-        state.lin_weights[fs] = weights
         return tree.factor_variables(tf)
 
     def _relinearize_poses(

@@ -6,7 +6,8 @@ needs them only for the few factors it relinearizes in a tick, as dense
 ``(K, 3, 3)`` blocks in the tree's orientation, and the chi2 of the factors
 whose poses moved. :func:`linearize_subset` runs the solver's vectorized
 kernels on such a subset and reshapes them (the reference);
-:func:`oriented_blocks` and :func:`subset_chi2` run the numba kernels of
+:func:`subset_chi2` and ``incremental_kernels.linearize_into`` (the blocks,
+written into the tree's rows) are the numba kernels of
 :mod:`posegraph_ros.core.incremental_kernels` (the same arithmetic, the same
 bits here; tested): one pass over the subset instead of some sixty numpy calls
 (each a few microseconds on the tens of factors of a tick).
@@ -147,52 +148,3 @@ def subset_chi2(
     incremental_kernels.chi2_into(
         idx, fi_ext, fj, poses_ext, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, out
     )
-
-
-@dataclass
-class OrientedBlocks:
-    """Blocks of ``K`` factors in the tree's orientation (``a`` first, ``b`` second).
-
-    Attributes:
-        haa, hbb, hab: ``(K, 3, 3)`` (``hbb``, ``hab`` zero for unary factors).
-        ga, gb: ``(K, 3)``.
-        finite: every ``Hii`` and ``gi`` entry is finite.
-    """
-
-    haa: FloatArray
-    hbb: FloatArray
-    hab: FloatArray
-    ga: FloatArray
-    gb: FloatArray
-    finite: bool
-
-
-def oriented_blocks(
-    fs: IntArray,
-    fi_ext: IntArray,
-    fj: IntArray,
-    meas: factors.Measurements,
-    poses_ext: FloatArray,
-    weights: FloatArray,
-    i_first: BoolArray,
-) -> OrientedBlocks:
-    """Blocks of factors ``fs`` (``(K,)``) at ``poses_ext``, weighted and oriented.
-
-    Args:
-        fs: the factors.
-        fi_ext: ``(M,)`` first end of every factor (priors: the world row ``N``).
-        fj: ``(M,)`` second end of every factor.
-        meas: the measurements of all factors.
-        poses_ext: ``(N + 1, 3)`` poses, world origin last.
-        weights: ``(K,)`` robust weights (1 for none).
-        i_first: ``(K,)`` pose i is the tree factor's ``a`` (else pose j, unary).
-    """
-    k = fs.shape[0]
-    haa, hbb, hab = np.empty((k, 3, 3)), np.empty((k, 3, 3)), np.empty((k, 3, 3))
-    ga, gb = np.empty((k, 3)), np.empty((k, 3))
-    finite = incremental_kernels.blocks_into(
-        np.ascontiguousarray(fs, dtype=np.int64), fi_ext, fj, poses_ext, *measurement_columns(meas),
-        np.ascontiguousarray(weights, dtype=np.float64), np.ascontiguousarray(i_first),
-        haa, hbb, hab, ga, gb,
-    )  # fmt: skip
-    return OrientedBlocks(haa, hbb, hab, ga, gb, bool(finite))

@@ -118,72 +118,96 @@ def chi2_into(idx, fi, fj, poses, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, ou
 
 
 @_JIT
-def blocks_into(
-    fs, fi, fj, poses, z2, zr0, zr1, nzr0, o00_, o01_, o02_, o11_, o12_, o22_,
-    weights, i_first, haa, hbb, hab, ga, gb,
+def linearize_into(
+    fs, tf, fi, fj, var_of, fa, poses, z2, zr0, zr1, nzr0, o00, o01, o02, o11, o12, o22,
+    weights, lin_chi2, lin_weights, haa, hbb, hab, ga, gb,
 ):  # fmt: skip
-    """Oriented blocks of factors ``fs`` (row ``q`` of the outputs: factor ``fs[q]``).
+    """Linearize graph factors ``fs`` at ``poses`` into their tree factors' rows ``tf``.
 
-    :func:`factors.evaluate`, ``_gradient_values`` and ``_hessian_values``
-    for one factor, weighted by ``weights[q]`` (1: the same bits as none).
-    ``i_first[q]``: pose i is the tree factor's first variable (``a``), else
-    pose j is (a unary factor on j: the ``b`` blocks stay zero). Returns
-    whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
+    :func:`factors.evaluate`, ``_gradient_values`` and ``_hessian_values`` for
+    one factor (the same bits), in one pass written in place: ``lin_chi2[f]`` (the chi2 at ``poses``), ``lin_weights[f] = weights[q]``
+    (an empty ``weights``: 1) and the blocks of tree factor ``tf[q]`` in its
+    orientation (``a`` is pose i unless ``var_of[fi[f]]`` is not ``fa[tf[q]]``:
+    then the factor is unary on pose j: its ``b`` blocks are zero), weighted by
+    ``w``. Returns whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
     """
     finite = True
+    weighted = weights.shape[0] > 0
     for q in range(fs.shape[0]):
-        f = fs[q]
-        e0, e1, e2, c, s = _residual(f, fi, fj, poses, z2, zr0, zr1)
-        w = weights[q]
-        o00, o01, o02 = o00_[f], o01_[f], o02_[f]
-        o11, o12, o22 = o11_[f], o12_[f], o22_[f]
-        v0 = (o00 * e0 + o01 * e1 + o02 * e2) * w
-        v1 = (o01 * e0 + o11 * e1 + o12 * e2) * w
-        v2 = (o02 * e0 + o12 * e1 + o22 * e2) * w
-        a = e1 + zr1[f]
-        b = nzr0[f] - e0
-        # Gradient: pose j rows g3-g5, pose i rows g0-g2.
-        g3 = c * v0 - s * v1
-        g4 = s * v0 + c * v1
-        g0, g1 = -g3, -g4
-        g2 = a * v0 + b * v1 - v2
-        o00, o01, o02 = o00 * w, o01 * w, o02 * w
-        o11, o12, o22 = o11 * w, o12 * w, o22 * w
-        cc, ss, cs = c * c, s * s, c * s
-        cs2_o01 = 2.0 * cs * o01
-        h0 = cc * o00 - cs2_o01 + ss * o11
-        h1 = (cc - ss) * o01 + (o00 - o11) * cs
-        h2 = ss * o00 + cs2_o01 + cc * o11
-        h3 = c * o02 - s * o12
-        h4 = s * o02 + c * o12
-        h5 = o22
-        q0 = a * o00 + b * o01
-        q1 = a * o01 + b * o11
-        rq2 = a * o02 + b * o12
-        rq0 = c * q0 - s * q1
-        rq1 = s * q0 + c * q1
-        # Hjj lower (00, 10, 11, 20, 21, 22) = h0..h5; Hii lower = h0, h1, h2, i20, i21, i22.
-        i20, i21 = h3 - rq0, h4 - rq1
-        i22 = -2.0 * rq2 + o22 + a * q0 + b * q1
-        for x in (h0, h1, h2, i20, i21, i22, g0, g1, g2):
-            if not np.isfinite(x):
-                finite = False
-        if i_first[q]:
-            _sym(haa, q, h0, h1, h2, i20, i21, i22)
-            _sym(hbb, q, h0, h1, h2, h3, h4, h5)
-            hab[q, 0, 0], hab[q, 0, 1], hab[q, 0, 2] = -h0, -h1, -h3
-            hab[q, 1, 0], hab[q, 1, 1], hab[q, 1, 2] = -h1, -h2, -h4
-            hab[q, 2, 0], hab[q, 2, 1], hab[q, 2, 2] = rq0 - h3, rq1 - h4, rq2 - h5
-            ga[q, 0], ga[q, 1], ga[q, 2] = g0, g1, g2
-            gb[q, 0], gb[q, 1], gb[q, 2] = g3, g4, v2
-        else:
-            _sym(haa, q, h0, h1, h2, h3, h4, h5)
-            for r in range(3):
-                gb[q, r] = 0.0
-                for k in range(3):
-                    hbb[q, r, k] = 0.0
-                    hab[q, r, k] = 0.0
-            ga[q, 0], ga[q, 1], ga[q, 2] = g3, g4, v2
+        f, t = fs[q], tf[q]
+        e0, e1, e2, _, _ = _residual(f, fi, fj, poses, z2, zr0, zr1)
+        v0 = o00[f] * e0 + o01[f] * e1 + o02[f] * e2
+        v1 = o01[f] * e0 + o11[f] * e1 + o12[f] * e2
+        v2 = o02[f] * e0 + o12[f] * e1 + o22[f] * e2
+        lin_chi2[f] = e0 * v0 + e1 * v1 + e2 * v2
+        w = weights[q] if weighted else 1.0
+        lin_weights[f] = w
+        vi = var_of[fi[f]]
+        i_first = vi >= 0 and fa[t] == vi
+        finite &= _block_at(
+            f, t, w, i_first, fi, fj, poses, z2, zr0, zr1, nzr0,
+            o00, o01, o02, o11, o12, o22, haa, hbb, hab, ga, gb,
+        )  # fmt: skip
+    return finite
+
+
+@_JIT
+def _block_at(
+    f, q, w, i_first, fi, fj, poses, z2, zr0, zr1, nzr0, o00_, o01_, o02_, o11_, o12_, o22_,
+    haa, hbb, hab, ga, gb,
+):  # fmt: skip
+    """Factor ``f``'s blocks weighted by ``w`` into row ``q`` of the outputs; all finite."""
+    finite = True
+    e0, e1, e2, c, s = _residual(f, fi, fj, poses, z2, zr0, zr1)
+    o00, o01, o02 = o00_[f], o01_[f], o02_[f]
+    o11, o12, o22 = o11_[f], o12_[f], o22_[f]
+    v0 = (o00 * e0 + o01 * e1 + o02 * e2) * w
+    v1 = (o01 * e0 + o11 * e1 + o12 * e2) * w
+    v2 = (o02 * e0 + o12 * e1 + o22 * e2) * w
+    a = e1 + zr1[f]
+    b = nzr0[f] - e0
+    # Gradient: pose j rows g3-g5, pose i rows g0-g2.
+    g3 = c * v0 - s * v1
+    g4 = s * v0 + c * v1
+    g0, g1 = -g3, -g4
+    g2 = a * v0 + b * v1 - v2
+    o00, o01, o02 = o00 * w, o01 * w, o02 * w
+    o11, o12, o22 = o11 * w, o12 * w, o22 * w
+    cc, ss, cs = c * c, s * s, c * s
+    cs2_o01 = 2.0 * cs * o01
+    h0 = cc * o00 - cs2_o01 + ss * o11
+    h1 = (cc - ss) * o01 + (o00 - o11) * cs
+    h2 = ss * o00 + cs2_o01 + cc * o11
+    h3 = c * o02 - s * o12
+    h4 = s * o02 + c * o12
+    h5 = o22
+    q0 = a * o00 + b * o01
+    q1 = a * o01 + b * o11
+    rq2 = a * o02 + b * o12
+    rq0 = c * q0 - s * q1
+    rq1 = s * q0 + c * q1
+    # Hjj lower (00, 10, 11, 20, 21, 22) = h0..h5; Hii lower = h0, h1, h2, i20, i21, i22.
+    i20, i21 = h3 - rq0, h4 - rq1
+    i22 = -2.0 * rq2 + o22 + a * q0 + b * q1
+    for x in (h0, h1, h2, i20, i21, i22, g0, g1, g2):
+        if not np.isfinite(x):
+            finite = False
+    if i_first:
+        _sym(haa, q, h0, h1, h2, i20, i21, i22)
+        _sym(hbb, q, h0, h1, h2, h3, h4, h5)
+        hab[q, 0, 0], hab[q, 0, 1], hab[q, 0, 2] = -h0, -h1, -h3
+        hab[q, 1, 0], hab[q, 1, 1], hab[q, 1, 2] = -h1, -h2, -h4
+        hab[q, 2, 0], hab[q, 2, 1], hab[q, 2, 2] = rq0 - h3, rq1 - h4, rq2 - h5
+        ga[q, 0], ga[q, 1], ga[q, 2] = g0, g1, g2
+        gb[q, 0], gb[q, 1], gb[q, 2] = g3, g4, v2
+    else:
+        _sym(haa, q, h0, h1, h2, h3, h4, h5)
+        for r in range(3):
+            gb[q, r] = 0.0
+            for k in range(3):
+                hbb[q, r, k] = 0.0
+                hab[q, r, k] = 0.0
+        ga[q, 0], ga[q, 1], ga[q, 2] = g3, g4, v2
     return finite
 
 
@@ -510,11 +534,11 @@ def warm_up() -> None:
     error_sums(f1)
     estimate_into(rows, rows, np.zeros(2, dtype=np.bool_), rows.copy(), rows.copy())
     out = np.zeros((1, 3, 3))
-    blocks_into(
-        one, one, one, rows, *([f1] * 10), np.ones(1), np.ones(1, dtype=np.bool_),
+    chi2_into(one, one, one, rows, *([f1] * 9), f1.copy())
+    linearize_into(
+        one, one, one, one, one, one, rows, *([f1] * 10), np.zeros(0), f1.copy(), f1.copy(),
         out, out.copy(), out.copy(), z3.copy(), z3.copy(),
     )  # fmt: skip
-    chi2_into(one, one, one, rows, *([f1] * 9), f1.copy())
     moved_variables(rows, one, 0.1)
     flags1 = np.zeros(1, dtype=np.bool_)
     kinds = np.zeros(1, dtype=np.int8)
