@@ -127,7 +127,7 @@ def test_linearize_into_without_weights_is_unweighted():
     first, tf = np.ones(fs.size, dtype=bool), np.arange(fs.size)
     weighted = _Linearized(fs, fi, fj, meas, ext, np.ones(fs.size), first, tf)
     plain = _Linearized(fs, fi, fj, meas, ext, np.zeros(0), first, tf)
-    assert all(np.array_equal(a, b) for a, b in zip(weighted.values, plain.values))
+    assert all(np.array_equal(a, b) for a, b in zip(weighted.values, plain.values, strict=True))
     assert np.all(plain.weights == 1.0)
 
 

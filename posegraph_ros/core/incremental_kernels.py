@@ -125,11 +125,12 @@ def linearize_into(
     """Linearize graph factors ``fs`` at ``poses`` into their tree factors' rows ``tf``.
 
     :func:`factors.evaluate`, ``_gradient_values`` and ``_hessian_values`` for
-    one factor (the same bits), in one pass written in place: ``lin_chi2[f]`` (the chi2 at ``poses``), ``lin_weights[f] = weights[q]``
-    (an empty ``weights``: 1) and the blocks of tree factor ``tf[q]`` in its
+    one factor (the same bits), in one pass written in place: ``lin_chi2[f]``
+    (the chi2 at ``poses``), ``lin_weights[f] = weights[q]`` (an empty
+    ``weights``: 1) and the blocks of tree factor ``tf[q]`` in its
     orientation (``a`` is pose i unless ``var_of[fi[f]]`` is not ``fa[tf[q]]``:
     then the factor is unary on pose j: its ``b`` blocks are zero), weighted by
-    ``w``. Returns whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
+    the weight. Returns whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
     """
     finite = True
     weighted = weights.shape[0] > 0
