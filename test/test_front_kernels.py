@@ -165,11 +165,13 @@ def test_eliminate_and_solve_two_cliques(n_child: int, n_sep: int) -> None:
     child_ptr = np.array([0, 0, 1], dtype=np.int64)
     child_ids = np.array([0], dtype=np.int64)
     slot = np.full(n, -1, dtype=np.int64)
-    bad = fk.eliminate_cliques(
+    bad, flops = fk.eliminate_cliques(
         np.arange(2), nf, ns, voff, off, roff, vpool, pool, rpool, child_ptr, child_ids,
         fac_ptr, fac_ids, fa, fb, haa, hbb, hab, ga, gb, slot,
     )  # fmt: skip
     assert bad == -1
+    f, s = 3.0 * nf, 3.0 * ns  # Cholesky f^3/6, separator solve s f^2/2, Schur s^2 f/2
+    assert flops == pytest.approx(float((f**3 / 6 + s * f**2 / 2 + s**2 * f / 2).sum()))
     assert (slot == -1).all()
     delta = np.zeros((n, 3))
     alive = np.ones(2, dtype=np.bool_)

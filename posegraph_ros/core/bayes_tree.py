@@ -131,18 +131,6 @@ def _front_pool(values: int) -> _Grow:
     return _Grow(np.float64, values)
 
 
-def elimination_flops(nf: IntArray, ns: IntArray) -> float:
-    """Multiply-adds of eliminating cliques with ``nf`` frontal and ``ns`` separator poses.
-
-    Per front of ``f = 3 nf`` frontal and ``s = 3 ns`` separator rows: the
-    frontal Cholesky ``f^3 / 6``, the separator rows' solve ``s f^2 / 2`` and
-    the Schur complement ``s^2 f / 2``.
-    """
-    f = 3.0 * nf.astype(np.float64)
-    s = 3.0 * ns.astype(np.float64)
-    return float((f * (f * f / 6.0 + s * f / 2.0 + s * s / 2.0)).sum())
-
-
 class BayesTree:
     """The factorization of ``H d = b`` as a Bayes tree, updated incrementally.
 
@@ -668,7 +656,7 @@ class BayesTree:
         fac_ids: IntArray,
     ) -> None:
         """Assemble and factor cliques ``ids`` (ascending; their children and factors in CSR)."""
-        bad = kern.eliminate_cliques(
+        bad, flops = kern.eliminate_cliques(
             ids,
             *self._clique_arrays(),
             child_ptr,
@@ -684,11 +672,11 @@ class BayesTree:
             self.gb,
             self._scratch,
         )
-        nf, ns = self._nf.data[ids], self._ns.data[ids]
         if bad >= 0:
-            raise NotPositiveDefiniteFrontError(f"front of {int(nf[bad])} variables")
+            nf = int(self._nf.data[ids[bad]])
+            raise NotPositiveDefiniteFrontError(f"front of {nf} variables")
         self.last_top = int(ids.shape[0])
-        self.last_flops = elimination_flops(nf, ns)
+        self.last_flops = float(flops)
 
     # -------------------------------------------------------------- solve
     def solve(self, wildfire: float) -> int:

@@ -439,12 +439,19 @@ def eliminate_cliques(
     children ``child_ids[child_ptr[g]:child_ptr[g + 1]]``. A stored front is its
     lower triangle packed by rows (see :func:`partial_cholesky`).
 
-    Returns the index ``g`` of a clique whose front is not positive definite, or -1.
+    Returns ``(g, flops)``: the index ``g`` of a clique whose front is not positive
+    definite (-1: none) and the multiply-adds of the dense eliminations up to it
+    (per front of ``f = 3 nf`` frontal and ``s = 3 ns`` separator rows: the frontal
+    Cholesky ``f^3 / 6``, the separator rows' solve ``s f^2 / 2``, the Schur
+    complement ``s^2 f / 2``; the reordering rule's cost model).
     """
     target = np.empty(slot.shape[0], dtype=np.int64)  # a child's separator slots (x3)
+    flops = 0.0
     for g in range(ids.shape[0]):
         c = ids[g]
         nv = nf[c] + ns[c]
+        fr, sr = 3.0 * nf[c], 3.0 * ns[c]
+        flops += fr * (fr * fr / 6.0 + sr * fr / 2.0 + sr * sr / 2.0)
         d = 3 * nv
         vo = voff[c]
         for p in range(nv):
@@ -523,9 +530,9 @@ def eliminate_cliques(
         for p in range(nv):
             slot[vpool[vo + p]] = -1
         if not ok:
-            return g
+            return g, flops
         _copy_conditional(h, rpool, roff[c] + d, 3 * nf[c], d)
-    return -1
+    return -1, flops
 
 
 @_DENSE
