@@ -143,3 +143,55 @@ def test_linearize_into_reports_a_non_finite_factor():
     assert not _Linearized(fs, fi, fj, meas, ext, ones, first, fs).finite
     others = fs[fs != 7]
     assert _Linearized(others, fi, fj, meas, ext, ones[1:], first[1:], others).finite
+
+
+def test_measurements_into_writes_the_columns_of_measurements_from_bit_for_bit():
+    g, _ = _graph(seed=5)
+    m, lo = g.num_factors, 40
+    cols = np.full((10, m + 7), -3.0)
+    assert incremental_kernels.measurements_into(g.factor_z_xyt, g.factor_info, lo, cols)
+    expected = factors.measurements_from(g.factor_z_xyt[lo:], g.factor_info[lo:])
+    rows = (expected.z2, expected.zr0, expected.zr1, expected.neg_zr0, *expected.omega6)
+    for r, values in enumerate(rows):
+        assert np.array_equal(cols[r, lo:m], values), r
+    assert np.all(cols[:, :lo] == -3.0) and np.all(cols[:, m:] == -3.0)  # only lo..M-1
+
+
+@pytest.mark.parametrize(
+    ("where", "finite"),
+    # z's x, y, angle; the information's upper triangle; its lower (not used: not checked).
+    [((0,), False), ((1,), False), ((2,), False), ((0, 0), False), ((1, 2), False),
+     ((2, 2), False), ((2, 0), True), ((1, 0), True)],
+)  # fmt: skip
+def test_measurements_into_reports_a_non_finite_used_value(where, finite):
+    g, _ = _graph(seed=6)
+    z, info = g.factor_z_xyt.copy(), g.factor_info.copy()
+    if len(where) == 1:
+        z[9, where[0]] = np.inf
+    else:
+        info[9][where] = np.nan
+    cols = np.zeros((10, g.num_factors))
+    assert bool(incremental_kernels.measurements_into(z, info, 0, cols)) is finite
+    # A factor before lo is not read.
+    assert incremental_kernels.measurements_into(z, info, 10, cols)
+
+
+def test_factor_ends_into_puts_priors_on_the_world_row_and_moves_the_kept_ones():
+    g, _ = _graph(seed=7)
+    m, n = g.num_factors, g.num_poses
+    kind = g.factor_kind
+    prior, loop = int(FactorKind.PRIOR), int(FactorKind.LOOP)
+    fi_ext, is_loop = np.full(m, -9, dtype=np.int64), np.zeros(m, dtype=bool)
+    lo = 70
+    first = incremental_kernels.factor_ends_into(
+        g.factor_i[:lo], kind[:lo], 0, n - 5, prior, loop, fi_ext, is_loop, np.zeros(0, np.int64)
+    )
+    assert np.array_equal(first, np.flatnonzero(kind[:lo] == prior))
+    assert np.all(fi_ext[first] == n - 5) and np.all(fi_ext[lo:] == -9)
+    # The rest appended with five more poses: the kept priors move to the new world row.
+    new = incremental_kernels.factor_ends_into(
+        g.factor_i, kind, lo, n, prior, loop, fi_ext, is_loop, first
+    )
+    assert np.array_equal(new, np.flatnonzero(kind == prior)[first.size :])
+    assert np.array_equal(fi_ext, np.where(kind == prior, n, g.factor_i))
+    assert np.array_equal(is_loop, kind == loop)

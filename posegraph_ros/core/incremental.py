@@ -414,15 +414,17 @@ class IncrementalSolver:
             lo = 0
         finite = True
         if lo < m or self._meas is None:
-            new = factors.measurements_from(graph.factor_z_xyt[lo:], graph.factor_info[lo:])
-            finite = new.all_finite()
             cols = self._meas_cols
             if m > cols.shape[1]:
                 grown = np.zeros((cols.shape[0], max(m, 2 * cols.shape[1], 64)))
                 grown[:, :lo] = cols[:, :lo]
                 self._meas_cols = cols = grown
-            cols[0, lo:m], cols[1, lo:m], cols[2, lo:m] = new.z2, new.zr0, new.zr1
-            cols[3, lo:m], cols[4:10, lo:m] = new.neg_zr0, new.omega6
+            # One compiled pass over the new factors (factors.measurements_from's bits).
+            finite = bool(
+                incremental_kernels.measurements_into(
+                    graph.factor_z_xyt, graph.factor_info, lo, cols
+                )
+            )
             self._meas = factors.Measurements(
                 cols[0, :m], cols[1, :m], cols[2, :m], cols[3, :m], cols[4:10, :m]
             )
@@ -442,13 +444,12 @@ class IncrementalSolver:
         if m > self._fi_buf.shape[0]:
             self._fi_buf = grow(self._fi_buf, m, 64)
             self._loop_buf = grow(self._loop_buf, m, 64)
-        kind = graph.factor_kind[lo:]
-        prior = kind == FactorKind.PRIOR
-        new_priors = np.flatnonzero(prior) + lo
-        self._priors = np.concatenate([self._priors, new_priors]) if lo else new_priors
-        self._fi_buf[lo:m] = graph.factor_i[lo:]
-        self._fi_buf[self._priors] = n_poses
-        self._loop_buf[lo:m] = kind == FactorKind.LOOP
+        kept = self._priors if lo else self._priors[:0]
+        new_priors = incremental_kernels.factor_ends_into(
+            graph.factor_i, graph.factor_kind, lo, n_poses, int(FactorKind.PRIOR),
+            int(FactorKind.LOOP), self._fi_buf, self._loop_buf, kept,
+        )  # fmt: skip
+        self._priors = np.concatenate([kept, new_priors]) if new_priors.size else kept
         self._fi_ext = self._fi_buf[:m]
         return self._loop_buf[:m]
 

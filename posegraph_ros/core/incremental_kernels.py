@@ -221,6 +221,59 @@ def _sym(h, q, l00, l10, l11, l20, l21, l22):
     h[q, 2, 1] = h[q, 1, 2] = l21
 
 
+@_JIT
+def measurements_into(z, info, lo, cols):
+    """Columns ``lo..M-1`` of ``cols`` from factors ``lo..M-1``; whether all are finite.
+
+    ``z``: ``(M, 3)`` measurements, ``info``: ``(M, 3, 3)``; ``cols``: ``(10, >= M)``
+    rows ``z2, zr0, zr1, -zr0`` and the upper triangle ``00, 01, 02, 11, 12, 22`` of
+    the information, as :func:`factors.measurements_from` computes them (the same
+    bits). A non-finite ``z`` shows in ``z2``, ``zr0`` or ``zr1`` (its
+    ``Measurements.all_finite``); the lower triangle is not used, so not checked.
+    """
+    finite = True
+    for f in range(lo, z.shape[0]):
+        z0, z1, th = z[f, 0], z[f, 1], z[f, 2]
+        c, s = np.cos(th), np.sin(th)
+        zr0 = c * z0 + s * z1
+        zr1 = c * z1 - s * z0
+        cols[0, f], cols[1, f], cols[2, f], cols[3, f] = th, zr0, zr1, -zr0
+        cols[4, f], cols[5, f], cols[6, f] = info[f, 0, 0], info[f, 0, 1], info[f, 0, 2]
+        cols[7, f], cols[8, f], cols[9, f] = info[f, 1, 1], info[f, 1, 2], info[f, 2, 2]
+        for r in range(9):  # every row but -zr0
+            if not np.isfinite(cols[r if r < 3 else r + 1, f]):
+                finite = False
+    return finite
+
+
+@_JIT
+def factor_ends_into(fi, kind, lo, world, prior, loop, fi_ext, is_loop, priors):
+    """Factors ``lo..M-1``'s first ends (a prior's: the ``world`` row) and loop flags.
+
+    ``fi_ext[f]`` = ``world`` for a factor of kind ``prior``, else ``fi[f]``;
+    ``is_loop[f]`` = kind is ``loop``. The kept priors before ``lo`` (``priors``,
+    ascending) are moved to the ``world`` row too (it moves with the pose count).
+    Returns the new priors, ascending.
+    """
+    for p in priors:
+        fi_ext[p] = world
+    count = 0
+    for f in range(lo, fi.shape[0]):
+        count += kind[f] == prior
+    new = np.empty(count, dtype=np.int64)
+    count = 0
+    for f in range(lo, fi.shape[0]):
+        k = kind[f]
+        is_loop[f] = k == loop
+        if k == prior:
+            fi_ext[f] = world
+            new[count] = f
+            count += 1
+        else:
+            fi_ext[f] = fi[f]
+    return new
+
+
 # ---------------------------------------------------------------- models
 @_JIT
 def model_errors_into(
@@ -541,6 +594,9 @@ def warm_up() -> None:
         out, out.copy(), out.copy(), z3.copy(), z3.copy(),
     )  # fmt: skip
     moved_variables(rows, one, 0.1)
+    measurements_into(z3, z33, 0, np.zeros((10, 1)))
+    kinds8 = np.zeros(1, dtype=np.int8)
+    factor_ends_into(one, kinds8, 0, 1, 0, 1, one.copy(), flags[:1].copy(), one)
     flags1 = np.zeros(1, dtype=np.bool_)
     kinds = np.zeros(1, dtype=np.int8)
     appended_to(one, one, kinds, flags1, rows, one, one, kinds, flags1, rows, True, 0)
