@@ -526,3 +526,35 @@ def test_relinearize_skip_sets_when_moved_poses_are_relinearized_at_a_ticks_star
     assert taken > 0 and left == 0
     taken, left = _moved_and_relinearized(0)  # the default: the model test alone
     assert left > 0
+
+
+def test_tree_ends_into_gives_each_factor_its_free_ends_in_the_tree_orientation():
+    rng = np.random.default_rng(12)
+    n, m, lo = 40, 300, 25
+    # Poses 3, 7 and 19 held (no variable); the world row n has none either.
+    var_of = np.full(n + 1, -1, dtype=np.int64)
+    free = np.setdiff1d(np.arange(n), [3, 7, 19])
+    var_of[free] = np.arange(free.size)
+    pose_of_var = free.astype(np.int64)
+    fi_ext = rng.integers(0, n + 1, m)  # n: a prior's world row
+    fj = rng.integers(0, n, m)
+    fj[::17] = fi_ext[::17]  # self-loops
+    out = [np.full(m - lo, -9, dtype=np.int64) for _ in range(6)]
+    a, b, pose_a, pose_b, tree_factor, graph_factor = out
+    k = incremental_kernels.tree_ends_into(
+        fi_ext, fj, lo, var_of, pose_of_var, 1000, a, b, pose_a, pose_b, tree_factor, graph_factor
+    )
+    f = np.arange(lo, m)
+    vi, vj = var_of[fi_ext[f]], var_of[fj[f]]
+    vi, vj = np.where(fi_ext[f] == fj[f], -1, vi), np.where(fi_ext[f] == fj[f], -1, vj)
+    has = (vi >= 0) | (vj >= 0)
+    want_a = np.where(vi >= 0, vi, vj)[has]
+    want_b = np.where((vi >= 0) & (vj >= 0), vj, -1)[has]
+    assert k == has.sum() and 0 < k < m - lo
+    assert np.array_equal(a[:k], want_a) and np.array_equal(b[:k], want_b)
+    assert np.array_equal(pose_a[:k], pose_of_var[want_a])
+    assert np.array_equal(
+        pose_b[:k], np.where(want_b >= 0, pose_of_var[want_b], pose_of_var[want_a])
+    )
+    assert np.array_equal(graph_factor[:k], f[has])
+    assert np.array_equal(tree_factor, np.where(has, 1000 + np.cumsum(has) - 1, -1))

@@ -581,20 +581,19 @@ class IncrementalSolver:
         m_old = state.key_fi.shape[0]
         new = np.arange(m_old, m, dtype=np.int64)
         if new.size:
-            fi_ext, fj = self._fi_ext[new], graph.factor_j[new]
-            vi, vj = state.var_of[fi_ext], state.var_of[fj]
-            vi = np.where(fi_ext == fj, -1, vi)  # a self-loop constrains nothing
-            vj = np.where(fi_ext == fj, -1, vj)
-            has = (vi >= 0) | (vj >= 0)
-            a = np.where(vi >= 0, vi, vj)[has]
-            b = np.where((vi >= 0) & (vj >= 0), vj, -1)[has]
-            ids = state.tree.add_factors(a, b)
-            pose_a = state.pose_of_var[a]
-            state.model.add(pose_a, np.where(b >= 0, state.pose_of_var[np.maximum(b, 0)], pose_a))
-            tree_factor = np.full(new.shape[0], -1, dtype=np.int64)
-            tree_factor[has] = ids
+            tree = state.tree
+            k_new = new.shape[0]
+            a, b, pose_a, pose_b, tree_factor, graph_factor = (
+                np.empty(k_new, dtype=np.int64) for _ in range(6)
+            )
+            k = incremental_kernels.tree_ends_into(
+                self._fi_ext, graph.factor_j, m_old, state.var_of, state.pose_of_var,
+                tree.n_factors, a, b, pose_a, pose_b, tree_factor, graph_factor,
+            )  # fmt: skip
+            tree.add_factors(a[:k], b[:k])  # ids tree.n_factors on, as tree_factor holds
+            state.model.add(pose_a[:k], pose_b[:k])
             state.extend("tree_factor", m_old, tree_factor)
-            state.extend("graph_factor", state.graph_factor.shape[0], new[has])
+            state.extend("graph_factor", state.graph_factor.shape[0], graph_factor[:k])
             state.extend("lin_weights", m_old, np.ones(new.shape[0]))
             state.extend("lin_chi2", m_old, np.zeros(new.shape[0]))
             # The rows before m_old are the graph's already (_extends_state compared them).

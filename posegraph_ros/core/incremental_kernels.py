@@ -274,6 +274,36 @@ def factor_ends_into(fi, kind, lo, world, prior, loop, fi_ext, is_loop, priors):
     return new
 
 
+@_JIT
+def tree_ends_into(fi_ext, fj, lo, var_of, pose_of_var, first_id, a, b, pose_a, pose_b,
+                   tree_factor, graph_factor):  # fmt: skip
+    """The tree factors of graph factors ``lo..M-1`` (those with a free end); their count ``k``.
+
+    A factor's tree ends are its free poses' variables (``var_of``, -1 held):
+    ``a`` is pose i's unless i is held (then pose j's, unary), ``b`` pose j's or
+    -1; a self-loop and a factor on held poses only constrain nothing (no tree
+    factor). Writes ``a``, ``b`` and their poses (``pose_b`` = ``pose_a`` for a
+    unary one) to rows ``0..k-1``, ``tree_factor[f - lo]`` = ``first_id`` plus the
+    row (-1: none) and ``graph_factor[row]`` = ``f``.
+    """
+    k = 0
+    for f in range(lo, fj.shape[0]):
+        i, j = fi_ext[f], fj[f]
+        vi, vj = (-1, -1) if i == j else (var_of[i], var_of[j])
+        if vi < 0 and vj < 0:
+            tree_factor[f - lo] = -1
+            continue
+        va = vi if vi >= 0 else vj
+        vb = vj if vi >= 0 and vj >= 0 else -1
+        a[k], b[k] = va, vb
+        pose_a[k] = pose_of_var[va]
+        pose_b[k] = pose_of_var[vb] if vb >= 0 else pose_a[k]
+        tree_factor[f - lo] = first_id + k
+        graph_factor[k] = f
+        k += 1
+    return k
+
+
 # ---------------------------------------------------------------- models
 @_JIT
 def model_errors_into(
@@ -597,6 +627,7 @@ def warm_up() -> None:
     measurements_into(z3, z33, 0, np.zeros((10, 1)))
     kinds8 = np.zeros(1, dtype=np.int8)
     factor_ends_into(one, kinds8, 0, 1, 0, 1, one.copy(), flags[:1].copy(), one)
+    tree_ends_into(one, one, 0, one, one, 0, *(one.copy() for _ in range(6)))
     flags1 = np.zeros(1, dtype=np.bool_)
     kinds = np.zeros(1, dtype=np.int8)
     appended_to(one, one, kinds, flags1, rows, one, one, kinds, flags1, rows, True, 0)
