@@ -558,3 +558,28 @@ def test_tree_ends_into_gives_each_factor_its_free_ends_in_the_tree_orientation(
     )
     assert np.array_equal(graph_factor[:k], f[has])
     assert np.array_equal(tree_factor, np.where(has, 1000 + np.cumsum(has) - 1, -1))
+
+
+def test_a_fresh_ordering_is_made_on_the_kept_state():
+    """The rule's and the new-poses limit's reorderings keep the state, its tree and costs."""
+    graph = simulate_manhattan(600, seed=8).to_graph()
+    solver = IncrementalSolver(EXACT, IncrementalOptions(max_new_poses=80))
+    states, trees = set(), set()
+    reference = Solver(EXACT)
+    worst = 0.0
+    for tick in stream_ticks(graph, 10):
+        g = tick.graph
+        if not g.num_factors:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        g.set_poses(result.poses_xyt)
+        states.add(id(solver._state))
+        trees.add(id(solver._state.tree))
+        if solver.rebuild_reasons.get("new poses limit", 0) and len(states) == 1:
+            optimum = reference.solve(g, result.poses_xyt.copy()).final_chi2
+            worst = max(worst, (result.final_chi2 - optimum) / optimum)
+    assert solver.rebuild_reasons.get("new poses limit", 0) >= 5
+    assert solver.rebuild_reasons.get("no state", 0) == 1
+    assert len(states) == 1 and len(trees) == 1  # one state for the whole stream
+    assert 0.0 <= worst <= TICK_BOUND  # ticks after the reorderings were checked
+    assert solver.fallbacks == 0

@@ -449,3 +449,37 @@ def test_a_whole_tree_of_nd_min_vars_is_ordered_by_nested_dissection(monkeypatch
     tree.solve(0.0)
     h, g = graph.dense()
     np.testing.assert_allclose(tree.delta.ravel(), np.linalg.solve(h, -g), rtol=1e-8, atol=1e-8)
+
+
+def _structure(tree: BayesTree) -> set[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """Each live clique's frontal and separator variables, in their stored order."""
+    out = set()
+    for c in range(tree.n_cl):
+        if tree._alive.data[c]:
+            vs = tree._clique_vars(c).tolist()
+            nf = int(tree._nf.data[c])
+            out.add((tuple(vs[:nf]), tuple(vs[nf:])))
+    return out
+
+
+def test_an_update_of_the_whole_tree_orders_it_as_a_tree_built_anew():
+    """Marking every variable re-eliminates the tree in a rebuild's order (same fronts)."""
+    rng = np.random.default_rng(21)
+    g = _Graph(rng, 120, 60)
+    n = g.tree.n_vars
+    g.tree.update(np.arange(n), np.array([n - 1]))
+    for _ in range(12):  # updates of parts: the walk order drifts from the variable order
+        ids = rng.choice(len(g.fa), 5, replace=False)
+        g.tree.set_factors(ids, *_factor_values(rng, 5))
+        g.tree.update(g.tree.factor_variables(ids), np.array([n - 1]))
+    g.tree.update(np.arange(n), np.array([n - 1]))
+    g.tree.solve(0.0)
+    fresh = BayesTree()
+    fresh.add_variables(n)
+    ids = fresh.add_factors(np.array(g.fa, dtype=np.int64), np.array(g.fb, dtype=np.int64))
+    fresh.set_factors(ids, *(v.copy() for v in (g.tree.haa, g.tree.hbb, g.tree.hab)),
+                      g.tree.ga.copy(), g.tree.gb.copy())  # fmt: skip
+    fresh.update(np.arange(n), np.array([n - 1]))
+    fresh.solve(0.0)
+    assert _structure(g.tree) == _structure(fresh)
+    np.testing.assert_allclose(g.tree.delta, fresh.delta, rtol=1e-12, atol=1e-12)

@@ -83,7 +83,8 @@ def gather_top(
     The top: the cliques holding a marked variable and their ancestors
     (``affected``) and the marked variables in no clique yet. Local id of a top
     variable: its index in ``top_vars`` (the affected cliques' frontal variables
-    in walk order, then the new ones ascending). The orphans are the live
+    in walk order, then the new ones ascending; all variables ascending when the
+    top is the whole tree). The orphans are the live
     cliques under an affected one that are not affected themselves; the top's
     factors are those with all their variables in the top (those with an orphan
     variable are inside the orphan's cached marginal).
@@ -123,6 +124,12 @@ def gather_top(
             top_vars[t] = v
             t += 1
     n_top = t
+    if n_top == clique_of.shape[0]:
+        # The whole tree (a fresh ordering of everything): local ids in variable order, as
+        # a tree built anew numbers them, so that the ordering is a rebuild's (walk order
+        # fed the old elimination order to AMD and METIS: at 100,000 poses their orderings
+        # made the late ticks' median 29.0-31.2 ms against 26.6-27.6).
+        top_vars.sort()
     for i in range(n_top):
         in_top[top_vars[i]] = i
     # Orphans, ascending (the order their cached marginals are summed in).
