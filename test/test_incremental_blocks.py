@@ -63,7 +63,7 @@ def test_subset_chi2_is_the_evaluation_of_those_factors():
 
 
 class _Linearized:
-    """``linearize_into`` of factors ``fs`` into the rows ``tf`` of a 2k-row tree store."""
+    """``linearize_into`` of factors ``fs`` into rows ``tf`` (-1: none) of a 2k-row tree store."""
 
     def __init__(self, fs, fi, fj, meas, ext, weights, i_first, tf):
         k, m = fs.size, fi.size
@@ -75,10 +75,13 @@ class _Linearized:
         # i_first, else a variable no pose has (the factor is then unary on pose j).
         var_of = np.arange(ext.shape[0], dtype=np.int64)
         fa = np.full(n_rows, -5, dtype=np.int64)
-        fa[tf] = np.where(i_first, fi[fs], -5)
-        self.finite = incremental_kernels.linearize_into(
-            fs, tf, fi, fj, var_of, fa, ext, *measurement_columns(meas), weights,
-            self.chi2, self.weights, *self.values,
+        fa[tf[tf >= 0]] = np.where(i_first, fi[fs], -5)[tf >= 0]
+        tree_factor = np.full(m, -1, dtype=np.int64)
+        tree_factor[fs] = tf
+        self.tf = np.full(k, -3, dtype=np.int64)
+        self.k, self.finite = incremental_kernels.linearize_into(
+            fs, tree_factor, fi, fj, var_of, fa, ext, *measurement_columns(meas), weights,
+            self.chi2, self.weights, *self.values, self.tf,
         )  # fmt: skip
 
 
@@ -94,28 +97,31 @@ def test_linearize_into_writes_the_numpy_blocks_in_the_tree_orientation(kernel):
     rng = np.random.default_rng(2)
     i_first = rng.random(fs.size) < 0.7
     tf = rng.permutation(2 * fs.size)[: fs.size]  # the tree rows, in no order
+    tf[::9] = -1  # factors with no tree factor (on held poses only): skipped
     got = _Linearized(fs, fi, fj, meas, ext, ref.weights, i_first, tf)
     assert got.finite
     if kernel != "none":
         assert np.any(ref.weights < 0.99)  # the weights do scale some factors
-    first = i_first[:, None, None]
-    zero = np.zeros_like(ref.hii)
-    haa, hbb, hab, ga, gb = (v[tf] for v in got.values)
+    ok = tf >= 0
+    assert got.k == ok.sum() and np.array_equal(got.tf[: got.k], tf[ok])  # written, in order
+    first = i_first[ok, None, None]
+    zero = np.zeros_like(ref.hii[ok])
+    haa, hbb, hab, ga, gb = (v[tf[ok]] for v in got.values)
     for value, expected in (
-        (haa, np.where(first, ref.hii, ref.hjj)),
-        (hbb, np.where(first, ref.hjj, zero)),
-        (hab, np.where(first, ref.hij, zero)),
-        (ga, np.where(i_first[:, None], ref.gi, ref.gj)),
-        (gb, np.where(i_first[:, None], ref.gj, 0.0)),
+        (haa, np.where(first, ref.hii[ok], ref.hjj[ok])),
+        (hbb, np.where(first, ref.hjj[ok], zero)),
+        (hab, np.where(first, ref.hij[ok], zero)),
+        (ga, np.where(i_first[ok, None], ref.gi[ok], ref.gj[ok])),
+        (gb, np.where(i_first[ok, None], ref.gj[ok], 0.0)),
     ):
         scale = np.abs(expected).max()
         np.testing.assert_allclose(value, expected, rtol=RTOL, atol=RTOL * scale)
     # The chi2 at the poses (unweighted) and the weights, at the graph factors' rows.
-    np.testing.assert_allclose(got.chi2[fs], ref.chi2, rtol=RTOL, atol=0)
-    assert np.array_equal(got.weights[fs], ref.weights)
-    others = np.setdiff1d(np.arange(fi.size), fs)
+    np.testing.assert_allclose(got.chi2[fs[ok]], ref.chi2[ok], rtol=RTOL, atol=0)
+    assert np.array_equal(got.weights[fs[ok]], ref.weights[ok])
+    others = np.setdiff1d(np.arange(fi.size), fs[ok])
     assert np.all(got.chi2[others] == -1.0) and np.all(got.weights[others] == -1.0)
-    untouched = np.setdiff1d(np.arange(2 * fs.size), tf)
+    untouched = np.setdiff1d(np.arange(2 * fs.size), tf[ok])
     assert all(np.all(v[untouched] == -7.0) for v in got.values)  # only rows tf written
 
 
@@ -195,3 +201,14 @@ def test_factor_ends_into_puts_priors_on_the_world_row_and_moves_the_kept_ones()
     assert np.array_equal(new, np.flatnonzero(kind == prior)[first.size :])
     assert np.array_equal(fi_ext, np.where(kind == prior, n, g.factor_i))
     assert np.array_equal(is_loop, kind == loop)
+
+
+def test_move_refs_moves_the_listed_rows_to_the_estimate():
+    rng = np.random.default_rng(9)
+    ref, delta = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    poses = np.array([0, 7, 8, 31, 49], dtype=np.int64)
+    want_ref, want_delta = ref.copy(), delta.copy()
+    want_ref[poses] += want_delta[poses]
+    want_delta[poses] = 0.0
+    incremental_kernels.move_refs(poses, ref, delta)
+    assert np.array_equal(ref, want_ref) and np.array_equal(delta, want_delta)

@@ -615,13 +615,12 @@ class IncrementalSolver:
         state: _State,
     ) -> IntArray:
         """Linearize graph factors ``fs`` at their poses' ``ref``; their tree variables."""
-        tf = state.tree_factor[fs]
-        fs, tf = fs[tf >= 0], tf[tf >= 0]
         if not fs.size:
             return np.zeros(0, dtype=np.int64)
         # Chi2 at the linearization point, the robust weights from it, then the chi2 and
         # the blocks in the tree's orientation written in place, in one compiled pass
-        # (incremental_kernels.linearize_into: factors.evaluate's arithmetic).
+        # (incremental_kernels.linearize_into: factors.evaluate's arithmetic; a factor
+        # with no tree factor, on held poses only, is skipped there).
         fi_all, fj_all = self._fi_ext, graph.factor_j
         weights = _NO_WEIGHTS
         if self.options.robust_kernel != "none":
@@ -634,13 +633,15 @@ class IncrementalSolver:
                 self.options.robust_scale,
             )[0]
         tree = state.tree
-        finite = incremental_kernels.linearize_into(
-            fs, tf, fi_all, fj_all, state.var_of, tree.fa, state.ref,
+        tf = np.empty(fs.shape[0], dtype=np.int64)
+        k, finite = incremental_kernels.linearize_into(
+            fs, state.tree_factor, fi_all, fj_all, state.var_of, tree.fa, state.ref,
             *measurement_columns(meas), weights, state.lin_chi2, state.lin_weights,
-            *tree.factor_values(),
+            *tree.factor_values(), tf,
         )  # fmt: skip
         if not finite:
             raise _BadUpdateError("non-finite linearization")
+        tf = tf[:k]
         state.model.relinearized(tf)
         return tree.factor_variables(tf)
 
@@ -656,8 +657,7 @@ class IncrementalSolver:
         if not variables.size:
             return np.zeros(0, dtype=np.int64)
         poses = state.pose_of_var[variables]
-        state.ref[poses] += state.delta[poses]
-        state.delta[poses] = 0.0
+        incremental_kernels.move_refs(poses, state.ref, state.delta)
         self._written(state, poses)
         tree_factors = state.tree.factors_of(variables)
         return self._linearize(graph, meas, loop_mask, state.graph_factor[tree_factors], state)

@@ -118,24 +118,43 @@ def chi2_into(idx, fi, fj, poses, z2, zr0, zr1, o00, o01, o02, o11, o12, o22, ou
 
 
 @_JIT
+def move_refs(poses, ref, delta):
+    """``ref[p] += delta[p]``, ``delta[p] = 0`` for the rows ``p`` in ``poses`` (relinearized)."""
+    for p in poses:
+        for r in range(3):
+            ref[p, r] += delta[p, r]
+            delta[p, r] = 0.0
+
+
+@_JIT
 def linearize_into(
-    fs, tf, fi, fj, var_of, fa, poses, z2, zr0, zr1, nzr0, o00, o01, o02, o11, o12, o22,
-    weights, lin_chi2, lin_weights, haa, hbb, hab, ga, gb,
+    fs, tree_factor, fi, fj, var_of, fa, poses, z2, zr0, zr1, nzr0, o00, o01, o02, o11, o12,
+    o22, weights, lin_chi2, lin_weights, haa, hbb, hab, ga, gb, tf,
 ):  # fmt: skip
-    """Linearize graph factors ``fs`` at ``poses`` into their tree factors' rows ``tf``.
+    """Linearize graph factors ``fs`` at ``poses`` into their tree factors' rows.
+
+    Factor ``f``'s tree factor is ``tree_factor[f]`` (-1: none, ``f`` is skipped);
+    those written go to ``tf`` in order. Returns ``(k, finite)``: their count and
+
+    whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
 
     :func:`factors.evaluate`, ``_gradient_values`` and ``_hessian_values`` for
     one factor (the same bits), in one pass written in place: ``lin_chi2[f]``
     (the chi2 at ``poses``), ``lin_weights[f] = weights[q]`` (an empty
-    ``weights``: 1) and the blocks of tree factor ``tf[q]`` in its
-    orientation (``a`` is pose i unless ``var_of[fi[f]]`` is not ``fa[tf[q]]``:
-    then the factor is unary on pose j: its ``b`` blocks are zero), weighted by
-    the weight. Returns whether every ``Hii`` and ``gi`` entry is finite (the solver's check).
+    ``weights``: 1) and the blocks of tree factor ``t`` in its orientation
+    (``a`` is pose i unless ``var_of[fi[f]]`` is not ``fa[t]``: then the factor
+    is unary on pose j: its ``b`` blocks are zero), weighted by the weight.
     """
     finite = True
     weighted = weights.shape[0] > 0
+    k = 0
     for q in range(fs.shape[0]):
-        f, t = fs[q], tf[q]
+        f = fs[q]
+        t = tree_factor[f]
+        if t < 0:
+            continue
+        tf[k] = t
+        k += 1
         e0, e1, e2, _, _ = _residual(f, fi, fj, poses, z2, zr0, zr1)
         v0 = o00[f] * e0 + o01[f] * e1 + o02[f] * e2
         v1 = o01[f] * e0 + o11[f] * e1 + o12[f] * e2
@@ -149,7 +168,7 @@ def linearize_into(
             f, t, w, i_first, fi, fj, poses, z2, zr0, zr1, nzr0,
             o00, o01, o02, o11, o12, o22, haa, hbb, hab, ga, gb,
         )  # fmt: skip
-    return finite
+    return k, finite
 
 
 @_JIT
@@ -621,9 +640,10 @@ def warm_up() -> None:
     chi2_into(one, one, one, rows, *([f1] * 9), f1.copy())
     linearize_into(
         one, one, one, one, one, one, rows, *([f1] * 10), np.zeros(0), f1.copy(), f1.copy(),
-        out, out.copy(), out.copy(), z3.copy(), z3.copy(),
+        out, out.copy(), out.copy(), z3.copy(), z3.copy(), one.copy(),
     )  # fmt: skip
     moved_variables(rows, one, 0.1)
+    move_refs(one, rows.copy(), rows.copy())
     measurements_into(z3, z33, 0, np.zeros((10, 1)))
     kinds8 = np.zeros(1, dtype=np.int8)
     factor_ends_into(one, kinds8, 0, 1, 0, 1, one.copy(), flags[:1].copy(), one)
