@@ -483,3 +483,19 @@ def test_an_update_of_the_whole_tree_orders_it_as_a_tree_built_anew():
     fresh.solve(0.0)
     assert _structure(g.tree) == _structure(fresh)
     np.testing.assert_allclose(g.tree.delta, fresh.delta, rtol=1e-12, atol=1e-12)
+
+
+def test_pool_sizes_are_the_packed_fronts_and_rhs_spans():
+    from posegraph_ros.core import front_kernels
+
+    rng = np.random.default_rng(5)
+    nf = rng.integers(1, 9, 40).astype(np.int64)
+    ns = rng.integers(0, 30, 40).astype(np.int64)
+    d = 3 * (nf + ns)
+    front, rhs = sym.pool_sizes(nf, ns)
+    assert front == int((d * (d + 1) // 2).sum())
+    assert rhs == sum(
+        front_kernels.rhs_span(int(a), int(a + b)) for a, b in zip(nf, ns, strict=True)
+    )
+    ids = np.array([3, 0, 17, 39], dtype=np.int64)
+    assert sym.front_scalars(ids, nf, ns) == int((d[ids] * (d[ids] + 1) // 2).sum())

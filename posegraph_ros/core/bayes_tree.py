@@ -393,18 +393,14 @@ class BayesTree:
             sep_idx, la, lb, fids, n_cl, self.relax, self.max_frontal,
         )  # fmt: skip
         n_groups = nf_new.shape[0]
-        nv = nf_new + ns_new
-        front_size = int((3 * nv * (3 * nv + 1) // 2).sum())
-        f, d = 3 * nf_new, 3 * nv
-        rhs_size = int((d + f * (f + 1) // 2 + (d - f) * f).sum())  # kern.rhs_span
+        front_size, rhs_size = (int(x) for x in sym.pool_sizes(nf_new, ns_new))
         capacity = self._pool.data.shape[0]
         if self._pool.reserved:
             # Room already touched is free; beyond it, a top that would leave more than the
             # growth headroom over the fronts that stay (the rounds after a rebuild
             # re-eliminate most of the tree) makes room first, as a copying pool does: else it
             # lands past the fronts it replaces and the pages touched reach twice the live.
-            nva = self._nf.data[affected] + self._ns.data[affected]
-            retired = int((3 * nva * (3 * nva + 1) // 2).sum())
+            retired = int(sym.front_scalars(affected, self._nf.data, self._ns.data))
             kept = self._pool.size - self._dead_values - retired
             capacity = max(self._pool.touched, int(self.pool_growth * (kept + front_size)))
             if self._dead_values + retired > self._compact_limit(kept + front_size):
@@ -514,9 +510,8 @@ class BayesTree:
         Returns the top's arrays in the (possibly renumbered) ids and the new cliques'
         first id; ``affected`` comes back empty (retired here).
         """
-        nv = self._nf.data[affected] + self._ns.data[affected]
         self._alive.data[affected] = False
-        self._dead_values += int((3 * nv * (3 * nv + 1) // 2).sum())
+        self._dead_values += int(sym.front_scalars(affected, self._nf.data, self._ns.data))
         self._dead_cliques += affected.shape[0]
         used, dead = self._pool.size, self._dead_values
         capacity = self._pool.data.shape[0]

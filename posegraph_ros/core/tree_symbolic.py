@@ -613,6 +613,33 @@ def distinct_factors(variables, head, nxt, fac):
 
 
 @_JIT
+def pool_sizes(nf, ns):
+    """Front and right-hand-side pool scalars of cliques with ``nf``, ``ns`` variables.
+
+    A front is the packed lower triangle of ``d = 3 (nf + ns)`` rows; a
+    right-hand-side slot ``d`` scalars and the conditional's ``f (f + 1) / 2 +
+    (d - f) f`` (``f = 3 nf``; ``front_kernels.rhs_span``). Returns the sums.
+    """
+    front = 0
+    rhs = 0
+    for k in range(nf.shape[0]):
+        f, d = 3 * nf[k], 3 * (nf[k] + ns[k])
+        front += d * (d + 1) // 2
+        rhs += d + f * (f + 1) // 2 + (d - f) * f
+    return front, rhs
+
+
+@_JIT
+def front_scalars(ids, nf, ns):
+    """Front pool scalars of cliques ``ids`` (``nf``, ``ns``: every clique's sizes)."""
+    total = 0
+    for c in ids:
+        d = 3 * (nf[c] + ns[c])
+        total += d * (d + 1) // 2
+    return total
+
+
+@_JIT
 def distinct_variables(ids, fa, fb):
     """The distinct variables of factors ``ids``, ascending."""
     out = np.empty(2 * ids.shape[0], dtype=np.int64)
