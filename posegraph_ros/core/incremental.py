@@ -782,8 +782,8 @@ class IncrementalSolver:
         variable makes the next update's top the whole tree, ordered anew (AMD,
         nested dissection from ``top_ordering.ND_MIN_VARS``: the pattern is the
         rebuild's). The tree's variables, factors and pools stay, and the kept
-        costs too (``ref + 0`` is the estimate's bits): on the M3500 stream a
-        rebuild tick took 4.5 ms from scratch, 2.1 ms so (median of 19 and 12).
+        costs too (``ref + 0`` is the estimate's bits): on the M3500 stream its 19
+        rebuild ticks took 4.8 ms each from scratch, 3.6 ms so (two runs each).
         """
         self.rebuilds += 1
         self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
