@@ -54,6 +54,17 @@ def _stream(graph: PoseGraph, solver: IncrementalSolver, check_every: int, per_t
     return worst, checked, last
 
 
+def _solved_ticks(graph: PoseGraph, solver: IncrementalSolver, per_tick: int = 10):
+    """Each tick's graph and result, the graph's poses set to the result (as the back end does)."""
+    for tick in stream_ticks(graph, per_tick):
+        g = tick.graph
+        if not g.num_factors:
+            continue
+        result = solver.solve(g, g.poses_xyt.copy())
+        g.set_poses(result.poses_xyt)
+        yield g, result
+
+
 @pytest.mark.parametrize(
     ("name", "check_every", "updates_per_tick"),
     # Tree updates (rounds) per tick: before the signed model test and the
@@ -128,12 +139,7 @@ def test_listed_sweeps_keep_the_values_of_a_full_evaluation_bit_for_bit(graphs_d
     if poses is not None:
         graph = _first_poses(graph, poses)
     solver = IncrementalSolver(EXACT)
-    for tick in stream_ticks(graph, 10):
-        g = tick.graph
-        if not g.num_factors:
-            continue
-        result = solver.solve(g, g.poses_xyt.copy())
-        g.set_poses(result.poses_xyt)
+    for g, _ in _solved_ticks(graph, solver):
         state, costs = solver._state, solver._costs
         if state is None:
             continue
@@ -567,12 +573,7 @@ def test_a_fresh_ordering_is_made_on_the_kept_state():
     states, trees = set(), set()
     reference = Solver(EXACT)
     worst = 0.0
-    for tick in stream_ticks(graph, 10):
-        g = tick.graph
-        if not g.num_factors:
-            continue
-        result = solver.solve(g, g.poses_xyt.copy())
-        g.set_poses(result.poses_xyt)
+    for g, result in _solved_ticks(graph, solver):
         states.add(id(solver._state))
         trees.add(id(solver._state.tree))
         if solver.rebuild_reasons.get("new poses limit", 0) and len(states) == 1:
