@@ -785,8 +785,7 @@ class IncrementalSolver:
         costs too (``ref + 0`` is the estimate's bits): on the M3500 stream its 19
         rebuild ticks took 4.8 ms each from scratch, 3.6 ms so (two runs each).
         """
-        self.rebuilds += 1
-        self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
+        self._count_rebuild(why)
         sparsity.check_connected(graph)  # as a rebuild checks (the new poses' factors)
         n = state.ref.shape[0] - 1  # the world row stays zero
         state.ref[:n] += state.delta[:n]
@@ -804,9 +803,10 @@ class IncrementalSolver:
         initial: FloatArray,
         meas: factors.Measurements,
         loop_mask: NDArray[np.bool_],
+        why: str,
     ) -> IntArray:
         """A new tree with every pose and factor (linearized at ``initial``); all variables."""
-        self.rebuilds += 1
+        self._count_rebuild(why)
         self._state = None  # the old tree goes before the new one is built (peak memory)
         state = self._new_state(graph, initial)
         self._state = state
@@ -849,10 +849,9 @@ class IncrementalSolver:
             constrained = self._newest_variables(graph)
         if not extends:
             self._costs = FactorCosts(self.options)  # the factors' indices may have changed
-            self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
             sparsity.check_connected(graph)
             state = None  # no reference to the old tree while the new one is built
-            marked = self._rebuild(graph, initial, meas, loop_mask)
+            marked = self._rebuild(graph, initial, meas, loop_mask, why)
             constrained = self._newest_variables(graph)
         state = self._state
         assert state is not None
@@ -878,12 +877,9 @@ class IncrementalSolver:
             touched = int((state.tree.clique_of[marked] >= 0).sum())
             if touched > opts.max_touched_poses:
                 # A fresh ordering of everything is cheaper than this top.
-                self.rebuild_reasons["touched poses limit"] = (
-                    self.rebuild_reasons.get("touched poses limit", 0) + 1
-                )
                 current = (state.ref + state.delta)[:n_poses]
                 state = None
-                marked = self._rebuild(graph, current, meas, loop_mask)
+                marked = self._rebuild(graph, current, meas, loop_mask, "touched poses limit")
                 constrained = self._newest_variables(graph)
                 state = self._state
                 assert state is not None
@@ -1015,6 +1011,10 @@ class IncrementalSolver:
 
     def _count(self, cause: str) -> None:
         self.round_causes[cause] = self.round_causes.get(cause, 0) + 1
+
+    def _count_rebuild(self, why: str) -> None:
+        self.rebuilds += 1
+        self.rebuild_reasons[why] = self.rebuild_reasons.get(why, 0) + 1
 
     def _reduced_step(self, marked: IntArray, constrained: IntArray) -> None:
         """One update of the tree (marked variables re-eliminated) and its back-substitution."""

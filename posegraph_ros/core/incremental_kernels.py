@@ -155,19 +155,15 @@ def linearize_into(
             continue
         tf[k] = t
         k += 1
-        e0, e1, e2, _, _ = _residual(f, fi, fj, poses, z2, zr0, zr1)
-        v0 = o00[f] * e0 + o01[f] * e1 + o02[f] * e2
-        v1 = o01[f] * e0 + o11[f] * e1 + o12[f] * e2
-        v2 = o02[f] * e0 + o12[f] * e1 + o22[f] * e2
-        lin_chi2[f] = e0 * v0 + e1 * v1 + e2 * v2
         w = weights[q] if weighted else 1.0
         lin_weights[f] = w
         vi = var_of[fi[f]]
         i_first = vi >= 0 and fa[t] == vi
-        finite &= _block_at(
+        ok, lin_chi2[f] = _block_at(
             f, t, w, i_first, fi, fj, poses, z2, zr0, zr1, nzr0,
             o00, o01, o02, o11, o12, o22, haa, hbb, hab, ga, gb,
         )  # fmt: skip
+        finite &= ok
     return k, finite
 
 
@@ -176,14 +172,20 @@ def _block_at(
     f, q, w, i_first, fi, fj, poses, z2, zr0, zr1, nzr0, o00_, o01_, o02_, o11_, o12_, o22_,
     haa, hbb, hab, ga, gb,
 ):  # fmt: skip
-    """Factor ``f``'s blocks weighted by ``w`` into row ``q`` of the outputs; all finite."""
+    """Factor ``f``'s blocks weighted by ``w`` into row ``q`` of the outputs.
+
+    Returns ``(finite, chi2)``: every ``Hii`` and ``gi`` entry finite, and the
+    unweighted ``e^T Omega e`` (:func:`chi2_into`'s arithmetic, from the same residual).
+    """
     finite = True
     e0, e1, e2, c, s = _residual(f, fi, fj, poses, z2, zr0, zr1)
     o00, o01, o02 = o00_[f], o01_[f], o02_[f]
     o11, o12, o22 = o11_[f], o12_[f], o22_[f]
-    v0 = (o00 * e0 + o01 * e1 + o02 * e2) * w
-    v1 = (o01 * e0 + o11 * e1 + o12 * e2) * w
-    v2 = (o02 * e0 + o12 * e1 + o22 * e2) * w
+    p0 = o00 * e0 + o01 * e1 + o02 * e2
+    p1 = o01 * e0 + o11 * e1 + o12 * e2
+    p2 = o02 * e0 + o12 * e1 + o22 * e2
+    chi2 = e0 * p0 + e1 * p1 + e2 * p2
+    v0, v1, v2 = p0 * w, p1 * w, p2 * w
     a = e1 + zr1[f]
     b = nzr0[f] - e0
     # Gradient: pose j rows g3-g5, pose i rows g0-g2.
@@ -228,7 +230,7 @@ def _block_at(
                 hbb[q, r, k] = 0.0
                 hab[q, r, k] = 0.0
         ga[q, 0], ga[q, 1], ga[q, 2] = g3, g4, v2
-    return finite
+    return finite, chi2
 
 
 @_JIT
